@@ -1,0 +1,454 @@
+"""ModelBuilder -> Model: the static part of a scene (topology, materials, loads) on a device.
+
+Node and triangle layout (chosen for the step kernels):
+- split triangles first: triangle t of a breakable body owns nodes 3t, 3t+1, 3t+2;
+- then the shared nodes of unbreakable (continuous) and rigid bodies;
+- one 4-node joint per interior edge of a breakable body.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+import warp as wp
+
+from . import mesh as meshmod
+from .device import resolve_device, scalar_type
+from .errors import ConfigError, MeshError
+from .materials import PLANES, JointProperties, Material
+from .mesh import TriMesh
+
+from warpfdem.kernels.cst import MAT_COLUMNS, MAT_DENSITY, MAT_LAMBDA, MAT_MU, MAT_VISCOSITY
+from warpfdem.kernels.joints import (
+    JP_COLUMNS, JP_COHESION, JP_G1, JP_G2, JP_PENALTY, JP_SOFTENING, JP_TAN_PHI, JP_TENSILE,
+)
+from warpfdem.kernels.step import BC_X, BC_Y, LOAD_NODAL, LOAD_PRESSURE, LOAD_TRACTION, TRI_HAS_BC
+
+Selector = Callable[[np.ndarray], np.ndarray]
+
+KIND_SPLIT = 0
+KIND_CONTINUOUS = 1
+KIND_RIGID = 2
+
+
+@dataclass
+class _Body:
+    mesh: TriMesh
+    materials: list  # material id per mesh material index
+    breakable: bool
+    rigid: bool
+    velocity: tuple | None
+    program: int
+
+
+@dataclass
+class _NodeSpec:
+    where: Selector | None
+    body: int | None
+    value: tuple
+    components: int
+    program: int
+
+
+@dataclass
+class _EdgeSpec:
+    where: Selector | None
+    body: int | None
+    value: tuple
+    kind: int
+    program: int
+
+
+class ModelBuilder:
+    """Collects bodies, materials, boundary conditions and loads; `finalize` makes a Model.
+
+    Selections (`where`) are functions of reference coordinates X [m], shape (n, 2),
+    returning a boolean mask; they are evaluated on the final (split) nodes, or on the
+    midpoints of the free edges for edge loads.
+    """
+
+    def __init__(self, plane: str = "strain", gravity=(0.0, 0.0)):
+        if plane not in PLANES:
+            raise ConfigError(f"solver.plane = {plane!r}: must be one of {PLANES}")
+        self.plane = plane
+        self.gravity = tuple(float(g) for g in gravity)
+        self.materials: list[Material] = []
+        self._bodies: list[_Body] = []
+        self._programs: list[tuple[float, float]] = [(0.0, 0.0)]
+        self._velocity_specs: list[_NodeSpec] = []
+        self._force_specs: list[_NodeSpec] = []
+        self._edge_specs: list[_EdgeSpec] = []
+        self._interfaces: dict[tuple[int, int], JointProperties] = {}
+
+    # --- scene description -------------------------------------------------------------
+    def add_material(self, material: Material) -> int:
+        """Register a material; returns its id."""
+        if not isinstance(material, Material):
+            raise ConfigError("add_material expects a warpfdem.Material")
+        self.materials.append(material)
+        return len(self.materials) - 1
+
+    def set_interface(self, material_a: int, material_b: int, props: JointProperties):
+        """Override the joint properties between two materials (default: JointProperties.between)."""
+        self._interfaces[tuple(sorted((material_a, material_b)))] = props
+
+    def add_program(self, start: float = 0.0, ramp: float = 0.0) -> int:
+        """A load programme: amplitude 0 before `start` [s], smooth ramp over `ramp` [s], then 1."""
+        if not (start >= 0 and ramp >= 0 and math.isfinite(start + ramp)):
+            raise ConfigError(f"program start={start!r}, ramp={ramp!r}: must be finite and >= 0 [s]")
+        self._programs.append((float(start), float(ramp)))
+        return len(self._programs) - 1
+
+    def add_body(self, mesh: TriMesh, material=0, breakable: bool = True, rigid: bool = False,
+                 velocity=None, program: int = 0) -> int:
+        """Add a meshed body; returns its id.
+
+        material: one material id for the whole mesh, or a sequence mapping the mesh's
+        material indices to material ids. breakable: split topology with a joint on every
+        interior edge; otherwise meshed continuously (shared nodes, no joints). rigid: no
+        element forces; every node follows `velocity` [m/s] times the programme amplitude.
+        """
+        if not isinstance(mesh, TriMesh):
+            raise ConfigError("add_body expects a warpfdem.mesh.TriMesh")
+        mesh, _ = meshmod.check_and_repair(mesh)
+        mats = [material] * (int(mesh.material.max()) + 1 if len(mesh.material) else 1) if np.isscalar(material) else list(material)
+        for m in mats:
+            if not 0 <= m < len(self.materials):
+                raise ConfigError(f"material id {m} is not defined (have {len(self.materials)})")
+        if len(mesh.material) and mesh.material.max() >= len(mats):
+            raise ConfigError(f"mesh uses material index {mesh.material.max()} but only {len(mats)} are mapped")
+        if rigid:
+            if velocity is None:
+                raise ConfigError("a rigid body needs a prescribed velocity (velocity=(vx, vy))")
+            breakable = False
+        self._check_program(program)
+        self._bodies.append(_Body(mesh, mats, bool(breakable), bool(rigid),
+                                  None if velocity is None else tuple(map(float, velocity)), program))
+        return len(self._bodies) - 1
+
+    def prescribe_velocity(self, where: Selector, velocity=(0.0, 0.0), components: str = "xy",
+                           program: int = 0, body: int | None = None):
+        """Prescribe nodal velocity [m/s] (times the programme amplitude) on the selected nodes."""
+        mask = (BC_X if "x" in components else 0) | (BC_Y if "y" in components else 0)
+        if mask == 0 or set(components) - set("xy"):
+            raise ConfigError(f"components = {components!r}: use 'x', 'y' or 'xy'")
+        self._check_program(program)
+        self._velocity_specs.append(_NodeSpec(where, body, tuple(map(float, velocity)), mask, program))
+
+    def fix(self, where: Selector, components: str = "xy", body: int | None = None):
+        """Zero velocity on the selected nodes."""
+        self.prescribe_velocity(where, (0.0, 0.0), components, 0, body)
+
+    def add_point_force(self, where: Selector, force, program: int = 0, body: int | None = None):
+        """A force [N/m] at each selected mesh point, shared among the point's coincident split nodes."""
+        self._check_program(program)
+        self._force_specs.append(_NodeSpec(where, body, tuple(map(float, force)), 0, program))
+
+    def add_edge_traction(self, where: Selector, traction, program: int = 0, body: int | None = None):
+        """A fixed traction vector [Pa] on the selected free edges (per reference length)."""
+        self._check_program(program)
+        self._edge_specs.append(_EdgeSpec(where, body, tuple(map(float, traction)), LOAD_TRACTION, program))
+
+    def add_edge_pressure(self, where: Selector, pressure: float, program: int = 0, body: int | None = None):
+        """A follower pressure [Pa] (> 0 pushes inward) on the selected free edges."""
+        self._check_program(program)
+        self._edge_specs.append(_EdgeSpec(where, body, (float(pressure), 0.0), LOAD_PRESSURE, program))
+
+    def _check_program(self, program):
+        if not 0 <= program < len(self._programs):
+            raise ConfigError(f"program {program} is not defined")
+
+    # --- build -------------------------------------------------------------------------
+    def finalize(self, device=None, precision: str = "float64") -> "Model":
+        """Build the frozen Model on `device` ("cpu", "cuda", "cuda:0"; None = CUDA if present)."""
+        if not self._bodies:
+            raise ConfigError("the scene has no bodies")
+        if not self.materials:
+            raise ConfigError("the scene has no materials")
+        scalar = scalar_type(precision)
+        device = resolve_device(device)
+        return Model(_assemble(self), device=device, precision=precision, scalar=scalar)
+
+
+def _assemble(b: ModelBuilder) -> dict:
+    """Host-side (numpy) layout of the whole scene."""
+    split = [i for i, body in enumerate(b._bodies) if body.breakable]
+    shared = [i for i, body in enumerate(b._bodies) if not body.breakable]
+
+    X_split, tri_mat_split, tri_body_split, origin_split = [], [], [], []
+    joints, joint_pairs = [], []
+    tri_offset = 0
+    for bi in split:
+        body = b._bodies[bi]
+        m = body.mesh
+        X_split.append(m.points[m.triangles].reshape(-1, 2))
+        mats = np.asarray(body.materials)[m.material]
+        tri_mat_split.append(mats)
+        tri_body_split.append(np.full(len(m.triangles), bi))
+        origin_split.append(np.stack([np.full(m.triangles.size, bi), m.triangles.reshape(-1)], 1))
+        ie = meshmod.interior_edges(m)
+        if len(ie):
+            ta, ea, tb, eb = (ie[:, k] for k in range(4))
+            ta = ta + tri_offset
+            tb = tb + tri_offset
+            nodes = np.stack([3 * ta + ea, 3 * ta + (ea + 1) % 3, 3 * tb + eb, 3 * tb + (eb + 1) % 3], 1)
+            joints.append(np.concatenate([nodes, np.stack([ta, ea, tb, eb], 1)], 1))
+            joint_pairs.append(np.stack([mats[ie[:, 0]], mats[ie[:, 2]]], 1))
+        tri_offset += len(m.triangles)
+    n_split = tri_offset
+    n_split_nodes = 3 * n_split
+    X_parts = X_split[:]
+    origin_parts = origin_split[:]
+
+    cont_nodes, cont_mat, cont_body, rigid_nodes, rigid_body = [], [], [], [], []
+    node_offset = n_split_nodes
+    rigid_node_sets = []
+    for bi in shared:
+        body = b._bodies[bi]
+        m = body.mesh
+        X_parts.append(m.points)
+        origin_parts.append(np.stack([np.full(len(m.points), bi), np.arange(len(m.points))], 1))
+        tri = m.triangles + node_offset
+        if body.rigid:
+            rigid_nodes.append(tri)
+            rigid_body.append(np.full(len(tri), bi))
+            rigid_node_sets.append((bi, np.arange(node_offset, node_offset + len(m.points))))
+        else:
+            cont_nodes.append(tri)
+            cont_mat.append(np.asarray(body.materials)[m.material])
+            cont_body.append(np.full(len(tri), bi))
+        node_offset += len(m.points)
+    n_nodes = node_offset
+
+    def cat(parts, shape, dtype):
+        return np.concatenate(parts).astype(dtype) if parts else np.zeros(shape, dtype)
+
+    X = cat(X_parts, (0, 2), np.float64)
+    origin = cat(origin_parts, (0, 2), np.int64)
+    tri_mat_split = cat(tri_mat_split, (0,), np.int32)
+    cont_tri = cat(cont_nodes, (0, 3), np.int32)
+    cont_mat = cat(cont_mat, (0,), np.int32)
+    rigid_tri = cat(rigid_nodes, (0, 3), np.int32)
+    split_tri = np.arange(n_split_nodes, dtype=np.int32).reshape(-1, 3)
+    tri_nodes = np.concatenate([split_tri, cont_tri, rigid_tri]).astype(np.int32)
+    tri_kind = np.concatenate([np.full(n_split, KIND_SPLIT), np.full(len(cont_tri), KIND_CONTINUOUS),
+                               np.full(len(rigid_tri), KIND_RIGID)]).astype(np.int32)
+    tri_body = cat(tri_body_split + cont_body + rigid_body, (0,), np.int32)
+    tri_material = np.concatenate([tri_mat_split, cont_mat, np.full(len(rigid_tri), -1)]).astype(np.int32)
+
+    # materials table
+    mat = np.zeros((len(b.materials), MAT_COLUMNS))
+    for i, m in enumerate(b.materials):
+        lam, mu = m.lame(b.plane)
+        mat[i, MAT_DENSITY] = m.density
+        mat[i, MAT_LAMBDA] = lam
+        mat[i, MAT_MU] = mu
+        mat[i, MAT_VISCOSITY] = m.viscosity_coefficient
+
+    # joints and their property table
+    jt = cat(joints, (0, 8), np.int64)
+    jpairs = cat(joint_pairs, (0, 2), np.int64)
+    pair_keys = np.sort(jpairs, axis=1)
+    uniq, joint_prop = (np.unique(pair_keys, axis=0, return_inverse=True) if len(jt) else (np.zeros((0, 2), np.int64), np.zeros(0, np.int64)))
+    jp = np.zeros((len(uniq), JP_COLUMNS))
+    for k, (ma, mb) in enumerate(uniq):
+        p = b._interfaces.get((int(ma), int(mb))) or JointProperties.between(b.materials[ma], b.materials[mb])
+        jp[k] = [0] * JP_COLUMNS
+        jp[k, JP_TENSILE] = p.tensile_strength
+        jp[k, JP_COHESION] = p.cohesion
+        jp[k, JP_TAN_PHI] = p.tan_internal_friction
+        jp[k, JP_G1] = p.mode1_energy
+        jp[k, JP_G2] = p.mode2_energy
+        jp[k, JP_PENALTY] = p.penalty
+        jp[k, JP_SOFTENING] = p.softening_factor
+    joint_nodes = jt[:, :4].astype(np.int32)
+    if len(jt):
+        if not (np.allclose(X[joint_nodes[:, 0]], X[joint_nodes[:, 3]], rtol=0, atol=0)
+                and np.allclose(X[joint_nodes[:, 1]], X[joint_nodes[:, 2]], rtol=0, atol=0)):
+            raise MeshError("joint node pairs do not coincide: the mesh is not consistently oriented")
+    tri_edge_joint = np.full(n_split_nodes, -1, dtype=np.int32)
+    j = np.arange(len(jt))
+    tri_edge_joint[3 * jt[:, 4] + jt[:, 5]] = 4 * j
+    tri_edge_joint[3 * jt[:, 6] + jt[:, 7]] = 4 * j + 2
+
+    # reference geometry
+    P = X[tri_nodes]
+    d1 = P[:, 1] - P[:, 0]
+    d2 = P[:, 2] - P[:, 0]
+    area = 0.5 * (d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0])
+    lmax = np.sqrt(np.max(np.stack([(d1 ** 2).sum(1), (d2 ** 2).sum(1), ((d2 - d1) ** 2).sum(1)]), axis=0))
+    h_min = 2.0 * area / lmax
+
+    # lumped masses (rigid triangles: density of nothing, give them unit-density mass for bookkeeping)
+    rho_tri = np.where(tri_material >= 0, mat[np.maximum(tri_material, 0), MAT_DENSITY], 1.0)
+    mass = np.zeros(n_nodes)
+    np.add.at(mass, tri_nodes.reshape(-1), np.repeat(rho_tri * area / 3.0, 3))
+    h_node = np.full(n_nodes, np.inf)
+    np.minimum.at(h_node, tri_nodes.reshape(-1), np.repeat(h_min, 3))
+
+    # shared nodes: corner CSR of the continuous triangles
+    shared_nodes = np.arange(n_split_nodes, n_nodes, dtype=np.int32)
+    corner_node = cont_tri.reshape(-1).astype(np.int64) - n_split_nodes
+    order = np.argsort(corner_node, kind="stable")
+    counts = np.bincount(corner_node, minlength=len(shared_nodes)) if len(corner_node) else np.zeros(len(shared_nodes), np.int64)
+    corner_start = np.concatenate([[0], np.cumsum(counts)]).astype(np.int32)
+
+    # boundary conditions
+    node_bc = np.zeros(n_nodes, np.int32)
+    node_bc_vel = np.zeros((n_nodes, 2))
+    node_bc_prog = np.zeros(n_nodes, np.int32)
+    node_body = origin[:, 0]
+
+    def select(where, body, pts, bodies):
+        mask = np.ones(len(pts), bool) if where is None else np.asarray(where(pts), bool).reshape(-1)
+        if mask.shape != (len(pts),):
+            raise ConfigError("a selection function must return one boolean per point")
+        if body is not None:
+            mask &= bodies == body
+        return np.nonzero(mask)[0]
+
+    def set_bc(ids, vel, comps, prog):
+        if comps & BC_X:
+            node_bc_vel[ids, 0] = vel[0]
+        if comps & BC_Y:
+            node_bc_vel[ids, 1] = vel[1]
+        node_bc[ids] |= comps
+        node_bc_prog[ids] = prog
+
+    for bi, ids in rigid_node_sets:
+        body = b._bodies[bi]
+        set_bc(ids, body.velocity, BC_X | BC_Y, body.program)
+    for spec in b._velocity_specs:
+        ids = select(spec.where, spec.body, X, node_body)
+        if len(ids) == 0:
+            raise ConfigError("prescribe_velocity selected no nodes")
+        set_bc(ids, spec.value, spec.components, spec.program)
+    tri_flags = np.zeros(n_split, np.int32)
+    if n_split:
+        tri_flags[(node_bc[:n_split_nodes].reshape(-1, 3) != 0).any(1)] |= TRI_HAS_BC
+
+    # loads
+    load_nodes, load_kind, load_value, load_prog = [], [], [], []
+    for spec in b._force_specs:
+        ids = select(spec.where, spec.body, X, node_body)
+        if len(ids) == 0:
+            raise ConfigError("add_point_force selected no nodes")
+        _, inv, cnt = np.unique(origin[ids], axis=0, return_inverse=True, return_counts=True)
+        share = 1.0 / cnt[inv.reshape(-1)]
+        for i, s in zip(ids, share):
+            load_nodes.append((i, -1))
+            load_kind.append(LOAD_NODAL)
+            load_value.append((spec.value[0] * s, spec.value[1] * s))
+            load_prog.append(spec.program)
+    free = _free_edges(n_split, tri_edge_joint, tri_nodes, tri_kind, b, shared, n_split_nodes)
+    if b._edge_specs:
+        ea = tri_nodes[free[:, 0], free[:, 1]]
+        eb = tri_nodes[free[:, 0], (free[:, 1] + 1) % 3]
+        mid = 0.5 * (X[ea] + X[eb])
+        for spec in b._edge_specs:
+            ids = select(spec.where, spec.body, mid, tri_body[free[:, 0]])
+            if len(ids) == 0:
+                raise ConfigError("edge load selected no free edges")
+            for i in ids:
+                load_nodes.append((ea[i], eb[i]))
+                load_kind.append(spec.kind)
+                load_value.append(spec.value)
+                load_prog.append(spec.program)
+
+    return dict(
+        plane=b.plane, gravity=b.gravity, materials=list(b.materials), programs=np.array(b._programs),
+        X=X, origin=origin, mass=mass, h_node=h_node,
+        n_split=n_split, tri_nodes=tri_nodes, tri_kind=tri_kind, tri_body=tri_body, tri_material=tri_material,
+        tri_area=area, tri_h_min=h_min, tri_flags=tri_flags, tri_edge_joint=tri_edge_joint,
+        mat=mat, joint_nodes=joint_nodes, joint_edges=jt[:, 4:8].astype(np.int32),
+        joint_prop=joint_prop.reshape(-1).astype(np.int32), joint_props=jp,
+        cont_tri=cont_tri, cont_mat=cont_mat, shared_nodes=shared_nodes,
+        corner_start=corner_start, corners=order.astype(np.int32),
+        node_bc=node_bc, node_bc_vel=node_bc_vel, node_bc_prog=node_bc_prog,
+        load_nodes=np.array(load_nodes, np.int32).reshape(-1, 2), load_kind=np.array(load_kind, np.int32),
+        load_value=np.array(load_value, np.float64).reshape(-1, 2), load_prog=np.array(load_prog, np.int32),
+        free_edges=free,
+    )
+
+
+def _free_edges(n_split, tri_edge_joint, tri_nodes, tri_kind, b, shared, n_split_nodes):
+    """(triangle, local edge) of every edge without a joint: mesh boundaries of all bodies."""
+    free = []
+    if n_split:
+        idx = np.nonzero(tri_edge_joint < 0)[0]
+        free.append(np.stack([idx // 3, idx % 3], 1))
+    # continuous and rigid bodies: their mesh boundary edges
+    t0 = n_split
+    for kind in (KIND_CONTINUOUS, KIND_RIGID):
+        for bi in shared:
+            body = b._bodies[bi]
+            if (kind == KIND_RIGID) != body.rigid:
+                continue
+            be = meshmod.boundary_edges(body.mesh)
+            free.append(np.stack([be[:, 0] + t0, be[:, 1]], 1))
+            t0 += len(body.mesh.triangles)
+    return np.concatenate(free).astype(np.int32) if free else np.zeros((0, 2), np.int32)
+
+
+class Model:
+    """The frozen scene on a device. Host copies of every array are kept in `host`."""
+
+    def __init__(self, host: dict, device, precision: str, scalar):
+        self.host = host
+        self.device = device
+        self.precision = precision
+        self.scalar = scalar
+        self.vec = wp.types.vector(2, scalar)
+        self.plane = host["plane"]
+        self.gravity = host["gravity"]
+        self.materials = host["materials"]
+        self.n_nodes = len(host["X"])
+        self.n_triangles = len(host["tri_nodes"])
+        self.n_split = host["n_split"]
+        self.n_continuous = len(host["cont_tri"])
+        self.n_shared_nodes = len(host["shared_nodes"])
+        self.n_joints = len(host["joint_nodes"])
+        self.n_loads = len(host["load_kind"])
+        self.n_work_slots = self.n_split + self.n_shared_nodes
+        V, S = self.vec, scalar
+        a = lambda x, dt: wp.array(np.ascontiguousarray(x), dtype=dt, device=device)  # noqa: E731
+        with wp.ScopedDevice(device):
+            self.X = a(host["X"], V)
+            self.mass = a(host["mass"], S)
+            self.tri_nodes = a(host["tri_nodes"], wp.vec3i)
+            self.tri_material = a(np.maximum(host["tri_material"], 0), wp.int32)
+            self.tri_material_split = a(host["tri_material"][: self.n_split], wp.int32)
+            self.tri_flags = a(host["tri_flags"], wp.int32)
+            self.tri_edge_joint = a(host["tri_edge_joint"], wp.int32)
+            self.mat = a(host["mat"], S)
+            self.joint_nodes = a(host["joint_nodes"], wp.vec4i)
+            self.joint_prop = a(host["joint_prop"], wp.int32)
+            self.joint_props = a(host["joint_props"].reshape(-1, 7) if len(host["joint_props"]) else np.zeros((1, 7)), S)
+            self.cont_tri = a(host["cont_tri"], wp.vec3i)
+            self.cont_mat = a(host["cont_mat"], wp.int32)
+            self.shared_nodes = a(host["shared_nodes"], wp.int32)
+            self.corner_start = a(host["corner_start"], wp.int32)
+            self.corners = a(host["corners"], wp.int32)
+            self.shared_mass = a(host["mass"][self.n_split * 3:], S)
+            self.shared_h = a(host["h_node"][self.n_split * 3:], S)
+            self.node_bc = a(host["node_bc"], wp.int32)
+            self.node_bc_vel = a(host["node_bc_vel"], V)
+            self.node_bc_prog = a(host["node_bc_prog"], wp.int32)
+            self.programs = a(host["programs"], wp.vec2d)
+            self.load_nodes = a(host["load_nodes"], wp.vec2i)
+            self.load_kind = a(host["load_kind"], wp.int32)
+            self.load_value = a(host["load_value"], V)
+            self.load_prog = a(host["load_prog"], wp.int32)
+        self.deformable_triangles = np.nonzero(host["tri_kind"] != KIND_RIGID)[0]
+
+    def state(self):
+        """A fresh State at rest in the reference configuration."""
+        from .state import State
+
+        return State(self)
+
+    def __repr__(self):
+        return (f"Model({self.n_triangles} triangles ({self.n_split} split, {self.n_continuous} continuous), "
+                f"{self.n_nodes} nodes, {self.n_joints} joints, {self.precision} on {self.device})")

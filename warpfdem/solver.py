@@ -1,0 +1,227 @@
+"""The explicit solver: time step, the step loop (CUDA-graph captured), blow-up detection, energies."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import warp as wp
+
+from warpfdem.kernels import kernels_for
+from warpfdem.kernels.step import STATUS_NONFINITE, STATUS_NO_STEP, W_CONTACT, W_DAMP, W_EXT, W_JOINT
+
+from .errors import BlowUpError, ConfigError, TimeStepError
+from .timestep import DEFAULT_SAFETY, critical_time_step
+
+#: Kinetic energy above this multiple of the energy put into the system counts as a blow-up.
+RUNAWAY_ENERGY_FACTOR = 10.0
+
+
+class Solver:
+    """Advances a State of a Model with explicit central differences.
+
+    time_step: requested dt [s]; 0 or None = automatic (safety * critical step).
+    safety: fraction of the critical step used by the automatic choice.
+    nodal_damping: mass-proportional damping alpha [1/s] (force -alpha m v), optional;
+        the element viscous stress (material.damping) is the default damping.
+    track_work: accumulate the work of every force group each step (energy balance).
+    graph_steps: steps captured per CUDA graph launch (CUDA only).
+    allow_unstable_time_step: test-only override that accepts dt above the limit.
+    """
+
+    def __init__(self, model, time_step: float | None = None, safety: float = DEFAULT_SAFETY,
+                 nodal_damping: float = 0.0, track_work: bool = True, graph_steps: int = 50,
+                 allow_unstable_time_step: bool = False, use_graphs: bool = True):
+        if not (0 < safety <= 1):
+            raise ConfigError(f"solver.time_step_safety = {safety!r}: must be in (0, 1]")
+        if not (nodal_damping >= 0 and math.isfinite(nodal_damping)):
+            raise ConfigError(f"solver.nodal_damping = {nodal_damping!r}: must be >= 0 [1/s]")
+        self.model = model
+        self.k = kernels_for(model.scalar)
+        self.contact_penalty = 0.0
+        self.force_hooks = []  # callables(state) that launch kernels adding into state.f_contact
+        self.dt_critical, self.limiting_node = critical_time_step(model.host)
+        self.safety = safety
+        if time_step:
+            if not (time_step > 0 and math.isfinite(time_step)):
+                raise TimeStepError(f"solver.time_step = {time_step!r}: must be > 0 [s]")
+            if time_step > self.dt_critical and not allow_unstable_time_step:
+                raise TimeStepError(
+                    f"solver.time_step = {time_step:.4g} s exceeds the stable limit {self.dt_critical:.4g} s "
+                    f"(set time_step = 0 for the automatic {safety * self.dt_critical:.4g} s)")
+            self.dt = float(time_step)
+        else:
+            self.dt = safety * self.dt_critical
+        self.nodal_damping = float(nodal_damping)
+        self.track_work = bool(track_work)
+        self.graph_steps = int(graph_steps)
+        self.use_graphs = use_graphs and model.device.is_cuda
+        self._graphs = {}
+
+    # --- the step -------------------------------------------------------------------------
+    def _launch_step(self, st):
+        m, k, S = self.model, self.k, self.model.scalar
+        dt = S(self.dt)
+        g = m.vec(*m.gravity)
+        alpha = S(self.nodal_damping)
+        tw = int(self.track_work)
+        has_contact = int(bool(self.force_hooks))
+        dev = m.device
+        if m.n_joints:
+            wp.launch(k.joints.joint_forces, m.n_joints, device=dev, inputs=[
+                m.X, st.u, m.joint_nodes, m.joint_prop, m.joint_props, st.damage, st.joint_state,
+                st.mode_ratio, st.joint_force])
+        if m.n_loads:
+            wp.launch(k.step.apply_loads, m.n_loads, device=dev, inputs=[
+                m.X, st.u, m.load_nodes, m.load_kind, m.load_value, m.load_prog, m.programs,
+                st.clock_time, st.f_ext])
+        for hook in self.force_hooks:
+            hook(st)
+        if m.n_continuous:
+            wp.launch(k.step.corner_forces, m.n_continuous, device=dev, inputs=[
+                m.X, st.u, st.v, m.cont_tri, m.cont_mat, m.mat, st.corner_elastic, st.corner_viscous])
+        if m.n_split:
+            wp.launch(k.step.split_step, m.n_split, device=dev, inputs=[
+                m.X, st.u, st.v, st.f_ext, st.f_contact, has_contact, st.joint_force, m.tri_edge_joint,
+                m.tri_material_split, m.tri_flags, m.mat, m.node_bc, m.node_bc_vel, m.node_bc_prog,
+                m.programs, st.clock_time, st.clock_step, dt, g, alpha, tw, st.work, st.reaction, st.status])
+        if m.n_shared_nodes:
+            wp.launch(k.step.shared_node_step, m.n_shared_nodes, device=dev, inputs=[
+                m.shared_nodes, m.corner_start, m.corners, st.corner_elastic, st.corner_viscous,
+                m.shared_mass, m.shared_h, st.u, st.v, st.f_ext, st.f_contact, has_contact,
+                m.node_bc, m.node_bc_vel, m.node_bc_prog, m.programs, st.clock_time, st.clock_step,
+                dt, g, alpha, tw, st.work, m.n_split, st.reaction, st.status])
+        wp.launch(k.step.advance_clock, 1, device=dev, inputs=[st.clock_time, st.clock_step, dt])
+
+    def invalidate_graphs(self):
+        """Forget captured graphs (after re-allocating arrays a graph refers to)."""
+        self._graphs.clear()
+
+    def step(self, state, steps: int = 1):
+        """Advance `steps` steps on the device without host synchronisation (no blow-up check)."""
+        if state.model is not self.model:
+            raise ConfigError("this State belongs to another Model")
+        self._prepare(state)
+        if not self.use_graphs:
+            for _ in range(steps):
+                self._launch_step(state)
+            return
+        n_graph, rest = divmod(steps, self.graph_steps)
+        if n_graph:
+            graph = self._graphs.get(id(state))
+            if graph is None:
+                with wp.ScopedCapture(device=self.model.device) as cap:
+                    for _ in range(self.graph_steps):
+                        self._launch_step(state)
+                graph = self._graphs[id(state)] = cap.graph
+            for _ in range(n_graph):
+                wp.capture_launch(graph)
+        for _ in range(rest):
+            self._launch_step(state)
+
+    def _prepare(self, state):
+        if not hasattr(state, "corner_elastic"):
+            n = max(3 * self.model.n_continuous, 1)
+            with wp.ScopedDevice(self.model.device):
+                state.corner_elastic = wp.zeros(n, dtype=self.model.vec)
+                state.corner_viscous = wp.zeros(n, dtype=self.model.vec)
+        if state.initial_energy is None:
+            e = self._stored_energies(state)
+            state.initial_energy = e["kinetic"] + e["elastic"] + e["joint_elastic"]
+
+    def check(self, state):
+        """Raise BlowUpError if any node went non-finite or ran away (one host read)."""
+        s = state.status.numpy()
+        if s[1] == STATUS_NO_STEP:
+            return
+        step, where = int(s[1]), int(s[2])
+        t = step * self.dt
+        X = self.model.host["X"]
+        if where >= 0:
+            place = f"triangle {where} near ({X[3 * where][0]:.4g}, {X[3 * where][1]:.4g}) m"
+        else:
+            n = -1 - where
+            place = f"node {n} at ({X[n][0]:.4g}, {X[n][1]:.4g}) m"
+        what = "non-finite displacement or velocity" if s[0] == STATUS_NONFINITE else \
+            "a node moved more than half its element in one step"
+        raise BlowUpError(
+            f"the simulation became unstable at step {step} (t = {t:.6g} s): {what} in {place}; "
+            f"time step {self.dt:.4g} s, stable limit {self.dt_critical:.4g} s",
+            step=step, time=t, triangle=where, position=None)
+
+    def run(self, state, steps: int, interval: int = 1000, callback=None):
+        """Advance `steps` steps, checking for blow-up and calling callback(state) every `interval` steps."""
+        done = 0
+        while done < steps:
+            n = min(interval, steps - done)
+            self.step(state, n)
+            done += n
+            self.check(state)
+            if self.track_work:
+                self._check_runaway(state)
+            if callback is not None and callback(state) is False:
+                break
+        return state
+
+    def _check_runaway(self, state):
+        e = self.energies(state)
+        budget = abs(e["initial"]) + abs(e["external_work"]) + abs(e["elastic"]) + abs(e["joint_elastic"])
+        if e["kinetic"] > RUNAWAY_ENERGY_FACTOR * budget and e["kinetic"] > 0:
+            step = state.step
+            raise BlowUpError(
+                f"the simulation became unstable by step {step} (t = {state.time:.6g} s): kinetic energy "
+                f"{e['kinetic']:.4g} J/m exceeds {RUNAWAY_ENERGY_FACTOR:g}x the energy supplied "
+                f"({budget:.4g} J/m); time step {self.dt:.4g} s, stable limit {self.dt_critical:.4g} s",
+                step=step, time=state.time)
+
+    # --- measurements (output intervals only) -------------------------------------------
+    def triangle_fields(self, state):
+        """(stress (m, 3) [Pa] as xx, yy, xy, elastic energy (m,) [J/m]) of every triangle."""
+        m = self.model
+        with wp.ScopedDevice(m.device):
+            stress = wp.zeros(m.n_triangles, dtype=wp.types.vector(3, m.scalar))
+            energy = wp.zeros(m.n_triangles, dtype=wp.float64)
+            wp.launch(self.k.fields.triangle_fields, m.n_triangles,
+                      inputs=[m.X, state.u, m.tri_nodes, m.tri_material, m.mat, stress, energy])
+        s, e = stress.numpy().astype(np.float64), energy.numpy()
+        rigid = m.host["tri_kind"] == 2
+        s[rigid] = 0.0
+        e[rigid] = 0.0
+        return s, e
+
+    def _stored_energies(self, state):
+        m = self.model
+        _, e_tri = self.triangle_fields(state)
+        with wp.ScopedDevice(m.device):
+            ke = wp.zeros(m.n_nodes, dtype=wp.float64)
+            wp.launch(self.k.fields.kinetic_energy, m.n_nodes, inputs=[state.v, m.mass, ke])
+            je = 0.0
+            if m.n_joints:
+                ej = wp.zeros(m.n_joints, dtype=wp.float64)
+                wp.launch(self.k.joints.joint_energy, m.n_joints, inputs=[
+                    m.X, state.u, m.joint_nodes, m.joint_prop, m.joint_props, state.damage, state.joint_state, ej])
+                je = float(ej.numpy().sum())
+        return {"kinetic": float(ke.numpy().sum()),
+                "elastic": float(e_tri.sum()), "joint_elastic": je}
+
+    def energies(self, state) -> dict:
+        """Energy accounting [J/m]: stored, dissipated, external work, and the balance error.
+
+        balance = initial + external_work - (kinetic + elastic + joint work + damping + contact)
+        where joint work = joint_elastic + fracture (fracture = work absorbed by joints that
+        is no longer recoverable). Kinetic energy counts every node, prescribed ones too
+        (the work of their reactions, in external_work, includes accelerating them).
+        """
+        e = self._stored_energies(state)
+        w = state.work.numpy()[: max(self.model.n_work_slots, 1)].sum(0) if self.model.n_work_slots else np.zeros(4)
+        e["external_work"] = float(w[W_EXT])
+        e["joint_work"] = float(w[W_JOINT])
+        e["fracture"] = float(w[W_JOINT]) - e["joint_elastic"]
+        e["damping"] = float(w[W_DAMP])
+        e["contact_work"] = float(w[W_CONTACT])
+        e["initial"] = state.initial_energy if state.initial_energy is not None else 0.0
+        total_in = e["initial"] + e["external_work"]
+        total_out = e["kinetic"] + e["elastic"] + e["joint_work"] + e["damping"] + e["contact_work"]
+        e["balance"] = total_in - total_out
+        scale = max(abs(e["initial"]), abs(e["external_work"]), e["kinetic"] + e["elastic"] + e["joint_elastic"], 1e-300)
+        e["balance_error"] = abs(e["balance"]) / scale
+        return e
