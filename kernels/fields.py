@@ -41,4 +41,11 @@ def make_fields(scalar):
         vi = v[i]
         energy[i] = wp.float64(0.5) * wp.float64(mass[i]) * wp.float64(wp.dot(vi, vi))
 
-    return types.SimpleNamespace(triangle_fields=triangle_fields, kinetic_energy=kinetic_energy)
+    @wp.kernel(enable_backward=False, module="unique")
+    def midstep_displacement(u: wp.array(dtype=V), v: wp.array(dtype=V), dt: S, out: wp.array(dtype=V)):
+        """u^{n+1/2} = u^{n+1} - dt/2 v^{n+1/2}: the displacement that pairs with the half-step velocity."""
+        i = wp.tid()
+        out[i] = u[i] - v[i] * (S(0.5) * dt)
+
+    return types.SimpleNamespace(triangle_fields=triangle_fields, kinetic_energy=kinetic_energy,
+                                 midstep_displacement=midstep_displacement)

@@ -174,14 +174,14 @@ class Solver:
                 step=step, time=state.time)
 
     # --- measurements (output intervals only) -------------------------------------------
-    def triangle_fields(self, state):
+    def triangle_fields(self, state, u=None):
         """(stress (m, 3) [Pa] as xx, yy, xy, elastic energy (m,) [J/m]) of every triangle."""
         m = self.model
         with wp.ScopedDevice(m.device):
             stress = wp.zeros(m.n_triangles, dtype=wp.types.vector(3, m.scalar))
             energy = wp.zeros(m.n_triangles, dtype=wp.float64)
             wp.launch(self.k.fields.triangle_fields, m.n_triangles,
-                      inputs=[m.X, state.u, m.tri_nodes, m.tri_material, m.mat, stress, energy])
+                      inputs=[m.X, state.u if u is None else u, m.tri_nodes, m.tri_material, m.mat, stress, energy])
         s, e = stress.numpy().astype(np.float64), energy.numpy()
         rigid = m.host["tri_kind"] == 2
         s[rigid] = 0.0
@@ -189,17 +189,24 @@ class Solver:
         return s, e
 
     def _stored_energies(self, state):
+        """Kinetic energy at v^{n+1/2} with the stored energies at u^{n+1/2}.
+
+        Pairing the half-step velocity with the mid-step displacement makes the measured
+        total second-order accurate in dt (KE(v^{n+1/2}) + U(u^{n+1}) oscillates at first order).
+        """
         m = self.model
-        _, e_tri = self.triangle_fields(state)
         with wp.ScopedDevice(m.device):
+            u_mid = wp.empty_like(state.u)
+            wp.launch(self.k.fields.midstep_displacement, m.n_nodes, inputs=[state.u, state.v, m.scalar(self.dt), u_mid])
             ke = wp.zeros(m.n_nodes, dtype=wp.float64)
             wp.launch(self.k.fields.kinetic_energy, m.n_nodes, inputs=[state.v, m.mass, ke])
             je = 0.0
             if m.n_joints:
                 ej = wp.zeros(m.n_joints, dtype=wp.float64)
                 wp.launch(self.k.joints.joint_energy, m.n_joints, inputs=[
-                    m.X, state.u, m.joint_nodes, m.joint_prop, m.joint_props, state.damage, state.joint_state, ej])
+                    m.X, u_mid, m.joint_nodes, m.joint_prop, m.joint_props, state.damage, state.joint_state, ej])
                 je = float(ej.numpy().sum())
+        _, e_tri = self.triangle_fields(state, u_mid)
         return {"kinetic": float(ke.numpy().sum()),
                 "elastic": float(e_tri.sum()), "joint_elastic": je}
 

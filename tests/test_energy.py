@@ -1,0 +1,64 @@
+"""Energy accounting: conservation without damping, monotone decay with it, balance of work."""
+import numpy as np
+
+import warpfdem as wf
+from warpfdem import mesh
+
+E, NU, RHO = 10e9, 0.25, 2500.0
+
+
+def _vibrating_block(device, damping=0.0, precision="float64"):
+    """Free jointed block with a smooth initial velocity field (joints stay in the elastic branch)."""
+    m = mesh.rectangle(0.01, 0.01, 0.002, seed=11)
+    mat = wf.Material(youngs_modulus=E, poisson_ratio=NU, density=RHO, damping=damping)
+    b = wf.ModelBuilder()
+    b.add_body(m, b.add_material(mat))
+    model = b.finalize(device, precision)
+    X = model.host["X"] - 0.005
+    st = model.state()
+    # a shear-and-stretch mode with zero net momentum: v ~ 0.05 m/s gives strains ~1e-5
+    st.set_velocity(0.05 * np.stack([np.sin(np.pi * X[:, 1] / 0.01), X[:, 0] / 0.005], 1))
+    return model, st
+
+
+def total_mechanical(e):
+    return e["kinetic"] + e["elastic"] + e["joint_elastic"]
+
+
+def test_undamped_vibration_conserves_energy(device):
+    """No damping: kinetic + elastic + joint energy drifts < 0.5 % over 10^4 steps; work balance closes."""
+    model, st = _vibrating_block(device)
+    sol = wf.Solver(model)
+    samples = []
+    sol.run(st, 10_000, interval=500, callback=lambda s: samples.append(total_mechanical(sol.energies(s))))
+    e0 = st.initial_energy
+    drift = np.abs(np.array(samples) - e0).max() / e0
+    assert drift < 0.005, f"energy drift {drift:.3e}"
+    e = sol.energies(st)
+    assert e["balance_error"] < 0.005
+    assert st.damage.numpy().max() == 0.0, "joints must stay undamaged in this test"
+
+
+def test_damped_vibration_never_gains_energy(device):
+    """Element viscous damping (beta = 0.5): total energy is non-increasing and the dissipated share is accounted."""
+    model, st = _vibrating_block(device, damping=0.5)
+    sol = wf.Solver(model)
+    samples = []
+    sol.run(st, 5000, interval=100, callback=lambda s: samples.append(total_mechanical(sol.energies(s))))
+    s = np.array([st.initial_energy] + samples)
+    rises = np.diff(s)
+    assert rises.max() <= 1e-9 * s[0], f"energy rose by {rises.max() / s[0]:.2e} of E0"
+    assert s[-1] < 0.9 * s[0], "damping should have removed energy"
+    e = sol.energies(st)
+    assert e["damping"] > 0
+    assert e["balance_error"] < 0.005, f"balance error {e['balance_error']:.3e}"
+
+
+def test_nodal_damping_dissipation_accounted(device):
+    """Mass-proportional nodal damping: the dissipated energy closes the balance to 0.5 %."""
+    model, st = _vibrating_block(device)
+    sol = wf.Solver(model, nodal_damping=2e4)
+    sol.run(st, 4000, interval=4000)
+    e = sol.energies(st)
+    assert e["damping"] > 0.3 * st.initial_energy
+    assert e["balance_error"] < 0.005, f"balance error {e['balance_error']:.3e}"
