@@ -7,10 +7,6 @@ Each precision's kernel is compiled once; each check is one launch over many pai
 Relative errors are measured against the pair's largest nodal force magnitude.
 """
 
-import importlib
-import importlib.util
-import pathlib
-import sys
 
 import numpy as np
 import pytest
@@ -20,27 +16,12 @@ from hypothesis import strategies as st
 
 wp.config.quiet = True
 
-_ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
-def _load(name, relpath):
-    """Import ``name``; fall back to the source file when the package is not installed
-    (``kernels/`` is installed as ``warpfdem.kernels``)."""
-    try:
-        return importlib.import_module(name)
-    except ImportError:
-        spec = importlib.util.spec_from_file_location(name, _ROOT / relpath)
-        mod = importlib.util.module_from_spec(spec)
-        sys.modules[name] = mod
-        spec.loader.exec_module(mod)
-        return mod
+from warpfdem import contact_reference as ref  # noqa: E402
+from warpfdem.kernels.contact_geometry import make_contact_geometry  # noqa: E402
 
 
-_cg = _load("warpfdem.kernels.contact_geometry", "kernels/contact_geometry.py")
-ref = _load("warpfdem.contact_reference", "warpfdem/contact_reference.py")
-make_contact_geometry = _cg.make_contact_geometry
-
-DEVICES = ["cpu"] + [str(d) for d in wp.get_cuda_devices()]
 _NP = {wp.float32: np.float32, wp.float64: np.float64}
 
 
@@ -96,7 +77,6 @@ def _flat_integral(d):
     return 3.0 * d * (1.0 - 2.0 * d) if d <= 1.0 / 3.0 else 0.75 * (1.0 - d) ** 2
 
 
-@pytest.mark.parametrize("device", DEVICES)
 def test_flat_edge_in_target_analytic(device):
     """A large contactor's horizontal top edge cuts the target at depth d.
 
@@ -136,7 +116,6 @@ def test_flat_edge_in_target_analytic(device):
     assert np.all(Fc[:, 1] < 0)
 
 
-@pytest.mark.parametrize("device", DEVICES)
 def test_contained_in_one_sub_triangle_analytic(device):
     """Full containment. A small contactor C inside the target T, entirely in T's
     sub-triangle k (where phi_t = 3 lambda_k). No target edge is inside C, and
@@ -171,7 +150,6 @@ def random_pairs():
     return xc, xt
 
 
-@pytest.mark.parametrize("device", DEVICES)
 def test_random_pairs_against_reference(random_pairs, device):
     """Hundreds of random pairs (float64): the six nodal forces sum to zero; the total
     on the contactor equals the area integral (route a, polygon clipping of the
@@ -201,7 +179,6 @@ def test_random_pairs_against_reference(random_pairs, device):
     assert np.all(err_nodal <= 1e-6 * s), (err_nodal / s).max()
 
 
-@pytest.mark.parametrize("device", DEVICES)
 def test_angular_momentum_conserved(random_pairs, device):
     """The total moment of the six nodal forces vanishes to rounding, by construction:
     each line load and its reaction act at the same point, and both distributions
@@ -248,7 +225,6 @@ def _touching_and_separated():
 
 
 @pytest.mark.parametrize("scalar", [wp.float64, wp.float32])
-@pytest.mark.parametrize("device", DEVICES)
 def test_zero_force_when_separated_or_touching(scalar, device):
     """Separated, shared edge, shared vertex, collinear edges, vertex on an edge: no
     overlap area, so no force (exact zero: phi vanishes on the touching edges), in both
@@ -261,7 +237,6 @@ def test_zero_force_when_separated_or_touching(scalar, device):
         np.testing.assert_array_equal(ft, 0.0)
 
 
-@pytest.mark.parametrize("device", DEVICES)
 def test_identical_triangles_give_zero(device):
     """Exactly coincident triangles: every edge of each lies on the other's boundary
     where the other's potential vanishes, and the area integral of grad phi_c - grad
@@ -317,7 +292,6 @@ def test_degenerate_grid_pairs(pair, scale):
 # precision
 
 
-@pytest.mark.parametrize("device", DEVICES)
 def test_float32_small_triangles_at_offset(device):
     """Triangles of size 1e-3 m at coordinates ~0.05 m, p_n = 1e10 Pa. Both precisions
     get the same (float32-representable) input coordinates, so the difference measures
@@ -360,7 +334,6 @@ def test_float32_small_triangles_at_offset(device):
 # monotonicity
 
 
-@pytest.mark.parametrize("device", DEVICES)
 def test_deeper_penetration_larger_force(device):
     """A contactor's vertex pushed into the target's top edge (target height 1.5): the
     repulsive normal force grows monotonically with depth up to 0.75 (half the target's
