@@ -1,0 +1,499 @@
+#!/usr/bin/env python3
+"""Core-engine benchmark: triangle-steps per second of the elastic + joint step.
+
+Scene: an intact, breakable (split-topology, a cohesive joint on every interior edge)
+1 m x 1 m rectangle meshed by `warpfdem.mesh.structured_rectangle`, bottom edge fixed,
+top edge pulled upward at a small prescribed velocity, started from a uniform
+pre-strain eps0 = 0.25 f_t / E in y (so every CST and every joint carries non-zero,
+sub-critical stress from the first step; no joint should break during the run).
+
+For each mesh size and precision it measures
+  * the full step (`Solver.step`: joint_forces + split_step + advance_clock per step,
+    CUDA-graph captured on CUDA), timed over N steps with a device synchronize before
+    and after (median of several repeats);
+  * a CST-only reference kernel written here: per triangle, read X, u, v of its own 3
+    nodes, compute the CST force (`make_cst(S).element_forces`), integrate, write u, v
+    back. It does the least memory traffic an explicit CST step can do, so
+    ratio = full step time / reference time says how far the step is from that floor;
+  * the per-kernel breakdown: every kernel the solver launches per step (recorded from
+    one `Solver._launch_step` call, so it follows solver.py), timed alone over many
+    launches (one CUDA graph of many launches on CUDA).
+
+Results go to --out as <device>-<date>.json and .md (runs of other precisions already
+in the same files are kept, so two invocations with --precision float32 / float64
+give one table).
+
+    python studies/bench_core/bench_core.py                      # auto device, float32
+    python studies/bench_core/bench_core.py --device cuda --precision float32,float64
+    python studies/bench_core/bench_core.py --sizes 1e4,1e5 --repeats 3
+"""
+
+import argparse
+import datetime as _dt
+import functools
+import json
+import math
+import os
+import platform
+import re
+import subprocess
+import sys
+import time
+import traceback
+
+import numpy as np
+import warp as wp
+
+wp.config.log_level = wp.LOG_WARNING  # no banner, no per-module load lines
+
+import warpfdem as wf
+from warpfdem import mesh as meshmod
+from warpfdem.device import resolve_device, scalar_type
+from warpfdem.kernels.cst import make_cst
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+DEFAULT_OUT = os.path.join(HERE, "results")
+DEFAULT_SIZES = {"cuda": (1e4, 1e5, 1e6), "cpu": (2e3, 2e4, 2e5)}
+# per-repeat target time [s] and number of repeats (median reported)
+DEFAULT_TARGET = {"cuda": 0.2, "cpu": 0.5}
+DEFAULT_REPEATS = {"cuda": 5, "cpu": 5}
+#: the total number of steps one size may run; the top velocity is chosen so that even
+#: this many steps add less than STRETCH_FRACTION * f_t / E of strain
+STEP_CAP = 200_000
+STRETCH_FRACTION = 0.15
+PRESTRAIN_FRACTION = 0.25
+MAX_TOP_VELOCITY = 0.05  # [m/s]
+WIDTH = HEIGHT = 1.0  # [m]
+
+
+# ----------------------------------------------------------------------------- kernels
+
+
+@functools.lru_cache(maxsize=None)
+def reference_kernel(scalar):
+    """CST-only step over split triangles: the memory-bandwidth reference."""
+    S = scalar
+    V = wp.types.vector(2, S)
+    cst = make_cst(S)
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def cst_reference(X: wp.array(dtype=V), u: wp.array(dtype=V), v: wp.array(dtype=V),
+                      lam: S, mu: S, rho: S, dt: S):
+        t = wp.tid()
+        n0 = 3 * t
+        n1 = n0 + 1
+        n2 = n0 + 2
+        X0 = X[n0]
+        u0 = u[n0]
+        u1 = u[n1]
+        u2 = u[n2]
+        v0 = v[n0]
+        v1 = v[n1]
+        v2 = v[n2]
+        fe0, fe1, fe2, fv0, fv1, fv2, A0, h = cst.element_forces(
+            X[n1] - X0, X[n2] - X0, u1 - u0, u2 - u0, v1 - v0, v2 - v0, lam, mu, S(0.0))
+        k = dt * S(3.0) / (rho * A0)
+        vn0 = v0 + fe0 * k
+        vn1 = v1 + fe1 * k
+        vn2 = v2 + fe2 * k
+        v[n0] = vn0
+        v[n1] = vn1
+        v[n2] = vn2
+        u[n0] = u0 + vn0 * dt
+        u[n1] = u1 + vn1 * dt
+        u[n2] = u2 + vn2 * dt
+
+    return cst_reference
+
+
+# ------------------------------------------------------------------------------- scene
+
+
+def rectangle_mesh(nx, ny):
+    """Structured triangulation of the rectangle (warpfdem.mesh if it has the generator)."""
+    gen = getattr(meshmod, "structured_rectangle", None)
+    if gen is not None:
+        return gen(WIDTH, HEIGHT, nx, ny), "warpfdem.mesh.structured_rectangle(alternating)"
+    xs = np.linspace(0.0, WIDTH, nx + 1)
+    ys = np.linspace(0.0, HEIGHT, ny + 1)
+    X, Y = np.meshgrid(xs, ys)
+    pts = np.stack([X.ravel(), Y.ravel()], 1)
+    j, i = np.meshgrid(np.arange(ny), np.arange(nx), indexing="ij")
+    n00 = (j * (nx + 1) + i).ravel()
+    n10, n01 = n00 + 1, n00 + nx + 1
+    n11 = n01 + 1
+    tri = np.concatenate([np.stack([n00, n10, n11], 1), np.stack([n00, n11, n01], 1)])
+    return wf.TriMesh(pts, tri), "numpy structured (right diagonal)"
+
+
+def build(n_target, device, precision, track_work):
+    nx = max(2, int(round(math.sqrt(n_target / 2.0))))
+    ny = nx
+    m, mesh_kind = rectangle_mesh(nx, ny)
+    mat = wf.Material()  # granite-like defaults: E 30 GPa, f_t 5 MPa, no damping
+    b = wf.ModelBuilder(plane="strain")
+    b.add_body(m, b.add_material(mat), breakable=True)
+    tol = 1e-6 * HEIGHT
+    b.fix(lambda X: X[:, 1] < tol)
+    b.prescribe_velocity(lambda X: X[:, 1] > HEIGHT - tol, (0.0, 1.0))  # scaled below
+    t0 = time.perf_counter()
+    model = b.finalize(device, precision)
+    t_build = time.perf_counter() - t0
+    solver = wf.Solver(model, track_work=track_work)
+    # top velocity: small enough that STEP_CAP steps stay well below the tensile strength
+    eps_t = mat.tensile_strength / mat.youngs_modulus
+    v_top = min(MAX_TOP_VELOCITY, STRETCH_FRACTION * eps_t * HEIGHT / (solver.dt * STEP_CAP))
+    model.host["node_bc_vel"] = model.host["node_bc_vel"] * v_top
+    model.node_bc_vel.assign(model.host["node_bc_vel"].astype(np.float32 if precision == "float32" else np.float64))
+    state = model.state()
+    X = model.host["X"]
+    eps0 = PRESTRAIN_FRACTION * eps_t
+    state.set_displacement(np.stack([np.zeros(len(X)), eps0 * X[:, 1]], 1))
+    state.set_velocity(np.stack([np.zeros(len(X)), v_top * X[:, 1] / HEIGHT], 1))
+    # the benchmark does not check the energy balance: skip the initial-energy kernels
+    state.initial_energy = 0.0
+    info = dict(nx=nx, ny=ny, mesh=mesh_kind, n_triangles=model.n_triangles, n_nodes=model.n_nodes,
+                n_joints=model.n_joints, dt=solver.dt, v_top=v_top, prestrain=eps0,
+                build_seconds=round(t_build, 3))
+    return model, solver, state, info
+
+
+# ----------------------------------------------------------------------------- timing
+
+
+def sync(device):
+    wp.synchronize_device(device)
+
+
+def time_once(fn, device):
+    sync(device)
+    t0 = time.perf_counter()
+    fn()
+    sync(device)
+    return time.perf_counter() - t0
+
+
+def measure(fn_units, unit_items, device, target, repeats, max_units=None):
+    """Median seconds per item of fn_units(k) (k units of unit_items items each).
+
+    One warm call of one unit estimates the cost; k is chosen so a repeat takes about
+    `target` seconds. Returns (seconds per item, items per repeat, samples per item).
+    """
+    t1 = time_once(lambda: fn_units(1), device)
+    k = max(1, int(math.ceil(target / max(t1, 1e-9))))
+    if max_units is not None:
+        k = max(1, min(k, max_units))
+    samples = [time_once(lambda: fn_units(k), device) / (k * unit_items) for _ in range(repeats)]
+    return float(np.median(samples)), k * unit_items, samples
+
+
+def record_launches(solver, state):
+    """The kernel launches of one solver step, recorded instead of launched."""
+    calls = []
+    real = wp.launch
+
+    def fake(kernel, dim=None, inputs=(), outputs=(), device=None, **kw):
+        calls.append(dict(kernel=kernel, dim=dim, inputs=list(inputs), outputs=list(outputs),
+                          device=device))
+
+    wp.launch = fake
+    try:
+        solver._launch_step(state)
+    finally:
+        wp.launch = real
+    return calls
+
+
+def graph_of(device, launch_fn, n):
+    with wp.ScopedCapture(device=device) as cap:
+        for _ in range(n):
+            launch_fn()
+    return cap.graph
+
+
+def bench_size(n_target, device, precision, args):
+    S = scalar_type(precision)
+    model, solver, state, info = build(n_target, device, precision, args.track_work)
+    nt = model.n_triangles
+    cuda = device.is_cuda
+    unit = solver.graph_steps if solver.use_graphs else 1
+    target, repeats = args.target_seconds, args.repeats
+    print(f"[{precision}] {nt} triangles, {model.n_joints} joints, dt = {solver.dt:.3g} s "
+          f"(model built in {info['build_seconds']:.1f} s)", flush=True)
+
+    # warm-up: compile, capture the graph, a few steps
+    t0 = time.perf_counter()
+    solver.step(state, unit)
+    sync(device)
+    solver.step(state, unit)
+    sync(device)
+    warm = time.perf_counter() - t0
+    steps_done = 2 * unit
+
+    # full step
+    max_units = max(1, (STEP_CAP // 2 - steps_done) // (unit * (repeats + 1)))
+    if args.steps:
+        k_fixed = max(1, args.steps // unit)
+        samples = [time_once(lambda: solver.step(state, k_fixed * unit), device) / (k_fixed * unit)
+                   for _ in range(repeats)]
+        t_step, n_steps = float(np.median(samples)), k_fixed * unit
+    else:
+        t_step, n_steps, samples = measure(lambda k: solver.step(state, k * unit), unit, device,
+                                           target, repeats, max_units)
+    steps_done += n_steps * repeats
+    blowup = None
+    try:
+        solver.check(state)  # raises BlowUpError on a non-finite or runaway node
+    except wf.BlowUpError as exc:
+        blowup = str(exc)
+        print("  BLOW-UP:", blowup, flush=True)
+    js = state.joint_state.numpy()[: model.n_joints]
+    broken = int((js != 0).sum())
+    full = dict(seconds_per_step=t_step, min_seconds_per_step=float(min(samples)),
+                spread=float((max(samples) - min(samples)) / t_step), steps_per_repeat=n_steps, repeats=repeats,
+                samples_us=[round(s * 1e6, 3) for s in samples],
+                tri_steps_per_s=nt / t_step, ns_per_tri_step=1e9 * t_step / nt)
+
+    # per-kernel breakdown (the kernels of one step, each alone, on a snapshot of the state)
+    calls = record_launches(solver, state)
+    u_save, v_save, jf_save = wp.clone(state.u), wp.clone(state.v), wp.clone(state.joint_force)
+    breakdown = []
+    for c in calls:
+        if "split_step" in c["kernel"].key:
+            # alone, split_step would integrate against frozen joint forces: the triangles
+            # would drift apart without bound. Zero them (same code path, bounded motion).
+            state.joint_force.zero_()
+        def launch(c=c):
+            wp.launch(c["kernel"], dim=c["dim"], inputs=c["inputs"], outputs=c["outputs"], device=c["device"])
+        if cuda:
+            g = graph_of(device, launch, unit)
+            fn = lambda k, g=g: [wp.capture_launch(g) for _ in range(k)]  # noqa: E731
+        else:
+            fn = lambda k, launch=launch: [launch() for _ in range(k)]  # noqa: E731
+        t_k, n_k, _ = measure(fn, unit, device, target / 2, repeats)
+        breakdown.append(dict(kernel=c["kernel"].key, dim=int(c["dim"]), us_per_launch=t_k * 1e6,
+                              launches=n_k))
+        wp.copy(state.u, u_save)
+        wp.copy(state.v, v_save)
+        wp.copy(state.joint_force, jf_save)
+    s_sum = sum(b["us_per_launch"] for b in breakdown)
+    for b in breakdown:
+        b["share"] = b["us_per_launch"] / s_sum if s_sum > 0 else float("nan")
+
+    # CST-only reference on a copy of the current (non-zero) state
+    ref = reference_kernel(S)
+    mat = wf.Material()
+    lam, mu = mat.lame("strain")
+    X_r, u_r, v_r = wp.clone(model.X), wp.clone(state.u), wp.clone(state.v)
+    n_split = model.n_split
+    ref_inputs = [X_r, u_r, v_r, S(lam), S(mu), S(mat.density), S(solver.dt)]
+
+    def ref_launch():
+        wp.launch(ref, dim=n_split, inputs=ref_inputs, device=device)
+
+    ref_launch()  # compile / load outside capture
+    sync(device)
+    if cuda:
+        g_ref = graph_of(device, ref_launch, unit)
+        fn_ref = lambda k: [wp.capture_launch(g_ref) for _ in range(k)]  # noqa: E731
+    else:
+        fn_ref = lambda k: [ref_launch() for _ in range(k)]  # noqa: E731
+    t_ref, n_ref, ref_samples = measure(fn_ref, unit, device, target, repeats)
+    ref_finite = bool(np.isfinite(u_r.numpy()).all() and np.isfinite(v_r.numpy()).all())
+    reference = dict(seconds_per_step=t_ref, steps_per_repeat=n_ref,
+                     samples_us=[round(s * 1e6, 3) for s in ref_samples],
+                     tri_steps_per_s=n_split / t_ref, ns_per_tri_step=1e9 * t_ref / n_split,
+                     finite=ref_finite)
+
+    # modelled minimum bytes per step (each array element touched once)
+    sb = 4 if precision == "float32" else 8
+    nj = model.n_joints
+    ref_bytes = n_split * 30 * sb  # X read, u and v read + write, 3 nodes
+    split_bytes = n_split * (3 * (2 + 4 + 4 + 4) * sb + 3 * 4 + 8 + (64 if args.track_work else 0)) \
+        + 2 * nj * 4 * sb  # X, u rw, v rw, f_ext rw, tri_edge_joint, material+flags, work; joint forces read
+    joint_bytes = nj * (30 * sb + 24)  # state, nodes, prop; X, u of 4 nodes; damage rw; 4 forces
+    model_bytes = dict(reference=ref_bytes, split_step=split_bytes, joint_forces=joint_bytes)
+    for b in breakdown:
+        nbytes = model_bytes.get(_kname(b["kernel"]))
+        if nbytes:
+            b["modelled_bytes"] = nbytes
+            b["modelled_GB_per_s"] = nbytes / (b["us_per_launch"] * 1e-6) / 1e9
+    reference["modelled_bytes"] = ref_bytes
+    reference["modelled_GB_per_s"] = ref_bytes / t_ref / 1e9
+
+    result = dict(precision=precision, **info, warmup_seconds=round(warm, 2), track_work=args.track_work,
+                  graph_steps=unit if solver.use_graphs else 0, full_step=full, reference=reference,
+                  ratio=t_step / t_ref, breakdown=breakdown, broken_joints=broken,
+                  total_steps=steps_done, blowup=blowup)
+    return result
+
+
+def _kname(key):
+    for name in ("joint_forces", "split_step", "advance_clock"):
+        if name in key:
+            return name
+    return key
+
+
+# ----------------------------------------------------------------------------- output
+
+
+def device_description(device):
+    if device.is_cuda:
+        return device.name, dict(arch=getattr(device, "arch", None), sm_count=getattr(device, "sm_count", None),
+                                 total_memory_gib=round(getattr(device, "total_memory", 0) / 2 ** 30, 1))
+    name = platform.processor() or "CPU"
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    name = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    return name, dict(cores=os.cpu_count(), note="Warp's CPU backend runs each launch on one thread")
+
+
+def slug(text):
+    return re.sub(r"[^a-z0-9]+", "-", text.lower()).strip("-")
+
+
+def git_commit():
+    if os.environ.get("BENCH_GIT_COMMIT"):  # set by the caller where the tree has no .git
+        return os.environ["BENCH_GIT_COMMIT"]
+    try:
+        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=HERE, capture_output=True,
+                             text=True, timeout=10)
+        return out.stdout.strip() or None
+    except Exception:
+        return None
+
+
+def fmt_rate(x):
+    return f"{x:.3g}"
+
+
+def markdown(doc):
+    lines = [f"# bench_core: elastic + joint step, {doc['device']}", "",
+             f"- device: {doc['device']} ({doc['device_kind']}; {json.dumps(doc['device_info'])})",
+             f"- Warp {doc['warp_version']}, warpfdem {doc['warpfdem_version']} (commit {doc['git_commit']}), "
+             f"Python {doc['python']}, date {doc['date']}",
+             "- scene: intact breakable 1 m x 1 m structured rectangle (split triangles, a joint on every "
+             "interior edge), bottom fixed, top pulled at v_top, pre-strain 0.25 f_t/E; "
+             "`Solver.step` (CUDA graph of 50 steps on CUDA), track_work as listed",
+             "- step = joint_forces + split_step + advance_clock; ref = CST-only kernel (read X,u,v of 3 own "
+             "nodes, CST force, integrate, write u,v); ratio = step time / ref time",
+             "- times are medians of the repeats (spread = (max - min) / median of the step repeats), with a "
+             "device synchronize around each repeat; breakdown: each kernel alone over many launches "
+             "(one CUDA graph of 50 launches, replayed, on CUDA)", "",
+             "| precision | triangles | joints | steps timed | step [us] | spread | tri-steps/s | ns/tri-step | "
+             "ref [us] | ref tri-steps/s | ratio | joint_forces [us] | split_step [us] | clock [us] | broken |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for r in doc["runs"]:
+        bd = {_kname(b["kernel"]): b for b in r["breakdown"]}
+
+        def k(name):
+            return f"{bd[name]['us_per_launch']:.3g}" if name in bd else "-"
+
+        f, ref = r["full_step"], r["reference"]
+        lines.append(
+            f"| {r['precision']} | {r['n_triangles']} | {r['n_joints']} | {f['steps_per_repeat']} | "
+            f"{f['seconds_per_step'] * 1e6:.4g} | {100 * f['spread']:.0f}% | {fmt_rate(f['tri_steps_per_s'])} | {f['ns_per_tri_step']:.3g} | "
+            f"{ref['seconds_per_step'] * 1e6:.4g} | {fmt_rate(ref['tri_steps_per_s'])} | {r['ratio']:.2f} | "
+            f"{k('joint_forces')} | {k('split_step')} | {k('advance_clock')} | {r['broken_joints']} |")
+    lines += ["", "Modelled minimum traffic (each array element touched once) over the measured time:", "",
+              "| precision | triangles | ref GB/s | split_step GB/s | joint_forces GB/s | track_work |",
+              "|---|---:|---:|---:|---:|---|"]
+    for r in doc["runs"]:
+        bd = {_kname(b["kernel"]): b for b in r["breakdown"]}
+
+        def g(name):
+            return f"{bd[name]['modelled_GB_per_s']:.3g}" if name in bd and "modelled_GB_per_s" in bd[name] else "-"
+
+        lines.append(f"| {r['precision']} | {r['n_triangles']} | {r['reference']['modelled_GB_per_s']:.3g} | "
+                     f"{g('split_step')} | {g('joint_forces')} | {r['track_work']} |")
+    if doc.get("errors"):
+        lines += ["", "Errors:", ""] + [f"- {e['precision']}, {e['size']} triangles: `{e['error']}`"
+                                        for e in doc["errors"]]
+    lines += ["", f"Command: `{doc['command']}` ({doc['wall_seconds']} s)"]
+    return "\n".join(lines) + "\n"
+
+
+def write_results(doc, out_dir):
+    os.makedirs(out_dir, exist_ok=True)
+    base = f"{'cpu' if doc['device_kind'] == 'cpu' else slug(doc['device'])}-{doc['date']}"
+    path = os.path.join(out_dir, base + ".json")
+    if os.path.exists(path):
+        try:
+            with open(path) as f:
+                old = json.load(f)
+            if old.get("device") == doc["device"]:
+                new_prec = {r["precision"] for r in doc["runs"]}
+                doc["runs"] = [r for r in old.get("runs", []) if r["precision"] not in new_prec] + doc["runs"]
+                doc["errors"] = [e for e in old.get("errors", []) if e["precision"] not in new_prec] + doc["errors"]
+                doc["command"] = "; ".join(c for c in (old.get("command"), doc["command"]) if c)
+                doc["wall_seconds"] = round(old.get("wall_seconds", 0) + doc["wall_seconds"], 1)
+        except (OSError, ValueError, KeyError):
+            pass
+    doc["runs"].sort(key=lambda r: (r["precision"], r["n_triangles"]))
+    with open(path, "w") as f:
+        json.dump(doc, f, indent=1)
+    md = markdown(doc)
+    with open(os.path.join(out_dir, base + ".md"), "w") as f:
+        f.write(md)
+    return path, md
+
+
+# ------------------------------------------------------------------------------- main
+
+
+def parse_sizes(text):
+    return [int(float(s)) for s in text.split(",") if s.strip()]
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--device", default="auto", help="cpu | cuda | cuda:N | auto (CUDA if present)")
+    p.add_argument("--precision", default="float32", help="float32, float64 or a comma list")
+    p.add_argument("--sizes", default=None, help="comma list of triangle counts (default: 3 sizes per device)")
+    p.add_argument("--steps", type=int, default=0, help="fixed steps per repeat (default: adaptive)")
+    p.add_argument("--target-seconds", type=float, default=None, help="time of one repeat (adaptive steps)")
+    p.add_argument("--repeats", type=int, default=None)
+    p.add_argument("--no-track-work", dest="track_work", action="store_false",
+                   help="turn off the per-step work accounting (Solver default: on)")
+    p.add_argument("--out", default=DEFAULT_OUT)
+    args = p.parse_args(argv)
+
+    device = resolve_device(None if args.device == "auto" else ("cuda:0" if args.device == "cuda" else args.device))
+    kind = "cuda" if device.is_cuda else "cpu"
+    sizes = parse_sizes(args.sizes) if args.sizes else list(map(int, DEFAULT_SIZES[kind]))
+    args.target_seconds = args.target_seconds or DEFAULT_TARGET[kind]
+    args.repeats = args.repeats or DEFAULT_REPEATS[kind]
+    precisions = [s.strip() for s in args.precision.split(",") if s.strip()]
+    name, dinfo = device_description(device)
+    print(f"bench_core on {name} ({device}), Warp {wp.config.version}, sizes {sizes}, {precisions}", flush=True)
+
+    t_all = time.perf_counter()
+    runs = []
+    errors = []
+    for prec in precisions:
+        for n in sizes:
+            try:
+                runs.append(bench_size(n, device, prec, args))
+            except Exception as exc:  # report and go on with the other sizes
+                traceback.print_exc()
+                errors.append(dict(precision=prec, size=n, error=f"{type(exc).__name__}: {exc}"))
+    doc = dict(device=name, device_kind=kind, device_alias=str(device), device_info=dinfo,
+               warp_version=wp.config.version, warpfdem_version=wf.__version__, git_commit=git_commit(),
+               python=platform.python_version(), platform=platform.platform(),
+               date=_dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d"),
+               command=" ".join([os.path.basename(sys.argv[0])] + list(argv if argv is not None else sys.argv[1:])),
+               wall_seconds=round(time.perf_counter() - t_all, 1), runs=runs, errors=errors)
+    path, md = write_results(doc, args.out)
+    print()
+    print(md)
+    print(f"wrote {path} (and .md); {doc['wall_seconds']} s")
+
+
+if __name__ == "__main__":
+    main()
