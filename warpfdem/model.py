@@ -163,12 +163,10 @@ class ModelBuilder:
     # --- build -------------------------------------------------------------------------
     def finalize(self, device=None, precision: str = "float64") -> "Model":
         """Build the frozen Model on `device` ("cpu", "cuda", "cuda:0"; None = CUDA if present)."""
-        if not self._bodies:
-            raise ConfigError("the scene has no bodies")
-        if not self.materials:
-            raise ConfigError("the scene has no materials")
         scalar = scalar_type(precision)
         device = resolve_device(device)
+        if not self._bodies:
+            raise ConfigError("the scene has no bodies")
         return Model(_assemble(self), device=device, precision=precision, scalar=scalar)
 
 
