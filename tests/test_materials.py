@@ -55,3 +55,23 @@ def test_builder_errors_name_the_problem():
         b.finalize("cpu")
     with pytest.raises(wf.ConfigError, match="precision"):
         wf.ModelBuilder().finalize("cpu", "float16")
+
+
+def test_joint_properties_from_the_material_pair():
+    """Two materials in one breakable mesh: each joint takes the pair's properties (weaker strength, stiffer penalty)."""
+    m = mesh.structured_rectangle(2.0, 1.0, 2, 1, pattern="right")
+    m.material[:] = (m.centroids[:, 0] > 1.0).astype(int)  # left cell material 0, right cell 1
+    b = wf.ModelBuilder()
+    soft = b.add_material(wf.Material(youngs_modulus=10e9, tensile_strength=4e6, cohesion=12e6, mode1_energy=15))
+    hard = b.add_material(wf.Material(youngs_modulus=40e9, tensile_strength=8e6, cohesion=30e6, mode1_energy=40))
+    b.add_body(m, [soft, hard])
+    model = b.finalize("cpu")
+    props = model.host["joint_props"][model.host["joint_prop"]]
+    tri_mat = model.host["tri_material"]
+    ta, tb = model.host["joint_edges"][:, 0], model.host["joint_edges"][:, 2]
+    mixed = tri_mat[ta] != tri_mat[tb]
+    assert mixed.sum() == 1 and (~mixed).sum() == 2
+    assert props[mixed][0, 0] == 4e6 and props[mixed][0, 1] == 12e6 and props[mixed][0, 3] == 15
+    assert props[mixed][0, 5] == 400e9  # default p_f = 10 E of the stiffer side
+    both_hard = (tri_mat[ta] == hard) & (tri_mat[tb] == hard)
+    assert props[both_hard][0, 0] == 8e6
