@@ -137,6 +137,16 @@ def make_joints(scalar):
         d2 = (X1 - X2) + (u1 - u2)
         return h, t, n, d1, d2
 
+    @wp.func
+    def joint_kinematics(X: wp.array(dtype=V), u: wp.array(dtype=V), nd: wp.vec4i):
+        return joint_frame(X[nd[0]], X[nd[1]], X[nd[2]], X[nd[3]], u[nd[0]], u[nd[1]], u[nd[2]], u[nd[3]])
+
+    @wp.func
+    def joint_constants(props: wp.array2d(dtype=S), p: int):
+        """(f_t, c, tan phi_i, G_I, G_II, p_f, softening factor) of property row p."""
+        return (props[p, JP_TENSILE], props[p, JP_COHESION], props[p, JP_TAN_PHI], props[p, JP_G1],
+                props[p, JP_G2], props[p, JP_PENALTY], props[p, JP_SOFTENING])
+
     @wp.kernel(enable_backward=False, module="unique")
     def joint_forces(
         X: wp.array(dtype=V),
@@ -153,17 +163,9 @@ def make_joints(scalar):
         j = wp.tid()
         if joint_state[j] != JOINT_INTACT:
             return
-        nd = joint_nodes[j]
-        h, t, n, d1, d2 = joint_frame(X[nd[0]], X[nd[1]], X[nd[2]], X[nd[3]], u[nd[0]], u[nd[1]], u[nd[2]], u[nd[3]])
+        h, t, n, d1, d2 = joint_kinematics(X, u, joint_nodes[j])
         dm = S(0.5) * (d1 + d2)
-        p = joint_prop[j]
-        ft = props[p, JP_TENSILE]
-        coh = props[p, JP_COHESION]
-        tanphi = props[p, JP_TAN_PHI]
-        g1 = props[p, JP_G1]
-        g2 = props[p, JP_G2]
-        pf = props[p, JP_PENALTY]
-        ks = props[p, JP_SOFTENING]
+        ft, coh, tanphi, g1, g2, pf, ks = joint_constants(props, joint_prop[j])
         Dp = damage[j]
         sg1, ta1, D1, a1, b1 = traction(wp.dot(d1, n), wp.dot(d1, t), h, Dp[0], ft, coh, tanphi, g1, g2, pf, ks)
         sgm, tam, Dm, am, bm = traction(wp.dot(dm, n), wp.dot(dm, t), h, Dp[1], ft, coh, tanphi, g1, g2, pf, ks)
@@ -224,17 +226,9 @@ def make_joints(scalar):
         energy[j] = wp.float64(0.0)
         if joint_state[j] != JOINT_INTACT:
             return
-        nd = joint_nodes[j]
-        h, t, n, d1, d2 = joint_frame(X[nd[0]], X[nd[1]], X[nd[2]], X[nd[3]], u[nd[0]], u[nd[1]], u[nd[2]], u[nd[3]])
+        h, t, n, d1, d2 = joint_kinematics(X, u, joint_nodes[j])
         dm = S(0.5) * (d1 + d2)
-        p = joint_prop[j]
-        ft = props[p, JP_TENSILE]
-        coh = props[p, JP_COHESION]
-        tanphi = props[p, JP_TAN_PHI]
-        g1 = props[p, JP_G1]
-        g2 = props[p, JP_G2]
-        pf = props[p, JP_PENALTY]
-        ks = props[p, JP_SOFTENING]
+        ft, coh, tanphi, g1, g2, pf, ks = joint_constants(props, joint_prop[j])
         D = damage[j]
         e1 = stored_energy(wp.dot(d1, n), wp.dot(d1, t), h, D[0], ft, coh, tanphi, g1, g2, pf, ks)
         em = stored_energy(wp.dot(dm, n), wp.dot(dm, t), h, D[1], ft, coh, tanphi, g1, g2, pf, ks)
