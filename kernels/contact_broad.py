@@ -1,0 +1,152 @@
+"""Contact broad phase: spatial hash of triangle centroids with a Verlet buffer (spec section 5).
+
+Kernels only, generic over the float type through :func:`make_broad_phase`; the host
+side (active set, couple-list capacity, Verlet bookkeeping) is ``warpfdem.contact``.
+
+Pair criterion
+--------------
+At a detection every active triangle i gets its current centroid ``c_i`` (of x = X + u)
+and its bounding radius ``r_i = max_k |x_k - c_i|`` over its three vertices. The couple
+(i, j) is kept iff
+
+    |c_i - c_j| <= r_i + r_j + buffer                       (compared squared)
+
+Why this is exact for the Verlet buffer: as long as no node has moved more than
+buffer/2 since the detection (``2 * max_travel <= buffer``, checked by
+:func:`node_travel`), every vertex of i lies in the disc (c_i, r_i + buffer/2), and so
+does the triangle (it is the convex hull of its vertices, however it deforms). Two such
+discs are disjoint when the inequality fails, so a pair that is not listed cannot touch
+before the next re-detection.
+
+Exclusions: i == j; a pair of the same non-breakable body (``tri_group[i] ==
+tri_group[j] >= 0``: rigid and continuous bodies are one finite-element mesh each);
+a pair that shares an intact joint (``nbr_tri[i][k] == j`` with
+``joint_state[nbr_joint[i][k]] == 0``). Only active triangles (a free edge: mesh
+boundary or broken joint) are inserted in the grid, so inactive ones never appear.
+
+The grid holds the centroids in the model's precision (``wp.HashGrid(dtype=scalar)``,
+Warp >= 1.19 supports float64 grids), so the same points serve for the exact distance
+filter. Its cell width is a host constant fixed at (re)allocation; the query radius is
+read from the device (``2 * r_max + buffer``, padded by 1e-3 relative so that rounding
+in the cell coordinates cannot drop a point), so detection needs no host read and can
+be graph-captured. Warp's query visits every physical cell at most once, so a point is
+returned at most once per query and the couple list has no duplicates.
+"""
+
+import types
+
+import warp as wp
+
+#: Relative pad of the grid query radius over 2 * r_max + buffer (guards against rounding).
+QUERY_PAD = 1.0e-3
+
+
+def make_broad_phase(scalar):
+    """Broad-phase kernels for one float type (wp.float32 or wp.float64)."""
+    S = scalar
+    V = wp.types.vector(2, S)
+    V3 = wp.types.vector(3, S)
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def triangle_bounds(
+        X: wp.array(dtype=V),
+        u: wp.array(dtype=V),
+        tri_nodes: wp.array(dtype=wp.vec3i),
+        active: wp.array(dtype=wp.int32),
+        points: wp.array(dtype=V3),
+        radius: wp.array(dtype=S),
+        r_max: wp.array(dtype=S),
+    ):
+        """Per active triangle a (id active[a]): centroid (z = 0) into points[a], bounding radius into radius[a].
+
+        r_max[0] must be zeroed before the launch; it receives the largest radius (atomic_max).
+        """
+        a = wp.tid()
+        t = active[a]
+        nd = tri_nodes[t]
+        x0 = X[nd[0]] + u[nd[0]]
+        x1 = X[nd[1]] + u[nd[1]]
+        x2 = X[nd[2]] + u[nd[2]]
+        c = (x0 + x1 + x2) / S(3.0)
+        r = wp.max(wp.max(wp.length(x0 - c), wp.length(x1 - c)), wp.length(x2 - c))
+        points[a] = V3(c[0], c[1], S(0.0))
+        radius[a] = r
+        wp.atomic_max(r_max, 0, r)
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def find_couples(
+        grid: wp.uint64,
+        points: wp.array(dtype=V3),
+        radius: wp.array(dtype=S),
+        active: wp.array(dtype=wp.int32),
+        r_max: wp.array(dtype=S),
+        buffer: S,
+        tri_group: wp.array(dtype=wp.int32),
+        nbr_tri: wp.array(dtype=wp.vec3i),
+        nbr_joint: wp.array(dtype=wp.vec3i),
+        joint_state: wp.array(dtype=wp.int32),
+        couples: wp.array(dtype=wp.vec2i),
+        count: wp.array(dtype=wp.int32),
+        capacity: int,
+    ):
+        """Couples (ti, tj), ti < tj triangle ids, meeting the criterion of the module docstring.
+
+        count[0] must be zeroed before the launch. Every couple found increments it; only
+        slots < capacity are written, so count[0] > capacity tells the host the size needed.
+        """
+        a = wp.tid()
+        ti = active[a]
+        p = points[a]
+        ri = radius[a]
+        gi = tri_group[ti]
+        ni = nbr_tri[ti]
+        ji = nbr_joint[ti]
+        q_radius = (S(2.0) * r_max[0] + buffer) * S(1.0 + QUERY_PAD)
+        query = wp.hash_grid_query(grid, p, q_radius)
+        b = int(0)
+        while wp.hash_grid_query_next(query, b):
+            tj = active[b]
+            if tj <= ti:
+                continue
+            if gi >= 0 and tri_group[tj] == gi:
+                continue
+            d = points[b] - p
+            reach = ri + radius[b] + buffer
+            if d[0] * d[0] + d[1] * d[1] > reach * reach:
+                continue
+            joined = bool(False)
+            for k in range(3):
+                if ni[k] == tj:
+                    if joint_state[ji[k]] == 0:
+                        joined = True
+            if joined:
+                continue
+            slot = wp.atomic_add(count, 0, 1)
+            if slot < capacity:
+                couples[slot] = wp.vec2i(ti, tj)
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def node_travel(
+        u: wp.array(dtype=V),
+        u_ref: wp.array(dtype=V),
+        nodes: wp.array(dtype=wp.int32),
+        buffer: S,
+        max_travel: wp.array(dtype=S),
+        redetect: wp.array(dtype=wp.int32),
+    ):
+        """Travel |u - u_ref| of each listed node since the last detection.
+
+        max_travel[0] receives the largest (atomic_max, zeroed at detection); redetect[0]
+        is set to 1 when 2 * travel > buffer (the Verlet buffer is used up).
+        """
+        i = wp.tid()
+        n = nodes[i]
+        d = wp.length(u[n] - u_ref[n])
+        wp.atomic_max(max_travel, 0, d)
+        if S(2.0) * d > buffer:
+            redetect[0] = 1
+
+    return types.SimpleNamespace(
+        triangle_bounds=triangle_bounds, find_couples=find_couples, node_travel=node_travel,
+        vec3=V3,
+    )

@@ -1,0 +1,360 @@
+"""Host side of contact: active set, couple-list capacity, Verlet bookkeeping (spec section 5).
+
+The broad phase (:class:`BroadPhase`) lists the couples of triangles that may touch
+before the next re-detection; the narrow phase (``warpfdem.kernels.contact_geometry``)
+turns each couple into nodal forces. The kernels are ``warpfdem.kernels.contact_broad``;
+its module docstring gives the exact pair criterion::
+
+    |c_i - c_j| <= r_i + r_j + buffer
+
+(c: current centroid, r: bounding radius about it, both at the detection), valid until
+some node has travelled more than buffer/2 since the detection.
+
+:func:`brute_force_couples` is the O(N^2) numpy reference with the same criterion and
+exclusions, for tests.
+"""
+from __future__ import annotations
+
+import functools
+import math
+
+import numpy as np
+import warp as wp
+
+from warpfdem.kernels.contact_broad import make_broad_phase
+
+from .errors import ConfigError
+from .model import KIND_SPLIT
+
+
+@functools.lru_cache(maxsize=None)
+def broad_phase_kernels(scalar):
+    """The broad-phase kernels for wp.float32 or wp.float64 (created once per type)."""
+    if scalar not in (wp.float32, wp.float64):
+        raise ValueError(f"unsupported scalar type {scalar}")
+    return make_broad_phase(scalar)
+
+
+# ----------------------------------------------------------------- topology helpers
+
+def triangle_groups(model) -> np.ndarray:
+    """Exclusion group per triangle: -1 for split (breakable) triangles, else the body id.
+
+    Triangles of one rigid or continuous (unbreakable) body share a group: they form one
+    finite-element mesh and never contact each other.
+    """
+    h = model.host
+    return np.where(h["tri_kind"] == KIND_SPLIT, -1, h["tri_body"]).astype(np.int32)
+
+
+def active_triangles(model, joint_state=None) -> np.ndarray:
+    """Boolean mask of the triangles with at least one free edge (mesh boundary or broken joint).
+
+    joint_state: host array (n_joints,) of the State's joint_state (0 intact, > 0 broken);
+    None = all joints intact.
+    """
+    h = model.host
+    mask = np.zeros(model.n_triangles, bool)
+    mask[h["free_edges"][:, 0]] = True
+    if model.n_joints and joint_state is not None:
+        broken = np.asarray(joint_state)[: model.n_joints] != 0
+        je = h["joint_edges"]
+        mask[je[broken, 0]] = True
+        mask[je[broken, 2]] = True
+    return mask
+
+
+def intact_joint_pairs(model, joint_state=None) -> np.ndarray:
+    """(k, 2) sorted triangle pairs that share an intact joint."""
+    if not model.n_joints:
+        return np.zeros((0, 2), np.int64)
+    je = model.host["joint_edges"]
+    intact = np.ones(model.n_joints, bool) if joint_state is None else np.asarray(joint_state)[: model.n_joints] == 0
+    return np.sort(je[intact][:, [0, 2]].astype(np.int64), axis=1)
+
+
+def triangle_vertices(model, u) -> np.ndarray:
+    """Current vertex coordinates (m, 3, 2) float64 of every triangle; u: host (n_nodes, 2)."""
+    x = model.host["X"] + np.asarray(u, dtype=np.float64)
+    return x[model.host["tri_nodes"]]
+
+
+def brute_force_couples(X_current_triangles, active, radius_buffer, group=None, excluded_pairs=None) -> np.ndarray:
+    """O(N^2) reference broad phase: the couples (i, j), i < j, the device search must find.
+
+    X_current_triangles: (m, 3, 2) current vertex coordinates [m]; active: boolean mask
+    (m,) or index array of the triangles that take part; radius_buffer: the Verlet
+    buffer [m]. Criterion: |c_i - c_j| <= r_i + r_j + buffer (c centroid, r largest
+    centroid-vertex distance), compared squared. Exclusions: group[i] == group[j] >= 0
+    (same unbreakable body), and the pairs listed in excluded_pairs (k, 2) (shared intact
+    joints). Returns a sorted (k, 2) int64 array.
+    """
+    P = np.asarray(X_current_triangles, dtype=np.float64)
+    m = len(P)
+    act = np.asarray(active)
+    idx = np.nonzero(act)[0] if act.dtype == bool else np.unique(act.astype(np.int64))
+    if len(idx) < 2:
+        return np.zeros((0, 2), np.int64)
+    c = (P[idx, 0] + P[idx, 1] + P[idx, 2]) / 3.0
+    r = np.sqrt(((P[idx] - c[:, None, :]) ** 2).sum(-1)).max(1)
+    dx = c[:, None, 0] - c[None, :, 0]
+    dy = c[:, None, 1] - c[None, :, 1]
+    reach = r[:, None] + r[None, :] + float(radius_buffer)
+    ok = dx * dx + dy * dy <= reach * reach
+    ok &= np.triu(np.ones_like(ok), 1)  # idx is ascending: i < j
+    if group is not None:
+        g = np.asarray(group)[idx]
+        ok &= ~((g[:, None] == g[None, :]) & (g[:, None] >= 0))
+    a, b = np.nonzero(ok)
+    pairs = np.stack([idx[a], idx[b]], 1).astype(np.int64)
+    if excluded_pairs is not None and len(excluded_pairs) and len(pairs):
+        ex = np.sort(np.asarray(excluded_pairs, dtype=np.int64).reshape(-1, 2), axis=1)
+        keep = ~np.isin(pairs[:, 0] * m + pairs[:, 1], ex[:, 0] * m + ex[:, 1])
+        pairs = pairs[keep]
+    return _sorted_unique(pairs)
+
+
+def _sorted_unique(pairs) -> np.ndarray:
+    pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+    return np.unique(pairs, axis=0) if len(pairs) else pairs
+
+
+# ----------------------------------------------------------------------- broad phase
+
+class BroadPhase:
+    """Spatial-hash broad phase with a Verlet buffer over the active triangles of a Model.
+
+    buffer: Verlet buffer [m] (None = 0.25 x the median bounding radius of the
+        triangles). Larger: more couples, fewer re-detections.
+    capacity: initial size of the couple list (None = 4 x the number of triangles);
+        grown on overflow by :meth:`detect`.
+    solver: optional Solver whose captured graphs are invalidated
+        (``Solver.invalidate_graphs()``) whenever this object re-allocates an array or
+        changes a launch size that a graph may have captured.
+
+    Device arrays (allocated once, reused by every detection):
+      ``active`` (int32, first n_active entries valid): triangle ids of the active set;
+      ``points`` (vec3 of the model's float type, z = 0) and ``radius``: centroid and
+      bounding radius per active slot at the last detection; ``r_max`` (1): the largest;
+      ``couples`` (vec2i, ``capacity``): triangle pairs (i < j) of the last detection,
+      the first ``min(count[0], capacity)`` valid, in no particular order on CUDA;
+      ``count`` (int32, 1): couples found (> capacity after an overflow);
+      ``u_ref``: displacements at the last detection; ``max_travel`` (1): largest node
+      travel since; ``redetect`` (int32, 1): 1 when a re-detection is due (buffer used
+      up, active set changed, or never detected).
+
+    Graph capture: :meth:`launch_detection` and :meth:`check_travel` only launch kernels
+    and build the grid (no host reads, no allocation), so they can be captured, e.g.
+    ``check_travel`` every step and ``wp.capture_if(bp.redetect, ...)`` around
+    ``launch_detection``. What a capture bakes in and must be recaptured
+    (``Solver.invalidate_graphs()``) after it changes: the couple array and ``capacity``
+    (they change when :meth:`detect` or :meth:`grow_if_needed` grows the list), and
+    ``n_active`` (launch sizes; changes in :meth:`update_active`). ``generation`` counts
+    those changes. The overflow count is only read by :meth:`detect` /
+    :meth:`grow_if_needed`: under capture, call ``grow_if_needed`` at output intervals.
+    """
+
+    def __init__(self, model, buffer: float | None = None, capacity: int | None = None, solver=None):
+        self.model = model
+        self.device = model.device
+        self.scalar = model.scalar
+        self.k = broad_phase_kernels(model.scalar)
+        self.solver = solver
+        h = model.host
+        n_tri = model.n_triangles
+        P = h["X"][h["tri_nodes"]]
+        r_ref = np.sqrt(((P - P.mean(1, keepdims=True)) ** 2).sum(-1)).max(1)
+        if buffer is None:
+            buffer = 0.25 * float(np.median(r_ref))
+        if not (buffer >= 0 and math.isfinite(buffer)):
+            raise ConfigError(f"contact buffer = {buffer!r}: must be finite and >= 0 [m]")
+        self.buffer = float(buffer)
+        if capacity is None:
+            capacity = 4 * n_tri
+        capacity = int(capacity)
+        if capacity < 1:
+            raise ConfigError(f"contact couple capacity = {capacity!r}: must be >= 1")
+        self.capacity = capacity
+        self.generation = 0
+        self.n_active = 0
+        self.cell = 1.0
+        self._active_mask = None
+        self._active_nodes_count = 0
+        self._detected = False
+
+        # static exclusion data: group per triangle, edge neighbours through joints
+        nbr_tri = np.full((n_tri, 3), -1, np.int32)
+        nbr_joint = np.full((n_tri, 3), -1, np.int32)
+        if model.n_joints:
+            je = h["joint_edges"]
+            j = np.arange(model.n_joints, dtype=np.int32)
+            nbr_tri[je[:, 0], je[:, 1]] = je[:, 2]
+            nbr_joint[je[:, 0], je[:, 1]] = j
+            nbr_tri[je[:, 2], je[:, 3]] = je[:, 0]
+            nbr_joint[je[:, 2], je[:, 3]] = j
+        self._groups = triangle_groups(model)
+        S, V = model.scalar, model.vec
+        dim = int(min(1024, max(4, math.ceil(math.sqrt(max(n_tri, 1))))))
+        with wp.ScopedDevice(self.device):
+            self.tri_group = wp.array(self._groups, dtype=wp.int32)
+            self.nbr_tri = wp.array(nbr_tri, dtype=wp.vec3i)
+            self.nbr_joint = wp.array(nbr_joint, dtype=wp.vec3i)
+            self.active = wp.zeros(max(n_tri, 1), dtype=wp.int32)
+            self.active_nodes = wp.zeros(max(model.n_nodes, 1), dtype=wp.int32)
+            self.points = wp.zeros(max(n_tri, 1), dtype=self.k.vec3)
+            self.radius = wp.zeros(max(n_tri, 1), dtype=S)
+            self.r_max = wp.zeros(1, dtype=S)
+            self.couple_list = wp.zeros(capacity, dtype=wp.vec2i)
+            self.count = wp.zeros(1, dtype=wp.int32)
+            self.u_ref = wp.zeros(max(model.n_nodes, 1), dtype=V)
+            self.max_travel = wp.zeros(1, dtype=S)
+            self.redetect = wp.array(np.array([1], np.int32), dtype=wp.int32)
+            self.grid = wp.HashGrid(dim, dim, 1, device=self.device, dtype=S)
+        self.grid.reserve(max(n_tri, 1))
+
+    # --- bookkeeping --------------------------------------------------------------------
+    def _changed(self):
+        self.generation += 1
+        if self.solver is not None:
+            self.solver.invalidate_graphs()
+
+    def update_active(self, state) -> bool:
+        """Recompute the active set from state.joint_state (one host read); True if it changed.
+
+        Call at output intervals (joints break during the run). A change sets the
+        re-detection flag, resizes the launches (graphs must be recaptured) and resets the
+        grid cell width to 2 x (r_max + buffer) of the current configuration.
+        """
+        js = state.joint_state.numpy() if self.model.n_joints else None
+        mask = active_triangles(self.model, js)
+        if self._active_mask is not None and np.array_equal(mask, self._active_mask):
+            return False
+        self._active_mask = mask
+        ids = np.nonzero(mask)[0].astype(np.int32)
+        self.n_active = len(ids)
+        tri_nodes = self.model.host["tri_nodes"]
+        nodes = np.unique(tri_nodes[ids]).astype(np.int32)
+        self._active_nodes_count = len(nodes)
+        if len(ids):
+            self.active.assign(np.concatenate([ids, np.zeros(len(self.active) - len(ids), np.int32)]))
+            an = np.zeros(len(self.active_nodes), np.int32)
+            an[: len(nodes)] = nodes
+            self.active_nodes.assign(an)
+            P = state.positions()[tri_nodes[ids]]
+            r = np.sqrt(((P - P.mean(1, keepdims=True)) ** 2).sum(-1)).max()
+            cell = 2.0 * (float(r) + self.buffer)
+            self.cell = cell if cell > 0 and math.isfinite(cell) else 1.0
+        self.redetect.fill_(1)
+        self._changed()
+        return True
+
+    def active_mask(self) -> np.ndarray:
+        """Boolean mask (n_triangles,) of the current active set (host copy)."""
+        return np.zeros(self.model.n_triangles, bool) if self._active_mask is None else self._active_mask.copy()
+
+    # --- detection ----------------------------------------------------------------------
+    def launch_detection(self, state):
+        """Detect couples on the device without host reads (graph-capturable).
+
+        Bounds -> grid build -> couple query; snapshots u for the travel check and
+        clears the re-detection flag. count[0] > capacity afterwards means overflow:
+        the list is incomplete until :meth:`grow_if_needed` / :meth:`detect` runs.
+        """
+        k, dev, n = self.k, self.device, self.n_active
+        self.count.zero_()
+        self.r_max.zero_()
+        if n:
+            wp.launch(k.triangle_bounds, n, device=dev, inputs=[
+                self.model.X, state.u, self.model.tri_nodes, self.active, self.points, self.radius, self.r_max])
+            self._points_view = self.points[:n]
+            self.grid.build(self._points_view, self.cell)
+            self._launch_query(state)
+        wp.copy(self.u_ref, state.u)
+        self.max_travel.zero_()
+        self.redetect.zero_()
+
+    def _launch_query(self, state):
+        wp.launch(self.k.find_couples, self.n_active, device=self.device, inputs=[
+            self.grid.id, self.points, self.radius, self.active, self.r_max, self.scalar(self.buffer),
+            self.tri_group, self.nbr_tri, self.nbr_joint, state.joint_state, self.couple_list, self.count,
+            self.capacity])
+
+    def detect(self, state) -> int:
+        """Re-detect the couples now; returns their number (one host read of the counter).
+
+        Computes the active set first if it was never computed. On overflow the couple
+        list grows (x1.5, or to 1.25 x the needed count if more) and the query is re-run,
+        so the list is always complete on return.
+        """
+        if self._active_mask is None:
+            self.update_active(state)
+        self.launch_detection(state)
+        self._detected = True
+        self.grow_if_needed(state)
+        return self.n_couples
+
+    def grow_if_needed(self, state) -> bool:
+        """Read the counter; if the last detection overflowed, grow the list and re-run the query.
+
+        Returns True if it grew (captured graphs referring to the old list are invalid;
+        the attached solver's are invalidated). The grid and bounds of the last detection
+        are reused, so `state` must not have stepped since (else call :meth:`detect`).
+        """
+        needed = int(self.count.numpy()[0])
+        if needed <= self.capacity:
+            self._count = needed
+            return False
+        self.capacity = max(math.ceil(1.5 * self.capacity), math.ceil(1.25 * needed))
+        with wp.ScopedDevice(self.device):
+            self.couple_list = wp.zeros(self.capacity, dtype=wp.vec2i)
+        self.count.zero_()
+        self._launch_query(state)
+        self._count = int(self.count.numpy()[0])
+        assert self._count <= self.capacity
+        self._changed()
+        return True
+
+    @property
+    def n_couples(self) -> int:
+        """Couples of the last detection (as of the last counter read)."""
+        return min(getattr(self, "_count", 0), self.capacity)
+
+    # --- Verlet buffer ------------------------------------------------------------------
+    def check_travel(self, state):
+        """Launch the travel check of the active nodes (no host read; graph-capturable).
+
+        Sets ``redetect[0] = 1`` once some node has moved more than buffer/2 since the
+        last detection, and raises ``max_travel[0]`` to the largest travel.
+        """
+        if self._active_nodes_count:
+            wp.launch(self.k.node_travel, self._active_nodes_count, device=self.device, inputs=[
+                state.u, self.u_ref, self.active_nodes, self.scalar(self.buffer), self.max_travel, self.redetect])
+
+    def needs_redetection(self) -> bool:
+        """Host read of the re-detection flag."""
+        return bool(self.redetect.numpy()[0])
+
+    def update(self, state) -> bool:
+        """Travel check, then :meth:`detect` if the flag is set; True if it re-detected."""
+        self.check_travel(state)
+        if self.needs_redetection():
+            self.detect(state)
+            return True
+        return False
+
+    # --- results (host) -----------------------------------------------------------------
+    def raw_couples(self) -> np.ndarray:
+        """(n_couples, 2) int array of the device list as stored (device order)."""
+        n = int(self.count.numpy()[0])
+        return self.couple_list.numpy()[: min(n, self.capacity)].astype(np.int64)
+
+    def couples(self) -> np.ndarray:
+        """(k, 2) int64 triangle pairs (i < j) of the last detection, sorted and unique."""
+        return _sorted_unique(self.raw_couples())
+
+    def reference_couples(self, state) -> np.ndarray:
+        """:func:`brute_force_couples` for the same model, state and buffer (host, O(N^2))."""
+        js = state.joint_state.numpy() if self.model.n_joints else None
+        return brute_force_couples(
+            triangle_vertices(self.model, state.u.numpy()), active_triangles(self.model, js), self.buffer,
+            group=self._groups, excluded_pairs=intact_joint_pairs(self.model, js))
