@@ -267,3 +267,36 @@ def test_verlet_flag(device):
     # travel is measured from the new detection
     bp.check_travel(state)
     assert not bp.needs_redetection()
+
+
+# ------------------------------------------------------------------- (e) graph capture
+
+def test_graph_capture(device):
+    """Travel check + conditional re-detection captured once (CPU or CUDA graph), replayed as nodes move."""
+    import warp as wp
+
+    rng = np.random.default_rng(2)
+    model = _model([(_soup(300, rng), {})], device)
+    state = model.state()
+    buffer = 0.05
+    bp = BroadPhase(model, buffer=buffer, capacity=50_000)
+    bp.detect(state)
+    with wp.ScopedCapture(device=model.device) as cap:
+        bp.check_travel(state)
+        wp.capture_if(bp.redetect, on_true=lambda: bp.launch_detection(state))
+    ang = rng.uniform(0, 2 * np.pi, model.n_nodes)
+    direction = np.stack([np.cos(ang), np.sin(ang)], 1)
+    # travel since the last detection: 0.2, 0.45, 0.7 (> 1/2: re-detect), then 0.8 - 0.7
+    for scale, redetects in [(0.2, False), (0.45, False), (0.7, True), (0.8, False)]:
+        state.set_displacement(scale * buffer * direction)
+        before = bp.couples()
+        wp.capture_launch(cap.graph)
+        assert not bp.grow_if_needed(state)
+        assert not bp.needs_redetection()
+        travelled = np.abs(state.u.numpy() - bp.u_ref.numpy()).max() > 0
+        assert travelled != redetects
+        if redetects:
+            assert _pairs_set(bp.couples()) == _pairs_set(_reference(model, state, buffer))
+        else:
+            assert _pairs_set(bp.couples()) == _pairs_set(before)
+            assert 2 * bp.max_travel.numpy()[0] <= buffer
