@@ -180,7 +180,6 @@ class BroadPhase:
         self.cell = 1.0
         self._active_mask = None
         self._active_nodes_count = 0
-        self._detected = False
 
         # static exclusion data: group per triangle, edge neighbours through joints
         nbr_tri = np.full((n_tri, 3), -1, np.int32)
@@ -289,7 +288,6 @@ class BroadPhase:
         if self._active_mask is None:
             self.update_active(state)
         self.launch_detection(state)
-        self._detected = True
         self.grow_if_needed(state)
         return self.n_couples
 
@@ -302,22 +300,19 @@ class BroadPhase:
         """
         needed = int(self.count.numpy()[0])
         if needed <= self.capacity:
-            self._count = needed
             return False
         self.capacity = max(math.ceil(1.5 * self.capacity), math.ceil(1.25 * needed))
         with wp.ScopedDevice(self.device):
             self.couple_list = wp.zeros(self.capacity, dtype=wp.vec2i)
         self.count.zero_()
         self._launch_query(state)
-        self._count = int(self.count.numpy()[0])
-        assert self._count <= self.capacity
         self._changed()
         return True
 
     @property
     def n_couples(self) -> int:
-        """Couples of the last detection (as of the last counter read)."""
-        return min(getattr(self, "_count", 0), self.capacity)
+        """Valid entries of the couple list, min(count[0], capacity) (one host read)."""
+        return min(int(self.count.numpy()[0]), self.capacity)
 
     # --- Verlet buffer ------------------------------------------------------------------
     def check_travel(self, state):
