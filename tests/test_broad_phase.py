@@ -199,6 +199,25 @@ def test_fractured_mesh(device):
     assert not (intact & got)
     assert 0 < len(broken & got) < len(broken)  # some broken neighbours moved apart, some still close
 
+    # a joint between two triangles that are active already breaks: no new active triangle,
+    # but the pair is no longer excluded, so a re-detection is requested and finds it
+    act = active_triangles(model, js)
+    cand = np.nonzero((js == 0) & act[je[:, 0]] & act[je[:, 2]])[0]
+    assert len(cand)
+    state.set_displacement(np.zeros((model.n_nodes, 2)))
+    bp.detect(state)
+    pair = tuple(sorted(je[cand[0], [0, 2]].tolist()))
+    assert pair not in _pairs_set(bp.couples())
+    js[cand[0]] = 2
+    state.joint_state.assign(js)
+    gen = bp.generation
+    assert bp.update_active(state) and bp.needs_redetection()
+    assert bp.generation == gen and np.array_equal(bp.active_mask(), act)
+    bp.detect(state)
+    assert pair in _pairs_set(bp.couples())
+    assert _pairs_set(bp.couples()) == _pairs_set(_reference(model, state, buffer))
+    assert not bp.update_active(state)
+
 
 # ---------------------------------------------------------------------- (c) overflow
 

@@ -179,6 +179,7 @@ class BroadPhase:
         self.n_active = 0
         self.cell = 1.0
         self._active_mask = None
+        self._broken = None
         self._active_nodes_count = 0
 
         # static exclusion data: group per triangle, edge neighbours through joints
@@ -218,16 +219,23 @@ class BroadPhase:
             self.solver.invalidate_graphs()
 
     def update_active(self, state) -> bool:
-        """Recompute the active set from state.joint_state (one host read); True if it changed.
+        """Recompute the active set from state.joint_state (one host read); True if a re-detection is due.
 
-        Call at output intervals (joints break during the run). A change sets the
-        re-detection flag, resizes the launches (graphs must be recaptured) and resets the
-        grid cell width to 2 x (r_max + buffer) of the current configuration.
+        Call at output intervals (joints break during the run). Any newly broken joint
+        sets the re-detection flag (its two triangles are no longer excluded, even when
+        both were active already). A change of the active set also resizes the launches
+        (``generation`` + 1: captured graphs must be recaptured) and resets the grid cell
+        width to 2 x (r_max + buffer) of the current configuration.
         """
-        js = state.joint_state.numpy() if self.model.n_joints else None
+        js = state.joint_state.numpy()[: self.model.n_joints] if self.model.n_joints else None
+        broken = np.zeros(0, bool) if js is None else js != 0
         mask = active_triangles(self.model, js)
+        new_breaks = self._broken is None or bool(np.any(broken != self._broken))
+        self._broken = broken
         if self._active_mask is not None and np.array_equal(mask, self._active_mask):
-            return False
+            if new_breaks:
+                self.redetect.fill_(1)
+            return new_breaks
         self._active_mask = mask
         ids = np.nonzero(mask)[0].astype(np.int32)
         self.n_active = len(ids)
