@@ -223,12 +223,19 @@ def bench_size(n_target, device, precision, args):
 
     # warm-up: compile, capture the graph, a few steps
     t0 = time.perf_counter()
+    if solver.use_graphs:
+        # one step outside capture loads the step's modules, so the capture need not
+        # force-load every module (main() turns that off: fewer compiles on a fresh GPU)
+        solver.use_graphs = False
+        solver.step(state, 1)
+        solver.use_graphs = True
+        sync(device)
     solver.step(state, unit)
     sync(device)
     solver.step(state, unit)
     sync(device)
     warm = time.perf_counter() - t0
-    steps_done = 2 * unit
+    steps_done = 2 * unit + (1 if solver.use_graphs else 0)
 
     # full step
     max_units = max(1, (STEP_CAP // 2 - steps_done) // (unit * (repeats + 1)))
@@ -466,6 +473,7 @@ def main(argv=None):
 
     device = resolve_device(None if args.device == "auto" else ("cuda:0" if args.device == "cuda" else args.device))
     kind = "cuda" if device.is_cuda else "cpu"
+    wp.config.enable_graph_capture_module_load_by_default = False  # see bench_size's warm-up
     sizes = parse_sizes(args.sizes) if args.sizes else list(map(int, DEFAULT_SIZES[kind]))
     args.target_seconds = args.target_seconds or DEFAULT_TARGET[kind]
     args.repeats = args.repeats or DEFAULT_REPEATS[kind]
