@@ -45,8 +45,9 @@ def make_joints(scalar):
         """z(D): 1 at D = 0, 0 at D = 1, area 0.386307 in between."""
         d = wp.clamp(D, S(0.0), S(1.0))
         one_minus = S(1.0) - d
+        om2 = one_minus * one_minus
         return (S(1.0) - S(pre) * wp.exp(d * S(exp_coef))) * (
-            S(EM_A) * one_minus + S(EM_B) * wp.pow(one_minus, S(EM_C))
+            S(EM_A) * one_minus + S(EM_B) * om2 * om2 * om2  # (1 - D)^c with c = 6
         )
 
     @wp.func
@@ -79,7 +80,9 @@ def make_joints(scalar):
         b = wp.max((sabs - sp) / st, S(0.0))
         Dcur = wp.min(wp.sqrt(a * a + b * b), S(1.0))
         Dmax = wp.max(Dprev, Dcur)
-        z = softening(Dmax)
+        z = S(1.0)
+        if Dmax > S(0.0):  # intact points (the vast majority) skip the exponential
+            z = softening(Dmax)
         sigma = S(0.0)
         tau = S(0.0)
         if Dmax <= S(0.0) or Dcur >= Dmax:

@@ -22,7 +22,8 @@ from .cst import MAT_DENSITY, MAT_LAMBDA, MAT_MU, MAT_VISCOSITY, make_cst
 BC_X = 1
 BC_Y = 2
 # Bits of tri_flags.
-TRI_HAS_BC = 1
+TRI_HAS_BC = 1  # a node of the triangle has a prescribed velocity component
+TRI_HAS_LOAD = 2  # a node of the triangle receives external loads (f_ext)
 
 # Load kinds.
 LOAD_NODAL = 0  # force [N/m] on node a
@@ -217,12 +218,17 @@ def make_step(scalar):
             fj0 += joint_force[c + 1]
         m = mat[m_id, MAT_DENSITY] * A0 / S(3.0)
         g = gravity * m
-        fx0 = f_ext[n0]
-        fx1 = f_ext[n1]
-        fx2 = f_ext[n2]
-        f_ext[n0] = V(S(0.0), S(0.0))
-        f_ext[n1] = V(S(0.0), S(0.0))
-        f_ext[n2] = V(S(0.0), S(0.0))
+        fx0 = V(S(0.0), S(0.0))
+        fx1 = V(S(0.0), S(0.0))
+        fx2 = V(S(0.0), S(0.0))
+        flags = tri_flags[t]
+        if flags & TRI_HAS_LOAD:  # read-and-clear only where loads land: most triangles carry none
+            fx0 = f_ext[n0]
+            fx1 = f_ext[n1]
+            fx2 = f_ext[n2]
+            f_ext[n0] = V(S(0.0), S(0.0))
+            f_ext[n1] = V(S(0.0), S(0.0))
+            f_ext[n2] = V(S(0.0), S(0.0))
         fc0 = V(S(0.0), S(0.0))
         fc1 = V(S(0.0), S(0.0))
         fc2 = V(S(0.0), S(0.0))
@@ -239,7 +245,7 @@ def make_step(scalar):
         vb0 = V(S(0.0), S(0.0))
         vb1 = V(S(0.0), S(0.0))
         vb2 = V(S(0.0), S(0.0))
-        if tri_flags[t] & TRI_HAS_BC:
+        if flags & TRI_HAS_BC:
             t_half = clock_time[0] + wp.float64(0.5) * wp.float64(dt)
             bc0, vb0 = prescribed_velocity(n0, node_bc, node_bc_vel, node_bc_prog, prog, t_half)
             bc1, vb1 = prescribed_velocity(n1, node_bc, node_bc_vel, node_bc_prog, prog, t_half)
@@ -253,7 +259,7 @@ def make_step(scalar):
         v[n0] = vn0
         v[n1] = vn1
         v[n2] = vn2
-        if tri_flags[t] & TRI_HAS_BC:
+        if flags & TRI_HAS_BC:
             reaction[n0] = r0
             reaction[n1] = r1
             reaction[n2] = r2

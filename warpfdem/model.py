@@ -24,7 +24,7 @@ from warpfdem.kernels.cst import MAT_COLUMNS, MAT_DENSITY, MAT_LAMBDA, MAT_MU, M
 from warpfdem.kernels.joints import (
     JP_COLUMNS, JP_COHESION, JP_G1, JP_G2, JP_PENALTY, JP_SOFTENING, JP_TAN_PHI, JP_TENSILE,
 )
-from warpfdem.kernels.step import BC_X, BC_Y, LOAD_NODAL, LOAD_PRESSURE, LOAD_TRACTION, TRI_HAS_BC
+from warpfdem.kernels.step import BC_X, BC_Y, LOAD_NODAL, LOAD_PRESSURE, LOAD_TRACTION, TRI_HAS_BC, TRI_HAS_LOAD
 
 Selector = Callable[[np.ndarray], np.ndarray]
 
@@ -355,6 +355,11 @@ def _assemble(b: ModelBuilder) -> dict:
                 load_value.append(spec.value)
                 load_prog.append(spec.program)
 
+    load_nodes = np.array(load_nodes, np.int32).reshape(-1, 2)
+    loaded = np.unique(load_nodes[load_nodes >= 0])
+    loaded = loaded[loaded < n_split_nodes]
+    tri_flags[loaded // 3] |= TRI_HAS_LOAD
+
     return dict(
         plane=b.plane, gravity=b.gravity, materials=list(b.materials), programs=np.array(b._programs),
         X=X, origin=origin, mass=mass, h_node=h_node,
@@ -365,7 +370,7 @@ def _assemble(b: ModelBuilder) -> dict:
         cont_tri=cont_tri, cont_mat=cont_mat, shared_nodes=shared_nodes,
         corner_start=corner_start, corners=order.astype(np.int32),
         node_bc=node_bc, node_bc_vel=node_bc_vel, node_bc_prog=node_bc_prog,
-        load_nodes=np.array(load_nodes, np.int32).reshape(-1, 2), load_kind=np.array(load_kind, np.int32),
+        load_nodes=load_nodes, load_kind=np.array(load_kind, np.int32),
         load_value=np.array(load_value, np.float64).reshape(-1, 2), load_prog=np.array(load_prog, np.int32),
         free_edges=free,
     )
