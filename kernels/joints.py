@@ -161,6 +161,7 @@ def make_joints(scalar):
         joint_state: wp.array(dtype=wp.int32),
         mode_ratio: wp.array(dtype=S),
         joint_force: wp.array(dtype=V),
+        broke: wp.array(dtype=wp.int32),
     ):
         """Cohesive forces of every intact joint into joint_force[4j + slot]; breakage."""
         j = wp.tid()
@@ -198,6 +199,7 @@ def make_joints(scalar):
                 mode = JOINT_MODE_II
             joint_state[j] = mode
             mode_ratio[j] = amax * amax / (amax * amax + bmax * bmax)
+            broke[0] = 1  # tells the host (at the next output interval) that free surface appeared
             for k in range(4):
                 joint_force[4 * j + k] = zero
             return

@@ -67,10 +67,13 @@ def make_step(scalar):
 
         f: every force on the node except nodal damping [N/m]; alpha: mass-proportional
         nodal damping [1/s], applied semi-implicitly (-alpha m v_avg, stable for any alpha).
-        Prescribed components take vbc; their reaction is m dv/dt - f.
+        Prescribed components take vbc; their reaction is m dv/dt - f. Massless nodes
+        (rigid bodies, always fully prescribed) have reaction -f.
         """
         c = S(0.5) * alpha * dt
-        vn = (v * (S(1.0) - c) + f * (dt / m)) / (S(1.0) + c)
+        vn = v
+        if m > S(0.0):  # massless nodes (rigid bodies) are fully prescribed
+            vn = (v * (S(1.0) - c) + f * (dt / m)) / (S(1.0) + c)
         r = V(S(0.0), S(0.0))
         if bc & BC_X:
             vn = V(vbc[0], vn[1])

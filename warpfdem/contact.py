@@ -361,3 +361,96 @@ class BroadPhase:
         return brute_force_couples(
             triangle_vertices(self.model, state.u.numpy()), active_triangles(self.model, js), self.buffer,
             group=self._groups, excluded_pairs=intact_joint_pairs(self.model, js))
+
+
+# ------------------------------------------------------------------- contact forces
+
+@functools.lru_cache(maxsize=None)
+def contact_force_kernels(scalar):
+    from warpfdem.kernels.contact_forces import make_contact_forces
+
+    return make_contact_forces(scalar)
+
+
+def contact_table(model) -> np.ndarray:
+    """(n_materials, 3) p_n [Pa], p_t [Pa], tan(phi_f) [-] per material."""
+    from warpfdem.kernels.contact_forces import CT_COLUMNS, CT_FRICTION, CT_NORMAL_PENALTY, CT_TANGENTIAL_PENALTY
+
+    t = np.zeros((len(model.materials), CT_COLUMNS))
+    for i, m in enumerate(model.materials):
+        t[i, CT_NORMAL_PENALTY] = m.normal_contact_penalty
+        t[i, CT_TANGENTIAL_PENALTY] = m.contact_tangential_penalty
+        t[i, CT_FRICTION] = math.tan(math.radians(m.fracture_friction_deg))
+    return t
+
+
+class Contact:
+    """Contact of the active triangles: broad phase, normal force, Coulomb friction with history.
+
+    Per step (on the device, captured with the step): the Verlet travel check, then one
+    thread per couple computing the pair's normal and friction forces into
+    state.f_contact. Between chunks of steps (`refresh`, a few host reads): the active
+    set grows when joints broke (the joint kernel raises state.joint_broke), and the
+    couples are re-detected when the Verlet buffer is used up; the slip history of
+    every couple that persists is carried over by its key (i * n_triangles + j).
+    """
+
+    def __init__(self, model, solver=None, buffer: float | None = None, capacity: int | None = None):
+        self.model = model
+        self.solver = solver
+        self.bp = BroadPhase(model, buffer=buffer, capacity=capacity, solver=solver)
+        self.k = contact_force_kernels(model.scalar)
+        self.max_normal_penalty = float(contact_table(model)[:, 0].max())
+        with wp.ScopedDevice(model.device):
+            self.table = wp.array(contact_table(model), dtype=model.scalar)
+            self.friction_work = wp.zeros(1, dtype=wp.float64)
+        self._alloc_history()
+        self._history_capacity = self.bp.capacity
+
+    def _alloc_history(self):
+        n = self.bp.capacity
+        with wp.ScopedDevice(self.model.device):
+            self.slip = wp.zeros(n, dtype=self.model.scalar)
+            self.keys = wp.zeros(2 * n, dtype=wp.int64)
+            self.order = wp.zeros(2 * n, dtype=wp.int32)
+            self.sorted_slip = wp.zeros(n, dtype=self.model.scalar)
+
+    def launch(self, state):
+        """Per-step work (force hook of the Solver): travel check and couple forces."""
+        self.bp.check_travel(state)
+        wp.launch(self.k.contact_forces, self.bp.capacity, device=self.model.device, inputs=[
+            self.model.X, state.u, state.v, self.model.tri_nodes, self.model.tri_material, self.model.tri_rigid,
+            self.table, self.bp.couple_list, self.bp.count, self.slip, self.model.scalar(self.solver.dt),
+            state.f_contact, self.friction_work])
+
+    def refresh(self, state) -> bool:
+        """Between chunks: grow the active set after breakage, re-detect when due; True if it re-detected."""
+        first = self.bp._active_mask is None
+        if first or int(state.joint_broke.numpy()[0]):
+            state.joint_broke.zero_()
+            self.bp.update_active(state)
+        if first or self.bp.needs_redetection():
+            self._redetect(state)
+            return True
+        return False
+
+    def _redetect(self, state):
+        k, dev = self.k, self.model.device
+        n_tri = wp.int64(self.model.n_triangles)
+        n_old = self.bp.capacity
+        # sort the current couples' keys with their slip history
+        wp.launch(k.couple_keys, n_old, device=dev, inputs=[self.bp.couple_list, self.bp.count, n_tri, self.keys, self.order])
+        wp.utils.radix_sort_pairs(self.keys, self.order, n_old)
+        wp.launch(k.gather_history, n_old, device=dev, inputs=[self.order, self.slip, self.sorted_slip])
+        old_keys, old_slip = self.keys, self.sorted_slip
+        self.bp.detect(state)
+        if self.bp.capacity != n_old:
+            self._alloc_history()
+        wp.launch(k.restore_history, self.bp.capacity, device=dev, inputs=[
+            self.bp.couple_list, self.bp.count, n_tri, old_keys, n_old, old_slip, self.slip])
+        if self.bp.capacity != n_old and self.solver is not None:
+            self.solver.invalidate_graphs()
+
+    def friction_dissipation(self) -> float:
+        """Energy dissipated by sliding friction so far [J/m]."""
+        return float(self.friction_work.numpy()[0])

@@ -200,7 +200,7 @@ def _assemble(b: ModelBuilder) -> dict:
     X_parts = X_split[:]
     origin_parts = origin_split[:]
 
-    cont_nodes, cont_mat, cont_body, rigid_nodes, rigid_body = [], [], [], [], []
+    cont_nodes, cont_mat, cont_body, rigid_nodes, rigid_body, rigid_mat = [], [], [], [], [], []
     node_offset = n_split_nodes
     rigid_node_sets = []
     for bi in shared:
@@ -212,6 +212,7 @@ def _assemble(b: ModelBuilder) -> dict:
         if body.rigid:
             rigid_nodes.append(tri)
             rigid_body.append(np.full(len(tri), bi))
+            rigid_mat.append(np.asarray(body.materials)[m.material])
             rigid_node_sets.append((bi, np.arange(node_offset, node_offset + len(m.points))))
         else:
             cont_nodes.append(tri)
@@ -234,7 +235,8 @@ def _assemble(b: ModelBuilder) -> dict:
     tri_kind = np.concatenate([np.full(n_split, KIND_SPLIT), np.full(len(cont_tri), KIND_CONTINUOUS),
                                np.full(len(rigid_tri), KIND_RIGID)]).astype(np.int32)
     tri_body = cat(tri_body_split + cont_body + rigid_body, (0,), np.int32)
-    tri_material = np.concatenate([tri_mat_split, cont_mat, np.full(len(rigid_tri), -1)]).astype(np.int32)
+    # rigid triangles keep their material: it gives their contact properties (no stress is computed)
+    tri_material = np.concatenate([tri_mat_split, cont_mat, cat(rigid_mat, (0,), np.int32)]).astype(np.int32)
 
     # materials table
     mat = np.zeros((len(b.materials), MAT_COLUMNS))
@@ -279,10 +281,12 @@ def _assemble(b: ModelBuilder) -> dict:
     lmax = np.sqrt(np.max(np.stack([(d1 ** 2).sum(1), (d2 ** 2).sum(1), ((d2 - d1) ** 2).sum(1)]), axis=0))
     h_min = 2.0 * area / lmax
 
-    # lumped masses (rigid triangles: density of nothing, give them unit-density mass for bookkeeping)
-    rho_tri = np.where(tri_material >= 0, mat[np.maximum(tri_material, 0), MAT_DENSITY], 1.0)
+    rho_tri = mat[tri_material, MAT_DENSITY]
     mass = np.zeros(n_nodes)
-    np.add.at(mass, tri_nodes.reshape(-1), np.repeat(rho_tri * area / 3.0, 3))
+    deformable = tri_kind != KIND_RIGID
+    np.add.at(mass, tri_nodes[deformable].reshape(-1), np.repeat((rho_tri * area / 3.0)[deformable], 3))
+    # rigid bodies are massless: their motion is prescribed, so their reaction is exactly
+    # the contact force on them (what a load cell reads), free of inertia and weight
     h_node = np.full(n_nodes, np.inf)
     np.minimum.at(h_node, tri_nodes.reshape(-1), np.repeat(h_min, 3))
 
@@ -421,7 +425,8 @@ class Model:
             self.X = a(host["X"], V)
             self.mass = a(host["mass"], S)
             self.tri_nodes = a(host["tri_nodes"], wp.vec3i)
-            self.tri_material = a(np.maximum(host["tri_material"], 0), wp.int32)
+            self.tri_material = a(host["tri_material"], wp.int32)
+            self.tri_rigid = a((host["tri_kind"] == KIND_RIGID).astype(np.int32), wp.int32)
             self.tri_material_split = a(host["tri_material"][: self.n_split], wp.int32)
             self.tri_flags = a(host["tri_flags"], wp.int32)
             self.tri_edge_joint = a(host["tri_edge_joint"], wp.int32)

@@ -26,20 +26,28 @@ class Solver:
     track_work: accumulate the work of every force group each step (energy balance).
     graph_steps: steps captured per CUDA graph launch (CUDA only).
     allow_unstable_time_step: test-only override that accepts dt above the limit.
+    contact: False (no contact), True, or a dict of warpfdem.contact.Contact options
+        (buffer [m], capacity). Only triangles with a free edge take part.
     """
 
     def __init__(self, model, time_step: float | None = None, safety: float = DEFAULT_SAFETY,
                  nodal_damping: float = 0.0, track_work: bool = True, graph_steps: int = 50,
-                 allow_unstable_time_step: bool = False, use_graphs: bool = True):
+                 allow_unstable_time_step: bool = False, use_graphs: bool = True, contact=False):
         if not (0 < safety <= 1):
             raise ConfigError(f"solver.time_step_safety = {safety!r}: must be in (0, 1]")
         if not (nodal_damping >= 0 and math.isfinite(nodal_damping)):
             raise ConfigError(f"solver.nodal_damping = {nodal_damping!r}: must be >= 0 [1/s]")
         self.model = model
         self.k = kernels_for(model.scalar)
-        self.contact_penalty = 0.0
         self.force_hooks = []  # callables(state) that launch kernels adding into state.f_contact
-        self.dt_critical, self.limiting_node = critical_time_step(model.host)
+        self.contact = None
+        if contact:
+            from .contact import Contact
+
+            self.contact = Contact(model, solver=self, **(contact if isinstance(contact, dict) else {}))
+            self.force_hooks.append(self.contact.launch)
+        p_n = self.contact.max_normal_penalty if self.contact else 0.0
+        self.dt_critical, self.limiting_node = critical_time_step(model.host, contact_penalty=p_n)
         self.safety = safety
         if time_step:
             if not (time_step > 0 and math.isfinite(time_step)):
@@ -69,7 +77,7 @@ class Solver:
         if m.n_joints:
             wp.launch(k.joints.joint_forces, m.n_joints, device=dev, inputs=[
                 m.X, st.u, m.joint_nodes, m.joint_prop, m.joint_props, st.damage, st.joint_state,
-                st.mode_ratio, st.joint_force])
+                st.mode_ratio, st.joint_force, st.joint_broke])
         if m.n_loads:
             wp.launch(k.step.apply_loads, m.n_loads, device=dev, inputs=[
                 m.X, st.u, m.load_nodes, m.load_kind, m.load_value, m.load_prog, m.programs,
@@ -97,26 +105,32 @@ class Solver:
         self._graphs.clear()
 
     def step(self, state, steps: int = 1):
-        """Advance `steps` steps on the device without host synchronisation (no blow-up check)."""
+        """Advance `steps` steps on the device (no blow-up check).
+
+        Steps run in chunks of `graph_steps` (one CUDA-graph launch each on CUDA).
+        Between chunks, contact (if any) updates its active set and couples: the only
+        host reads, a few integers.
+        """
         if state.model is not self.model:
             raise ConfigError("this State belongs to another Model")
         self._prepare(state)
-        if not self.use_graphs:
-            for _ in range(steps):
-                self._launch_step(state)
-            return
-        n_graph, rest = divmod(steps, self.graph_steps)
-        if n_graph:
-            graph = self._graphs.get(id(state))
-            if graph is None:
-                with wp.ScopedCapture(device=self.model.device) as cap:
-                    for _ in range(self.graph_steps):
-                        self._launch_step(state)
-                graph = self._graphs[id(state)] = cap.graph
-            for _ in range(n_graph):
+        done = 0
+        while done < steps:
+            n = min(self.graph_steps, steps - done)
+            if self.contact is not None:
+                self.contact.refresh(state)
+            if self.use_graphs and n == self.graph_steps:
+                graph = self._graphs.get(id(state))
+                if graph is None:
+                    with wp.ScopedCapture(device=self.model.device) as cap:
+                        for _ in range(n):
+                            self._launch_step(state)
+                    graph = self._graphs[id(state)] = cap.graph
                 wp.capture_launch(graph)
-        for _ in range(rest):
-            self._launch_step(state)
+            else:
+                for _ in range(n):
+                    self._launch_step(state)
+            done += n
 
     def _prepare(self, state):
         if not hasattr(state, "corner_elastic"):
@@ -161,6 +175,10 @@ class Solver:
             if callback is not None and callback(state) is False:
                 break
         return state
+
+    def reaction(self, state, nodes) -> np.ndarray:
+        """Total reaction force [N/m] on the given prescribed nodes (what a load cell on them reads)."""
+        return state.reaction.numpy()[np.asarray(nodes)].astype(np.float64).sum(0)
 
     def _check_runaway(self, state):
         e = self.energies(state)
@@ -225,6 +243,8 @@ class Solver:
         e["fracture"] = float(w[W_JOINT]) - e["joint_elastic"]
         e["damping"] = float(w[W_DAMP])
         e["contact_work"] = float(w[W_CONTACT])
+        e["friction"] = self.contact.friction_dissipation() if self.contact else 0.0
+        e["contact_elastic"] = e["contact_work"] - e["friction"]
         e["initial"] = state.initial_energy if state.initial_energy is not None else 0.0
         total_in = e["initial"] + e["external_work"]
         total_out = e["kinetic"] + e["elastic"] + e["joint_work"] + e["damping"] + e["contact_work"]

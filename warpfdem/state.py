@@ -14,7 +14,8 @@ class State:
        joint openings ~1e-8 m); v: velocity [m/s] (at the half step after a step);
     damage: largest damage reached at the 3 integration points of each joint [-];
     joint_state: 0 intact, 1 broken in Mode I, 2 Mode II, 3 mixed; mode_ratio: Mode I
-    share of the damage at breakage; work: accumulated (external, joint, damping,
+    share of the damage at breakage; joint_broke: 1 once a joint broke since the host
+    last cleared it; work: accumulated (external, joint, damping,
     contact) work per slot [J/m], float64; reaction: force needed to keep prescribed
     velocities [N/m]; clock_time [s], clock_step; status: blow-up flag, step, where.
     """
@@ -33,6 +34,7 @@ class State:
             self.damage = wp.zeros(max(nj, 1), dtype=wp.types.vector(3, S))
             self.joint_state = wp.zeros(max(nj, 1), dtype=wp.int32)
             self.mode_ratio = wp.zeros(max(nj, 1), dtype=S)
+            self.joint_broke = wp.zeros(1, dtype=wp.int32)  # set by the joint kernel when any joint breaks
             self.work = wp.zeros(max(model.n_work_slots, 1), dtype=wp.vec4d)
             self.clock_time = wp.zeros(1, dtype=wp.float64)
             self.clock_step = wp.zeros(1, dtype=wp.int32)

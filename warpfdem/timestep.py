@@ -4,7 +4,8 @@ For lumped masses the largest eigenvalue of M^-1 K is bounded by Gershgorin's th
 omega_max^2 <= max_i sum_j |K_ij| / m_i. We bound the row sums element by element
 (CST stiffness A B^T C B at the reference configuration; a joint adds its penalty p_f
 to each of its 4 nodes' rows, because its Simpson-integrated normal and tangential
-springs of stiffness p_f/h give the isotropic node block (p_f h/6) [2 1 -1 -2]).
+springs of stiffness p_f/h give the isotropic node block (p_f h/6) [2 1 -1 -2]); a
+free edge that may touch adds its contact spring (see `critical_time_step`).
 With the element viscous stress (damping ratio xi of the node's highest mode) the
 central-difference limit is dt = 2/omega (sqrt(1 + xi^2) - xi).
 The result is a guaranteed bound for the linearised undamaged system; the safety
@@ -72,12 +73,21 @@ def critical_time_step(host: dict, contact_penalty: float = 0.0, chunk: int = 20
             np.add.at(rk, 2 * jn[:, k], pf)
             np.add.at(rk, 2 * jn[:, k] + 1, pf)
     if contact_penalty > 0:
+        # an edge of length L sunk d into a triangle of altitude h feels ~ p_n L (3 d / h):
+        # a spring of 3 p_n L / h, shared by the edge's two nodes (h: the smaller altitude
+        # at either end, the stiffest partner it can meet being of its own size)
         fe = host["free_edges"]
-        for k in (0, 1):
-            nd = host["tri_nodes"][fe[:, 0], (fe[:, 1] + k) % 3]
-            np.add.at(rk, 2 * nd, contact_penalty)
-            np.add.at(rk, 2 * nd + 1, contact_penalty)
+        tn = host["tri_nodes"]
+        a = tn[fe[:, 0], fe[:, 1]]
+        b = tn[fe[:, 0], (fe[:, 1] + 1) % 3]
+        L = np.linalg.norm(host["X"][b] - host["X"][a], axis=1)
+        h = np.minimum(host["h_node"][a], host["h_node"][b])
+        k_edge = 3.0 * contact_penalty * L / h
+        for nd in (a, b):
+            np.add.at(rk, 2 * nd, k_edge)
+            np.add.at(rk, 2 * nd + 1, k_edge)
     m = np.repeat(host["mass"], 2)
+    m = np.where(m > 0, m, np.inf)  # massless (rigid, prescribed) nodes do not integrate
     w2 = rk / m
     c = 0.5 * rc / m
     with np.errstate(divide="ignore", invalid="ignore"):

@@ -1,0 +1,160 @@
+"""Contact forces per couple: distributed-potential normal force + Coulomb friction with slip history.
+
+Spec section 5. For a couple (i, j) of triangles the normal nodal forces come from the
+exact boundary integral (contact_geometry.pair_forces, both roles). Friction acts along
+the tangent t of the couple's net normal force N (on i from j): an elastic tangential
+spring of penalty p_t [Pa] on the accumulated tangential displacement delta [m] of i
+relative to j (velocities weighted like the normal forces), capped by Coulomb,
+|F_t| <= tan(phi_f) |N|, with an elastic-perfectly-plastic return (delta is reset to the
+cap). delta is the per-couple slip history, carried across re-detections by key.
+The friction force is spread over the nodes in proportion to their normal forces, so
+it acts where the normal force acts (no spurious moment from the distribution).
+"""
+import types
+
+import warp as wp
+
+from .contact_geometry import make_contact_geometry
+
+# Columns of the contact table (one row per material).
+CT_NORMAL_PENALTY = 0  # p_n [Pa]
+CT_TANGENTIAL_PENALTY = 1  # p_t [Pa]
+CT_FRICTION = 2  # tan(phi_f) [-]
+CT_COLUMNS = 3
+
+NO_KEY = 9223372036854775807  # int64 max: sorts after every real key
+
+
+def make_contact_forces(scalar):
+    S = scalar
+    V = wp.types.vector(2, S)
+    geo = make_contact_geometry(S)
+
+    @wp.func
+    def pair_constants(table: wp.array2d(dtype=S), mi: int, mj: int, rigid_i: int, rigid_j: int):
+        """(p_n, p_t, mu) of a couple: a rigid side (platen) sets the friction, the deformable side the penalties."""
+        pn = wp.max(table[mi, CT_NORMAL_PENALTY], table[mj, CT_NORMAL_PENALTY])
+        pt = wp.max(table[mi, CT_TANGENTIAL_PENALTY], table[mj, CT_TANGENTIAL_PENALTY])
+        mu = wp.min(table[mi, CT_FRICTION], table[mj, CT_FRICTION])
+        if rigid_i != 0:
+            pn = table[mj, CT_NORMAL_PENALTY]
+            pt = table[mj, CT_TANGENTIAL_PENALTY]
+            mu = table[mi, CT_FRICTION]
+        elif rigid_j != 0:
+            pn = table[mi, CT_NORMAL_PENALTY]
+            pt = table[mi, CT_TANGENTIAL_PENALTY]
+            mu = table[mj, CT_FRICTION]
+        return pn, pt, mu
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def contact_forces(
+        X: wp.array(dtype=V),
+        u: wp.array(dtype=V),
+        v: wp.array(dtype=V),
+        tri_nodes: wp.array(dtype=wp.vec3i),
+        tri_material: wp.array(dtype=wp.int32),
+        tri_rigid: wp.array(dtype=wp.int32),
+        table: wp.array2d(dtype=S),
+        couples: wp.array(dtype=wp.vec2i),
+        count: wp.array(dtype=wp.int32),
+        slip: wp.array(dtype=S),
+        dt: S,
+        f_contact: wp.array(dtype=V),
+        friction_work: wp.array(dtype=wp.float64),
+    ):
+        """Normal and friction forces of every couple, added into f_contact (atomics)."""
+        c = wp.tid()
+        if c >= count[0]:
+            return
+        ij = couples[c]
+        a = tri_nodes[ij[0]]
+        b = tri_nodes[ij[1]]
+        # coordinates relative to b's first node, from X and u separately (float32 keeps small overlaps)
+        o = X[b[0]]
+        ou = u[b[0]]
+        xa0 = (X[a[0]] - o) + (u[a[0]] - ou)
+        xa1 = (X[a[1]] - o) + (u[a[1]] - ou)
+        xa2 = (X[a[2]] - o) + (u[a[2]] - ou)
+        xb1 = (X[b[1]] - o) + (u[b[1]] - ou)
+        xb2 = (X[b[2]] - o) + (u[b[2]] - ou)
+        zero = V(S(0.0), S(0.0))
+        pn, pt, mu = pair_constants(table, tri_material[ij[0]], tri_material[ij[1]], tri_rigid[ij[0]], tri_rigid[ij[1]])
+        fa0, fa1, fa2, fb0, fb1, fb2 = geo.pair_forces(xa0, xa1, xa2, zero, xb1, xb2, pn)
+        N = fa0 + fa1 + fa2
+        nN = wp.length(N)
+        if nN <= S(0.0):
+            slip[c] = S(0.0)
+            return
+        n = N / nN
+        t = V(-n[1], n[0])
+        wa0 = wp.length(fa0)
+        wa1 = wp.length(fa1)
+        wa2 = wp.length(fa2)
+        wb0 = wp.length(fb0)
+        wb1 = wp.length(fb1)
+        wb2 = wp.length(fb2)
+        sa = wa0 + wa1 + wa2
+        sb = wb0 + wb1 + wb2
+        va = (v[a[0]] * wa0 + v[a[1]] * wa1 + v[a[2]] * wa2) / sa
+        vb = (v[b[0]] * wb0 + v[b[1]] * wb1 + v[b[2]] * wb2) / sb
+        trial = slip[c] + wp.dot(va - vb, t) * dt
+        cap = mu * nN
+        ft = -pt * trial
+        if wp.abs(ft) > cap:
+            ft = -wp.sign(trial) * cap
+            new = wp.sign(trial) * cap / pt
+            wp.atomic_add(friction_work, 0, wp.float64(cap) * wp.float64(wp.abs(trial - new)))
+            trial = new
+        slip[c] = trial
+        Ft = t * ft
+        wp.atomic_add(f_contact, a[0], fa0 + Ft * (wa0 / sa))
+        wp.atomic_add(f_contact, a[1], fa1 + Ft * (wa1 / sa))
+        wp.atomic_add(f_contact, a[2], fa2 + Ft * (wa2 / sa))
+        wp.atomic_add(f_contact, b[0], fb0 - Ft * (wb0 / sb))
+        wp.atomic_add(f_contact, b[1], fb1 - Ft * (wb1 / sb))
+        wp.atomic_add(f_contact, b[2], fb2 - Ft * (wb2 / sb))
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def couple_keys(couples: wp.array(dtype=wp.vec2i), count: wp.array(dtype=wp.int32), n_tri: wp.int64,
+                    keys: wp.array(dtype=wp.int64), order: wp.array(dtype=wp.int32)):
+        """Sort keys i * n_tri + j of the listed couples (NO_KEY past the count)."""
+        c = wp.tid()
+        order[c] = c
+        if c < wp.min(count[0], couples.shape[0]):
+            ij = couples[c]
+            keys[c] = wp.int64(ij[0]) * n_tri + wp.int64(ij[1])
+        else:
+            keys[c] = wp.int64(NO_KEY)
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def gather_history(order: wp.array(dtype=wp.int32), slip: wp.array(dtype=S), sorted_slip: wp.array(dtype=S)):
+        c = wp.tid()
+        sorted_slip[c] = slip[order[c]]
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def restore_history(
+        couples: wp.array(dtype=wp.vec2i), count: wp.array(dtype=wp.int32), n_tri: wp.int64,
+        old_keys: wp.array(dtype=wp.int64), n_old: int, old_slip: wp.array(dtype=S), slip: wp.array(dtype=S),
+    ):
+        """Give each new couple the slip history it had under the previous detection (binary search by key)."""
+        c = wp.tid()
+        if c >= wp.min(count[0], couples.shape[0]):
+            return
+        ij = couples[c]
+        key = wp.int64(ij[0]) * n_tri + wp.int64(ij[1])
+        lo = int(0)
+        hi = n_old
+        while lo < hi:
+            mid = (lo + hi) // 2
+            if old_keys[mid] < key:
+                lo = mid + 1
+            else:
+                hi = mid
+        s = S(0.0)
+        if lo < n_old:
+            if old_keys[lo] == key:
+                s = old_slip[lo]
+        slip[c] = s
+
+    return types.SimpleNamespace(contact_forces=contact_forces, couple_keys=couple_keys,
+                                 gather_history=gather_history, restore_history=restore_history)
