@@ -1,0 +1,120 @@
+"""Contact through the solver: pair force, resting reaction, friction on an incline (spec sections 5, 8)."""
+import numpy as np
+import pytest
+
+import warpfdem as wf
+from warpfdem import mesh
+from warpfdem.mesh import TriMesh
+
+E, NU, RHO, G = 10e9, 0.25, 2500.0, 9.81
+
+
+def material(phi_f=30.0, **kw):
+    return wf.Material(youngs_modulus=E, poisson_ratio=NU, density=RHO, fracture_friction_deg=phi_f, **kw)
+
+
+def test_pressed_triangles_force_equals_integral(device):
+    """A small triangle sunk inside one sub-triangle of a larger one: F = -p_n A_c 3 grad(lambda_k), sum zero.
+
+    Target T = (0,0),(1,0),(0,1) mm; the contactor C (area A_c) lies where lambda_2 = y/1mm
+    is the smallest barycentric coordinate, so phi_t = 3 y / 1 mm over C and phi_c is
+    integrated over all of C: F_c = p_n (integral grad phi_c - integral grad phi_t)
+    = p_n (0 - A_c (0, 3/1mm)). Measured through one solver step from rest:
+    f = m dv/dt per node.
+    """
+    s = 1e-3
+    target = TriMesh(np.array([[0, 0], [1, 0], [0, 1]]) * s, [[0, 1, 2]])
+    contactor = TriMesh(np.array([[0.40, 0.05], [0.50, 0.05], [0.45, 0.12]]) * s, [[0, 1, 2]])
+    b = wf.ModelBuilder()
+    mid = b.add_material(material(contact_penalty=2e10))
+    b.add_body(contactor, mid, breakable=False)
+    b.add_body(target, mid, breakable=False)
+    model = b.finalize(device, "float64")
+    sol = wf.Solver(model, contact=True)
+    st = model.state()
+    sol.step(st, 1)
+    f = st.v.numpy() / sol.dt * model.host["mass"][:, None]
+    Ac = 0.5 * 0.1 * 0.07 * s * s
+    Fc = f[:3].sum(0)
+    expected = -2e10 * Ac * 3.0 / s
+    assert abs(Fc[1] / expected - 1) < 1e-9, f"{Fc} vs (0, {expected})"
+    assert abs(Fc[0]) < 1e-9 * abs(expected)
+    assert np.abs(f.sum(0)).max() < 1e-9 * abs(expected)
+
+
+@pytest.mark.parametrize("breakable", [False, True])
+def test_block_resting_on_rigid_platen_reaction_equals_weight(device, breakable):
+    """Elastic block on a rigid platen under gravity: platen reaction (load cell) = weight within 0.5 %."""
+    W, H = 0.01, 0.01
+    b = wf.ModelBuilder(gravity=(0.0, -G))
+    mid = b.add_material(material(tensile_strength=50e6, cohesion=100e6))
+    b.add_body(mesh.rectangle(W, H, 0.0025, seed=1), mid, breakable=breakable)
+    b.add_body(mesh.structured_rectangle(0.02, 0.002, 8, 1, origin=(-0.005, -0.002)), mid, rigid=True, velocity=(0, 0))
+    model = b.finalize(device, "float64")
+    sol = wf.Solver(model, contact=True, nodal_damping=3e4)
+    st = model.state()
+    sol.run(st, 8000, interval=2000)
+    platen = np.nonzero(model.host["node_bc"] == 3)[0]
+    R = sol.reaction(st, platen)
+    weight = RHO * G * W * H
+    assert abs(R[1] / weight - 1) < 5e-3, f"reaction {R[1]:.5g} vs weight {weight:.5g}"
+    assert abs(R[0]) < 5e-3 * weight
+    assert st.damage.numpy().max() == 0.0
+
+
+def _incline(device, theta_deg, phi_deg, nodal_damping=0.0):
+    """Elastic block on a rigid slope rising at theta; returns (model, solver, state, unit down-slope vector)."""
+    th = np.radians(theta_deg)
+    R = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+    rot = lambda m: TriMesh(m.points @ R.T, m.triangles)  # noqa: E731
+    b = wf.ModelBuilder(gravity=(0.0, -G))
+    mid = b.add_material(material(phi_deg))
+    b.add_body(rot(mesh.rectangle(0.01, 0.005, 0.0025, seed=1)), mid, breakable=False)
+    b.add_body(rot(mesh.structured_rectangle(0.04, 0.003, 16, 1, origin=(-0.015, -0.003))), mid,
+               rigid=True, velocity=(0, 0))
+    model = b.finalize(device, "float64")
+    sol = wf.Solver(model, contact=True, nodal_damping=nodal_damping)
+    return model, sol, model.state(), -(R @ np.array([1.0, 0.0]))
+
+
+def _mean_along(model, arr, direction):
+    blk = model.host["node_bc"] != 3
+    m = model.host["mass"][blk]
+    return float((m[:, None] * arr[blk]).sum(0) @ direction / m.sum())
+
+
+def test_block_slides_down_incline_at_coulomb_acceleration(device):
+    """tan(theta) > tan(phi_f): acceleration g (sin theta - tan phi_f cos theta) within 2 %."""
+    theta, phi = 30.0, 15.0
+    model, sol, st, down = _incline(device, theta, phi)
+    t, v = [], []
+    for _ in range(40):
+        sol.step(st, 100)
+        t.append(st.time)
+        v.append(_mean_along(model, st.v.numpy(), down))
+    t, v = np.array(t), np.array(v)
+    a = np.polyfit(t[10:], v[10:], 1)[0]  # after the landing transient
+    a_th = G * (np.sin(np.radians(theta)) - np.tan(np.radians(phi)) * np.cos(np.radians(theta)))
+    assert abs(a / a_th - 1) < 0.02, f"a = {a:.4f} vs {a_th:.4f} m/s^2"
+    assert sol.energies(st)["friction"] > 0
+
+
+def test_block_sticks_on_incline_below_friction_angle(device):
+    """tan(theta) < tan(phi_f): once settled the block does not slip.
+
+    Sliding at the uncapped rate would move it a t^2/2 (~1e-6 m over this run). The
+    landing (normal force building from zero while the block vibrates) lets it creep
+    ~2e-10 m before the damping stills it; after that the displacement changes by less
+    than the elastic penalty slip tan(phi_f) m g cos(theta) / p_t (~7e-12 m).
+    """
+    theta, phi = 20.0, 30.0
+    model, sol, st, down = _incline(device, theta, phi, nodal_damping=3e4)
+    sol.run(st, 10000, interval=10000)
+    x1 = _mean_along(model, st.u.numpy(), down)
+    sol.run(st, 10000, interval=10000)
+    x2 = _mean_along(model, st.u.numpy(), down)
+    mass = model.host["mass"][model.host["node_bc"] != 3].sum()
+    slip_el = np.tan(np.radians(phi)) * mass * G * np.cos(np.radians(theta)) / material(phi).contact_tangential_penalty
+    assert abs(x2 - x1) < slip_el, f"slipped {x2 - x1:.3e} m after settling (elastic slip {slip_el:.3e} m)"
+    slide = 0.5 * G * np.sin(np.radians(theta)) * st.time ** 2
+    assert abs(x2) < 1e-3 * slide
