@@ -20,8 +20,9 @@ before the next re-detection.
 
 Exclusions: i == j; a pair of the same non-breakable body (``tri_group[i] ==
 tri_group[j] >= 0``: rigid and continuous bodies are one finite-element mesh each);
-a pair that shares an intact joint (``nbr_tri[i][k] == j`` with
-``joint_state[nbr_joint[i][k]] == 0``). Only active triangles (a free edge: mesh
+a pair that shares a joint, intact or broken (``nbr_tri[i][k] == j``): such a pair is
+the joint's, and once broken its contact is computed per joint (contact_forces.joint_contact)
+from the step it breaks, with no wait for a re-detection. Only active triangles (a free edge: mesh
 boundary or broken joint) are inserted in the grid, so inactive ones never appear.
 
 The grid holds the centroids in the model's precision (``wp.HashGrid(dtype=scalar)``,
@@ -83,8 +84,6 @@ def make_broad_phase(scalar):
         buffer: S,
         tri_group: wp.array(dtype=wp.int32),
         nbr_tri: wp.array(dtype=wp.vec3i),
-        nbr_joint: wp.array(dtype=wp.vec3i),
-        joint_state: wp.array(dtype=wp.int32),
         couples: wp.array(dtype=wp.vec2i),
         count: wp.array(dtype=wp.int32),
         capacity: int,
@@ -100,7 +99,6 @@ def make_broad_phase(scalar):
         ri = radius[a]
         gi = tri_group[ti]
         ni = nbr_tri[ti]
-        ji = nbr_joint[ti]
         q_radius = (S(2.0) * r_max[0] + buffer) * S(1.0 + QUERY_PAD)
         query = wp.hash_grid_query(grid, p, q_radius)
         b = int(0)
@@ -114,12 +112,9 @@ def make_broad_phase(scalar):
             reach = ri + radius[b] + buffer
             if d[0] * d[0] + d[1] * d[1] > reach * reach:
                 continue
-            joined = bool(False)
-            for k in range(3):
-                if ni[k] == tj:
-                    if joint_state[ji[k]] == 0:
-                        joined = True
-            if joined:
+            # a pair sharing a joint is the joint's: cohesive while intact, then its faces'
+            # contact is computed by the joint-contact kernel from the very step it breaks
+            if ni[0] == tj or ni[1] == tj or ni[2] == tj:
                 continue
             slot = wp.atomic_add(count, 0, 1)
             if slot < capacity:

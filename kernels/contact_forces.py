@@ -46,6 +46,55 @@ def make_contact_forces(scalar):
             mu = table[mj, CT_FRICTION]
         return pn, pt, mu
 
+    @wp.func
+    def couple_forces(
+        X: wp.array(dtype=V), u: wp.array(dtype=V), v: wp.array(dtype=V), a: wp.vec3i, b: wp.vec3i,
+        pn: S, pt: S, mu: S, slip: S, dt: S, f_contact: wp.array(dtype=V), friction_work: wp.array(dtype=wp.float64),
+    ):
+        """Normal + friction forces between triangles a and b into f_contact; returns the new slip [m]."""
+        # coordinates relative to b's first node, from X and u separately (float32 keeps small overlaps)
+        o = X[b[0]]
+        ou = u[b[0]]
+        xa0 = (X[a[0]] - o) + (u[a[0]] - ou)
+        xa1 = (X[a[1]] - o) + (u[a[1]] - ou)
+        xa2 = (X[a[2]] - o) + (u[a[2]] - ou)
+        xb1 = (X[b[1]] - o) + (u[b[1]] - ou)
+        xb2 = (X[b[2]] - o) + (u[b[2]] - ou)
+        zero = V(S(0.0), S(0.0))
+        fa0, fa1, fa2, fb0, fb1, fb2 = geo.pair_forces(xa0, xa1, xa2, zero, xb1, xb2, pn)
+        N = fa0 + fa1 + fa2
+        nN = wp.length(N)
+        if nN <= S(0.0):
+            return S(0.0)
+        n = N / nN
+        t = V(-n[1], n[0])
+        wa0 = wp.length(fa0)
+        wa1 = wp.length(fa1)
+        wa2 = wp.length(fa2)
+        wb0 = wp.length(fb0)
+        wb1 = wp.length(fb1)
+        wb2 = wp.length(fb2)
+        sa = wa0 + wa1 + wa2
+        sb = wb0 + wb1 + wb2
+        va = (v[a[0]] * wa0 + v[a[1]] * wa1 + v[a[2]] * wa2) / sa
+        vb = (v[b[0]] * wb0 + v[b[1]] * wb1 + v[b[2]] * wb2) / sb
+        trial = slip + wp.dot(va - vb, t) * dt
+        cap = mu * nN
+        ft = -pt * trial
+        if wp.abs(ft) > cap:
+            ft = -wp.sign(trial) * cap
+            new = wp.sign(trial) * cap / pt
+            wp.atomic_add(friction_work, 0, wp.float64(cap) * wp.float64(wp.abs(trial - new)))
+            trial = new
+        Ft = t * ft
+        wp.atomic_add(f_contact, a[0], fa0 + Ft * (wa0 / sa))
+        wp.atomic_add(f_contact, a[1], fa1 + Ft * (wa1 / sa))
+        wp.atomic_add(f_contact, a[2], fa2 + Ft * (wa2 / sa))
+        wp.atomic_add(f_contact, b[0], fb0 - Ft * (wb0 / sb))
+        wp.atomic_add(f_contact, b[1], fb1 - Ft * (wb1 / sb))
+        wp.atomic_add(f_contact, b[2], fb2 - Ft * (wb2 / sb))
+        return trial
+
     @wp.kernel(enable_backward=False, module="unique")
     def contact_forces(
         X: wp.array(dtype=V),
@@ -62,57 +111,42 @@ def make_contact_forces(scalar):
         f_contact: wp.array(dtype=V),
         friction_work: wp.array(dtype=wp.float64),
     ):
-        """Normal and friction forces of every couple, added into f_contact (atomics)."""
+        """Normal and friction forces of every couple of the broad phase, added into f_contact."""
         c = wp.tid()
         if c >= count[0]:
             return
         ij = couples[c]
-        a = tri_nodes[ij[0]]
-        b = tri_nodes[ij[1]]
-        # coordinates relative to b's first node, from X and u separately (float32 keeps small overlaps)
-        o = X[b[0]]
-        ou = u[b[0]]
-        xa0 = (X[a[0]] - o) + (u[a[0]] - ou)
-        xa1 = (X[a[1]] - o) + (u[a[1]] - ou)
-        xa2 = (X[a[2]] - o) + (u[a[2]] - ou)
-        xb1 = (X[b[1]] - o) + (u[b[1]] - ou)
-        xb2 = (X[b[2]] - o) + (u[b[2]] - ou)
-        zero = V(S(0.0), S(0.0))
         pn, pt, mu = pair_constants(table, tri_material[ij[0]], tri_material[ij[1]], tri_rigid[ij[0]], tri_rigid[ij[1]])
-        fa0, fa1, fa2, fb0, fb1, fb2 = geo.pair_forces(xa0, xa1, xa2, zero, xb1, xb2, pn)
-        N = fa0 + fa1 + fa2
-        nN = wp.length(N)
-        if nN <= S(0.0):
-            slip[c] = S(0.0)
+        slip[c] = couple_forces(X, u, v, tri_nodes[ij[0]], tri_nodes[ij[1]], pn, pt, mu, slip[c], dt,
+                                f_contact, friction_work)
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def joint_contact(
+        X: wp.array(dtype=V),
+        u: wp.array(dtype=V),
+        v: wp.array(dtype=V),
+        tri_nodes: wp.array(dtype=wp.vec3i),
+        tri_material: wp.array(dtype=wp.int32),
+        table: wp.array2d(dtype=S),
+        joint_edges: wp.array(dtype=wp.vec4i),
+        joint_state: wp.array(dtype=wp.int32),
+        slip: wp.array(dtype=S),
+        dt: S,
+        f_contact: wp.array(dtype=V),
+        friction_work: wp.array(dtype=wp.float64),
+    ):
+        """Contact of the two faces of every broken joint (the broad phase leaves joint pairs out).
+
+        Starts on the step the joint breaks, so compressed faces never pass through each
+        other while waiting for a re-detection.
+        """
+        j = wp.tid()
+        if joint_state[j] == 0:
             return
-        n = N / nN
-        t = V(-n[1], n[0])
-        wa0 = wp.length(fa0)
-        wa1 = wp.length(fa1)
-        wa2 = wp.length(fa2)
-        wb0 = wp.length(fb0)
-        wb1 = wp.length(fb1)
-        wb2 = wp.length(fb2)
-        sa = wa0 + wa1 + wa2
-        sb = wb0 + wb1 + wb2
-        va = (v[a[0]] * wa0 + v[a[1]] * wa1 + v[a[2]] * wa2) / sa
-        vb = (v[b[0]] * wb0 + v[b[1]] * wb1 + v[b[2]] * wb2) / sb
-        trial = slip[c] + wp.dot(va - vb, t) * dt
-        cap = mu * nN
-        ft = -pt * trial
-        if wp.abs(ft) > cap:
-            ft = -wp.sign(trial) * cap
-            new = wp.sign(trial) * cap / pt
-            wp.atomic_add(friction_work, 0, wp.float64(cap) * wp.float64(wp.abs(trial - new)))
-            trial = new
-        slip[c] = trial
-        Ft = t * ft
-        wp.atomic_add(f_contact, a[0], fa0 + Ft * (wa0 / sa))
-        wp.atomic_add(f_contact, a[1], fa1 + Ft * (wa1 / sa))
-        wp.atomic_add(f_contact, a[2], fa2 + Ft * (wa2 / sa))
-        wp.atomic_add(f_contact, b[0], fb0 - Ft * (wb0 / sb))
-        wp.atomic_add(f_contact, b[1], fb1 - Ft * (wb1 / sb))
-        wp.atomic_add(f_contact, b[2], fb2 - Ft * (wb2 / sb))
+        e = joint_edges[j]
+        pn, pt, mu = pair_constants(table, tri_material[e[0]], tri_material[e[2]], 0, 0)
+        slip[j] = couple_forces(X, u, v, tri_nodes[e[0]], tri_nodes[e[2]], pn, pt, mu, slip[j], dt,
+                                f_contact, friction_work)
 
     @wp.kernel(enable_backward=False, module="unique")
     def couple_keys(couples: wp.array(dtype=wp.vec2i), count: wp.array(dtype=wp.int32), n_tri: wp.int64,
@@ -156,5 +190,5 @@ def make_contact_forces(scalar):
                 s = old_slip[lo]
         slip[c] = s
 
-    return types.SimpleNamespace(contact_forces=contact_forces, couple_keys=couple_keys,
+    return types.SimpleNamespace(contact_forces=contact_forces, joint_contact=joint_contact, couple_keys=couple_keys,
                                  gather_history=gather_history, restore_history=restore_history)

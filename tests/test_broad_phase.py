@@ -9,7 +9,7 @@ import pytest
 
 from warpfdem import Material, ModelBuilder, TriMesh
 from warpfdem.contact import (
-    BroadPhase, active_triangles, brute_force_couples, intact_joint_pairs, triangle_groups, triangle_vertices,
+    BroadPhase, active_triangles, brute_force_couples, joint_pairs, triangle_groups, triangle_vertices,
 )
 from warpfdem.mesh import structured_rectangle
 
@@ -47,7 +47,7 @@ def _reference(model, state, buffer):
     """Independent reference: active set, exclusions and criterion built from the model's host data."""
     js = state.joint_state.numpy()[: model.n_joints]
     return brute_force_couples(triangle_vertices(model, state.u.numpy()), active_triangles(model, js), buffer,
-                               group=triangle_groups(model), excluded_pairs=intact_joint_pairs(model, js))
+                               group=triangle_groups(model), excluded_pairs=joint_pairs(model))
 
 
 def _overlapping(P, active):
@@ -163,7 +163,8 @@ def test_fractured_mesh(device):
     assert any(groups[i] >= 0 and groups[j] >= 0 for i, j in bp.couples())  # platen against block
     assert not bp.update_active(state)  # nothing broke
 
-    # break 35 % of the joints, in place: every broken-joint neighbour pair is a couple
+    # break 35 % of the joints, in place: their triangles become active, but a pair that
+    # shares a joint stays out of the broad phase (the joint-contact kernel handles it)
     js = (rng.random(nj) < 0.35).astype(np.int32)
     state.joint_state.assign(js)
     assert bp.update_active(state) and bp.needs_redetection()
@@ -172,8 +173,8 @@ def test_fractured_mesh(device):
     got = _pairs_set(bp.couples())
     assert got == _pairs_set(_reference(model, state, buffer))
     broken = _pairs_set(np.sort(je[js != 0][:, [0, 2]], 1))
-    intact = _pairs_set(intact_joint_pairs(model, js))
-    assert broken <= got
+    intact = _pairs_set(np.sort(je[js == 0][:, [0, 2]], 1))
+    assert broken and not (broken & got)
     assert not (intact & got)
     inactive = np.nonzero(~active_triangles(model, js))[0]
     assert len(inactive) > 0 and not np.isin(bp.couples(), inactive).any()
@@ -196,11 +197,10 @@ def test_fractured_mesh(device):
     _check_list(bp)
     got = _pairs_set(bp.couples())
     assert got == _pairs_set(_reference(model, state, buffer))
-    assert not (intact & got)
-    assert 0 < len(broken & got) < len(broken)  # some broken neighbours moved apart, some still close
+    assert not (intact & got) and not (broken & got)
 
-    # a joint between two triangles that are active already breaks: no new active triangle,
-    # but the pair is no longer excluded, so a re-detection is requested and finds it
+    # a joint between two triangles that are active already breaks: no new active triangle;
+    # a re-detection is requested (free surface changed) and the pair stays the joint's
     act = active_triangles(model, js)
     cand = np.nonzero((js == 0) & act[je[:, 0]] & act[je[:, 2]])[0]
     assert len(cand)
@@ -214,7 +214,7 @@ def test_fractured_mesh(device):
     assert bp.update_active(state) and bp.needs_redetection()
     assert bp.generation == gen and np.array_equal(bp.active_mask(), act)
     bp.detect(state)
-    assert pair in _pairs_set(bp.couples())
+    assert pair not in _pairs_set(bp.couples())
     assert _pairs_set(bp.couples()) == _pairs_set(_reference(model, state, buffer))
     assert not bp.update_active(state)
 

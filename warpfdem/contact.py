@@ -64,13 +64,11 @@ def active_triangles(model, joint_state=None) -> np.ndarray:
     return mask
 
 
-def intact_joint_pairs(model, joint_state=None) -> np.ndarray:
-    """(k, 2) sorted triangle pairs that share an intact joint."""
+def joint_pairs(model) -> np.ndarray:
+    """(k, 2) sorted triangle pairs that share a joint (intact or broken: the joint handles them)."""
     if not model.n_joints:
         return np.zeros((0, 2), np.int64)
-    je = model.host["joint_edges"]
-    intact = np.ones(model.n_joints, bool) if joint_state is None else np.asarray(joint_state)[: model.n_joints] == 0
-    return np.sort(je[intact][:, [0, 2]].astype(np.int64), axis=1)
+    return np.sort(model.host["joint_edges"][:, [0, 2]].astype(np.int64), axis=1)
 
 
 def triangle_vertices(model, u) -> np.ndarray:
@@ -184,21 +182,16 @@ class BroadPhase:
 
         # static exclusion data: group per triangle, edge neighbours through joints
         nbr_tri = np.full((n_tri, 3), -1, np.int32)
-        nbr_joint = np.full((n_tri, 3), -1, np.int32)
         if model.n_joints:
             je = h["joint_edges"]
-            j = np.arange(model.n_joints, dtype=np.int32)
             nbr_tri[je[:, 0], je[:, 1]] = je[:, 2]
-            nbr_joint[je[:, 0], je[:, 1]] = j
             nbr_tri[je[:, 2], je[:, 3]] = je[:, 0]
-            nbr_joint[je[:, 2], je[:, 3]] = j
         self._groups = triangle_groups(model)
         S, V = model.scalar, model.vec
         dim = int(min(1024, max(4, math.ceil(math.sqrt(max(n_tri, 1))))))
         with wp.ScopedDevice(self.device):
             self.tri_group = wp.array(self._groups, dtype=wp.int32)
             self.nbr_tri = wp.array(nbr_tri, dtype=wp.vec3i)
-            self.nbr_joint = wp.array(nbr_joint, dtype=wp.vec3i)
             self.active = wp.zeros(max(n_tri, 1), dtype=wp.int32)
             self.active_nodes = wp.zeros(max(model.n_nodes, 1), dtype=wp.int32)
             self.points = wp.zeros(max(n_tri, 1), dtype=self.k.vec3)
@@ -283,7 +276,7 @@ class BroadPhase:
     def _launch_query(self, state):
         wp.launch(self.k.find_couples, self.n_active, device=self.device, inputs=[
             self.grid.id, self.points, self.radius, self.active, self.r_max, self.scalar(self.buffer),
-            self.tri_group, self.nbr_tri, self.nbr_joint, state.joint_state, self.couple_list, self.count,
+            self.tri_group, self.nbr_tri, self.couple_list, self.count,
             self.capacity])
 
     def detect(self, state) -> int:
@@ -360,7 +353,7 @@ class BroadPhase:
         js = state.joint_state.numpy() if self.model.n_joints else None
         return brute_force_couples(
             triangle_vertices(self.model, state.u.numpy()), active_triangles(self.model, js), self.buffer,
-            group=self._groups, excluded_pairs=intact_joint_pairs(self.model, js))
+            group=self._groups, excluded_pairs=joint_pairs(self.model))
 
 
 # ------------------------------------------------------------------- contact forces
@@ -389,7 +382,8 @@ class Contact:
 
     Per step (on the device, captured with the step): the Verlet travel check, then one
     thread per couple computing the pair's normal and friction forces into
-    state.f_contact. Between chunks of steps (`refresh`, a few host reads): the active
+    state.f_contact, and one per broken joint for the contact of its two faces (pairs
+    that share a joint never enter the broad phase). Between chunks of steps (`refresh`, a few host reads): the active
     set grows when joints broke (the joint kernel raises state.joint_broke), and the
     couples are re-detected when the Verlet buffer is used up; the slip history of
     every couple that persists is carried over by its key (i * n_triangles + j).
@@ -404,6 +398,8 @@ class Contact:
         with wp.ScopedDevice(model.device):
             self.table = wp.array(contact_table(model), dtype=model.scalar)
             self.friction_work = wp.zeros(1, dtype=wp.float64)
+            self.joint_slip = wp.zeros(max(model.n_joints, 1), dtype=model.scalar)
+            self.joint_edges = wp.array(model.host["joint_edges"].reshape(-1, 4), dtype=wp.vec4i)
         self._alloc_history()
         self._history_capacity = self.bp.capacity
 
@@ -422,6 +418,11 @@ class Contact:
             self.model.X, state.u, state.v, self.model.tri_nodes, self.model.tri_material, self.model.tri_rigid,
             self.table, self.bp.couple_list, self.bp.count, self.slip, self.model.scalar(self.solver.dt),
             state.f_contact, self.friction_work])
+        if self.model.n_joints:
+            wp.launch(self.k.joint_contact, self.model.n_joints, device=self.model.device, inputs=[
+                self.model.X, state.u, state.v, self.model.tri_nodes, self.model.tri_material, self.table,
+                self.joint_edges, state.joint_state, self.joint_slip, self.model.scalar(self.solver.dt),
+                state.f_contact, self.friction_work])
 
     def refresh(self, state) -> bool:
         """Between chunks: grow the active set after breakage, re-detect when due; True if it re-detected."""

@@ -76,7 +76,9 @@ def critical_time_step(host: dict, contact_penalty: float = 0.0, chunk: int = 20
         # an edge of length L sunk d into a triangle of altitude h feels ~ p_n L (3 d / h):
         # a spring of 3 p_n L / h, shared by the edge's two nodes (h: the smaller altitude
         # at either end, the stiffest partner it can meet being of its own size)
-        fe = host["free_edges"]
+        # every edge that is or may become free: mesh boundaries and both faces of each joint
+        je = host["joint_edges"]
+        fe = np.concatenate([host["free_edges"], je[:, 0:2], je[:, 2:4]])
         tn = host["tri_nodes"]
         a = tn[fe[:, 0], fe[:, 1]]
         b = tn[fe[:, 0], (fe[:, 1] + 1) % 3]
