@@ -1,4 +1,8 @@
-"""Command line: `warpfdem demo` (the default case)."""
+"""Command line: `warpfdem run CONFIG.toml`, `warpfdem render run.h5`, `warpfdem demo`.
+
+Every error warpfdem raises on purpose (bad config, bad mesh, unstable step) ends the
+process with exit code 2 and one line on stderr naming the problem.
+"""
 from __future__ import annotations
 
 import argparse
@@ -8,26 +12,76 @@ import sys
 from .errors import WarpFDEMError
 
 
+def _run(args):
+    from . import config, labtests
+
+    overrides = list(args.set or [])
+    if args.device:
+        overrides.append(f'solver.device="{args.device}"')
+    cfg = config.load(args.config, overrides)
+    summary = labtests.run_test(cfg, out_dir=args.out)
+    shown = {k: v for k, v in summary.items() if k != "config"}
+    print(json.dumps(labtests._json_safe(shown), indent=2))
+    return 0 if summary["status"].startswith("complete") else 1
+
+
+def _render(args):
+    from . import render
+    from .io import read_run
+
+    run = read_run(args.run)
+    out = args.out or args.run.rsplit(".", 1)[0] + f"_{args.field}.png"
+    if args.animation:
+        render.animation(run, args.animation, field=args.field)
+        print(args.animation)
+    render.fracture_png(run, out, frame=args.frame, field=args.field)
+    print(out)
+    return 0
+
+
+def _demo(args):
+    from .demo import direct_tension
+
+    summary = direct_tension(args.out, element_size=args.element_size, device=args.device, precision=args.precision)
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(prog="warpfdem", description="2-D FDEM simulation of fracturing rock on Warp")
     sub = parser.add_subparsers(dest="command", required=True)
-    demo = sub.add_parser("demo", help="direct tension test of a mortar-like specimen, run to fracture")
+
+    run = sub.add_parser("run", help="run a laboratory test (UCS, BD, biaxial) from a TOML config")
+    run.add_argument("config", help="TOML configuration ([test], [mesh], [material], [solver], [output])")
+    run.add_argument("--out", default=None, help="run directory (default: output.dir)")
+    run.add_argument("--device", default=None, help="cpu | cuda (default: solver.device, auto = CUDA if present)")
+    run.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE", help="override a config value")
+    run.set_defaults(func=_run)
+
+    ren = sub.add_parser("render", help="pictures and an animation of a finished run")
+    ren.add_argument("run", help="run.h5 of a finished (or killed) run")
+    ren.add_argument("--field", default="von_mises", help="von_mises | stress_xx | stress_yy | stress_xy | damage")
+    ren.add_argument("--frame", type=int, default=-1, help="snapshot index (default: the last)")
+    ren.add_argument("--out", default=None, help="PNG path")
+    ren.add_argument("--animation", default=None, help="also write a GIF of every snapshot here")
+    ren.set_defaults(func=_render)
+
+    demo = sub.add_parser("demo", help="direct tension test of a mortar-like specimen (core engine only)")
     demo.add_argument("--out", default="runs/tension", help="output directory")
     demo.add_argument("--device", default=None, help="cpu | cuda (default: CUDA if present)")
     demo.add_argument("--precision", default="float32", choices=["float32", "float64"])
     demo.add_argument("--element-size", type=float, default=0.001, help="element size [m]")
+    demo.set_defaults(func=_demo)
+
     args = parser.parse_args(argv)
     try:
-        if args.command == "demo":
-            from .demo import direct_tension
-
-            summary = direct_tension(args.out, element_size=args.element_size, device=args.device,
-                                     precision=args.precision)
-            print(json.dumps(summary, indent=2))
+        return args.func(args)
     except WarpFDEMError as err:
         print(f"warpfdem: error: {err}", file=sys.stderr)
         return 2
-    return 0
+    except OSError as err:
+        print(f"warpfdem: error: {err}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

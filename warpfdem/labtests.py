@@ -1,0 +1,338 @@
+"""Laboratory tests: uniaxial compression (UCS), Brazilian disc (BD) and biaxial compression.
+
+Spec section 6. A driver builds the scene (specimen + two rigid platens, confinement),
+runs it to the post-peak drop, measures what a laboratory reports and writes the run
+directory: summary.json, history.csv, run.h5 (+ run.xdmf), stress_strain.png,
+fracture.png.
+
+Conventions: compression positive for axial stress and strain; lateral strain positive
+in expansion. Each platen moves towards the specimen at `platen_velocity` after a
+smooth ramp (the gap closes at twice that). Axial stress = mean platen reaction / W
+(BD: the platen force P per unit thickness); axial strain = change of the platen gap /
+H; lateral strain from the lateral boundaries at mid-height.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from . import mesh as meshmod
+from .errors import BlowUpError, ConfigError
+from .materials import Material
+from .model import ModelBuilder
+from .solver import Solver
+
+BODY_SPECIMEN = 0
+BODY_BOTTOM = 1
+BODY_TOP = 2
+
+
+@dataclass
+class Scene:
+    """A built lab-test scene and the node sets its measurements use."""
+
+    kind: str
+    model: object
+    width: float  # [m] loaded width (UCS/biaxial W; BD: D)
+    height: float  # [m] gauge height (UCS/biaxial H; BD: D)
+    top_nodes: np.ndarray
+    bottom_nodes: np.ndarray
+    left_nodes: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
+    right_nodes: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
+    load_start: float = 0.0  # [s] platens start moving
+    ramp: float = 0.0  # [s]
+
+
+def _platen(x0, x1, y0, thickness, h):
+    nx = max(2, int(math.ceil((x1 - x0) / h)))
+    return meshmod.structured_rectangle(x1 - x0, thickness, nx, 1, origin=(x0, y0), pattern="alternating")
+
+
+def build_scene(cfg: dict, device=None) -> Scene:
+    """Specimen and platens for cfg["test"]["kind"] from a validated configuration."""
+    t, mc, sc = cfg["test"], cfg["mesh"], cfg["solver"]
+    mat: Material = cfg["material_obj"]
+    kind = t["kind"]
+    h = mc["element_size"]
+    if mc["file"]:
+        specimen = meshmod.load(mc["file"])
+    elif kind == "bd":
+        specimen = meshmod.disc(t["diameter"], h, seed=mc["seed"], center=(0.0, 0.0))
+    else:
+        specimen = meshmod.rectangle(t["width"], t["height"], h, seed=mc["seed"])
+    P = specimen.points
+    xmin, xmax = P[:, 0].min(), P[:, 0].max()
+    ymin, ymax = P[:, 1].min(), P[:, 1].max()
+    W, H = xmax - xmin, ymax - ymin
+    n_el = len(specimen.triangles)
+    if n_el > 2_000_000:
+        raise ConfigError(f"mesh.element_size = {h}: {n_el} triangles is more than this driver allows (2e6)")
+
+    b = ModelBuilder(plane=sc["plane"])
+    n_mat = int(specimen.material.max()) + 1 if len(specimen.material) else 1
+    spec_mat = b.add_material(mat)
+    mats = [spec_mat] + [b.add_material(mat) for _ in range(n_mat - 1)]
+    platen_mat = b.add_material(replace(mat, fracture_friction_deg=t["platen_friction_deg"]))
+
+    c_p = math.sqrt(mat.p_wave_modulus(sc["plane"]) / mat.density)
+    transit = H / c_p
+    ramp = t["ramp_time"] if t["ramp_time"] > 0 else 5.0 * transit
+    load_start = 0.0
+    if kind == "biaxial":
+        t_conf = t["confining_time"] if t["confining_time"] > 0 else 10.0 * transit
+        conf = b.add_program(0.0, t_conf)
+        load_start = 2.0 * t_conf  # ramp, then hold as long
+    prog = b.add_program(load_start, ramp)
+
+    b.add_body(specimen, mats)
+    thick = max(2.0 * h, 0.04 * W)
+    margin = 0.1 * W
+    v = t["platen_velocity"]
+    b.add_body(_platen(xmin - margin, xmax + margin, ymin - thick, thick, h), platen_mat,
+               rigid=True, velocity=(0.0, v), program=prog)
+    b.add_body(_platen(xmin - margin, xmax + margin, ymax, thick, h), platen_mat,
+               rigid=True, velocity=(0.0, -v), program=prog)
+    if kind == "biaxial":
+        eps = 1e-6 * W
+        lateral = lambda M: (M[:, 0] < xmin + eps) | (M[:, 0] > xmax - eps)  # noqa: E731
+        b.add_edge_pressure(lateral, t["confining_pressure"], program=conf, body=BODY_SPECIMEN)
+    dev = None if sc["device"] == "auto" else sc["device"]
+    model = b.finalize(dev if device is None else device, sc["precision"])
+
+    X = model.host["X"]
+    body = model.host["origin"][:, 0]
+    top = np.nonzero(body == BODY_TOP)[0]
+    bottom = np.nonzero(body == BODY_BOTTOM)[0]
+    scene = Scene(kind, model, W, H, top, bottom, load_start=load_start, ramp=ramp)
+    if kind != "bd":
+        eps = 1e-6 * W
+        band = (body == BODY_SPECIMEN) & (np.abs(X[:, 1] - (ymin + 0.5 * H)) <= 0.1 * H)
+        scene.left_nodes = np.nonzero(band & (X[:, 0] < xmin + eps))[0]
+        scene.right_nodes = np.nonzero(band & (X[:, 0] > xmax - eps))[0]
+    return scene
+
+
+def window_slope(x, y, peak_index, lo=0.4, hi=0.6, ref=None):
+    """Least-squares slope of y against x over the pre-peak samples where ref is lo..hi of its peak."""
+    ref = y if ref is None else ref
+    r, xs, ys = ref[: peak_index + 1], x[: peak_index + 1], y[: peak_index + 1]
+    sel = (r >= lo * ref[peak_index]) & (r <= hi * ref[peak_index])
+    if sel.sum() < 3:
+        return float("nan")
+    return float(np.polyfit(xs[sel], ys[sel], 1)[0])
+
+
+def crack_length(model, joint_state) -> float:
+    """Total reference length of the broken joints [m]."""
+    jn = model.host["joint_nodes"]
+    if len(jn) == 0:
+        return 0.0
+    X = model.host["X"]
+    broken = joint_state[: len(jn)] != 0
+    return float(np.linalg.norm(X[jn[broken, 1]] - X[jn[broken, 0]], axis=1).sum())
+
+
+def measure(scene: Scene, solver: Solver, state) -> dict:
+    """One row of the history: stresses, strains, fracture counts, energies (host reads)."""
+    m = scene.model
+    u = state.u.numpy()
+    R = state.reaction.numpy()
+    force_top = -float(R[scene.top_nodes, 1].sum())  # the specimen pushes the top platen up
+    force_bottom = float(R[scene.bottom_nodes, 1].sum())
+    force = 0.5 * (force_top + force_bottom)  # [N/m]
+    gap_change = float(u[scene.top_nodes[0], 1] - u[scene.bottom_nodes[0], 1])
+    row = dict(step=state.step, time=state.time, platen_force=force,
+               platen_displacement=-gap_change, axial_strain=-gap_change / scene.height,
+               axial_stress=force / scene.width)
+    if len(scene.left_nodes) and len(scene.right_nodes):
+        row["lateral_strain"] = float(u[scene.right_nodes, 0].mean() - u[scene.left_nodes, 0].mean()) / scene.width
+    js = state.joint_state.numpy()[: m.n_joints]
+    row.update(broken=int((js > 0).sum()), mode1=int((js == 1).sum()), mode2=int((js == 2).sum()),
+               mixed=int((js == 3).sum()))
+    e = solver.energies(state)
+    for k in ("kinetic", "elastic", "joint_elastic", "fracture", "damping", "friction", "contact_elastic",
+              "external_work", "balance_error"):
+        row[k] = e[k]
+    return row
+
+
+def postprocess(kind: str, rows: list[dict], scene: Scene, material: Material, plane: str) -> dict:
+    """E, nu (3-D and apparent), peak strength, BD tensile strength from the history."""
+    s = np.array([r["axial_stress"] for r in rows])
+    e = np.array([r["axial_strain"] for r in rows])
+    k = int(np.argmax(s)) if len(s) else 0
+    out = dict(peak_stress=float(s[k]) if len(s) else float("nan"), peak_strain=float(e[k]) if len(s) else float("nan"))
+    E_app = nu_app = float("nan")
+    if kind != "bd" and len(s) > 3:
+        E_app = window_slope(e, s, k)
+        if "lateral_strain" in rows[0]:
+            lat = np.array([r["lateral_strain"] for r in rows])
+            nu_app = window_slope(e, lat, k, ref=s)
+    if plane == "strain":
+        nu3 = nu_app / (1.0 + nu_app)
+        E3 = E_app * (1.0 - nu3 ** 2)
+    else:
+        nu3, E3 = nu_app, E_app
+    out.update(youngs_modulus=E3, poisson_ratio=nu3, apparent_youngs_modulus=E_app, apparent_poisson_ratio=nu_app)
+    if kind == "bd":
+        P = max(r["platen_force"] for r in rows) if rows else float("nan")
+        out["tensile_strength"] = 2.0 * P / (math.pi * scene.width)
+        out["peak_force"] = P
+    return out
+
+
+def _json_safe(x):
+    if isinstance(x, dict):
+        return {k: _json_safe(v) for k, v in x.items()}
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, (np.floating, np.integer)):
+        return _json_safe(x.item())
+    return x
+
+
+def write_summary(path, summary):
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(_json_safe(summary), f, indent=2)
+    os.replace(tmp, path)
+
+
+def run_test(cfg: dict, out_dir: str | None = None, device=None) -> dict:
+    """Run the laboratory test of a validated configuration; returns the summary."""
+    t0 = time.perf_counter()
+    out_dir = out_dir or cfg["output"]["dir"]
+    os.makedirs(out_dir, exist_ok=True)
+    kind = cfg["test"]["kind"]
+    scene = build_scene(cfg, device)
+    model = scene.model
+    sc = cfg["solver"]
+    solver = Solver(model, time_step=sc["time_step"], safety=sc["time_step_safety"],
+                    nodal_damping=sc["nodal_damping"], graph_steps=sc["graph_steps"], contact=True)
+    state = model.state()
+    mat = cfg["material_obj"]
+    # sampling: about history_points rows up to a peak estimated from the strengths
+    strength = mat.tensile_strength if kind == "bd" else 4.0 * mat.cohesion + cfg["test"]["confining_pressure"]
+    strain_est = strength / mat.youngs_modulus * (3.0 if kind == "bd" else 1.5)
+    time_est = scene.load_start + scene.ramp + strain_est * scene.height / (2.0 * cfg["test"]["platen_velocity"])
+    steps_est = time_est / solver.dt
+    interval = max(solver.graph_steps, int(round(steps_est / cfg["output"]["history_points"] / solver.graph_steps)) * solver.graph_steps)
+    n_snap = cfg["output"]["snapshots"]
+    summary_base = dict(test=kind, confining_pressure=cfg["test"]["confining_pressure"],
+                        time_step=solver.dt, triangles=model.n_triangles, joints=model.n_joints,
+                        device=str(model.device), precision=model.precision, config=_config_for_summary(cfg))
+    writer = _open_writer(out_dir, model, summary_base)
+    rows = []
+    peak = [0.0]
+    status = "incomplete"
+    progress = cfg["output"]["progress"]
+    # on a terminal the line is redrawn every interval; in a log, about 20 lines per run
+    progress_every = 1 if sys.stderr.isatty() else max(1, cfg["output"]["history_points"] // 20)
+    after_peak_seen = [True]
+    tcfg = cfg["test"]
+    snap_every = max(1, int(math.ceil(2.0 * steps_est / interval / max(n_snap, 1)))) if n_snap else 0
+
+    def on_interval(st):
+        nonlocal status
+        row = measure(scene, solver, st)
+        rows.append(row)
+        if writer is not None:
+            writer.append_history(row)
+            if snap_every and (len(rows) % snap_every == 0):
+                _snapshot(writer, solver, st)
+        peak[0] = max(peak[0], row["axial_stress"])
+        if progress and (len(rows) % progress_every == 0 or not after_peak_seen[0]):
+            el = time.perf_counter() - t0
+            frac = min(1.0, st.step / max(steps_est * 2, 1))
+            eta = el * (1 - frac) / max(frac, 1e-9)
+            sys.stderr.write(f"\r{kind}: step {st.step:>9d}  t {st.time:.3e} s  stress {row['axial_stress'] / 1e6:8.3f} MPa"
+                             f"  broken {row['broken']:>6d}  ETA ~{eta:5.0f} s ")
+            sys.stderr.flush()
+        after_peak = st.time > scene.load_start + scene.ramp and peak[0] > 0 and row["broken"] > 0
+        if after_peak and row["axial_stress"] < tcfg["stop_after_peak"] * peak[0]:
+            status = "complete"
+            return False
+        if row["axial_strain"] > tcfg["max_axial_strain"]:
+            status = "complete: strain limit"
+            return False
+        return True
+
+    try:
+        solver.run(state, sc["max_steps"], interval=interval, callback=on_interval)
+        if status == "incomplete":
+            status = "complete: step limit"
+    except BlowUpError as err:
+        status = f"stopped: {err}"
+    finally:
+        if progress:
+            sys.stderr.write("\n")
+    if writer is not None:
+        _snapshot(writer, solver, state)
+    js = state.joint_state.numpy()[: model.n_joints]
+    summary = dict(summary_base)
+    summary.update(postprocess(kind, rows, scene, mat, sc["plane"]))
+    last = rows[-1] if rows else {}
+    summary.update(
+        status=status,
+        broken_joints=dict(total=int((js > 0).sum()), mode1=int((js == 1).sum()), mode2=int((js == 2).sum()),
+                           mixed=int((js == 3).sum())),
+        crack_length=crack_length(model, js), steps=state.step, simulated_time=state.time,
+        energy_balance_error=last.get("balance_error", float("nan")), wall_seconds=time.perf_counter() - t0,
+    )
+    summary.pop("config")
+    summary["config"] = _config_for_summary(cfg)
+    _write_history_csv(os.path.join(out_dir, "history.csv"), rows)
+    write_summary(os.path.join(out_dir, "summary.json"), summary)
+    if writer is not None:
+        writer.close()
+    if cfg["output"]["pictures"]:
+        _pictures(out_dir, rows)
+    return summary
+
+
+def _config_for_summary(cfg):
+    return {k: v for k, v in cfg.items() if k != "material_obj"}
+
+
+def _write_history_csv(path, rows):
+    if not rows:
+        return
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+
+
+def _open_writer(out_dir, model, attrs):
+    try:
+        from .io import RunWriter
+    except ImportError:
+        return None
+    return RunWriter(os.path.join(out_dir, "run.h5"), model, attrs)
+
+
+def _snapshot(writer, solver, state):
+    stress, _ = solver.triangle_fields(state)
+    writer.write_snapshot(state.step, state.time, state.u.numpy(), stress,
+                          state.damage.numpy()[: solver.model.n_joints].max(axis=1) if solver.model.n_joints else np.zeros(0),
+                          state.joint_state.numpy()[: solver.model.n_joints],
+                          state.mode_ratio.numpy()[: solver.model.n_joints])
+
+
+def _pictures(out_dir, rows):
+    try:
+        from . import render
+        from .io import read_run
+    except ImportError:
+        return
+    hist = {k: np.array([r[k] for r in rows]) for k in rows[0]} if rows else {}
+    render.stress_strain_png(hist, os.path.join(out_dir, "stress_strain.png"))
+    run = read_run(os.path.join(out_dir, "run.h5"))
+    render.fracture_png(run, os.path.join(out_dir, "fracture.png"))
