@@ -1,0 +1,76 @@
+"""Run configuration: validation before any work, and the CLI's one-line errors."""
+import subprocess
+import sys
+
+import pytest
+
+from warpfdem import config
+from warpfdem.errors import ConfigError
+
+BASE = """
+[test]
+kind = "ucs"
+[mesh]
+element_size = 0.01
+[output]
+pictures = false
+progress = false
+"""
+
+
+def write(tmp_path, text, name="c.toml"):
+    p = tmp_path / name
+    p.write_text(text)
+    return str(p)
+
+
+@pytest.mark.parametrize("extra, words", [
+    ("[material]\nyoungs_modulus = -1e9\n", "material.youngs_modulus"),
+    ("[material]\npoisson_ratio = 0.5\n", "material.poisson_ratio"),
+    ("[material]\nbogus = 1\n", "unknown key material.bogus"),
+    ("[solver]\nprecision = 'float16'\n", "solver.precision"),
+    ("[weird]\nx = 1\n", "unknown section [weird]"),
+])
+def test_bad_values_are_named(tmp_path, extra, words):
+    with pytest.raises(ConfigError) as info:
+        config.load(write(tmp_path, BASE + extra))
+    assert words in str(info.value)
+
+
+def test_missing_required_and_files(tmp_path):
+    with pytest.raises(ConfigError, match="missing required key mesh.element_size"):
+        config.load(write(tmp_path, "[test]\nkind = 'bd'\n"))
+    with pytest.raises(ConfigError, match="mesh.file"):
+        config.load(write(tmp_path, BASE.replace("element_size = 0.01", "element_size = 0.01\nfile = 'nope.msh'")))
+    with pytest.raises(ConfigError, match="does not exist"):
+        config.load(str(tmp_path / "absent.toml"))
+    with pytest.raises(ConfigError, match="confining_pressure"):
+        config.load(write(tmp_path, BASE.replace('"ucs"', '"biaxial"')))
+
+
+def test_set_overrides_are_validated(tmp_path):
+    cfg = config.load(write(tmp_path, BASE), ["material.damping=0.3", 'solver.precision="float64"'])
+    assert cfg["material"]["damping"] == 0.3 and cfg["solver"]["precision"] == "float64"
+    assert cfg["material_obj"].damping == 0.3
+    with pytest.raises(ConfigError, match="material.damping"):
+        config.load(write(tmp_path, BASE), ["material.damping=3"])
+    with pytest.raises(ConfigError, match="section.key=value"):
+        config.load(write(tmp_path, BASE), ["damping=3"])
+
+
+@pytest.mark.parametrize("extra, words", [
+    ("[material]\nbogus = 1\n", "unknown key material.bogus"),
+    ("[material]\nyoungs_modulus = -5.0\n", "material.youngs_modulus"),
+    ("[material]\npoisson_ratio = 0.5\n", "material.poisson_ratio"),
+    ("", "mesh.file"),
+])
+def test_cli_bad_config_exits_nonzero_with_one_line(tmp_path, extra, words):
+    text = BASE + extra
+    if not extra:
+        text = BASE.replace("element_size = 0.01", "element_size = 0.01\nfile = 'missing.msh'")
+    r = subprocess.run([sys.executable, "-m", "warpfdem.cli", "run", write(tmp_path, text)],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2
+    lines = [l for l in r.stderr.splitlines() if l.startswith("warpfdem:")]
+    assert len(lines) == 1 and words in lines[0], r.stderr
+    assert "Traceback" not in r.stderr
