@@ -1,0 +1,274 @@
+"""run.h5 / XDMF / history.csv: round trips, the XDMF read back by meshio and VTK, and a
+writer killed with SIGKILL mid-run leaving every flushed snapshot readable."""
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import h5py
+import meshio
+import numpy as np
+import pytest
+
+from warpfdem import Material, ModelBuilder, Solver, mesh
+from warpfdem.io import (RunWriter, read_history_csv, read_run, recover, status_flags, von_mises, write_history_csv,
+                         write_xdmf, writer_alive)
+
+
+def small_model(precision="float32"):
+    """A 2 x 4-cell breakable strip (16 triangles, 20 joints) pulled fast at the top."""
+    b = ModelBuilder(plane="strain")
+    b.add_body(mesh.structured_rectangle(0.01, 0.02, 2, 4), b.add_material(Material(damping=0.1)))
+    b.fix(lambda X: X[:, 1] < 1e-9, "y")
+    b.fix(lambda X: (X[:, 1] < 1e-9) & (X[:, 0] < 1e-9), "x")
+    b.prescribe_velocity(lambda X: X[:, 1] > 0.02 - 1e-9, (0.0, 2.0), "y")
+    return b.finalize("cpu", precision)
+
+
+def synthetic_mesh():
+    """Two split triangles sharing one joint (a unit square cut on its diagonal) plus a rigid one."""
+    X = np.array([[0, 0], [1, 0], [1, 1], [0, 0], [1, 1], [0, 1], [0, 1.2], [1, 1.2], [0.5, 1.5]], float) * 1e-2
+    return dict(points=X, triangles=np.array([[0, 1, 2], [3, 4, 5], [6, 7, 8]]), tri_kind=np.array([0, 0, 2]),
+                joint_nodes=np.array([[0, 2, 4, 3]]), joint_edges=np.array([[0, 2, 1, 0]]), plane="strain")
+
+
+def test_round_trip_real_model(tmp_path):
+    model = small_model()
+    solver = Solver(model)
+    state = model.state()
+    path = tmp_path / "run.h5"
+    written = []
+    with RunWriter(path, model, dict(case="unit", material={"E": 30e9, "nu": 0.25}, tags=["a", "b"])) as w:
+        for k in range(4):
+            solver.step(state, 30)
+            w.append_history(dict(step=state.step, time=state.time, broken=int((state.joint_state.numpy() > 0).sum())))
+            stress = solver.triangle_fields(state)[0]
+            w.write_state(state, stress=stress)
+            written.append(dict(u=state.u.numpy().copy(), stress=stress, damage=state.damage.numpy().max(1),
+                                js=state.joint_state.numpy(), mr=state.mode_ratio.numpy(), step=state.step,
+                                time=state.time))
+        assert w.swmr
+    run = read_run(path)
+    assert run.complete and not run.swmr
+    assert run.attrs["case"] == "unit" and run.attrs["material"] == {"E": 30e9, "nu": 0.25}
+    assert run.attrs["tags"] == ["a", "b"] and run.attrs["plane"] == "strain"
+    np.testing.assert_array_equal(run.mesh["points"], model.host["X"])
+    np.testing.assert_array_equal(run.mesh["triangles"], model.host["tri_nodes"])
+    np.testing.assert_array_equal(run.mesh["joint_edges"], model.host["joint_edges"])
+    assert run.n_snapshots == 4
+    np.testing.assert_array_equal(run.history["step"], [30, 60, 90, 120])
+    assert run.history["step"].dtype == np.int64 and run.history["time"].dtype == np.float64
+    for i, ref in enumerate(written):
+        s = run.snapshot(i)
+        assert s["displacement"].dtype == np.float32  # stored as given (float32 model)
+        np.testing.assert_array_equal(s["displacement"], ref["u"])
+        np.testing.assert_array_equal(s["stress"], ref["stress"])
+        np.testing.assert_array_equal(s["damage"], ref["damage"])
+        np.testing.assert_array_equal(s["joint_state"], ref["js"])
+        np.testing.assert_array_equal(s["mode_ratio"], ref["mr"])
+        assert (s["step"], s["time"]) == (ref["step"], ref["time"])
+    assert written[-1]["js"].max() > 0, "the strip should have broken joints by now"
+    assert not os.path.exists(str(path) + ".lock")
+    with h5py.File(path, "r") as f:  # a plain reader opens a finished run
+        assert f["snapshots/displacement"].shape == (4, model.n_nodes, 2)
+
+
+def test_xdmf_read_by_meshio_and_vtk(tmp_path):
+    model = small_model()
+    solver, state = Solver(model), model.state()
+    path = tmp_path / "run.h5"
+    with RunWriter(path, model, history_columns=["t"]) as w:
+        for _ in range(3):
+            solver.step(state, 40)
+            w.append_history(dict(t=state.time))
+            w.write_state(state, solver)
+    run = read_run(path)
+    with meshio.xdmf.TimeSeriesReader(str(tmp_path / "run.xdmf")) as r:
+        points, cells = r.read_points_cells()
+        assert r.num_steps == 3
+        np.testing.assert_array_equal(points, model.host["X"])
+        assert cells[0].type == "triangle" and len(cells[0].data) == model.n_triangles
+        for k in range(3):
+            t, pd, cd = r.read_data(k)
+            s, cf = run.snapshot(k), run.cell_fields(k)
+            assert t == s["time"]
+            np.testing.assert_array_equal(pd["displacement"][:, :2], s["displacement"])
+            assert np.all(pd["displacement"][:, 2] == 0)
+            for col, name in enumerate(("stress_xx", "stress_yy", "stress_xy")):
+                np.testing.assert_array_equal(cd[name][0], s["stress"][:, col])
+            np.testing.assert_allclose(cd["von_mises"][0], cf["von_mises"])
+            np.testing.assert_array_equal(cd["broken_edges"][0], cf["broken_edges"])
+    # VTK's XDMF reader (the library behind ParaView's "XDMF Reader")
+    import pyvista as pv
+
+    reader = pv.XdmfReader(str(tmp_path / "run.xdmf"))
+    assert len(reader.time_values) == 3
+    reader.set_active_time_value(reader.time_values[1])
+    grid = reader.read()
+    assert grid.n_cells == model.n_triangles and grid.n_points == model.n_nodes
+    np.testing.assert_array_equal(np.asarray(grid.cell_data["stress_yy"]), run.snapshot(1)["stress"][:, 1])
+    # regenerated from the h5 alone: same series
+    out = write_xdmf(path, tmp_path / "again.xdmf")
+    with meshio.xdmf.TimeSeriesReader(out) as r:
+        r.read_points_cells()
+        assert r.num_steps == 3
+        np.testing.assert_array_equal(r.read_data(2)[2]["stress_xy"][0], run.snapshot(2)["stress"][:, 2])
+
+
+def test_cell_fields_and_von_mises():
+    s = np.array([[3e6, 1e6, 0.5e6]])
+    nu = 0.2
+    szz = nu * 4e6
+    ref = np.sqrt(0.5 * ((3e6 - 1e6) ** 2 + (1e6 - szz) ** 2 + (szz - 3e6) ** 2) + 3 * 0.25e12)
+    np.testing.assert_allclose(von_mises(s, nu, "strain"), [ref])
+    np.testing.assert_allclose(von_mises([[1e6, 0, 0]], None, "stress"), [1e6])
+    # per-triangle damage / broken counts from the joints on the triangle's edges
+    from warpfdem.io import joint_fields_per_triangle, mesh_arrays
+
+    m, _ = mesh_arrays(synthetic_mesh())
+    dmax, broken = joint_fields_per_triangle(m, np.array([[0.1, 0.7, 0.3]]), np.array([1]))
+    np.testing.assert_array_equal(dmax, [0.7, 0.7, 0.0])
+    np.testing.assert_array_equal(broken, [1, 1, 0])
+
+
+def test_history_columns_fixed_and_csv(tmp_path):
+    m = synthetic_mesh()
+    with RunWriter(tmp_path / "run.h5", m, xdmf=False) as w:
+        w.append_history(dict(step=1, stress=2.5))
+        w.append_history(dict(step=2, stress=3.5))
+        with pytest.raises(ValueError, match="missing"):
+            w.append_history(dict(step=3))
+    run = read_run(tmp_path / "run.h5")
+    assert run.n_snapshots == 0 and list(run.history) == ["step", "stress"]
+    csv_path = write_history_csv(tmp_path / "history.csv", tmp_path / "run.h5")
+    back = read_history_csv(csv_path)
+    np.testing.assert_array_equal(back["step"], [1, 2])
+    np.testing.assert_array_equal(back["stress"], [2.5, 3.5])
+    write_history_csv(tmp_path / "rows.csv", [dict(a=1, b=0.5), dict(a=2, b=1.5)])
+    np.testing.assert_array_equal(read_history_csv(tmp_path / "rows.csv")["b"], [0.5, 1.5])
+
+
+# ------------------------------------------------------------------------ SIGKILL
+WRITER = textwrap.dedent("""
+    import sys
+    import numpy as np
+    from warpfdem.io import RunWriter
+    path, ready_after, with_history = sys.argv[1], int(sys.argv[2]), sys.argv[3] == "1"
+    rng = np.random.default_rng(0)
+    n_side = 30  # 2 * 30 * 30 split triangles: big enough for the kill to land mid-write
+    tri = np.arange(3 * 2 * n_side * n_side).reshape(-1, 3)
+    X = rng.random((len(tri) * 3, 2))
+    nj = len(tri)
+    je = np.stack([np.arange(nj), np.zeros(nj, int), (np.arange(nj) + 1) % nj, np.ones(nj, int)], 1)
+    jn = np.stack([3 * je[:, 0], 3 * je[:, 0] + 1, 3 * je[:, 2] + 1, 3 * je[:, 2] + 2], 1)
+    mesh = dict(points=X, triangles=tri, joint_nodes=jn, joint_edges=je, plane="strain")
+    w = RunWriter(path, mesh, dict(case="killed"))
+    i = 0
+    while True:
+        u = np.full((len(X), 2), i, np.float32)
+        s = np.full((len(tri), 3), 1e6 * i)
+        d = np.full((nj, 3), i / (i + 1.0))
+        js = (np.arange(nj) < i).astype(np.int8)
+        if with_history:
+            w.append_history(dict(step=i, time=1e-6 * i, value=float(i)))
+        w.write_snapshot(i, 1e-6 * i, u, s, d, js, np.full(nj, 0.5))
+        i += 1
+        if i == ready_after:
+            print("ready", flush=True)
+""")
+
+
+def _kill_writer(tmp_path, ready_after, with_history, delay):
+    path = tmp_path / "run.h5"
+    script = tmp_path / "writer.py"
+    script.write_text(WRITER)
+    p = subprocess.Popen([sys.executable, str(script), str(path), str(ready_after), "1" if with_history else "0"],
+                         stdout=subprocess.PIPE, text=True)
+    try:
+        line = p.stdout.readline()
+        assert line.strip() == "ready", "writer did not start"
+        time.sleep(delay)
+        if with_history:
+            assert writer_alive(path) is True
+            live = read_run(path)  # a concurrent reader of a live SWMR run: no recovery, SWMR read
+            assert live.swmr and live.n_snapshots >= ready_after
+            assert status_flags(path) != 0
+    finally:
+        p.send_signal(signal.SIGKILL)
+        p.wait()
+    return path
+
+
+def _check_killed(path, ready_after):
+    assert writer_alive(path) is False
+    run = read_run(path)  # clears the dead writer's "open for writing" mark
+    assert status_flags(path) == 0
+    k = run.n_snapshots
+    assert k >= ready_after
+    assert not run.complete and run.attrs["case"] == "killed"
+    np.testing.assert_array_equal(run.steps, np.arange(k))
+    for i in (0, k // 2, k - 1):
+        s = run.snapshot(i)
+        for name in ("displacement", "stress", "damage", "mode_ratio"):
+            assert np.isfinite(s[name]).all(), (i, name)
+        assert np.all(s["displacement"] == i) and np.all(s["stress"] == 1e6 * i)
+        assert s["joint_state"].sum() == min(i, len(s["joint_state"]))
+    assert np.isfinite(run.series("displacement")).all()
+    with h5py.File(path, "r") as f:  # plain readers open it again
+        assert f["snapshots/step"].shape[0] >= k
+    # the XDMF of the killed run is valid and lists complete snapshots only
+    with meshio.xdmf.TimeSeriesReader(str(path.with_suffix(".xdmf"))) as r:
+        r.read_points_cells()
+        assert ready_after <= r.num_steps <= k
+        t, pd, cd = r.read_data(r.num_steps - 1)
+        assert np.isfinite(cd["stress_xx"][0]).all()
+    return run
+
+
+def test_sigkill_mid_run_keeps_flushed_snapshots(tmp_path):
+    path = _kill_writer(tmp_path, ready_after=5, with_history=True, delay=0.15)
+    run = _check_killed(path, 5)
+    assert len(run.history["step"]) >= run.n_snapshots
+    np.testing.assert_array_equal(run.history["value"], np.arange(len(run.history["value"])))
+
+
+def test_sigkill_before_swmr_is_recovered(tmp_path):
+    # no history rows: the file never enters SWMR mode, HDF5's own lock tells the writer is dead
+    path = _kill_writer(tmp_path, ready_after=3, with_history=False, delay=0.1)
+    _check_killed(path, 3)
+
+
+def test_recover_refuses_live_writer(tmp_path):
+    m = synthetic_mesh()
+    path = tmp_path / "run.h5"
+    w = RunWriter(path, m)
+    w.append_history(dict(a=1.0))
+    w.write_snapshot(0, 0.0, np.zeros((9, 2)), np.zeros((3, 3)), np.zeros((1, 3)), np.zeros(1), np.zeros(1))
+    assert writer_alive(path) is True
+    with pytest.raises(OSError, match="still be running"):
+        recover(path)
+    with pytest.raises(OSError, match="another process"):
+        RunWriter(path, m)
+    w.close(attrs=dict(summary={"peak": 1.5}))
+    run = read_run(path)
+    assert run.complete and run.attrs["summary"] == {"peak": 1.5} and run.n_snapshots == 1
+
+
+def test_no_joints_and_frame_indexing(tmp_path):
+    """A scene without joints (one continuous triangle) still writes, reads and exports."""
+    m = dict(points=np.array([[0, 0], [1, 0], [0, 1.0]]), triangles=np.array([[0, 1, 2]]), tri_kind=np.array([1]))
+    with RunWriter(tmp_path / "run.h5", m) as w:
+        w.append_history(dict(a=1))
+        for k in range(2):
+            w.write_snapshot(k, 0.1 * k, np.full((3, 2), k, float), np.full((1, 3), 1e6), np.zeros((1, 3)),
+                             np.zeros(1), np.zeros(1))  # state arrays are padded to length 1
+    run = read_run(tmp_path / "run.h5")
+    assert run.n_snapshots == 2 and run.snapshot(-1)["damage"].shape == (0,)
+    assert run.snapshot(-1)["step"] == 1 and run.snapshot(0)["time"] == 0.0
+    with pytest.raises(IndexError):
+        run.snapshot(2)
+    with meshio.xdmf.TimeSeriesReader(str(tmp_path / "run.xdmf")) as r:
+        r.read_points_cells()
+        assert r.num_steps == 2 and r.read_data(1)[2]["max_damage"][0].tolist() == [0.0]
