@@ -1,4 +1,8 @@
 """warpfdem: 2-D combined finite-discrete element simulation of fracturing brittle materials on Warp."""
+from .device import configure_logging as _configure_logging
+
+_configure_logging()
+
 from .errors import BlowUpError, ConfigError, MeshError, TimeStepError, WarpFDEMError
 from .materials import JointProperties, Material
 from .mesh import TriMesh

@@ -1,4 +1,4 @@
-"""Command line: `warpfdem run CONFIG.toml`, `warpfdem render run.h5`, `warpfdem demo`.
+"""Command line: `warpfdem run CONFIG.toml` and `warpfdem render run.h5`.
 
 Every error warpfdem raises on purpose (bad config, bad mesh, unstable step) ends the
 process with exit code 2 and one line on stderr naming the problem.
@@ -39,14 +39,6 @@ def _render(args):
     return 0
 
 
-def _demo(args):
-    from .demo import direct_tension
-
-    summary = direct_tension(args.out, element_size=args.element_size, device=args.device, precision=args.precision)
-    print(json.dumps(summary, indent=2))
-    return 0
-
-
 def main(argv=None):
     parser = argparse.ArgumentParser(prog="warpfdem", description="2-D FDEM simulation of fracturing rock on Warp")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -65,13 +57,6 @@ def main(argv=None):
     ren.add_argument("--out", default=None, help="PNG path")
     ren.add_argument("--animation", default=None, help="also write a GIF of every snapshot here")
     ren.set_defaults(func=_render)
-
-    demo = sub.add_parser("demo", help="direct tension test of a mortar-like specimen (core engine only)")
-    demo.add_argument("--out", default="runs/tension", help="output directory")
-    demo.add_argument("--device", default=None, help="cpu | cuda (default: CUDA if present)")
-    demo.add_argument("--precision", default="float32", choices=["float32", "float64"])
-    demo.add_argument("--element-size", type=float, default=0.001, help="element size [m]")
-    demo.set_defaults(func=_demo)
 
     args = parser.parse_args(argv)
     try:

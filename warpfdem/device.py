@@ -10,11 +10,18 @@ PRECISIONS = {"float32": wp.float32, "float64": wp.float64}
 _initialised = False
 
 
+def configure_logging():
+    """Keep Warp quiet: no banner, no per-module load lines (warnings and errors still show)."""
+    wp.config.quiet = True
+    if hasattr(wp, "LOG_WARNING"):
+        wp.config.log_level = wp.LOG_WARNING
+
+
 def init():
     """Initialise Warp once, quietly."""
     global _initialised
     if not _initialised:
-        wp.config.quiet = True
+        configure_logging()
         wp.init()
         _initialised = True
 

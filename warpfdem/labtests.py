@@ -13,7 +13,6 @@ H; lateral strain from the lateral boundaries at mid-height.
 """
 from __future__ import annotations
 
-import csv
 import json
 import math
 import os
@@ -24,6 +23,8 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from . import mesh as meshmod
+from . import render
+from .io import RunWriter, read_run, write_history_csv
 from .errors import BlowUpError, ConfigError
 from .materials import Material
 from .model import ModelBuilder
@@ -151,6 +152,8 @@ def measure(scene: Scene, solver: Solver, state) -> dict:
     row = dict(step=state.step, time=state.time, platen_force=force,
                platen_displacement=-gap_change, axial_strain=-gap_change / scene.height,
                axial_stress=force / scene.width)
+    if scene.kind == "bd":
+        row["tensile_stress"] = 2.0 * force / (math.pi * scene.width)  # at the disc centre (Hondros)
     if len(scene.left_nodes) and len(scene.right_nodes):
         row["lateral_strain"] = float(u[scene.right_nodes, 0].mean() - u[scene.left_nodes, 0].mean()) / scene.width
     js = state.joint_state.numpy()[: m.n_joints]
@@ -228,7 +231,10 @@ def run_test(cfg: dict, out_dir: str | None = None, device=None) -> dict:
     summary_base = dict(test=kind, confining_pressure=cfg["test"]["confining_pressure"],
                         time_step=solver.dt, triangles=model.n_triangles, joints=model.n_joints,
                         device=str(model.device), precision=model.precision, config=_config_for_summary(cfg))
-    writer = _open_writer(out_dir, model, summary_base)
+    writer = RunWriter(os.path.join(out_dir, "run.h5"), model, summary_base)
+    summary_path = os.path.join(out_dir, "summary.json")
+    # until the run ends, summary.json says it is incomplete (a killed run leaves it so)
+    write_summary(summary_path, dict(summary_base, status="incomplete"))
     rows = []
     peak = [0.0]
     status = "incomplete"
@@ -243,16 +249,16 @@ def run_test(cfg: dict, out_dir: str | None = None, device=None) -> dict:
         nonlocal status
         row = measure(scene, solver, st)
         rows.append(row)
-        if writer is not None:
-            writer.append_history(row)
-            if snap_every and (len(rows) % snap_every == 0):
-                _snapshot(writer, solver, st)
+        writer.append_history(row)
+        if snap_every and (len(rows) % snap_every == 0):
+            writer.write_state(st, solver)
         peak[0] = max(peak[0], row["axial_stress"])
         if progress and (len(rows) % progress_every == 0 or not after_peak_seen[0]):
             el = time.perf_counter() - t0
             frac = min(1.0, st.step / max(steps_est * 2, 1))
             eta = el * (1 - frac) / max(frac, 1e-9)
-            sys.stderr.write(f"\r{kind}: step {st.step:>9d}  t {st.time:.3e} s  stress {row['axial_stress'] / 1e6:8.3f} MPa"
+            shown = row["tensile_stress"] if kind == "bd" else row["axial_stress"]
+            sys.stderr.write(f"\r{kind}: step {st.step:>9d}  t {st.time:.3e} s  stress {shown / 1e6:8.3f} MPa"
                              f"  broken {row['broken']:>6d}  ETA ~{eta:5.0f} s ")
             sys.stderr.flush()
         after_peak = st.time > scene.load_start + scene.ramp and peak[0] > 0 and row["broken"] > 0
@@ -273,8 +279,7 @@ def run_test(cfg: dict, out_dir: str | None = None, device=None) -> dict:
     finally:
         if progress:
             sys.stderr.write("\n")
-    if writer is not None:
-        _snapshot(writer, solver, state)
+    writer.write_state(state, solver)
     js = state.joint_state.numpy()[: model.n_joints]
     summary = dict(summary_base)
     summary.update(postprocess(kind, rows, scene, mat, sc["plane"]))
@@ -286,14 +291,11 @@ def run_test(cfg: dict, out_dir: str | None = None, device=None) -> dict:
         crack_length=crack_length(model, js), steps=state.step, simulated_time=state.time,
         energy_balance_error=last.get("balance_error", float("nan")), wall_seconds=time.perf_counter() - t0,
     )
-    summary.pop("config")
-    summary["config"] = _config_for_summary(cfg)
-    _write_history_csv(os.path.join(out_dir, "history.csv"), rows)
-    write_summary(os.path.join(out_dir, "summary.json"), summary)
-    if writer is not None:
-        writer.close()
+    write_history_csv(os.path.join(out_dir, "history.csv"), rows)
+    writer.close(attrs=dict(summary=_json_safe(summary)), complete=status.startswith("complete"))
+    write_summary(summary_path, summary)
     if cfg["output"]["pictures"]:
-        _pictures(out_dir, rows)
+        _pictures(out_dir, rows, kind)
     return summary
 
 
@@ -301,38 +303,9 @@ def _config_for_summary(cfg):
     return {k: v for k, v in cfg.items() if k != "material_obj"}
 
 
-def _write_history_csv(path, rows):
-    if not rows:
-        return
-    with open(path, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
-
-
-def _open_writer(out_dir, model, attrs):
-    try:
-        from .io import RunWriter
-    except ImportError:
-        return None
-    return RunWriter(os.path.join(out_dir, "run.h5"), model, attrs)
-
-
-def _snapshot(writer, solver, state):
-    stress, _ = solver.triangle_fields(state)
-    writer.write_snapshot(state.step, state.time, state.u.numpy(), stress,
-                          state.damage.numpy()[: solver.model.n_joints].max(axis=1) if solver.model.n_joints else np.zeros(0),
-                          state.joint_state.numpy()[: solver.model.n_joints],
-                          state.mode_ratio.numpy()[: solver.model.n_joints])
-
-
-def _pictures(out_dir, rows):
-    try:
-        from . import render
-        from .io import read_run
-    except ImportError:
-        return
+def _pictures(out_dir, rows, kind):
     hist = {k: np.array([r[k] for r in rows]) for k in rows[0]} if rows else {}
-    render.stress_strain_png(hist, os.path.join(out_dir, "stress_strain.png"))
+    y = "tensile_stress" if kind == "bd" else "axial_stress"
+    render.stress_strain_png(hist, os.path.join(out_dir, "stress_strain.png"), y=y)
     run = read_run(os.path.join(out_dir, "run.h5"))
     render.fracture_png(run, os.path.join(out_dir, "fracture.png"))
