@@ -212,6 +212,7 @@ def graph_of(device, launch_fn, n):
 
 
 def bench_size(n_target, device, precision, args):
+    t_start = time.perf_counter()
     S = scalar_type(precision)
     model, solver, state, info = build(n_target, device, precision, args.track_work)
     nt = model.n_triangles
@@ -316,8 +317,11 @@ def bench_size(n_target, device, precision, args):
     sb = 4 if precision == "float32" else 8
     nj = model.n_joints
     ref_bytes = n_split * 30 * sb  # X read, u and v read + write, 3 nodes
-    split_bytes = n_split * (3 * (2 + 4 + 4 + 4) * sb + 3 * 4 + 8 + (64 if args.track_work else 0)) \
-        + 2 * nj * 4 * sb  # X, u rw, v rw, f_ext rw, tri_edge_joint, material+flags, work; joint forces read
+    # split_step: X, u rw, v rw, tri_edge_joint, material + flags, work rw (float64 vec4) per
+    # triangle; the joint forces read once. f_ext is touched only on loaded triangles (none
+    # here, since 628d0af); prescribed-velocity data and reactions only on the few BC triangles.
+    split_bytes = n_split * (3 * (2 + 4 + 4) * sb + 3 * 4 + 8 + (64 if args.track_work else 0)) \
+        + 2 * nj * 4 * sb
     joint_bytes = nj * (30 * sb + 24)  # state, nodes, prop; X, u of 4 nodes; damage rw; 4 forces
     model_bytes = dict(reference=ref_bytes, split_step=split_bytes, joint_forces=joint_bytes)
     for b in breakdown:
@@ -328,7 +332,7 @@ def bench_size(n_target, device, precision, args):
     reference["modelled_bytes"] = ref_bytes
     reference["modelled_GB_per_s"] = ref_bytes / t_ref / 1e9
 
-    result = dict(precision=precision, **info, warmup_seconds=round(warm, 2), track_work=args.track_work,
+    result = dict(precision=precision, **info, wall_seconds=round(time.perf_counter() - t_start, 1), warmup_seconds=round(warm, 2), track_work=args.track_work,
                   graph_steps=unit if solver.use_graphs else 0, full_step=full, reference=reference,
                   ratio=t_step / t_ref, breakdown=breakdown, broken_joints=broken,
                   total_steps=steps_done, blowup=blowup)
@@ -438,8 +442,12 @@ def write_results(doc, out_dir):
                 new_prec = {r["precision"] for r in doc["runs"]}
                 doc["runs"] = [r for r in old.get("runs", []) if r["precision"] not in new_prec] + doc["runs"]
                 doc["errors"] = [e for e in old.get("errors", []) if e["precision"] not in new_prec] + doc["errors"]
-                doc["command"] = "; ".join(c for c in (old.get("command"), doc["command"]) if c)
-                doc["wall_seconds"] = round(old.get("wall_seconds", 0) + doc["wall_seconds"], 1)
+                cmds = []
+                for r in doc["runs"]:  # the commands that produced the runs kept
+                    if r.get("command") and r["command"] not in cmds:
+                        cmds.append(r["command"])
+                doc["command"] = "; ".join(cmds) or doc["command"]
+                doc["wall_seconds"] = round(sum(r.get("wall_seconds", 0) for r in doc["runs"]), 1)
         except (OSError, ValueError, KeyError):
             pass
     doc["runs"].sort(key=lambda r: (r["precision"], r["n_triangles"]))
@@ -491,11 +499,14 @@ def main(argv=None):
             except Exception as exc:  # report and go on with the other sizes
                 traceback.print_exc()
                 errors.append(dict(precision=prec, size=n, error=f"{type(exc).__name__}: {exc}"))
+    command = " ".join([os.path.basename(sys.argv[0])] + list(argv if argv is not None else sys.argv[1:]))
+    for r in runs:
+        r["command"] = command
     doc = dict(device=name, device_kind=kind, device_alias=str(device), device_info=dinfo,
                warp_version=wp.config.version, warpfdem_version=wf.__version__, git_commit=git_commit(),
                python=platform.python_version(), platform=platform.platform(),
                date=_dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d"),
-               command=" ".join([os.path.basename(sys.argv[0])] + list(argv if argv is not None else sys.argv[1:])),
+               command=command,
                wall_seconds=round(time.perf_counter() - t_all, 1), runs=runs, errors=errors)
     path, md = write_results(doc, args.out)
     print()
