@@ -124,20 +124,24 @@ def make_broad_phase(scalar):
     def node_travel(
         u: wp.array(dtype=V),
         u_ref: wp.array(dtype=V),
+        v: wp.array(dtype=V),
         nodes: wp.array(dtype=wp.int32),
         buffer: S,
         max_travel: wp.array(dtype=S),
+        max_speed: wp.array(dtype=S),
         redetect: wp.array(dtype=wp.int32),
     ):
-        """Travel |u - u_ref| of each listed node since the last detection.
+        """Travel |u - u_ref| of each listed node since the last detection, and its speed.
 
         max_travel[0] receives the largest (atomic_max, zeroed at detection); redetect[0]
-        is set to 1 when 2 * travel > buffer (the Verlet buffer is used up).
+        is set to 1 when 2 * travel > buffer (the Verlet buffer is used up); max_speed[0]
+        the largest |v| (zeroed by the host when it plans the next chunk of steps).
         """
         i = wp.tid()
         n = nodes[i]
         d = wp.length(u[n] - u_ref[n])
         wp.atomic_max(max_travel, 0, d)
+        wp.atomic_max(max_speed, 0, wp.length(v[n]))
         if S(2.0) * d > buffer:
             redetect[0] = 1
 

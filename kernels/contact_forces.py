@@ -126,10 +126,9 @@ def make_contact_forces(scalar):
         u: wp.array(dtype=V),
         v: wp.array(dtype=V),
         tri_nodes: wp.array(dtype=wp.vec3i),
-        tri_material: wp.array(dtype=wp.int32),
-        table: wp.array2d(dtype=S),
         joint_edges: wp.array(dtype=wp.vec4i),
         joint_state: wp.array(dtype=wp.int32),
+        joint_constants: wp.array(dtype=wp.types.vector(3, S)),
         slip: wp.array(dtype=S),
         dt: S,
         f_contact: wp.array(dtype=V),
@@ -138,14 +137,16 @@ def make_contact_forces(scalar):
         """Contact of the two faces of every broken joint (the broad phase leaves joint pairs out).
 
         Starts on the step the joint breaks, so compressed faces never pass through each
-        other while waiting for a re-detection.
+        other while waiting for a re-detection. joint_constants: (p_n, p_t, mu) per joint,
+        p_n scaled so the faces' normal stiffness equals the joint's compressive penalty
+        (no jump in force, so no energy is created, when a compressed joint breaks).
         """
         j = wp.tid()
         if joint_state[j] == 0:
             return
         e = joint_edges[j]
-        pn, pt, mu = pair_constants(table, tri_material[e[0]], tri_material[e[2]], 0, 0)
-        slip[j] = couple_forces(X, u, v, tri_nodes[e[0]], tri_nodes[e[2]], pn, pt, mu, slip[j], dt,
+        c = joint_constants[j]
+        slip[j] = couple_forces(X, u, v, tri_nodes[e[0]], tri_nodes[e[2]], c[0], c[1], c[2], slip[j], dt,
                                 f_contact, friction_work)
 
     @wp.kernel(enable_backward=False, module="unique")

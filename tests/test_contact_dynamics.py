@@ -244,6 +244,10 @@ def _block_on_wall(device, friction_deg):
 # several times more: energy is created. Friction (case "default", phi_f = 30 deg) absorbs
 # it; without friction KE rises to 1.07 KE0 here (1.9 KE0 at 3 m/s), contact work -0.11 KE0.
 # It does not converge away with the time step (same at safety 0.025).
+# Partly fixed: the joint-face contact now takes p_n matched to the joint's compressive
+# penalty (contact.joint_face_constants), which brings the frictionless case from 1.075 to
+# 1.038 KE0. The rest is still open (suspects: the potential's lower stiffness near the
+# edge ends, and vertex-sharing triangles that enter the broad phase already overlapping).
 CASES = {
     "default": dict(friction_deg=30.0),
     "frictionless": dict(friction_deg=0.0),
@@ -268,7 +272,7 @@ def test_shattering_block_stays_stable(device, case):
       value is energy created by contact forces, which the balance cannot see: contact_work
       enters it with its sign). Checked where friction does not mask it ("frictionless");
     - energy balance error < 1e-3 (measured 2e-5 .. 5e-5).
-    Case "frictionless" is bug B (see above): KE reaches 1.075 KE0, contact work -0.11 KE0.
+    Case "frictionless" is bug B (see above): KE reaches 1.038 KE0 (1.075 before the matched face penalty).
     """
     cfg = CASES[case]
     model, st = _block_on_wall(device, cfg["friction_deg"])
@@ -372,15 +376,11 @@ def _tip_to_tip(device, speed, gap=0.5e-3):
     return model, st
 
 
-# Bug A (Verlet buffer enforced only every graph_steps steps): Solver.step re-detects
-# couples only between chunks of graph_steps (50) steps, while the broad phase's list is
-# valid only until a node has moved buffer/2 (buffer = 0.25 x median bounding radius). A
-# node faster than buffer / (2 graph_steps dt) (40 m/s here: buffer 2.5e-4 m, dt 6.2e-8 s)
-# can cross the buffer inside a chunk: at +-100 m/s the two tips, unlisted at the detection
-# (gap 0.5 mm > buffer), overlap by 0.12 mm after 50 steps with no force; the late contact
-# throws them apart with 1.77 KE0 (contact work -0.96 KE0). Solver(graph_steps=1) gives 0.90 KE0.
-@pytest.mark.parametrize("speed", [30.0, pytest.param(100.0, marks=pytest.mark.xfail(
-    strict=True, raises=AssertionError, reason="bug A: Verlet buffer checked only every graph_steps steps"))])
+# Formerly bug A: couples were re-detected only between chunks of graph_steps (50) steps,
+# so a node faster than buffer / (2 graph_steps dt) could cross the Verlet buffer inside a
+# chunk: at +-100 m/s the tips overlapped 0.12 mm unseen and were thrown apart with 1.77 KE0.
+# Solver.step now sizes each chunk from the largest speed (Contact.safe_steps).
+@pytest.mark.parametrize("speed", [30.0, 100.0])
 def test_fast_approach_gains_no_energy(device, speed):
     """Tip-to-tip impact at +-speed (no friction, no damping): after separation KE <= 1.01 KE0 and
     the contact work >= -0.01 KE0 (the penalty cannot give back more than it took).

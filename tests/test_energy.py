@@ -62,3 +62,25 @@ def test_nodal_damping_dissipation_accounted(device):
     e = sol.energies(st)
     assert e["damping"] > 0.3 * st.initial_energy
     assert e["balance_error"] < 0.005, f"balance error {e['balance_error']:.3e}"
+
+
+def test_balance_counts_energy_stored_in_joints_at_the_start(device):
+    """A run that starts with a pre-compressed joint: the initial joint energy is counted once (balance < 0.5 %).
+
+    Counted twice the error would be ~100 % of the initial energy (it was 38 % before the
+    fix). Two triangles ring in their highest mode, where the half-step energy measure is
+    off by O((omega dt)^2): 2.7 % at the default step, 0.03 % at a quarter of it (used here).
+    """
+    b = wf.ModelBuilder()
+    b.add_body(mesh.structured_rectangle(2e-3, 2e-3, 1, 1, pattern="right"), b.add_material(
+        wf.Material(youngs_modulus=E, poisson_ratio=NU, density=RHO)))
+    model = b.finalize(device, "float64")
+    st = model.state()
+    u = np.zeros((model.n_nodes, 2))
+    u[:3] = (-0.7e-7, 0.7e-7)  # the first triangle pushed 1e-7 m into the second, across the diagonal
+    st.set_displacement(u)
+    sol = wf.Solver(model, safety=0.2)
+    sol.run(st, 8000, interval=2000)
+    e = sol.energies(st)
+    assert st.initial_joint_energy > 0.1 * st.initial_energy
+    assert e["balance_error"] < 5e-3, f"balance error {e['balance_error']:.3e}"

@@ -201,6 +201,7 @@ class BroadPhase:
             self.count = wp.zeros(1, dtype=wp.int32)
             self.u_ref = wp.zeros(max(model.n_nodes, 1), dtype=V)
             self.max_travel = wp.zeros(1, dtype=S)
+            self.max_speed = wp.zeros(1, dtype=S)
             self.redetect = wp.array(np.array([1], np.int32), dtype=wp.int32)
             self.grid = wp.HashGrid(dim, dim, 1, device=self.device, dtype=S)
         self.grid.reserve(max(n_tri, 1))
@@ -324,7 +325,23 @@ class BroadPhase:
         """
         if self._active_nodes_count:
             wp.launch(self.k.node_travel, self._active_nodes_count, device=self.device, inputs=[
-                state.u, self.u_ref, self.active_nodes, self.scalar(self.buffer), self.max_travel, self.redetect])
+                state.u, self.u_ref, state.v, self.active_nodes, self.scalar(self.buffer), self.max_travel,
+                self.max_speed, self.redetect])
+
+    def safe_steps(self, dt: float, limit: int) -> int:
+        """Steps that can run before the Verlet buffer may be used up (host read of 2 numbers).
+
+        From the largest travel since the detection and the largest speed seen over the
+        last chunk (reset here): (buffer/2 - travel) / (speed dt), with a margin of 2 for
+        acceleration within the chunk; at least 1, at most `limit`.
+        """
+        travel = float(self.max_travel.numpy()[0])
+        speed = float(self.max_speed.numpy()[0])
+        self.max_speed.zero_()
+        room = 0.5 * self.buffer - travel
+        if speed <= 0.0:
+            return limit
+        return int(max(1, min(limit, 0.5 * room / (speed * dt))))
 
     def needs_redetection(self) -> bool:
         """Host read of the re-detection flag."""
@@ -377,6 +394,38 @@ def contact_table(model) -> np.ndarray:
     return t
 
 
+def joint_face_constants(model) -> np.ndarray:
+    """(n_joints, 3) p_n, p_t [Pa], tan(phi_f) for the contact of each broken joint's two faces.
+
+    The distributed potential pushes two triangles whose shared edge (length L) overlaps
+    by d with about p_n 3 d L (1/h_A + 1/h_B) (phi = 3 x distance / altitude near an
+    edge, both roles), while the intact joint in compression pushes with p_f d. p_n is
+    set so the two agree: without it the faces of a compressed joint that breaks would
+    be pushed apart up to 12x harder than the joint held them, creating energy. p_t
+    keeps its ratio to p_n; the friction angle is the pair's (weaker) phi_f.
+    """
+    from warpfdem.kernels.contact_forces import CT_FRICTION, CT_NORMAL_PENALTY, CT_TANGENTIAL_PENALTY
+
+    h = model.host
+    je = h["joint_edges"]
+    if len(je) == 0:
+        return np.zeros((0, 3))
+    X = h["X"]
+    jn = h["joint_nodes"]
+    L = np.linalg.norm(X[jn[:, 1]] - X[jn[:, 0]], axis=1)
+    area = h["tri_area"]
+    alt_a = 2.0 * area[je[:, 0]] / L
+    alt_b = 2.0 * area[je[:, 2]] / L
+    pf = h["joint_props"][h["joint_prop"], 5]
+    pn = pf / (3.0 * L * (1.0 / alt_a + 1.0 / alt_b))
+    table = contact_table(model)
+    ma, mb = h["tri_material"][je[:, 0]], h["tri_material"][je[:, 2]]
+    ratio = np.maximum(table[ma, CT_TANGENTIAL_PENALTY] / table[ma, CT_NORMAL_PENALTY],
+                       table[mb, CT_TANGENTIAL_PENALTY] / table[mb, CT_NORMAL_PENALTY])
+    mu = np.minimum(table[ma, CT_FRICTION], table[mb, CT_FRICTION])
+    return np.stack([pn, pn * ratio, mu], 1)
+
+
 class Contact:
     """Contact of the active triangles: broad phase, normal force, Coulomb friction with history.
 
@@ -400,6 +449,8 @@ class Contact:
             self.friction_work = wp.zeros(1, dtype=wp.float64)
             self.joint_slip = wp.zeros(max(model.n_joints, 1), dtype=model.scalar)
             self.joint_edges = wp.array(model.host["joint_edges"].reshape(-1, 4), dtype=wp.vec4i)
+            self.joint_constants = wp.array(joint_face_constants(model).reshape(-1, 3),
+                                            dtype=wp.types.vector(3, model.scalar))
         self._alloc_history()
         self._history_capacity = self.bp.capacity
 
@@ -420,9 +471,18 @@ class Contact:
             state.f_contact, self.friction_work])
         if self.model.n_joints:
             wp.launch(self.k.joint_contact, self.model.n_joints, device=self.model.device, inputs=[
-                self.model.X, state.u, state.v, self.model.tri_nodes, self.model.tri_material, self.table,
-                self.joint_edges, state.joint_state, self.joint_slip, self.model.scalar(self.solver.dt),
+                self.model.X, state.u, state.v, self.model.tri_nodes, self.joint_edges, state.joint_state,
+                self.joint_constants, self.joint_slip, self.model.scalar(self.solver.dt),
                 state.f_contact, self.friction_work])
+
+    def safe_steps(self, state, limit: int) -> int:
+        """How many steps the next chunk may take without outrunning the Verlet buffer.
+
+        The travel check runs once here so the current speeds count (a body launched fast
+        is seen before its first chunk), on top of the largest speed of the last chunk.
+        """
+        self.bp.check_travel(state)
+        return self.bp.safe_steps(self.solver.dt, limit)
 
     def refresh(self, state) -> bool:
         """Between chunks: grow the active set after breakage, re-detect when due; True if it re-detected."""

@@ -108,8 +108,9 @@ class Solver:
         """Advance `steps` steps on the device (no blow-up check).
 
         Steps run in chunks of `graph_steps` (one CUDA-graph launch each on CUDA).
-        Between chunks, contact (if any) updates its active set and couples: the only
-        host reads, a few integers.
+        Between chunks, contact (if any) updates its active set and couples and sizes the
+        next chunk so no node can outrun the Verlet buffer: the only host reads, a few
+        numbers.
         """
         if state.model is not self.model:
             raise ConfigError("this State belongs to another Model")
@@ -119,6 +120,8 @@ class Solver:
             n = min(self.graph_steps, steps - done)
             if self.contact is not None:
                 self.contact.refresh(state)
+                # fast fragments: shorter chunks, so that couples are re-detected in time
+                n = self.contact.safe_steps(state, n)
             if self.use_graphs and n == self.graph_steps:
                 graph = self._graphs.get(id(state))
                 if graph is None:
@@ -141,6 +144,7 @@ class Solver:
         if state.initial_energy is None:
             e = self._stored_energies(state)
             state.initial_energy = e["kinetic"] + e["elastic"] + e["joint_elastic"]
+            state.initial_joint_energy = e["joint_elastic"]
 
     def check(self, state):
         """Raise BlowUpError if any node went non-finite or ran away (one host read)."""
@@ -232,19 +236,26 @@ class Solver:
         """Energy accounting [J/m]: stored, dissipated, external work, and the balance error.
 
         balance = initial + external_work - (kinetic + elastic + joint work + damping + contact)
-        where joint work = joint_elastic + fracture (fracture = work absorbed by joints that
-        is no longer recoverable). Kinetic energy counts every node, prescribed ones too
+        where joint work = joint_elastic + fracture (the energy the joints held at the start
+        plus the work done on them since; fracture = the part no longer recoverable).
+        contact_created > 0 flags energy put in by contact (contact work below the friction
+        loss), which the balance cannot show. Kinetic energy counts every node, prescribed ones too
         (the work of their reactions, in external_work, includes accelerating them).
         """
         e = self._stored_energies(state)
         w = state.work.numpy()[: max(self.model.n_work_slots, 1)].sum(0) if self.model.n_work_slots else np.zeros(4)
         e["external_work"] = float(w[W_EXT])
-        e["joint_work"] = float(w[W_JOINT])
-        e["fracture"] = float(w[W_JOINT]) - e["joint_elastic"]
+        e0_joint = getattr(state, "initial_joint_energy", 0.0)
+        # joints hold what they held at the start plus the work done on them since
+        e["joint_work"] = float(w[W_JOINT]) + e0_joint
+        e["fracture"] = e["joint_work"] - e["joint_elastic"]
         e["damping"] = float(w[W_DAMP])
         e["contact_work"] = float(w[W_CONTACT])
         e["friction"] = self.contact.friction_dissipation() if self.contact else 0.0
         e["contact_elastic"] = e["contact_work"] - e["friction"]
+        # a penalty can only give back what it took: contact work below the friction loss
+        # means contact created energy (which the balance, which takes its sign, cannot show)
+        e["contact_created"] = max(0.0, -e["contact_elastic"])
         e["initial"] = state.initial_energy if state.initial_energy is not None else 0.0
         total_in = e["initial"] + e["external_work"]
         total_out = e["kinetic"] + e["elastic"] + e["joint_work"] + e["damping"] + e["contact_work"]

@@ -39,7 +39,8 @@ class State:
             self.clock_time = wp.zeros(1, dtype=wp.float64)
             self.clock_step = wp.zeros(1, dtype=wp.int32)
             self.status = wp.array(np.array([0, STATUS_NO_STEP, -1, 0], np.int32), dtype=wp.int32)
-        self.initial_energy = None  # kinetic + elastic energy before the first step [J/m]
+        self.initial_energy = None  # kinetic + elastic + joint energy before the first step [J/m]
+        self.initial_joint_energy = 0.0  # [J/m], part of initial_energy
 
     @property
     def time(self) -> float:
