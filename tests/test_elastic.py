@@ -164,12 +164,7 @@ def test_jointed_block_stretch_matches_static_prediction(device):
     sigma = 1e6
     model, W, H, ramp = _stretch_scene(device, 10.0, sigma=sigma)
     X = model.host["X"]
-    fixed = {}
-    for n in np.nonzero(model.host["node_bc"])[0]:
-        if model.host["node_bc"][n] & 1:
-            fixed[2 * n] = 0.0
-        if model.host["node_bc"][n] & 2:
-            fixed[2 * n + 1] = 0.0
+    fixed = linear.fixed_dofs(model)
     u_lin = linear.static_solve(model, fixed, linear.edge_load_forces(model))
     E_pred, nu_pred = _apparent_constants(X, u_lin, W, H, sigma)
     E_plane = E / (1 - NU ** 2)
@@ -192,12 +187,7 @@ def test_stiff_joints_recover_continuum_constants(device):
     that solve is the previous test). 3-D recovery: nu = nu'/(1+nu'), E = E'(1-nu^2).
     """
     model, W, H, _ = _stretch_scene(device, 1000.0)
-    fixed = {}
-    for n in np.nonzero(model.host["node_bc"])[0]:
-        if model.host["node_bc"][n] & 1:
-            fixed[2 * n] = 0.0
-        if model.host["node_bc"][n] & 2:
-            fixed[2 * n + 1] = 0.0
+    fixed = linear.fixed_dofs(model)
     u = linear.static_solve(model, fixed, linear.edge_load_forces(model))
     E_app, nu_app = _apparent_constants(model.host["X"], u, W, H, 1e6)
     nu3 = nu_app / (1 + nu_app)

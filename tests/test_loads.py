@@ -98,7 +98,7 @@ def test_point_force_and_traction_match_static_solve(device):
                       program=b.add_program(0.0, 2e-5))
     b.add_edge_traction(lambda P: P[:, 1] > H - 1e-12, (2e5, 0.0), program=b.add_program(0.0, 2e-5))
     model = b.finalize(device, "float64")
-    fixed = {d: 0.0 for n in np.nonzero(model.host["node_bc"])[0] for d in (2 * n, 2 * n + 1)}
+    fixed = linear.fixed_dofs(model)
     u_lin = linear.static_solve(model, fixed, linear.edge_load_forces(model))
     _, st = _relax(model, steps_factor=4.0, alpha=1e5)
     u = st.u.numpy()

@@ -57,6 +57,18 @@ def max_frequency(model) -> float:
     return float(np.sqrt(lam))
 
 
+def fixed_dofs(model) -> dict[int, float]:
+    """{dof: 0.0} for every velocity component the model prescribes (its supports, held still)."""
+    bc = model.host["node_bc"]
+    out = {}
+    for n in np.nonzero(bc)[0]:
+        if bc[n] & 1:
+            out[2 * int(n)] = 0.0
+        if bc[n] & 2:
+            out[2 * int(n) + 1] = 0.0
+    return out
+
+
 def static_solve(model, prescribed: dict[int, float], forces: np.ndarray | None = None) -> np.ndarray:
     """Displacements (n, 2) [m] of the linear static problem K u = f with prescribed dofs.
 

@@ -45,6 +45,9 @@ import traceback
 import numpy as np
 import warp as wp
 
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from benchtools import device_description, git_commit, record_launches, slug, sync, time_once  # noqa: E402
+
 wp.config.log_level = wp.LOG_WARNING
 wp.config.quiet = True
 
@@ -106,16 +109,8 @@ def build(n_target, device, precision, scene, seed=0):
 # ------------------------------------------------------------------------------ timing
 
 
-def sync(device):
-    wp.synchronize_device(device)
 
 
-def time_once(fn, device):
-    sync(device)
-    t0 = time.perf_counter()
-    fn()
-    sync(device)
-    return time.perf_counter() - t0
 
 
 def timed(fn, device, repeats):
@@ -146,20 +141,6 @@ def per_launch(launch, device, target, repeats, cuda):
     return t / (k * unit), k * unit, [s / (k * unit) for s in samples]
 
 
-def record_launches(fn):
-    """The wp.launch calls that fn() makes, recorded instead of launched."""
-    calls = []
-    real = wp.launch
-
-    def fake(kernel, dim=None, inputs=(), outputs=(), device=None, **kw):
-        calls.append(dict(kernel=kernel, dim=dim, inputs=list(inputs), outputs=list(outputs), device=device))
-
-    wp.launch = fake
-    try:
-        fn()
-    finally:
-        wp.launch = real
-    return calls
 
 
 def kname(key):
@@ -227,35 +208,10 @@ def bench_size(n_target, device, precision, scene, args):
 # ------------------------------------------------------------------------------ output
 
 
-def device_description(device):
-    if device.is_cuda:
-        return device.name, dict(arch=getattr(device, "arch", None), sm_count=getattr(device, "sm_count", None),
-                                 total_memory_gib=round(getattr(device, "total_memory", 0) / 2 ** 30, 1))
-    name = platform.processor() or "CPU"
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    name = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    return name, dict(cores=os.cpu_count(), note="Warp's CPU backend runs each launch on one thread")
 
 
-def slug(text):
-    return re.sub(r"[^a-z0-9]+", "-", text.lower()).strip("-")
 
 
-def git_commit():
-    if os.environ.get("BENCH_GIT_COMMIT"):
-        return os.environ["BENCH_GIT_COMMIT"]
-    try:
-        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=HERE, capture_output=True, text=True,
-                             timeout=10)
-        return out.stdout.strip() or None
-    except Exception:
-        return None
 
 
 def markdown(doc):

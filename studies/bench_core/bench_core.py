@@ -44,6 +44,9 @@ import traceback
 import numpy as np
 import warp as wp
 
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from benchtools import device_description, git_commit, kernel_name, record_launches, slug, sync, time_once  # noqa: E402
+
 wp.config.log_level = wp.LOG_WARNING  # no banner, no per-module load lines
 
 import warpfdem as wf
@@ -67,6 +70,9 @@ WIDTH = HEIGHT = 1.0  # [m]
 
 
 # ----------------------------------------------------------------------------- kernels
+
+
+STEP_KERNELS = ("joint_forces", "split_step", "advance_clock")
 
 
 @functools.lru_cache(maxsize=None)
@@ -161,16 +167,8 @@ def build(n_target, device, precision, track_work):
 # ----------------------------------------------------------------------------- timing
 
 
-def sync(device):
-    wp.synchronize_device(device)
 
 
-def time_once(fn, device):
-    sync(device)
-    t0 = time.perf_counter()
-    fn()
-    sync(device)
-    return time.perf_counter() - t0
 
 
 def measure(fn_units, unit_items, device, target, repeats, max_units=None):
@@ -187,21 +185,6 @@ def measure(fn_units, unit_items, device, target, repeats, max_units=None):
     return float(np.median(samples)), k * unit_items, samples
 
 
-def record_launches(solver, state):
-    """The kernel launches of one solver step, recorded instead of launched."""
-    calls = []
-    real = wp.launch
-
-    def fake(kernel, dim=None, inputs=(), outputs=(), device=None, **kw):
-        calls.append(dict(kernel=kernel, dim=dim, inputs=list(inputs), outputs=list(outputs),
-                          device=device))
-
-    wp.launch = fake
-    try:
-        solver._launch_step(state)
-    finally:
-        wp.launch = real
-    return calls
 
 
 def graph_of(device, launch_fn, n):
@@ -263,7 +246,7 @@ def bench_size(n_target, device, precision, args):
                 tri_steps_per_s=nt / t_step, ns_per_tri_step=1e9 * t_step / nt)
 
     # per-kernel breakdown (the kernels of one step, each alone, on a snapshot of the state)
-    calls = record_launches(solver, state)
+    calls = record_launches(lambda: solver._launch_step(state))
     u_save, v_save, jf_save = wp.clone(state.u), wp.clone(state.v), wp.clone(state.joint_force)
     breakdown = []
     for c in calls:
@@ -325,7 +308,7 @@ def bench_size(n_target, device, precision, args):
     joint_bytes = nj * (30 * sb + 24)  # state, nodes, prop; X, u of 4 nodes; damage rw; 4 forces
     model_bytes = dict(reference=ref_bytes, split_step=split_bytes, joint_forces=joint_bytes)
     for b in breakdown:
-        nbytes = model_bytes.get(_kname(b["kernel"]))
+        nbytes = model_bytes.get(kernel_name(b["kernel"], STEP_KERNELS))
         if nbytes:
             b["modelled_bytes"] = nbytes
             b["modelled_GB_per_s"] = nbytes / (b["us_per_launch"] * 1e-6) / 1e9
@@ -339,45 +322,15 @@ def bench_size(n_target, device, precision, args):
     return result
 
 
-def _kname(key):
-    for name in ("joint_forces", "split_step", "advance_clock"):
-        if name in key:
-            return name
-    return key
 
 
 # ----------------------------------------------------------------------------- output
 
 
-def device_description(device):
-    if device.is_cuda:
-        return device.name, dict(arch=getattr(device, "arch", None), sm_count=getattr(device, "sm_count", None),
-                                 total_memory_gib=round(getattr(device, "total_memory", 0) / 2 ** 30, 1))
-    name = platform.processor() or "CPU"
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    name = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    return name, dict(cores=os.cpu_count(), note="Warp's CPU backend runs each launch on one thread")
 
 
-def slug(text):
-    return re.sub(r"[^a-z0-9]+", "-", text.lower()).strip("-")
 
 
-def git_commit():
-    if os.environ.get("BENCH_GIT_COMMIT"):  # set by the caller where the tree has no .git
-        return os.environ["BENCH_GIT_COMMIT"]
-    try:
-        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=HERE, capture_output=True,
-                             text=True, timeout=10)
-        return out.stdout.strip() or None
-    except Exception:
-        return None
 
 
 def fmt_rate(x):
@@ -401,7 +354,7 @@ def markdown(doc):
              "ref [us] | ref tri-steps/s | ratio | joint_forces [us] | split_step [us] | clock [us] | broken |",
              "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in doc["runs"]:
-        bd = {_kname(b["kernel"]): b for b in r["breakdown"]}
+        bd = {kernel_name(b["kernel"], STEP_KERNELS): b for b in r["breakdown"]}
 
         def k(name):
             return f"{bd[name]['us_per_launch']:.3g}" if name in bd else "-"
@@ -416,7 +369,7 @@ def markdown(doc):
               "| precision | triangles | ref GB/s | split_step GB/s | joint_forces GB/s | track_work |",
               "|---|---:|---:|---:|---:|---|"]
     for r in doc["runs"]:
-        bd = {_kname(b["kernel"]): b for b in r["breakdown"]}
+        bd = {kernel_name(b["kernel"], STEP_KERNELS): b for b in r["breakdown"]}
 
         def g(name):
             return f"{bd[name]['modelled_GB_per_s']:.3g}" if name in bd and "modelled_GB_per_s" in bd[name] else "-"

@@ -1,0 +1,80 @@
+"""Helpers shared by the benchmark scripts in studies/: honest timing, launch recording, provenance."""
+import os
+import platform
+import re
+import subprocess
+import time
+
+import warp as wp
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+
+
+def sync(device):
+    wp.synchronize_device(device)
+
+
+def time_once(fn, device):
+    """Wall time [s] of fn() with the device synchronised before and after."""
+    sync(device)
+    t0 = time.perf_counter()
+    fn()
+    sync(device)
+    return time.perf_counter() - t0
+
+
+def record_launches(fn):
+    """The wp.launch calls that fn() makes, recorded instead of launched (to time each kernel alone)."""
+    calls = []
+    real = wp.launch
+
+    def fake(kernel, dim=None, inputs=(), outputs=(), device=None, **kw):
+        calls.append(dict(kernel=kernel, dim=dim, inputs=list(inputs), outputs=list(outputs), device=device))
+
+    wp.launch = fake
+    try:
+        fn()
+    finally:
+        wp.launch = real
+    return calls
+
+
+def kernel_name(key, names):
+    """The first of `names` contained in a kernel's key (keys carry factory and hash parts)."""
+    for name in names:
+        if name in key:
+            return name
+    return key
+
+
+def device_description(device):
+    """(name, details) of a Warp device for the result tables."""
+    if device.is_cuda:
+        return device.name, dict(arch=getattr(device, "arch", None), sm_count=getattr(device, "sm_count", None),
+                                 total_memory_gib=round(getattr(device, "total_memory", 0) / 2 ** 30, 1))
+    name = platform.processor() or "CPU"
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    name = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    return name, dict(cores=os.cpu_count(), note="Warp's CPU backend runs each launch on one thread")
+
+
+def slug(text):
+    return re.sub(r"[^a-z0-9]+", "-", text.lower()).strip("-")
+
+
+def git_commit():
+    """Short commit of the tree (BENCH_GIT_COMMIT where the tree has no .git, e.g. a GPU host)."""
+    if os.environ.get("BENCH_GIT_COMMIT"):
+        return os.environ["BENCH_GIT_COMMIT"]
+    try:
+        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=HERE, capture_output=True, text=True,
+                             timeout=10)
+        return out.stdout.strip() or None
+    except Exception:
+        return None
