@@ -39,6 +39,18 @@ def _render(args):
     return 0
 
 
+def _calibrate(args):
+    from . import calibrate
+
+    res = calibrate.calibrate(args.targets, args.out, device=args.device,
+                              log=lambda msg: print(msg, file=sys.stderr, flush=True))
+    print(f"{res['status']}: {res['simulations']} simulations, {res['wall_seconds']:.0f} s; "
+          f"report {args.out}/report.md, config {args.out}/calibrated.toml")
+    if res["message"]:
+        print(res["message"], file=sys.stderr)
+    return 0 if res["status"] == "converged" else 1
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(prog="warpfdem", description="2-D FDEM simulation of fracturing rock on Warp")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -57,6 +69,12 @@ def main(argv=None):
     ren.add_argument("--out", default=None, help="PNG path")
     ren.add_argument("--animation", default=None, help="also write a GIF of every snapshot here")
     ren.set_defaults(func=_render)
+
+    cal = sub.add_parser("calibrate", help="calibrate the material against laboratory targets (report.md, calibrated.toml)")
+    cal.add_argument("targets", help="TOML targets file ([targets], [specimens], [tolerances], [start], [bounds], ...)")
+    cal.add_argument("--out", required=True, help="output directory")
+    cal.add_argument("--device", default=None, help="cpu | cuda (default: solver.device of the targets file)")
+    cal.set_defaults(func=_calibrate)
 
     args = parser.parse_args(argv)
     try:

@@ -1,0 +1,147 @@
+"""Calibration (spec section 7, issue 6): targets validation and conflicts, the bounded root
+finder, and each step recovering a known parameter on a tiny scene (20 x 40 mm UCS, 20 mm
+BD, element size 4 mm, CPU float32)."""
+import math
+
+import pytest
+
+from warpfdem import calibrate as cal
+from warpfdem.errors import ConfigError
+
+TINY = dict(
+    targets=dict(density=2200.0, youngs_modulus=23e9, poisson_ratio=0.21, ucs=80e6, bd_tensile_strength=6e6),
+    specimens=dict(ucs_width=0.02, ucs_height=0.04, bd_diameter=0.02),
+    mesh=dict(element_size=0.004, seed=1),
+    solver=dict(device="cpu", precision="float32"),
+    calibration=dict(history_points=60, max_evaluations=6, verify_pictures=False),
+)
+
+
+def tiny(**sections):
+    d = {k: dict(v) for k, v in TINY.items()}
+    for k, v in sections.items():
+        d.setdefault(k, {}).update(v)
+    return d
+
+
+# ------------------------------------------------------------------ root finder
+@pytest.mark.parametrize("f, target, x0, bounds, increasing", [
+    (lambda x: x ** 3, 8.0, 1.0, (0.0, 10.0), True),
+    (lambda x: 2.0 * x + 0.3 * math.sin(x), 7.0, 9.0, (0.0, 10.0), True),
+    (lambda x: 1.0 / (1.0 + x), 0.2, 1.0, (0.0, 20.0), False),
+    (lambda x: math.sqrt(x), 3.0, 1.0, (0.0, 20.0), True),
+])
+def test_find_root_recovers_root_within_tolerance(f, target, x0, bounds, increasing):
+    r = cal.find_root(f, target, x0, bounds, rtol=1e-3, max_evals=15, increasing=increasing)
+    assert r.converged, r
+    assert abs(f(r.x) - target) <= 1e-3 * abs(target)
+    assert r.evaluations == len(r.history) <= 15
+
+
+def test_find_root_bounded_and_reports_failure_to_bracket():
+    calls = []
+
+    def f(x):
+        calls.append(x)
+        return x
+
+    r = cal.find_root(f, 20.0, 1.0, (0.0, 10.0), rtol=1e-3, max_evals=8)
+    assert not r.converged and "cannot bracket" in r.message and "upper bound" in r.message
+    assert r.x == 10.0 and len(calls) <= 8
+    r = cal.find_root(lambda x: math.exp(x), 50.0, 0.5, (0.0, 10.0), rtol=1e-9, max_evals=5)
+    assert not r.converged and r.evaluations == 5 and "5 evaluations" in r.message
+
+
+# ------------------------------------------------------------------ targets
+def test_targets_defaults_and_unknown_keys():
+    tg = cal.validate_targets(tiny())
+    assert tg["tolerances"]["ucs"] == 0.03 and tg["targets"]["biaxial"] == []
+    with pytest.raises(ConfigError, match="targets.flexural"):
+        cal.validate_targets(tiny(targets=dict(flexural=1.0)))
+    d = tiny()
+    del d["targets"]["ucs"]
+    with pytest.raises(ConfigError, match="missing required key targets.ucs"):
+        cal.validate_targets(d)
+
+
+@pytest.mark.parametrize("change, names", [
+    (dict(targets=dict(bd_tensile_strength=90e6)), ["targets.bd_tensile_strength", "targets.ucs"]),
+    (dict(targets=dict(poisson_ratio=0.55)), ["targets.poisson_ratio"]),
+    (dict(targets=dict(biaxial=[dict(confining_pressure=5e6, peak=103e6), dict(confining_pressure=10e6, peak=100e6)])),
+     ["targets.biaxial[1].peak", "targets.biaxial[0].peak"]),
+    (dict(targets=dict(biaxial=[dict(confining_pressure=5e6, peak=82e6)])), ["targets.biaxial[0].peak", "targets.ucs"]),
+    (dict(bounds=dict(cohesion=[1e6, 2e6]), start=dict(cohesion=5e6)), ["start.cohesion", "bounds.cohesion"]),
+])
+def test_conflicting_targets_named(change, names):
+    with pytest.raises(ConfigError) as exc:
+        cal.validate_targets(tiny(**change))
+    for n in names:
+        assert n in str(exc.value)
+
+
+def test_envelope_friction_from_targets():
+    bi = [dict(confining_pressure=5e6, peak=103e6), dict(confining_pressure=10e6, peak=126e6)]
+    k = cal.envelope_slope(80e6, bi)
+    assert abs(k - 4.6) < 1e-9
+    s = math.sin(math.radians(cal.friction_from_slope(k)))
+    assert abs((1 + s) / (1 - s) - k) < 1e-9
+
+
+# ------------------------------------------------------------------ steps on a tiny scene
+def test_elastic_step_recovers_input_constants(tmp_path):
+    """Targets = the linear E, nu of known inputs (E = 26 GPa, nu = 0.2); from the targets as start, the step
+    recovers the inputs within its tolerance (the joints' compliance makes them differ from the targets)."""
+    c = cal.Calibrator(cal.validate_targets(tiny()), str(tmp_path))
+    m = c.material(youngs_modulus=26e9, poisson_ratio=0.2)
+    E3, nu3, _, _ = cal.linear_elastic_constants(m, 0.02, 0.04, 0.004, 1)
+    assert E3 < 26e9  # the joints lower E
+    c.elastic_targets = [E3, nu3]
+    c.p.update(youngs_modulus=E3, poisson_ratio=nu3)
+    c.elastic_step()
+    assert abs(c.p["youngs_modulus"] / 26e9 - 1) < 0.01
+    assert abs(c.p["poisson_ratio"] / 0.2 - 1) < 0.01
+    assert c.linear_solves < 30 and not c.sims
+
+
+def test_tensile_step_recovers_ft(tmp_path):
+    c = cal.Calibrator(cal.validate_targets(tiny()), str(tmp_path))
+    target = c.simulate("probe", [("bd", c.material(tensile_strength=5e6), 0.0)])[0]["tensile_strength"]
+    c.tg["targets"]["bd_tensile_strength"] = target
+    c.p["tensile_strength"] = 3e6
+    r = c.tensile_step()
+    assert r.converged
+    assert abs(r.value / target - 1) <= c.tg["tolerances"]["bd_tensile_strength"] / 2
+    assert abs(c.p["tensile_strength"] / 5e6 - 1) < 0.06, r.history
+
+
+def test_compressive_step_recovers_cohesion(tmp_path):
+    c = cal.Calibrator(cal.validate_targets(tiny()), str(tmp_path))
+    c.p["internal_friction_deg"] = 35.0
+    target = c.simulate("probe", [("ucs", c.material(cohesion=20e6), 0.0)])[0]["peak_stress"]
+    c.tg["targets"]["ucs"] = target
+    c.p["cohesion"] = 14e6
+    r = c._ucs_search()
+    assert r.converged
+    assert abs(r.value / target - 1) <= c.tg["tolerances"]["ucs"] / 2
+    assert abs(c.p["cohesion"] / 20e6 - 1) < 0.06, r.history
+
+
+def test_unreachable_target_ends_with_conflict_message(tmp_path):
+    """A BD strength far above what f_t within its bounds can give ends the calibration with status conflict."""
+    d = tiny(bounds=dict(tensile_strength=[1e6, 2e6]), start=dict(tensile_strength=1.5e6))
+    res = cal.calibrate(None, str(tmp_path), data=d)
+    assert res["status"] == "conflict"
+    assert "targets.bd_tensile_strength" in res["message"] and "tensile_strength in [1e+06, 2e+06]" in res["message"]
+    assert res["simulations"] <= 6
+    assert (tmp_path / "report.md").exists() and (tmp_path / "calibrated.toml").exists()
+
+
+def test_cli_conflicting_targets_exit_2(tmp_path, capsys):
+    from warpfdem import cli
+
+    p = tmp_path / "targets.toml"
+    p.write_text("[targets]\ndensity = 2200.0\nyoungs_modulus = 23e9\npoisson_ratio = 0.21\nucs = 80e6\n"
+                 "bd_tensile_strength = 85e6\n")
+    assert cli.main(["calibrate", str(p), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert "targets.bd_tensile_strength" in err and "targets.ucs" in err
