@@ -161,13 +161,23 @@ class ModelBuilder:
             raise ConfigError(f"program {program} is not defined")
 
     # --- build -------------------------------------------------------------------------
-    def finalize(self, device=None, precision: str = "float64") -> "Model":
-        """Build the frozen Model on `device` ("cpu", "cuda", "cuda:0"; None = CUDA if present)."""
+    def finalize(self, device=None, precision: str = "float64", memory_limit=None, contact: bool = True) -> "Model":
+        """Build the frozen Model on `device` ("cpu", "cuda", "cuda:0"; None = CUDA if present).
+
+        Before anything is allocated on the device, the memory the scene will need (Model,
+        State, Solver and, with `contact`, the contact arrays: warpfdem.memory.estimate) is
+        compared with what the device has (or `memory_limit` bytes, or the environment's
+        WARPFDEM_MEMORY_LIMIT); DeviceMemoryError names both if it does not fit.
+        """
+        from .memory import check as check_memory
+
         scalar = scalar_type(precision)
         device = resolve_device(device)
         if not self._bodies:
             raise ConfigError("the scene has no bodies")
-        return Model(_assemble(self), device=device, precision=precision, scalar=scalar)
+        host = _assemble(self)
+        check_memory(host, device, precision, contact=contact, limit=memory_limit)
+        return Model(host, device=device, precision=precision, scalar=scalar)
 
 
 def _assemble(b: ModelBuilder) -> dict:
