@@ -1,4 +1,4 @@
-"""Command line: `warpfdem run CONFIG.toml` and `warpfdem render run.h5`.
+"""Command line: `warpfdem run CONFIG.toml`, `warpfdem run --resume DIR` and `warpfdem render run.h5`.
 
 Every error warpfdem raises on purpose (bad config, bad mesh, unstable step) ends the
 process with exit code 2 and one line on stderr naming the problem.
@@ -18,8 +18,18 @@ def _run(args):
     overrides = list(args.set or [])
     if args.device:
         overrides.append(f'solver.device="{args.device}"')
-    cfg = config.load(args.config, overrides)
-    summary = labtests.run_test(cfg, out_dir=args.out)
+    if args.resume:
+        if args.out:
+            raise config.ConfigError("--resume DIR continues the run in DIR: leave out --out")
+        # the run directory's saved config, unless one is given (it must match the saved one)
+        data = None if args.config else labtests.saved_config(args.resume)
+        cfg = config.load(args.config, overrides, data=data)
+        summary = labtests.run_test(cfg, out_dir=args.resume, resume=True)
+    else:
+        if not args.config:
+            raise config.ConfigError("give a CONFIG file to run (or --resume DIR to continue a run)")
+        cfg = config.load(args.config, overrides)
+        summary = labtests.run_test(cfg, out_dir=args.out)
     shown = {k: v for k, v in summary.items() if k != "config"}
     print(json.dumps(labtests._json_safe(shown), indent=2))
     return 0 if summary["status"].startswith("complete") else 1
@@ -56,7 +66,9 @@ def main(argv=None):
     sub = parser.add_subparsers(dest="command", required=True)
 
     run = sub.add_parser("run", help="run a laboratory test (UCS, BD, biaxial) from a TOML config")
-    run.add_argument("config", help="TOML configuration ([test], [mesh], [material], [solver], [output])")
+    run.add_argument("config", nargs="?", help="TOML configuration ([test], [mesh], [material], [solver], [output])")
+    run.add_argument("--resume", metavar="DIR", default=None,
+                     help="continue the killed run in DIR from its last checkpoint (its saved config unless CONFIG)")
     run.add_argument("--out", default=None, help="run directory (default: output.dir)")
     run.add_argument("--device", default=None, help="cpu | cuda (default: solver.device, auto = CUDA if present)")
     run.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE", help="override a config value")

@@ -103,6 +103,7 @@ SCHEMA = {
         "history_points": (400, _int(10)),  # samples of the curves before the peak (about)
         "pictures": (True, _bool),
         "progress": (True, _bool),
+        "checkpoint_every": (50, _int(0)),  # intervals (history rows) between checkpoints; 0 = none
     },
 }
 

@@ -312,6 +312,13 @@ def recover(path_h5, force: bool = False) -> bool:
     return True
 
 
+def _complete_rows(marker, lengths) -> int:
+    """Rows whose commit marker was written (marker >= 0) and every column holds."""
+    k = min([len(marker)] + list(lengths))
+    bad = np.nonzero(np.asarray(marker)[:k] < 0)[0]
+    return int(bad[0]) if len(bad) else int(k)
+
+
 # ------------------------------------------------------------------------------ writer
 class RunWriter:
     """Writes run.h5 incrementally (see the module docstring); one writer per file.
@@ -320,10 +327,17 @@ class RunWriter:
     arrays, with "plane"); attrs: root attributes (dicts and lists are JSON-encoded);
     history_columns: the history's column names, to create it (and enter SWMR mode) at
     once; xdmf: True = `<stem>.xdmf` beside the file, a path, or False for none.
+
+    append=True reopens an existing run.h5 of the same mesh instead (a resumed run, e.g.
+    after a kill): the dead writer's write mark is cleared, the history is cut back to its
+    first `keep_history` rows and the snapshots to the first `keep_snapshots` (None = every
+    complete one), `attrs` are merged into the root attributes, complete is reset to 0,
+    and the XDMF view is rebuilt from the kept snapshots; appends then continue.
     """
 
     def __init__(self, path_h5, model, attrs: dict | None = None, *, history_columns=None, xdmf=True,
-                 chunk_rows: int = 256):
+                 chunk_rows: int = 256, append: bool = False, keep_history: int | None = None,
+                 keep_snapshots: int | None = None):
         self.path = os.fspath(path_h5)
         self.mesh, self.plane = mesh_arrays(model)
         self.n_nodes = len(self.mesh["points"])
@@ -332,6 +346,16 @@ class RunWriter:
         self.chunk_rows = int(chunk_rows)
         self._lock_fd = None
         self._take_lock()
+        if append:
+            try:
+                self._reopen(attrs, keep_history, keep_snapshots, xdmf)
+            except Exception:
+                if getattr(self, "f", None) is not None:
+                    self.f.close()
+                self._closed = True
+                self._release_lock()
+                raise
+            return
         try:
             self.f = h5py.File(self.path, "w", libver="latest")
         except Exception:
@@ -370,6 +394,60 @@ class RunWriter:
         if xdmf:
             path_x = os.path.splitext(self.path)[0] + ".xdmf" if xdmf is True else os.fspath(xdmf)
             self.xdmf = XdmfSeries(path_x, self.mesh)
+
+    def _reopen(self, attrs, keep_history, keep_snapshots, xdmf):
+        """append=True: reopen, cut back and continue an existing run file (see the class docstring)."""
+        self.f = None
+        if not os.path.isfile(self.path):
+            raise RunFileError(f"{self.path}: no run file to append to")
+        recover(self.path, force=True)  # we hold the writer lock: any earlier writer is gone
+        self.f = f = h5py.File(self.path, "r+", libver="latest")
+        self.swmr = False
+        self._closed = False
+        self._history_cols = None
+        if _decode_attrs(f.attrs).get("format") != FORMAT:
+            raise RunFileError(f"{self.path} is not a warpfdem run file")
+        for k, v in self.mesh.items():
+            if k not in f["mesh"] or not np.array_equal(f["mesh"][k][()], v):
+                raise RunFileError(f"{self.path}: its mesh ({k}) differs from the model's; not appending")
+        hg, sg = f["history"], f["snapshots"]
+        have = _complete_rows(hg[HISTORY_MARKER][()], [len(hg[c]) for c in json.loads(hg.attrs["columns"])]) \
+            if HISTORY_MARKER in hg else 0
+        keep = have if keep_history is None else int(keep_history)
+        if not 0 <= keep <= have:
+            raise RunFileError(f"{self.path}: asked to keep {keep} history rows, it has {have}")
+        if HISTORY_MARKER in hg:
+            self._history_cols = json.loads(hg.attrs["columns"])
+            for c in self._history_cols + [HISTORY_MARKER]:
+                hg[c].resize((keep,))
+        self.n_history = keep
+        have = _complete_rows(sg["step"][()], [len(sg[c]) for c in SNAPSHOT_FIELDS]) if "step" in sg else 0
+        keep = have if keep_snapshots is None else int(keep_snapshots)
+        if not 0 <= keep <= have:
+            raise RunFileError(f"{self.path}: asked to keep {keep} snapshots, it has {have}")
+        if "step" in sg:
+            for c in SNAPSHOT_FIELDS:
+                sg[c].resize(keep, axis=0)
+        self.n_snapshots = keep
+        names = set(json.loads(f.attrs["json_attrs"]))
+        for k, v in dict(attrs or {}, complete=0).items():
+            v, is_json = _encode_attr(v)
+            if k in f.attrs:
+                del f.attrs[k]
+            f.attrs[k] = v
+            names.add(k) if is_json else names.discard(k)
+        f.attrs["json_attrs"] = json.dumps(sorted(names))
+        f.flush()
+        self._maybe_start_swmr()
+        self.xdmf = None
+        if xdmf:
+            path_x = os.path.splitext(self.path)[0] + ".xdmf" if xdmf is True else os.fspath(xdmf)
+            self.xdmf = XdmfSeries(path_x, self.mesh)
+            for i in range(self.n_snapshots):
+                snap = {k: sg[k][i] for k in SNAPSHOT_FIELDS}
+                self.xdmf.add(i, float(snap["time"]), int(snap["step"]), snap["displacement"],
+                              cell_fields(self.mesh, snap, self.plane), write_xml=False)
+            self.xdmf.write()
 
     # --- lock ---------------------------------------------------------------------------
     def _take_lock(self):

@@ -22,6 +22,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from . import checkpoint
 from . import mesh as meshmod
 from . import render
 from .io import RunWriter, read_run, write_history_csv
@@ -33,6 +34,9 @@ from .solver import Solver
 BODY_SPECIMEN = 0
 BODY_BOTTOM = 1
 BODY_TOP = 2
+
+CHECKPOINT_FILE = "checkpoint.npz"  # in the run directory, every output.checkpoint_every intervals
+CONFIG_FILE = "config.json"  # the validated config, saved at the start (what --resume DIR runs)
 
 
 @dataclass
@@ -208,8 +212,49 @@ def write_summary(path, summary):
     os.replace(tmp, path)
 
 
-def run_test(cfg: dict, out_dir: str | None = None, device=None) -> dict:
-    """Run the laboratory test of a validated configuration; returns the summary."""
+def save_config(out_dir, cfg) -> str:
+    """Write the validated config to out_dir/config.json (atomically); returns the path."""
+    path = os.path.join(out_dir, CONFIG_FILE)
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(_json_safe(_config_for_summary(cfg)), f, indent=2)
+    os.replace(tmp, path)
+    return path
+
+
+def saved_config(out_dir) -> dict:
+    """The config a run directory was started with (its config.json), not yet validated."""
+    path = os.path.join(out_dir, CONFIG_FILE)
+    if not os.path.isfile(path):
+        raise ConfigError(f"--resume {out_dir}: no {CONFIG_FILE} there (not a warpfdem run directory?)")
+    with open(path) as f:
+        return json.load(f)
+
+
+#: config keys a resumed run may change (they do not change the result)
+RESUME_MAY_CHANGE = {("solver", "device"), ("output", "dir"), ("output", "pictures"), ("output", "progress"),
+                     ("output", "checkpoint_every")}
+
+
+def _check_resumed_config(out_dir, cfg):
+    from . import config as configmod
+
+    saved = configmod.validate(saved_config(out_dir))
+    for sec, keys in configmod.SCHEMA.items():
+        for key in keys:
+            if (sec, key) not in RESUME_MAY_CHANGE and saved[sec][key] != cfg[sec][key]:
+                raise ConfigError(f"--resume {out_dir}: {sec}.{key} = {cfg[sec][key]!r} differs from the run's "
+                                  f"{saved[sec][key]!r}")
+
+
+def run_test(cfg: dict, out_dir: str | None = None, device=None, resume: bool = False) -> dict:
+    """Run the laboratory test of a validated configuration; returns the summary.
+
+    Every output.checkpoint_every intervals the full state goes to out_dir/checkpoint.npz
+    (warpfdem.checkpoint). resume=True continues the run in out_dir from its checkpoint
+    (run.h5 cut back to the checkpoint's rows and snapshots, then appended to) with the
+    result of a run never interrupted: bit-identical on the CPU.
+    """
     t0 = time.perf_counter()
     out_dir = out_dir or cfg["output"]["dir"]
     os.makedirs(out_dir, exist_ok=True)
@@ -220,6 +265,16 @@ def run_test(cfg: dict, out_dir: str | None = None, device=None) -> dict:
     solver = Solver(model, time_step=sc["time_step"], safety=sc["time_step_safety"],
                     nodal_damping=sc["nodal_damping"], graph_steps=sc["graph_steps"], contact=True)
     state = model.state()
+    ckpt_path = os.path.join(out_dir, CHECKPOINT_FILE)
+    resumed = None
+    if resume:
+        if not os.path.isfile(ckpt_path):
+            raise ConfigError(f"--resume {out_dir}: no {CHECKPOINT_FILE} there (killed before its first "
+                              "checkpoint, or output.checkpoint_every = 0): run it again from the start")
+        _check_resumed_config(out_dir, cfg)
+        resumed = checkpoint.load(ckpt_path, solver, state)
+        t0 -= resumed["wall_seconds"]
+    ckpt_every = cfg["output"]["checkpoint_every"]
     mat = cfg["material_obj"]
     # sampling: about history_points rows up to a peak estimated from the strengths
     strength = mat.tensile_strength if kind == "bd" else 4.0 * mat.cohesion + cfg["test"]["confining_pressure"]
@@ -231,12 +286,20 @@ def run_test(cfg: dict, out_dir: str | None = None, device=None) -> dict:
     summary_base = dict(test=kind, confining_pressure=cfg["test"]["confining_pressure"],
                         time_step=solver.dt, triangles=model.n_triangles, joints=model.n_joints,
                         device=str(model.device), precision=model.precision, config=_config_for_summary(cfg))
-    writer = RunWriter(os.path.join(out_dir, "run.h5"), model, summary_base)
+    if resumed is None:
+        writer = RunWriter(os.path.join(out_dir, "run.h5"), model, summary_base)
+        save_config(out_dir, cfg)
+        if os.path.exists(ckpt_path):  # an earlier run's: it does not belong to this run.h5
+            os.unlink(ckpt_path)
+    else:
+        summary_base["resumed_at_steps"] = resumed["resumed_at_steps"] + [resumed["step"]]
+        writer = RunWriter(os.path.join(out_dir, "run.h5"), model, summary_base, append=True,
+                           keep_history=resumed["n_history"], keep_snapshots=resumed["n_snapshots"])
     summary_path = os.path.join(out_dir, "summary.json")
     # until the run ends, summary.json says it is incomplete (a killed run leaves it so)
     write_summary(summary_path, dict(summary_base, status="incomplete"))
-    rows = []
-    peak = [0.0]
+    rows = list(resumed["rows"]) if resumed else []
+    peak = [max([0.0] + [r["axial_stress"] for r in rows])]
     status = "incomplete"
     progress = cfg["output"]["progress"]
     # on a terminal the line is redrawn every interval; in a log, about 20 lines per run
@@ -268,10 +331,14 @@ def run_test(cfg: dict, out_dir: str | None = None, device=None) -> dict:
         if row["axial_strain"] > tcfg["max_axial_strain"]:
             status = "complete: strain limit"
             return False
+        if ckpt_every and len(rows) % ckpt_every == 0:
+            checkpoint.save(ckpt_path, solver, st, dict(
+                rows=rows, n_history=writer.n_history, n_snapshots=writer.n_snapshots, step=st.step,
+                wall_seconds=time.perf_counter() - t0, resumed_at_steps=summary_base.get("resumed_at_steps", [])))
         return True
 
     try:
-        solver.run(state, sc["max_steps"], interval=interval, callback=on_interval)
+        solver.run(state, sc["max_steps"] - state.step, interval=interval, callback=on_interval)
         if status == "incomplete":
             status = "complete: step limit"
     except BlowUpError as err:

@@ -1,0 +1,261 @@
+"""Checkpoint and resume (issue 7): a resumed run equals the uninterrupted one; a killed run resumes.
+
+(a) direct: run N steps, checkpoint, run M more (A) / fresh scene, solver, state, load,
+    run M (B): bit-identical on the CPU, with contact, broken joints and slip history;
+    dropping the friction history from the checkpoint changes the result (it matters).
+(b) CLI: `warpfdem run` SIGKILLed after a checkpoint, then `warpfdem run --resume DIR`:
+    its history, snapshots and peak equal an uninterrupted run's (CPU, bit-identical).
+(c) repeatability: two runs of one config give identical histories and summaries on the
+    CPU, and checkpointing does not change the result.
+"""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+import warpfdem as wf
+from warpfdem import checkpoint, config, labtests
+from warpfdem.errors import ConfigError
+from warpfdem.io import RunFileError, RunWriter, read_run, read_history_csv
+
+MORTAR = dict(density=2200.0, youngs_modulus=26e9, poisson_ratio=0.2, tensile_strength=6e6, cohesion=22e6,
+              internal_friction_deg=35.0, fracture_friction_deg=30.0, mode1_energy=30.0, mode2_energy=150.0,
+              damping=0.1)
+
+
+def ucs_data(device="cpu", precision="float32", velocity=0.1, **output):
+    """A small UCS run: 20 x 40 mm, element size 5 mm (110 triangles, 122 joints)."""
+    out = dict(pictures=False, progress=False, snapshots=5, history_points=40, checkpoint_every=5)
+    out.update(output)
+    return {"test": dict(kind="ucs", width=0.02, height=0.04, platen_velocity=velocity, platen_friction_deg=5.0),
+            "mesh": dict(element_size=0.005, seed=1), "material": dict(MORTAR),
+            "solver": dict(device=device, precision=precision), "output": out}
+
+
+def dynamic_arrays(solver, state):
+    c = solver.contact
+    out = {k: getattr(state, k).numpy().copy() for k in ("u", "v", "damage", "joint_state", "mode_ratio", "work",
+                                                         "reaction", "clock_time", "clock_step")}
+    if c is not None:
+        out.update(slip=c.slip.numpy().copy(), joint_slip=c.joint_slip.numpy().copy(),
+                   friction_work=c.friction_work.numpy().copy(), couples=c.bp.couple_list.numpy().copy(),
+                   count=c.bp.count.numpy().copy())
+    return out
+
+
+def assert_same(a, b, exact):
+    assert a.keys() == b.keys()
+    for k in a:
+        if exact:
+            assert np.array_equal(a[k], b[k]), f"{k} differs after resume"
+        elif k not in ("couples", "count"):  # CUDA: couple order is not deterministic
+            np.testing.assert_allclose(a[k], b[k], rtol=1e-4, atol=1e-9 * max(1.0, float(np.abs(a[k]).max())),
+                                       err_msg=k)
+
+
+def _scene(cfg, contact=True):
+    scene = labtests.build_scene(cfg)
+    solver = wf.Solver(scene.model, contact=contact)
+    return scene, solver, scene.model.state()
+
+
+@pytest.mark.parametrize("precision", ["float32", "float64"])
+def test_resume_equals_uninterrupted_with_contact_and_broken_joints(device, precision, tmp_path):
+    # platens at 0.4 m/s: joints break by step ~5000 (24 broken, broken faces sliding)
+    cfg = config.validate(ucs_data(device, precision, velocity=0.4))
+    N, M = 5500, 1500
+    _, sol, st = _scene(cfg)
+    sol.run(st, N, interval=500)
+    js = st.joint_state.numpy().copy()  # on the CPU numpy() is a view
+    assert (js > 0).sum() >= 5, "no joints broke before the checkpoint: the test would not exercise them"
+    assert np.any(sol.contact.joint_slip.numpy() != 0), "no broken-joint slip history at the checkpoint"
+    assert np.any(sol.contact.slip.numpy() != 0), "no couple slip history at the checkpoint"
+    path = checkpoint.save(tmp_path / "ck.npz", sol, st, dict(note="here", rows=[dict(a=1.5, b=2)]))
+    assert sorted(os.listdir(tmp_path)) == ["ck.npz"]  # the temporary file is gone
+    sol.run(st, M, interval=500)
+    A = dynamic_arrays(sol, st)
+    assert (A["joint_state"] > 0).sum() > (js > 0).sum(), "no joint broke after the checkpoint"
+
+    # a fresh scene, solver (another couple capacity: re-allocated on load) and state
+    scene, sol2, st2 = _scene(cfg, contact=dict(capacity=64))
+    extra = checkpoint.load(path, sol2, st2)
+    assert extra == dict(note="here", rows=[dict(a=1.5, b=2)])
+    assert st2.step == N and sol2.contact.bp.capacity == sol.contact.bp.capacity
+    sol2.run(st2, M, interval=500)
+    B = dynamic_arrays(sol2, st2)
+    assert_same(A, B, exact=not scene.model.device.is_cuda)
+
+    # control: the same without the friction history gives another result
+    _, sol3, st3 = _scene(cfg)
+    checkpoint.load(path, sol3, st3)
+    sol3.contact.slip.zero_()
+    sol3.contact.joint_slip.zero_()
+    sol3.run(st3, M, interval=500)
+    C = dynamic_arrays(sol3, st3)
+    assert not np.array_equal(A["u"], C["u"]), "the slip history made no difference"
+
+
+def test_resume_without_contact_and_wrong_scene(tmp_path):
+    cfg = config.validate(ucs_data(velocity=0.4))
+    _, sol, st = _scene(cfg, contact=False)
+    sol.run(st, 300, interval=100)
+    path = checkpoint.save(tmp_path / "ck.npz", sol, st)
+    sol.run(st, 200, interval=100)
+    _, sol2, st2 = _scene(cfg, contact=False)
+    assert checkpoint.load(path, sol2, st2) == {}
+    sol2.run(st2, 200, interval=100)
+    assert_same(dynamic_arrays(sol, st), dynamic_arrays(sol2, st2), exact=True)
+    # with contact, or another mesh: refused, naming why
+    _, sol3, st3 = _scene(cfg, contact=True)
+    with pytest.raises(ConfigError, match="without contact"):
+        checkpoint.load(path, sol3, st3)
+    other = config.validate(dict(ucs_data(velocity=0.4), mesh=dict(element_size=0.005, seed=2)))
+    _, sol4, st4 = _scene(other, contact=False)
+    with pytest.raises(ConfigError, match="another scene"):
+        checkpoint.load(path, sol4, st4)
+    with pytest.raises(ConfigError, match="does not exist"):
+        checkpoint.load(tmp_path / "none.npz", sol2, st2)
+
+
+def test_run_writer_append_cuts_back_and_continues(tmp_path):
+    mesh = dict(points=np.zeros((6, 2)), triangles=np.arange(6).reshape(2, 3), plane="strain",
+                joint_nodes=np.array([[0, 1, 4, 3]]), joint_edges=np.array([[0, 0, 1, 0]]))
+    path = tmp_path / "run.h5"
+
+    def snap(w, i):
+        w.write_snapshot(i, 0.1 * i, np.full((6, 2), i, np.float32), np.full((2, 3), i), np.full((1, 3), 0.1 * i),
+                         np.zeros(1), np.zeros(1))
+
+    w = RunWriter(path, mesh, dict(case="a"))
+    for i in range(5):
+        w.append_history(dict(step=i, x=0.5 * i))
+        if i % 2 == 0:
+            snap(w, i)
+    w.f.close()  # ended without close(): complete stays 0
+    w._release_lock()
+    w._closed = True
+    w = RunWriter(path, mesh, dict(case="b"), append=True, keep_history=3, keep_snapshots=1)
+    assert (w.n_history, w.n_snapshots) == (3, 1)
+    for i in range(3, 6):
+        w.append_history(dict(step=i, x=0.5 * i))
+    snap(w, 5)
+    with pytest.raises(RunFileError, match="another process"):
+        RunWriter(path, mesh, append=True)
+    w.close(attrs=dict(summary={"ok": 1}))
+    run = read_run(path)
+    np.testing.assert_array_equal(run.history["step"], np.arange(6))
+    np.testing.assert_array_equal(run.steps, [0, 5])
+    assert run.attrs["case"] == "b" and run.complete and run.attrs["summary"] == {"ok": 1}
+    assert np.all(run.snapshot(1)["displacement"] == 5)
+    bad = dict(mesh, points=np.ones((6, 2)))
+    with pytest.raises(RunFileError, match="mesh"):
+        RunWriter(path, bad, append=True)
+    with pytest.raises(RunFileError, match="keep 9"):
+        RunWriter(path, mesh, append=True, keep_history=9)
+    assert read_run(path).complete  # a refused append leaves the file as it was
+    with pytest.raises(RunFileError, match="no run file"):
+        RunWriter(tmp_path / "none.h5", mesh, append=True)
+
+
+# ------------------------------------------------------------------ lab-test runs (CPU)
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """An uninterrupted run of the small UCS (CPU, float32, checkpoint every 5 rows)."""
+    out = tmp_path_factory.mktemp("reference")
+    summary = labtests.run_test(config.validate(ucs_data()), out_dir=str(out))
+    assert summary["status"] == "complete"
+    return out, summary
+
+
+def _strip(summary):
+    return json.dumps(labtests._json_safe({k: v for k, v in summary.items() if k != "wall_seconds"}))
+
+
+def _toml(data):
+    lines = []
+    for sec, vals in data.items():
+        lines.append(f"[{sec}]")
+        for k, v in vals.items():
+            lines.append(f"{k} = {json.dumps(v)}" if not isinstance(v, bool) else f"{k} = {str(v).lower()}")
+    return "\n".join(lines) + "\n"
+
+
+def test_killed_run_resumes_to_the_uninterrupted_result(reference, tmp_path):
+    ref_dir, ref = reference
+    cfg_path = tmp_path / "ucs.toml"
+    cfg_path.write_text(_toml(ucs_data()))
+    run_dir = tmp_path / "run"
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    p = subprocess.Popen([sys.executable, "-m", "warpfdem.cli", "run", str(cfg_path), "--out", str(run_dir)],
+                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        t_end = time.time() + 120
+        while not (run_dir / labtests.CHECKPOINT_FILE).exists():
+            assert p.poll() is None, f"the run ended before its first checkpoint: {p.stderr.read()}"
+            assert time.time() < t_end, "no checkpoint after 120 s"
+            time.sleep(0.02)
+        time.sleep(0.3)  # a few rows past the checkpoint: the resume must cut them back
+    finally:
+        p.send_signal(signal.SIGKILL)
+        p.wait()
+    assert p.returncode == -signal.SIGKILL
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["status"] == "incomplete"
+    killed = read_run(run_dir / "run.h5")  # readable, every flushed row
+    ck = checkpoint.read_extra(run_dir / labtests.CHECKPOINT_FILE)
+    assert len(killed.history["step"]) >= ck["n_history"] == len(ck["rows"]) > 0
+    assert killed.n_snapshots >= ck["n_snapshots"]
+    assert not killed.complete
+
+    r = subprocess.run([sys.executable, "-m", "warpfdem.cli", "run", "--resume", str(run_dir)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert out["status"] == "complete" and out["resumed_at_steps"] == [ck["step"]]
+    assert out["peak_stress"] == ref["peak_stress"]  # bit-identical on the CPU
+    got = json.loads((run_dir / "summary.json").read_text())
+    want = json.loads((ref_dir / "summary.json").read_text())
+    for k in ("peak_stress", "peak_strain", "youngs_modulus", "poisson_ratio", "broken_joints", "crack_length",
+              "steps", "simulated_time", "energy_balance_error"):
+        assert got[k] == want[k], k
+    assert (run_dir / "history.csv").read_text() == (ref_dir / "history.csv").read_text()
+    a, b = read_run(ref_dir / "run.h5"), read_run(run_dir / "run.h5")
+    assert b.complete and a.history.keys() == b.history.keys()
+    for k in a.history:
+        assert np.array_equal(a.history[k], b.history[k]), k
+    np.testing.assert_array_equal(a.steps, b.steps)
+    for i in range(a.n_snapshots):
+        for k in ("displacement", "stress", "damage", "joint_state"):
+            assert np.array_equal(a.snapshot(i)[k], b.snapshot(i)[k]), (i, k)
+    # a changed config is refused
+    r = subprocess.run([sys.executable, "-m", "warpfdem.cli", "run", "--resume", str(run_dir),
+                        "--set", "test.platen_velocity=0.2"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "test.platen_velocity" in r.stderr
+
+
+def test_resume_needs_a_checkpoint(tmp_path):
+    cfg = config.validate(ucs_data())
+    with pytest.raises(ConfigError, match="no checkpoint.npz"):
+        labtests.run_test(cfg, out_dir=str(tmp_path), resume=True)
+    from warpfdem import cli
+
+    assert cli.main(["run", "--resume", str(tmp_path / "nothing")]) == 2
+
+
+def test_two_runs_are_identical_and_checkpoints_do_not_perturb(reference, tmp_path):
+    ref_dir, ref = reference
+    again = labtests.run_test(config.validate(ucs_data()), out_dir=str(tmp_path / "again"))
+    assert _strip(again) == _strip(ref)
+    assert (tmp_path / "again" / "history.csv").read_text() == (ref_dir / "history.csv").read_text()
+    off = labtests.run_test(config.validate(ucs_data(checkpoint_every=0)), out_dir=str(tmp_path / "off"))
+    assert not (tmp_path / "off" / labtests.CHECKPOINT_FILE).exists()
+    assert (ref_dir / labtests.CHECKPOINT_FILE).exists()
+    h_ref, h_off = read_history_csv(ref_dir / "history.csv"), read_history_csv(tmp_path / "off" / "history.csv")
+    for k in h_ref:
+        assert np.array_equal(h_ref[k], h_off[k]), k
+    assert off["peak_stress"] == ref["peak_stress"]
