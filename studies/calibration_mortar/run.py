@@ -10,18 +10,25 @@ import sys
 
 from warpfdem import calibrate
 
-here = os.path.dirname(os.path.abspath(__file__))
-ap = argparse.ArgumentParser()
-ap.add_argument("--device", default=None)
-ap.add_argument("--out", default=os.path.join(here, "out"))
-args = ap.parse_args()
-res = calibrate.calibrate(os.path.join(here, "targets.toml"), args.out, device=args.device,
-                          log=lambda m: print(m, file=sys.stderr, flush=True))
-print(f"{res['status']}: {res['simulations']} simulations + {res['linear_solves']} linear solves, "
-      f"{res['wall_seconds']:.0f} s. {res['message']}")
-if res["verification"]:
-    for row in res["verification"]["table"]:
-        print(f"  {row['label']:<40s} target {row['target'] / row['unit']:9.4f}  simulated "
-              f"{row['simulated'] / row['unit']:9.4f}  error {row['error'] * 100:+6.2f} %")
-    print(f"  BD central share {res['verification']['central_share']:.2f}")
-sys.exit(0 if res["status"] == "converged" else 1)
+
+
+def main():
+    here = os.path.dirname(os.path.abspath(__file__))
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--device", default=None)
+    ap.add_argument("--out", default=os.path.join(here, "out"))
+    args = ap.parse_args()
+    res = calibrate.calibrate(os.path.join(here, "targets.toml"), args.out, device=args.device,
+                              log=lambda m: print(m, file=sys.stderr, flush=True))
+    print(f"{res['status']}: {res['simulations']} simulations + {res['linear_solves']} linear solves, "
+          f"{res['wall_seconds']:.0f} s. {res['message']}")
+    if res["verification"]:
+        for row in res["verification"]["table"]:
+            print(f"  {row['label']:<40s} target {row['target'] / row['unit']:9.4f}  simulated "
+                  f"{row['simulated'] / row['unit']:9.4f}  error {row['error'] * 100:+6.2f} %")
+        print(f"  BD central share {res['verification']['central_share']:.2f}")
+    sys.exit(0 if res["status"] == "converged" else 1)
+
+
+if __name__ == "__main__":  # the calibration's worker processes import this file: run only here
+    main()
