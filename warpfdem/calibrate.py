@@ -143,28 +143,7 @@ def load_targets(path: str | None = None, data: dict | None = None) -> dict:
 
 
 def validate_targets(data: dict) -> dict:
-    data = copy.deepcopy(data)
-    out = {}
-    for section in data:
-        if section not in TARGETS_SCHEMA:
-            raise ConfigError(f"unknown section [{section}] (known: {', '.join(TARGETS_SCHEMA)})")
-        if not isinstance(data[section], dict):
-            raise ConfigError(f"[{section}] must be a table")
-    for section, keys in TARGETS_SCHEMA.items():
-        given = data.get(section, {})
-        for key in given:
-            if key not in keys:
-                raise ConfigError(f"unknown key {section}.{key} (known: {', '.join(keys)})")
-        sec = {}
-        for key, (default, check) in keys.items():
-            name = f"{section}.{key}"
-            if key in given:
-                sec[key] = check(name, given[key]) if check else given[key]
-            elif default is REQUIRED:
-                raise ConfigError(f"missing required key {name}")
-            else:
-                sec[key] = copy.deepcopy(default)
-        out[section] = sec
+    out = configmod.validate_sections(copy.deepcopy(data), TARGETS_SCHEMA)
     t = out["targets"]
     # biaxial list
     bi = []

@@ -141,14 +141,19 @@ def load(path: str | None = None, overrides=(), data: dict | None = None) -> dic
     return validate(data)
 
 
-def validate(data: dict) -> dict:
-    out = {}
+def validate_sections(data: dict, schema: dict) -> dict:
+    """Check `data` against a {section: {key: (default, check)}} schema; fill defaults.
+
+    Unknown sections and keys, missing required keys and failed checks raise ConfigError
+    naming `section.key`. Shared by run configs and calibration targets.
+    """
     for section in data:
-        if section not in SCHEMA:
-            raise ConfigError(f"unknown section [{section}] (known: {', '.join(SCHEMA)})")
+        if section not in schema:
+            raise ConfigError(f"unknown section [{section}] (known: {', '.join(schema)})")
         if not isinstance(data[section], dict):
             raise ConfigError(f"[{section}] must be a table")
-    for section, keys in SCHEMA.items():
+    out = {}
+    for section, keys in schema.items():
         given = data.get(section, {})
         for key in given:
             if key not in keys:
@@ -157,13 +162,17 @@ def validate(data: dict) -> dict:
         for key, (default, check) in keys.items():
             name = f"{section}.{key}"
             if key in given:
-                v = given[key]
-                sec[key] = check(name, v) if check else v
+                sec[key] = check(name, given[key]) if check else given[key]
             elif default is REQUIRED:
                 raise ConfigError(f"missing required key {name}")
             else:
-                sec[key] = default
+                sec[key] = copy.deepcopy(default)
         out[section] = sec
+    return out
+
+
+def validate(data: dict) -> dict:
+    out = validate_sections(data, SCHEMA)
     try:
         out["material_obj"] = Material(**out["material"])
     except ConfigError as exc:
