@@ -76,6 +76,16 @@ def make_contact_forces(scalar):
         wb2 = wp.length(fb2)
         sa = wa0 + wa1 + wa2
         sb = wb0 + wb1 + wb2
+        if not (sa > S(0.0) and sb > S(0.0)):
+            # in float32 one side's nodal forces can underflow while the other's do not
+            # (a grazing touch): normal forces only, no friction weights to divide by
+            wp.atomic_add(f_contact, a[0], fa0)
+            wp.atomic_add(f_contact, a[1], fa1)
+            wp.atomic_add(f_contact, a[2], fa2)
+            wp.atomic_add(f_contact, b[0], fb0)
+            wp.atomic_add(f_contact, b[1], fb1)
+            wp.atomic_add(f_contact, b[2], fb2)
+            return S(0.0)
         va = (v[a[0]] * wa0 + v[a[1]] * wa1 + v[a[2]] * wa2) / sa
         vb = (v[b[0]] * wb0 + v[b[1]] * wb1 + v[b[2]] * wb2) / sb
         trial = slip + wp.dot(va - vb, t) * dt
