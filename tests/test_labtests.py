@@ -161,3 +161,20 @@ def test_biaxial_peak_increases_with_confinement(device, tmp_path):
         cfg = cfg_for(kind, device, confining_pressure=p)
         peaks.append(labtests.run_test(cfg, out_dir=str(tmp_path / f"p{p:g}"))["peak_stress"])
     assert peaks[1] > peaks[0] + 2 * 2e6 and peaks[2] > peaks[1] + 2 * 3e6, peaks
+
+
+@pytest.mark.parametrize("example", ["ucs", "bd", "biaxial"])
+def test_examples_start_cleanly(example):
+    """Each shipped example config validates, builds and runs its first 400 steps finite (float32, CPU).
+
+    (examples/biaxial.toml once produced NaN at step 32: a grazing platen contact in float32.)
+    """
+    import os
+
+    path = os.path.join(os.path.dirname(__file__), "..", "examples", f"{example}.toml")
+    cfg = config.load(path, ['solver.device="cpu"'])
+    scene = labtests.build_scene(cfg)
+    sol = wf.Solver(scene.model, contact=True)
+    st = scene.model.state()
+    sol.run(st, 400, interval=100)
+    assert np.isfinite(st.u.numpy()).all()
