@@ -24,7 +24,9 @@ class Solver:
     nodal_damping: mass-proportional damping alpha [1/s] (force -alpha m v), optional;
         the element viscous stress (material.damping) is the default damping.
     track_work: accumulate the work of every force group each step (energy balance).
-    graph_steps: steps captured per CUDA graph launch (CUDA only).
+    graph_steps: steps captured per graph launch.
+    use_graphs: capture the steps into graphs; None = on CUDA only (True also works on the
+        CPU, where Warp >= 1.19 replays captured launches; tests use it to check capture).
     allow_unstable_time_step: test-only override that accepts dt above the limit.
     contact: False (no contact), True, or a dict of warpfdem.contact.Contact options
         (buffer [m], capacity). Only triangles with a free edge take part.
@@ -32,7 +34,7 @@ class Solver:
 
     def __init__(self, model, time_step: float | None = None, safety: float = DEFAULT_SAFETY,
                  nodal_damping: float = 0.0, track_work: bool = True, graph_steps: int = 50,
-                 allow_unstable_time_step: bool = False, use_graphs: bool = True, contact=False):
+                 allow_unstable_time_step: bool = False, use_graphs: bool | None = None, contact=False):
         if not (0 < safety <= 1):
             raise ConfigError(f"solver.time_step_safety = {safety!r}: must be in (0, 1]")
         if not (nodal_damping >= 0 and math.isfinite(nodal_damping)):
@@ -62,8 +64,9 @@ class Solver:
         self.nodal_damping = float(nodal_damping)
         self.track_work = bool(track_work)
         self.graph_steps = int(graph_steps)
-        self.use_graphs = use_graphs and model.device.is_cuda
+        self.use_graphs = model.device.is_cuda if use_graphs is None else bool(use_graphs)
         self._graphs = {}
+        self.graph_replays = 0  # chunks run by replaying a captured graph
 
     # --- the step -------------------------------------------------------------------------
     def _launch_step(self, st):
@@ -130,6 +133,7 @@ class Solver:
                             self._launch_step(state)
                     graph = self._graphs[id(state)] = cap.graph
                 wp.capture_launch(graph)
+                self.graph_replays += 1
             else:
                 for _ in range(n):
                     self._launch_step(state)
