@@ -220,6 +220,14 @@ def make_contact_geometry(scalar):
         return -j[0] * g, -j[1] * g, j[2] * g, j[3] * g, j[4] * g
 
     @wp.func
+    def edges_inside(a0: V, a1: V, a2: V, b0: V, b1: V, b2: V, p_n: scalar):
+        """Line loads of triangle A's three edges inside B: forces on A's nodes, then the reactions on B's."""
+        fa0, fa1, r0, r1, r2 = edge_forces(a0, a1, b0, b1, b2, p_n)
+        g1, g2, q0, q1, q2 = edge_forces(a1, a2, b0, b1, b2, p_n)
+        h2, h0, s0, s1, s2 = edge_forces(a2, a0, b0, b1, b2, p_n)
+        return fa0 + h0, fa1 + g1, g2 + h2, r0 + q0 + s0, r1 + q1 + s1, r2 + q2 + s2
+
+    @wp.func
     def pair_forces(xc0: V, xc1: V, xc2: V, xt0: V, xt1: V, xt2: V, p_n: scalar):
         # local origin: the target's first vertex (no cancellation in float32)
         c0 = xc0 - xt0
@@ -229,46 +237,10 @@ def make_contact_geometry(scalar):
         t1 = xt1 - xt0
         t2 = xt2 - xt0
 
-        # contactor edges inside the target (potential of the target)
-        a0, a1, b0, b1, b2 = edge_forces(c0, c1, t0, t1, t2, p_n)
-        fc0 = a0
-        fc1 = a1
-        ft0 = b0
-        ft1 = b1
-        ft2 = b2
-        a1, a2, b0, b1, b2 = edge_forces(c1, c2, t0, t1, t2, p_n)
-        fc1 = fc1 + a1
-        fc2 = a2
-        ft0 = ft0 + b0
-        ft1 = ft1 + b1
-        ft2 = ft2 + b2
-        a2, a0, b0, b1, b2 = edge_forces(c2, c0, t0, t1, t2, p_n)
-        fc2 = fc2 + a2
-        fc0 = fc0 + a0
-        ft0 = ft0 + b0
-        ft1 = ft1 + b1
-        ft2 = ft2 + b2
-
-        # target edges inside the contactor (potential of the contactor)
-        e0, e1, d0, d1, d2 = edge_forces(t0, t1, c0, c1, c2, p_n)
-        ft0 = ft0 + e0
-        ft1 = ft1 + e1
-        fc0 = fc0 + d0
-        fc1 = fc1 + d1
-        fc2 = fc2 + d2
-        e1, e2, d0, d1, d2 = edge_forces(t1, t2, c0, c1, c2, p_n)
-        ft1 = ft1 + e1
-        ft2 = ft2 + e2
-        fc0 = fc0 + d0
-        fc1 = fc1 + d1
-        fc2 = fc2 + d2
-        e2, e0, d0, d1, d2 = edge_forces(t2, t0, c0, c1, c2, p_n)
-        ft2 = ft2 + e2
-        ft0 = ft0 + e0
-        fc0 = fc0 + d0
-        fc1 = fc1 + d1
-        fc2 = fc2 + d2
-        return fc0, fc1, fc2, ft0, ft1, ft2
+        # contactor edges inside the target (potential of the target), then the roles swapped
+        fc0, fc1, fc2, ft0, ft1, ft2 = edges_inside(c0, c1, c2, t0, t1, t2, p_n)
+        gt0, gt1, gt2, gc0, gc1, gc2 = edges_inside(t0, t1, t2, c0, c1, c2, p_n)
+        return fc0 + gc0, fc1 + gc1, fc2 + gc2, ft0 + gt0, ft1 + gt1, ft2 + gt2
 
     @wp.kernel(enable_backward=False, module="unique")
     def pair_forces_kernel(
