@@ -76,33 +76,30 @@ def make_contact_forces(scalar):
         wb2 = wp.length(fb2)
         sa = wa0 + wa1 + wa2
         sb = wb0 + wb1 + wb2
-        if not (sa > S(0.0) and sb > S(0.0)):
-            # in float32 one side's nodal forces can underflow while the other's do not
-            # (a grazing touch): normal forces only, no friction weights to divide by
-            wp.atomic_add(f_contact, a[0], fa0)
-            wp.atomic_add(f_contact, a[1], fa1)
-            wp.atomic_add(f_contact, a[2], fa2)
-            wp.atomic_add(f_contact, b[0], fb0)
-            wp.atomic_add(f_contact, b[1], fb1)
-            wp.atomic_add(f_contact, b[2], fb2)
-            return S(0.0)
-        va = (v[a[0]] * wa0 + v[a[1]] * wa1 + v[a[2]] * wa2) / sa
-        vb = (v[b[0]] * wb0 + v[b[1]] * wb1 + v[b[2]] * wb2) / sb
-        trial = slip + wp.dot(va - vb, t) * dt
-        cap = mu * nN
-        ft = -pt * trial
-        if wp.abs(ft) > cap:
-            ft = -wp.sign(trial) * cap
-            new = wp.sign(trial) * cap / pt
-            wp.atomic_add(friction_work, 0, wp.float64(cap) * wp.float64(wp.abs(trial - new)))
-            trial = new
-        Ft = t * ft
-        wp.atomic_add(f_contact, a[0], fa0 + Ft * (wa0 / sa))
-        wp.atomic_add(f_contact, a[1], fa1 + Ft * (wa1 / sa))
-        wp.atomic_add(f_contact, a[2], fa2 + Ft * (wa2 / sa))
-        wp.atomic_add(f_contact, b[0], fb0 - Ft * (wb0 / sb))
-        wp.atomic_add(f_contact, b[1], fb1 - Ft * (wb1 / sb))
-        wp.atomic_add(f_contact, b[2], fb2 - Ft * (wb2 / sb))
+        # friction only where both sides carry weight: in float32 one side's nodal forces can
+        # underflow while the other's do not (a grazing touch), and the weights divide by sb
+        Fa = V(S(0.0), S(0.0))
+        Fb = V(S(0.0), S(0.0))
+        trial = S(0.0)
+        if sa > S(0.0) and sb > S(0.0):
+            va = (v[a[0]] * wa0 + v[a[1]] * wa1 + v[a[2]] * wa2) / sa
+            vb = (v[b[0]] * wb0 + v[b[1]] * wb1 + v[b[2]] * wb2) / sb
+            trial = slip + wp.dot(va - vb, t) * dt
+            cap = mu * nN
+            ft = -pt * trial
+            if wp.abs(ft) > cap:
+                ft = -wp.sign(trial) * cap
+                new = wp.sign(trial) * cap / pt
+                wp.atomic_add(friction_work, 0, wp.float64(cap) * wp.float64(wp.abs(trial - new)))
+                trial = new
+            Fa = t * (ft / sa)
+            Fb = t * (ft / sb)
+        wp.atomic_add(f_contact, a[0], fa0 + Fa * wa0)
+        wp.atomic_add(f_contact, a[1], fa1 + Fa * wa1)
+        wp.atomic_add(f_contact, a[2], fa2 + Fa * wa2)
+        wp.atomic_add(f_contact, b[0], fb0 - Fb * wb0)
+        wp.atomic_add(f_contact, b[1], fb1 - Fb * wb1)
+        wp.atomic_add(f_contact, b[2], fb2 - Fb * wb2)
         return trial
 
     @wp.kernel(enable_backward=False, module="unique")

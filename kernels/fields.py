@@ -4,7 +4,7 @@ import types
 
 import warp as wp
 
-from .cst import MAT_DENSITY, MAT_LAMBDA, MAT_MU, make_cst
+from .cst import MAT_LAMBDA, MAT_MU, make_cst
 
 
 def make_fields(scalar):

@@ -78,3 +78,31 @@ def git_commit():
         return out.stdout.strip() or None
     except Exception:
         return None
+
+
+def write_results(doc, out_dir, merge, sort_key, markdown):
+    """Write <device>-<date>.json and .md into out_dir; returns (json path, markdown text).
+
+    An earlier file of the same device and date is merged in: merge(old, doc) keeps the
+    old runs this run did not redo (each benchmark knows what "the same run" means).
+    """
+    import json
+
+    os.makedirs(out_dir, exist_ok=True)
+    base = f"{'cpu' if doc['device_kind'] == 'cpu' else slug(doc['device'])}-{doc['date']}"
+    path = os.path.join(out_dir, base + ".json")
+    if os.path.exists(path):
+        try:
+            with open(path) as f:
+                old = json.load(f)
+            if old.get("device") == doc["device"]:
+                merge(old, doc)
+        except (OSError, ValueError, KeyError):
+            pass
+    doc["runs"].sort(key=sort_key)
+    with open(path, "w") as f:
+        json.dump(doc, f, indent=1)
+    md = markdown(doc)
+    with open(os.path.join(out_dir, base + ".md"), "w") as f:
+        f.write(md)
+    return path, md

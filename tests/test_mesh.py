@@ -333,7 +333,7 @@ def test_bad_meshes_named():
     # zero area: a flat triangle glued on the top edge, collinear nodes
     pts = np.vstack([m.points, [[0.5, 1.0]]])
     t = np.vstack([m.triangles, [[12, 13, 16]]])  # nodes 12=(0,1), 13=(1/3,1)
-    msg = raises(M.TriMesh(pts, t), "zero-area", "triangle 18", "centroid (0.277778, 1)")
+    raises(M.TriMesh(pts, t), "zero-area", "triangle 18", "centroid (0.277778, 1)")
     # merging two nodes 1e-12 apart collapses the triangle that uses both
     pts = np.vstack([m.points, [[1.0, 1.0 + 1e-12], [1.5, 1.5]]])
     t = np.vstack([m.triangles, [[15, 17, 16]]])

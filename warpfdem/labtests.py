@@ -304,7 +304,6 @@ def run_test(cfg: dict, out_dir: str | None = None, device=None, resume: bool = 
     progress = cfg["output"]["progress"]
     # on a terminal the line is redrawn every interval; in a log, about 20 lines per run
     progress_every = 1 if sys.stderr.isatty() else max(1, cfg["output"]["history_points"] // 20)
-    after_peak_seen = [True]
     tcfg = cfg["test"]
     snap_every = max(1, int(math.ceil(2.0 * steps_est / interval / max(n_snap, 1)))) if n_snap else 0
 
@@ -316,7 +315,7 @@ def run_test(cfg: dict, out_dir: str | None = None, device=None, resume: bool = 
         if snap_every and (len(rows) % snap_every == 0):
             writer.write_state(st, solver)
         peak[0] = max(peak[0], row["axial_stress"])
-        if progress and (len(rows) % progress_every == 0 or not after_peak_seen[0]):
+        if progress and len(rows) % progress_every == 0:
             el = time.perf_counter() - t0
             frac = min(1.0, st.step / max(steps_est * 2, 1))
             eta = el * (1 - frac) / max(frac, 1e-9)

@@ -592,6 +592,22 @@ def _finish(pts, tri, material, body):
     return m
 
 
+def _mesh_outline(name, what, outline, h, seed):
+    """Mesh the plane surface bounded by the curves outline(gmsh.model.geo) returns; (points, triangles)."""
+    with _gmsh_model(name) as gmsh:
+        try:
+            g = gmsh.model.geo
+            g.addPlaneSurface([g.addCurveLoop(outline(g))])
+            g.synchronize()
+            _size_field(gmsh, h, seed)
+            gmsh.model.mesh.generate(2)
+            return _extract(gmsh, what)
+        except MeshError:
+            raise
+        except Exception as exc:
+            raise MeshError(f"gmsh failed to mesh the {what}: {exc}") from None
+
+
 def rectangle(width, height, element_size, seed=0, origin=(0.0, 0.0), material=0, body=0
               ) -> TriMesh:
     """Unstructured triangles of [x0, x0+width] x [y0, y0+height] (gmsh Frontal-Delaunay).
@@ -611,22 +627,13 @@ def rectangle(width, height, element_size, seed=0, origin=(0.0, 0.0), material=0
     material, body = _int_arg("material", material), _int_arg("body", body)
     _check_size("rectangle", w * hgt, h)
     what = f"rectangle {w:g} x {hgt:g} m, element_size {h:g} m"
-    with _gmsh_model("rectangle") as gmsh:
-        try:
-            g = gmsh.model.geo
-            # mesh in local coordinates (origin at the corner), shift afterwards exactly
-            corners = [(0.0, 0.0), (w, 0.0), (w, hgt), (0.0, hgt)]
-            p = [g.addPoint(x, y, 0.0, h) for x, y in corners]
-            lines = [g.addLine(p[k], p[(k + 1) % 4]) for k in range(4)]
-            g.addPlaneSurface([g.addCurveLoop(lines)])
-            g.synchronize()
-            _size_field(gmsh, h, seed)
-            gmsh.model.mesh.generate(2)
-            pts, tri = _extract(gmsh, what)
-        except MeshError:
-            raise
-        except Exception as exc:
-            raise MeshError(f"gmsh failed to mesh the {what}: {exc}") from None
+    def outline(g):
+        # mesh in local coordinates (origin at the corner), shift afterwards exactly
+        corners = [(0.0, 0.0), (w, 0.0), (w, hgt), (0.0, hgt)]
+        p = [g.addPoint(x, y, 0.0, h) for x, y in corners]
+        return [g.addLine(p[k], p[(k + 1) % 4]) for k in range(4)]
+
+    pts, tri = _mesh_outline("rectangle", what, outline, h, seed)
     # snap the sides exactly (gmsh puts them there up to round-off)
     for col, val in ((0, 0.0), (0, w), (1, 0.0), (1, hgt)):
         pts[np.abs(pts[:, col] - val) <= 1e-9 * h, col] = val
@@ -651,22 +658,13 @@ def disc(diameter, element_size, seed=0, center=(0.0, 0.0), material=0, body=0) 
     R = 0.5 * dia
     _check_size("disc", np.pi * R * R, h)
     what = f"disc of diameter {dia:g} m, element_size {h:g} m"
-    with _gmsh_model("disc") as gmsh:
-        try:
-            g = gmsh.model.geo
-            c = g.addPoint(0.0, 0.0, 0.0, h)
-            ang = np.arange(4) * 0.5 * np.pi
-            p = [g.addPoint(R * np.cos(t), R * np.sin(t), 0.0, h) for t in ang]
-            arcs = [g.addCircleArc(p[k], c, p[(k + 1) % 4]) for k in range(4)]
-            g.addPlaneSurface([g.addCurveLoop(arcs)])
-            g.synchronize()
-            _size_field(gmsh, h, seed)
-            gmsh.model.mesh.generate(2)
-            pts, tri = _extract(gmsh, what)
-        except MeshError:
-            raise
-        except Exception as exc:
-            raise MeshError(f"gmsh failed to mesh the {what}: {exc}") from None
+    def outline(g):
+        c = g.addPoint(0.0, 0.0, 0.0, h)
+        ang = np.arange(4) * 0.5 * np.pi
+        p = [g.addPoint(R * np.cos(t), R * np.sin(t), 0.0, h) for t in ang]
+        return [g.addCircleArc(p[k], c, p[(k + 1) % 4]) for k in range(4)]
+
+    pts, tri = _mesh_outline("disc", what, outline, h, seed)
     m, _ = check_and_repair(TriMesh(pts, tri))  # drops the unused centre node
     bnd = boundary_edges(m)
     on = np.unique(m.triangles[bnd[:, 0], bnd[:, 1]])

@@ -8,7 +8,7 @@ Node and triangle layout (chosen for the step kernels):
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np

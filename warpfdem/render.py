@@ -595,8 +595,6 @@ def stress_strain_png(history, path, x="axial_strain", y="axial_stress", extra=N
 
     history: dict of columns (read_run(...).history), a list of row dicts, or a Run.
     """
-    import matplotlib
-
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 

@@ -36,8 +36,6 @@ import json
 import math
 import os
 import platform
-import re
-import subprocess
 import sys
 import time
 import traceback
@@ -46,7 +44,8 @@ import numpy as np
 import warp as wp
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from benchtools import device_description, git_commit, record_launches, slug, sync, time_once  # noqa: E402
+import benchtools  # noqa: E402
+from benchtools import device_description, git_commit, record_launches, sync, time_once  # noqa: E402
 
 wp.config.log_level = wp.LOG_WARNING
 wp.config.quiet = True
@@ -257,28 +256,16 @@ def markdown(doc):
     return "\n".join(lines) + "\n"
 
 
+def _merge(old, doc):
+    new = {(r["precision"], r["scene"]) for r in doc["runs"]}
+    doc["runs"] = [r for r in old.get("runs", []) if (r["precision"], r["scene"]) not in new] + doc["runs"]
+    doc["command"] = "; ".join(c for c in (old.get("command"), doc["command"]) if c)
+    doc["wall_seconds"] = round(old.get("wall_seconds", 0) + doc["wall_seconds"], 1)
+
+
 def write_results(doc, out_dir):
-    os.makedirs(out_dir, exist_ok=True)
-    base = f"{'cpu' if doc['device_kind'] == 'cpu' else slug(doc['device'])}-{doc['date']}"
-    path = os.path.join(out_dir, base + ".json")
-    if os.path.exists(path):
-        try:
-            with open(path) as f:
-                old = json.load(f)
-            if old.get("device") == doc["device"]:
-                new = {(r["precision"], r["scene"]) for r in doc["runs"]}
-                doc["runs"] = [r for r in old.get("runs", []) if (r["precision"], r["scene"]) not in new] + doc["runs"]
-                doc["command"] = "; ".join(c for c in (old.get("command"), doc["command"]) if c)
-                doc["wall_seconds"] = round(old.get("wall_seconds", 0) + doc["wall_seconds"], 1)
-        except (OSError, ValueError, KeyError):
-            pass
-    doc["runs"].sort(key=lambda r: (r["scene"], r["precision"], r["n_active"]))
-    with open(path, "w") as f:
-        json.dump(doc, f, indent=1)
-    md = markdown(doc)
-    with open(os.path.join(out_dir, base + ".md"), "w") as f:
-        f.write(md)
-    return path, md
+    return benchtools.write_results(doc, out_dir, _merge, lambda r: (r["scene"], r["precision"], r["n_active"]),
+                                    markdown)
 
 
 # -------------------------------------------------------------------------------- main

@@ -35,8 +35,6 @@ import json
 import math
 import os
 import platform
-import re
-import subprocess
 import sys
 import time
 import traceback
@@ -45,7 +43,8 @@ import numpy as np
 import warp as wp
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from benchtools import device_description, git_commit, kernel_name, record_launches, slug, sync, time_once  # noqa: E402
+import benchtools  # noqa: E402
+from benchtools import device_description, git_commit, kernel_name, record_launches, sync, time_once  # noqa: E402
 
 wp.config.log_level = wp.LOG_WARNING  # no banner, no per-module load lines
 
@@ -383,33 +382,20 @@ def markdown(doc):
     return "\n".join(lines) + "\n"
 
 
+def _merge(old, doc):
+    new_prec = {r["precision"] for r in doc["runs"]}
+    doc["runs"] = [r for r in old.get("runs", []) if r["precision"] not in new_prec] + doc["runs"]
+    doc["errors"] = [e for e in old.get("errors", []) if e["precision"] not in new_prec] + doc["errors"]
+    cmds = []
+    for r in doc["runs"]:  # the commands that produced the runs kept
+        if r.get("command") and r["command"] not in cmds:
+            cmds.append(r["command"])
+    doc["command"] = "; ".join(cmds) or doc["command"]
+    doc["wall_seconds"] = round(sum(r.get("wall_seconds", 0) for r in doc["runs"]), 1)
+
+
 def write_results(doc, out_dir):
-    os.makedirs(out_dir, exist_ok=True)
-    base = f"{'cpu' if doc['device_kind'] == 'cpu' else slug(doc['device'])}-{doc['date']}"
-    path = os.path.join(out_dir, base + ".json")
-    if os.path.exists(path):
-        try:
-            with open(path) as f:
-                old = json.load(f)
-            if old.get("device") == doc["device"]:
-                new_prec = {r["precision"] for r in doc["runs"]}
-                doc["runs"] = [r for r in old.get("runs", []) if r["precision"] not in new_prec] + doc["runs"]
-                doc["errors"] = [e for e in old.get("errors", []) if e["precision"] not in new_prec] + doc["errors"]
-                cmds = []
-                for r in doc["runs"]:  # the commands that produced the runs kept
-                    if r.get("command") and r["command"] not in cmds:
-                        cmds.append(r["command"])
-                doc["command"] = "; ".join(cmds) or doc["command"]
-                doc["wall_seconds"] = round(sum(r.get("wall_seconds", 0) for r in doc["runs"]), 1)
-        except (OSError, ValueError, KeyError):
-            pass
-    doc["runs"].sort(key=lambda r: (r["precision"], r["n_triangles"]))
-    with open(path, "w") as f:
-        json.dump(doc, f, indent=1)
-    md = markdown(doc)
-    with open(os.path.join(out_dir, base + ".md"), "w") as f:
-        f.write(md)
-    return path, md
+    return benchtools.write_results(doc, out_dir, _merge, lambda r: (r["precision"], r["n_triangles"]), markdown)
 
 
 # ------------------------------------------------------------------------------- main
