@@ -71,7 +71,9 @@ WIDTH = HEIGHT = 1.0  # [m]
 # ----------------------------------------------------------------------------- kernels
 
 
-STEP_KERNELS = ("joint_forces", "split_step", "advance_clock")
+STEP_KERNELS = ("joint_forces", "split_step", "advance_clock", "node_travel", "joint_contact", "contact_forces")
+CONTACT_KERNELS = ("node_travel", "joint_contact", "contact_forces")
+SCENES = ("intact", "fractured")
 
 
 @functools.lru_cache(maxsize=None)
@@ -131,7 +133,14 @@ def rectangle_mesh(nx, ny):
     return wf.TriMesh(pts, tri), "numpy structured (right diagonal)"
 
 
-def build(n_target, device, precision, track_work):
+def build(n_target, device, precision, track_work, scene="intact"):
+    """The benchmark scene: "intact" (stretched, every joint intact) or "fractured".
+
+    "fractured": the same mesh with every joint broken (Mode II) and contact on, so every
+    triangle is a free fragment in the broad phase and every broken joint's faces are
+    in compression (the block is pre-compressed and the top pushed down): the most
+    contact work a scene of this size can ask for.
+    """
     nx = max(2, int(round(math.sqrt(n_target / 2.0))))
     ny = nx
     m, mesh_kind = rectangle_mesh(nx, ny)
@@ -140,24 +149,27 @@ def build(n_target, device, precision, track_work):
     b.add_body(m, b.add_material(mat), breakable=True)
     tol = 1e-6 * HEIGHT
     b.fix(lambda X: X[:, 1] < tol)
-    b.prescribe_velocity(lambda X: X[:, 1] > HEIGHT - tol, (0.0, 1.0))  # scaled below
+    sign = 1.0 if scene == "intact" else -1.0  # fractured: compressed, the pieces stay pressed together
+    b.prescribe_velocity(lambda X: X[:, 1] > HEIGHT - tol, (0.0, sign))  # scaled below
     t0 = time.perf_counter()
     model = b.finalize(device, precision)
     t_build = time.perf_counter() - t0
-    solver = wf.Solver(model, track_work=track_work)
+    solver = wf.Solver(model, track_work=track_work, contact=(scene == "fractured"))
     # top velocity: small enough that STEP_CAP steps stay well below the tensile strength
     eps_t = mat.tensile_strength / mat.youngs_modulus
     v_top = min(MAX_TOP_VELOCITY, STRETCH_FRACTION * eps_t * HEIGHT / (solver.dt * STEP_CAP))
     model.host["node_bc_vel"] = model.host["node_bc_vel"] * v_top
     model.node_bc_vel.assign(model.host["node_bc_vel"].astype(np.float32 if precision == "float32" else np.float64))
     state = model.state()
+    if scene == "fractured":
+        state.joint_state.assign(np.full(model.n_joints, 2, np.int32))  # every joint broken (Mode II)
     X = model.host["X"]
-    eps0 = PRESTRAIN_FRACTION * eps_t
+    eps0 = sign * PRESTRAIN_FRACTION * eps_t
     state.set_displacement(np.stack([np.zeros(len(X)), eps0 * X[:, 1]], 1))
-    state.set_velocity(np.stack([np.zeros(len(X)), v_top * X[:, 1] / HEIGHT], 1))
+    state.set_velocity(np.stack([np.zeros(len(X)), sign * v_top * X[:, 1] / HEIGHT], 1))
     # the benchmark does not check the energy balance: skip the initial-energy kernels
     state.initial_energy = 0.0
-    info = dict(nx=nx, ny=ny, mesh=mesh_kind, n_triangles=model.n_triangles, n_nodes=model.n_nodes,
+    info = dict(scene=scene, nx=nx, ny=ny, mesh=mesh_kind, n_triangles=model.n_triangles, n_nodes=model.n_nodes,
                 n_joints=model.n_joints, dt=solver.dt, v_top=v_top, prestrain=eps0,
                 build_seconds=round(t_build, 3))
     return model, solver, state, info
@@ -193,15 +205,15 @@ def graph_of(device, launch_fn, n):
     return cap.graph
 
 
-def bench_size(n_target, device, precision, args):
+def bench_size(n_target, device, precision, args, scene="intact"):
     t_start = time.perf_counter()
     S = scalar_type(precision)
-    model, solver, state, info = build(n_target, device, precision, args.track_work)
+    model, solver, state, info = build(n_target, device, precision, args.track_work, scene)
     nt = model.n_triangles
     cuda = device.is_cuda
     unit = solver.graph_steps if solver.use_graphs else 1
     target, repeats = args.target_seconds, args.repeats
-    print(f"[{precision}] {nt} triangles, {model.n_joints} joints, dt = {solver.dt:.3g} s "
+    print(f"[{precision}, {scene}] {nt} triangles, {model.n_joints} joints, dt = {solver.dt:.3g} s "
           f"(model built in {info['build_seconds']:.1f} s)", flush=True)
 
     # warm-up: compile, capture the graph, a few steps
@@ -246,13 +258,16 @@ def bench_size(n_target, device, precision, args):
 
     # per-kernel breakdown (the kernels of one step, each alone, on a snapshot of the state)
     calls = record_launches(lambda: solver._launch_step(state))
-    u_save, v_save, jf_save = wp.clone(state.u), wp.clone(state.v), wp.clone(state.joint_force)
+    saved = [(a, wp.clone(a)) for a in (state.u, state.v, state.joint_force, state.f_contact)]
+    if solver.contact is not None:  # contact kernels alone advance the slip histories
+        saved += [(a, wp.clone(a)) for a in (solver.contact.slip, solver.contact.joint_slip)]
     breakdown = []
     for c in calls:
         if "split_step" in c["kernel"].key:
             # alone, split_step would integrate against frozen joint forces: the triangles
             # would drift apart without bound. Zero them (same code path, bounded motion).
             state.joint_force.zero_()
+            state.f_contact.zero_()
         def launch(c=c):
             wp.launch(c["kernel"], dim=c["dim"], inputs=c["inputs"], outputs=c["outputs"], device=c["device"])
         if cuda:
@@ -263,9 +278,8 @@ def bench_size(n_target, device, precision, args):
         t_k, n_k, _ = measure(fn, unit, device, target / 2, repeats)
         breakdown.append(dict(kernel=c["kernel"].key, dim=int(c["dim"]), us_per_launch=t_k * 1e6,
                               launches=n_k))
-        wp.copy(state.u, u_save)
-        wp.copy(state.v, v_save)
-        wp.copy(state.joint_force, jf_save)
+        for a, copy in saved:
+            wp.copy(a, copy)
     s_sum = sum(b["us_per_launch"] for b in breakdown)
     for b in breakdown:
         b["share"] = b["us_per_launch"] / s_sum if s_sum > 0 else float("nan")
@@ -318,6 +332,10 @@ def bench_size(n_target, device, precision, args):
                   graph_steps=unit if solver.use_graphs else 0, full_step=full, reference=reference,
                   ratio=t_step / t_ref, breakdown=breakdown, broken_joints=broken,
                   total_steps=steps_done, blowup=blowup)
+    if solver.contact is not None:
+        bp = solver.contact.bp
+        result["contact"] = dict(active_triangles=bp.n_active, couples=bp.n_couples, capacity=bp.capacity,
+                                 buffer=bp.buffer, detections=getattr(bp, "detections", None))
     return result
 
 
@@ -349,9 +367,13 @@ def markdown(doc):
              "- times are medians of the repeats (spread = (max - min) / median of the step repeats), with a "
              "device synchronize around each repeat; breakdown: each kernel alone over many launches "
              "(one CUDA graph of 50 launches, replayed, on CUDA)", "",
-             "| precision | triangles | joints | steps timed | step [us] | spread | tri-steps/s | ns/tri-step | "
-             "ref [us] | ref tri-steps/s | ratio | joint_forces [us] | split_step [us] | clock [us] | broken |",
-             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+             "- scene fractured: the same mesh with every joint broken and contact on (every triangle a "
+             "free fragment in the broad phase), pre-compressed and the top pushed down; the step time "
+             "includes the re-detections between chunks; contact = node_travel + contact_forces + joint_contact",
+             "",
+             "| precision | scene | triangles | joints | steps timed | step [us] | spread | tri-steps/s | ns/tri-step | "
+             "ref [us] | ref tri-steps/s | ratio | joint_forces [us] | split_step [us] | contact [us] | couples | broken |",
+             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in doc["runs"]:
         bd = {kernel_name(b["kernel"], STEP_KERNELS): b for b in r["breakdown"]}
 
@@ -359,11 +381,13 @@ def markdown(doc):
             return f"{bd[name]['us_per_launch']:.3g}" if name in bd else "-"
 
         f, ref = r["full_step"], r["reference"]
+        contact_us = sum(bd[n]["us_per_launch"] for n in CONTACT_KERNELS if n in bd)
+        couples = r.get("contact", {}).get("couples", "-")
         lines.append(
-            f"| {r['precision']} | {r['n_triangles']} | {r['n_joints']} | {f['steps_per_repeat']} | "
+            f"| {r['precision']} | {r.get('scene', 'intact')} | {r['n_triangles']} | {r['n_joints']} | {f['steps_per_repeat']} | "
             f"{f['seconds_per_step'] * 1e6:.4g} | {100 * f['spread']:.0f}% | {fmt_rate(f['tri_steps_per_s'])} | {f['ns_per_tri_step']:.3g} | "
             f"{ref['seconds_per_step'] * 1e6:.4g} | {fmt_rate(ref['tri_steps_per_s'])} | {r['ratio']:.2f} | "
-            f"{k('joint_forces')} | {k('split_step')} | {k('advance_clock')} | {r['broken_joints']} |")
+            f"{k('joint_forces')} | {k('split_step')} | {contact_us:.3g} | {couples} | {r['broken_joints']} |")
     lines += ["", "Modelled minimum traffic (each array element touched once) over the measured time:", "",
               "| precision | triangles | ref GB/s | split_step GB/s | joint_forces GB/s | track_work |",
               "|---|---:|---:|---:|---:|---|"]
@@ -376,16 +400,19 @@ def markdown(doc):
         lines.append(f"| {r['precision']} | {r['n_triangles']} | {r['reference']['modelled_GB_per_s']:.3g} | "
                      f"{g('split_step')} | {g('joint_forces')} | {r['track_work']} |")
     if doc.get("errors"):
-        lines += ["", "Errors:", ""] + [f"- {e['precision']}, {e['size']} triangles: `{e['error']}`"
+        lines += ["", "Errors:", ""] + [f"- {e['precision']}, {e.get('scene', 'intact')}, {e['size']} triangles: `{e['error']}`"
                                         for e in doc["errors"]]
     lines += ["", f"Command: `{doc['command']}` ({doc['wall_seconds']} s)"]
     return "\n".join(lines) + "\n"
 
 
 def _merge(old, doc):
-    new_prec = {r["precision"] for r in doc["runs"]}
-    doc["runs"] = [r for r in old.get("runs", []) if r["precision"] not in new_prec] + doc["runs"]
-    doc["errors"] = [e for e in old.get("errors", []) if e["precision"] not in new_prec] + doc["errors"]
+    def kind(r):
+        return r["precision"], r.get("scene", "intact")
+
+    new_kinds = {kind(r) for r in doc["runs"]} | {kind(e) for e in doc["errors"]}
+    doc["runs"] = [r for r in old.get("runs", []) if kind(r) not in new_kinds] + doc["runs"]
+    doc["errors"] = [e for e in old.get("errors", []) if kind(e) not in new_kinds] + doc["errors"]
     cmds = []
     for r in doc["runs"]:  # the commands that produced the runs kept
         if r.get("command") and r["command"] not in cmds:
@@ -395,7 +422,7 @@ def _merge(old, doc):
 
 
 def write_results(doc, out_dir):
-    return benchtools.write_results(doc, out_dir, _merge, lambda r: (r["precision"], r["n_triangles"]), markdown)
+    return benchtools.write_results(doc, out_dir, _merge, lambda r: (r["precision"], r.get("scene", "intact"), r["n_triangles"]), markdown)
 
 
 # ------------------------------------------------------------------------------- main
@@ -409,6 +436,7 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--device", default="auto", help="cpu | cuda | cuda:N | auto (CUDA if present)")
     p.add_argument("--precision", default="float32", help="float32, float64 or a comma list")
+    p.add_argument("--scene", default="intact", help="intact, fractured or a comma list")
     p.add_argument("--sizes", default=None, help="comma list of triangle counts (default: 3 sizes per device)")
     p.add_argument("--steps", type=int, default=0, help="fixed steps per repeat (default: adaptive)")
     p.add_argument("--target-seconds", type=float, default=None, help="time of one repeat (adaptive steps)")
@@ -431,13 +459,18 @@ def main(argv=None):
     t_all = time.perf_counter()
     runs = []
     errors = []
-    for prec in precisions:
-        for n in sizes:
-            try:
-                runs.append(bench_size(n, device, prec, args))
-            except Exception as exc:  # report and go on with the other sizes
-                traceback.print_exc()
-                errors.append(dict(precision=prec, size=n, error=f"{type(exc).__name__}: {exc}"))
+    scenes = [s.strip() for s in args.scene.split(",") if s.strip()]
+    for scene in scenes:
+        if scene not in SCENES:
+            p.error(f"--scene {scene!r}: expected one of {', '.join(SCENES)}")
+    for scene in scenes:
+        for prec in precisions:
+            for n in sizes:
+                try:
+                    runs.append(bench_size(n, device, prec, args, scene))
+                except Exception as exc:  # report and go on with the other sizes
+                    traceback.print_exc()
+                    errors.append(dict(precision=prec, scene=scene, size=n, error=f"{type(exc).__name__}: {exc}"))
     command = " ".join([os.path.basename(sys.argv[0])] + list(argv if argv is not None else sys.argv[1:]))
     for r in runs:
         r["command"] = command

@@ -1,0 +1,128 @@
+#!/usr/bin/env python3
+"""End-to-end timing: the lab-scale UCS (50 mm x 100 mm, element size 0.5 mm) to the post-peak.
+
+The scene is examples/ucs.toml with mesh.element_size = 0.5 mm (about 47 000 triangles,
+71 000 joints): `warpfdem.labtests.run_test` exactly as `warpfdem run` runs it, with
+history, snapshots and the energy balance, pictures off. Reported: the wall time of the
+whole run (model build, kernel compilation, the run to the post-peak drop, output), the
+steps, the step rate, the peak, E, nu, broken joints.
+
+On a slow device (the CPU) the same scene runs for --max-steps steps only: its step
+rate then gives the time the whole run would take there (steps of the complete run,
+taken from a finished run's JSON given with --full-run, or estimated by scaling the
+coarse example's steps with 1/h).
+
+    python3 studies/lab_ucs/lab_ucs.py --device cuda [--mesh FILE]
+    python3 studies/lab_ucs/lab_ucs.py --device cpu --max-steps 3000 --full-run results/<gpu>.json
+
+--mesh: a mesh file of the specimen (any format meshio reads), for hosts without gmsh:
+write it once with `python3 studies/lab_ucs/lab_ucs.py --write-mesh FILE`.
+"""
+import argparse
+import datetime
+import json
+import os
+import platform
+import sys
+import tempfile
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(os.path.dirname(HERE))
+sys.path.insert(0, os.path.dirname(HERE))
+import benchtools  # noqa: E402
+
+from warpfdem import config, labtests  # noqa: E402
+from warpfdem import mesh as meshmod  # noqa: E402
+
+CONFIG = os.path.join(ROOT, "examples", "ucs.toml")
+ELEMENT_SIZE = 0.0005  # [m]
+
+
+def overrides(args):
+    over = [f"mesh.element_size={args.element_size}", f'solver.precision="{args.precision}"',
+            "output.pictures=false", "output.progress=false", "output.checkpoint_every=0"]
+    if args.device:
+        over.append(f'solver.device="{args.device}"')
+    if args.mesh:
+        over.append(f'mesh.file="{os.path.abspath(args.mesh)}"')
+    if args.max_steps:
+        over.append(f"solver.max_steps={args.max_steps}")
+    return over
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--device", default=None, help="cpu | cuda | cuda:N (default: the config's auto)")
+    ap.add_argument("--precision", default="float32")
+    ap.add_argument("--element-size", type=float, default=ELEMENT_SIZE, help="[m]")
+    ap.add_argument("--mesh", default=None, help="specimen mesh file (instead of gmsh)")
+    ap.add_argument("--max-steps", type=int, default=0, help="stop after this many steps (rate only)")
+    ap.add_argument("--full-run", default=None, help="JSON of a complete run: its steps scale the rate")
+    ap.add_argument("--write-mesh", default=None, help="write the specimen mesh to this file and exit")
+    ap.add_argument("--out", default=os.path.join(HERE, "results"))
+    args = ap.parse_args(argv)
+
+    if args.write_mesh:
+        base = config.load(CONFIG)
+        m = meshmod.rectangle(base["test"]["width"], base["test"]["height"], args.element_size,
+                              seed=base["mesh"]["seed"])
+        meshmod.to_meshio(m).write(args.write_mesh)
+        print(f"wrote {args.write_mesh}: {len(m.triangles)} triangles")
+        return
+
+    t0 = time.perf_counter()
+    cfg = config.load(CONFIG, overrides(args))
+    with tempfile.TemporaryDirectory() as d:
+        s = labtests.run_test(cfg, out_dir=d)
+        run_h5_mb = os.path.getsize(os.path.join(d, "run.h5")) / 2 ** 20
+    wall = time.perf_counter() - t0
+    import warp as wp
+
+    dev = wp.get_device(s["device"])
+    name, info = benchtools.device_description(dev)
+    row = dict(device=name, device_alias=s["device"], device_info=info, warp_version=wp.config.version,
+               git_commit=benchtools.git_commit(), date=datetime.date.today().isoformat(),
+               python=platform.python_version(), precision=s["precision"], element_size=args.element_size,
+               mesh=os.path.basename(args.mesh) if args.mesh else "gmsh", triangles=s["triangles"],
+               joints=s["joints"], time_step=s["time_step"], steps=s["steps"], status=s["status"],
+               wall_seconds=wall, run_seconds=s["wall_seconds"], steps_per_second=s["steps"] / s["wall_seconds"],
+               peak_stress=s.get("peak_stress"), youngs_modulus=s.get("youngs_modulus"),
+               poisson_ratio=s.get("poisson_ratio"), broken_joints=s["broken_joints"],
+               energy_balance_error=s.get("energy_balance_error"), run_h5_MiB=round(run_h5_mb, 1),
+               command=" ".join(["lab_ucs.py"] + list(argv if argv is not None else sys.argv[1:])))
+    if args.max_steps:
+        if args.full_run:
+            with open(args.full_run) as f:
+                full_steps = json.load(f)["steps"]
+            basis = f"steps of the complete run in {os.path.basename(args.full_run)}"
+        else:
+            full_steps = 84_000 * 0.0025 / args.element_size  # the coarse example's steps, scaled by 1/h
+            basis = "84 000 steps of examples/ucs.toml (h 2.5 mm) scaled by 1/h"
+        row.update(full_run_steps=full_steps, full_run_seconds_estimate=full_steps / row["steps_per_second"],
+                   estimate_basis=basis)
+    os.makedirs(args.out, exist_ok=True)
+    stem = os.path.join(args.out, f"{benchtools.slug(name) if dev.is_cuda else 'cpu'}-{row['date']}"
+                        + ("-partial" if args.max_steps else ""))
+    with open(stem + ".json", "w") as f:
+        json.dump(row, f, indent=1)
+    peak = row["peak_stress"]
+    lines = [f"# Lab-scale UCS, {name}, {row['date']} (commit {row['git_commit']})", "",
+             "| device | precision | h [mm] | triangles | joints | steps | status | wall [s] | steps/s | "
+             "peak [MPa] | E [GPa] | nu | broken | balance error |",
+             "|---|---|---:|---:|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|",
+             f"| {name} | {row['precision']} | {1e3 * args.element_size:g} | {row['triangles']} | {row['joints']} | "
+             f"{row['steps']} | {row['status'][:40]} | {wall:.1f} | {row['steps_per_second']:.4g} | "
+             f"{(peak or 0) / 1e6:.2f} | {(row['youngs_modulus'] or 0) / 1e9:.2f} | {row['poisson_ratio'] or 0:.3f} | "
+             f"{row['broken_joints']['total']} | {row['energy_balance_error']:.2e} |"]
+    if args.max_steps:
+        lines += ["", f"Partial run ({args.max_steps} steps): the whole run would take about "
+                      f"{row['full_run_seconds_estimate']:.0f} s here ({row['estimate_basis']})."]
+    lines += ["", f"Command: `{row['command']}`"]
+    with open(stem + ".md", "w") as f:
+        f.write("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
