@@ -47,11 +47,12 @@ def make_contact_forces(scalar):
         return pn, pt, mu
 
     @wp.func
-    def couple_forces(
+    def couple_parts(
         X: wp.array(dtype=V), u: wp.array(dtype=V), v: wp.array(dtype=V), a: wp.vec3i, b: wp.vec3i,
-        pn: S, pt: S, mu: S, slip: S, dt: S, f_contact: wp.array(dtype=V), friction_work: wp.array(dtype=wp.float64),
+        pn: S, pt: S, mu: S, slip: S, dt: S,
     ):
-        """Normal + friction forces between triangles a and b into f_contact; returns the new slip [m]."""
+        """Contact of triangles a and b: (touching, the 6 nodal forces [N/m] on a0 a1 a2 b0 b1 b2,
+        the new slip [m], the friction work of this step [J/m])."""
         # coordinates relative to b's first node, from X and u separately (float32 keeps small overlaps)
         o = X[b[0]]
         ou = u[b[0]]
@@ -65,7 +66,7 @@ def make_contact_forces(scalar):
         N = fa0 + fa1 + fa2
         nN = wp.length(N)
         if nN <= S(0.0):
-            return S(0.0)
+            return int(0), zero, zero, zero, zero, zero, zero, S(0.0), wp.float64(0.0)
         n = N / nN
         t = V(-n[1], n[0])
         wa0 = wp.length(fa0)
@@ -81,6 +82,7 @@ def make_contact_forces(scalar):
         Fa = V(S(0.0), S(0.0))
         Fb = V(S(0.0), S(0.0))
         trial = S(0.0)
+        work = wp.float64(0.0)
         if sa > S(0.0) and sb > S(0.0):
             va = (v[a[0]] * wa0 + v[a[1]] * wa1 + v[a[2]] * wa2) / sa
             vb = (v[b[0]] * wb0 + v[b[1]] * wb1 + v[b[2]] * wb2) / sb
@@ -90,17 +92,42 @@ def make_contact_forces(scalar):
             if wp.abs(ft) > cap:
                 ft = -wp.sign(trial) * cap
                 new = wp.sign(trial) * cap / pt
-                wp.atomic_add(friction_work, 0, wp.float64(cap) * wp.float64(wp.abs(trial - new)))
+                work = wp.float64(cap) * wp.float64(wp.abs(trial - new))
                 trial = new
             Fa = t * (ft / sa)
             Fb = t * (ft / sb)
-        wp.atomic_add(f_contact, a[0], fa0 + Fa * wa0)
-        wp.atomic_add(f_contact, a[1], fa1 + Fa * wa1)
-        wp.atomic_add(f_contact, a[2], fa2 + Fa * wa2)
-        wp.atomic_add(f_contact, b[0], fb0 - Fb * wb0)
-        wp.atomic_add(f_contact, b[1], fb1 - Fb * wb1)
-        wp.atomic_add(f_contact, b[2], fb2 - Fb * wb2)
+        return (int(1), fa0 + Fa * wa0, fa1 + Fa * wa1, fa2 + Fa * wa2, fb0 - Fb * wb0, fb1 - Fb * wb1,
+                fb2 - Fb * wb2, trial, work)
+
+    @wp.func
+    def couple_forces(
+        X: wp.array(dtype=V), u: wp.array(dtype=V), v: wp.array(dtype=V), a: wp.vec3i, b: wp.vec3i,
+        pn: S, pt: S, mu: S, slip: S, dt: S, f_contact: wp.array(dtype=V), friction_work: wp.array(dtype=wp.float64),
+    ):
+        """Normal + friction forces between triangles a and b added into f_contact (atomics); returns the new slip [m]."""
+        touching, f0, f1, f2, f3, f4, f5, trial, work = couple_parts(X, u, v, a, b, pn, pt, mu, slip, dt)
+        if touching == 0:
+            return trial
+        if work > wp.float64(0.0):
+            wp.atomic_add(friction_work, 0, work)
+        wp.atomic_add(f_contact, a[0], f0)
+        wp.atomic_add(f_contact, a[1], f1)
+        wp.atomic_add(f_contact, a[2], f2)
+        wp.atomic_add(f_contact, b[0], f3)
+        wp.atomic_add(f_contact, b[1], f4)
+        wp.atomic_add(f_contact, b[2], f5)
         return trial
+
+    @wp.func
+    def store_parts(
+        parts: wp.array(dtype=V), first: int, f0: V, f1: V, f2: V, f3: V, f4: V, f5: V,
+    ):
+        parts[first] = f0
+        parts[first + 1] = f1
+        parts[first + 2] = f2
+        parts[first + 3] = f3
+        parts[first + 4] = f4
+        parts[first + 5] = f5
 
     @wp.kernel(enable_backward=False, module="unique")
     def contact_forces(
@@ -156,6 +183,153 @@ def make_contact_forces(scalar):
         slip[j] = couple_forces(X, u, v, tri_nodes[e[0]], tri_nodes[e[2]], c[0], c[1], c[2], slip[j], dt,
                                 f_contact, friction_work)
 
+    # --- deterministic mode: every contribution to its own slot, then fixed-order sums ----------
+    # A couple c writes its 6 nodal forces to parts[6c .. 6c+5] and its friction work to
+    # friction_parts[c]; broken joint j to parts[6(first + j) ..] and friction_parts[first + j]
+    # (first = the couple capacity). Each node then sums its entries in ascending slot order
+    # (gather_contact over the lists of contact_entries), and the friction work is summed in
+    # a fixed order (friction_partials + friction_total). On the CPU, with one lane, these are
+    # the very sums the atomics form (threads run in order there), so results are identical.
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def contact_parts(
+        X: wp.array(dtype=V),
+        u: wp.array(dtype=V),
+        v: wp.array(dtype=V),
+        tri_nodes: wp.array(dtype=wp.vec3i),
+        tri_material: wp.array(dtype=wp.int32),
+        tri_rigid: wp.array(dtype=wp.int32),
+        table: wp.array2d(dtype=S),
+        couples: wp.array(dtype=wp.vec2i),
+        count: wp.array(dtype=wp.int32),
+        slip: wp.array(dtype=S),
+        dt: S,
+        parts: wp.array(dtype=V),
+        friction_parts: wp.array(dtype=wp.float64),
+    ):
+        """contact_forces with each couple's nodal forces [N/m] and friction work [J/m] in its own slots."""
+        c = wp.tid()
+        if c >= count[0]:
+            friction_parts[c] = wp.float64(0.0)
+            return
+        ij = couples[c]
+        pn, pt, mu = pair_constants(table, tri_material[ij[0]], tri_material[ij[1]], tri_rigid[ij[0]], tri_rigid[ij[1]])
+        touching, f0, f1, f2, f3, f4, f5, trial, work = couple_parts(
+            X, u, v, tri_nodes[ij[0]], tri_nodes[ij[1]], pn, pt, mu, slip[c], dt)
+        slip[c] = trial
+        store_parts(parts, 6 * c, f0, f1, f2, f3, f4, f5)
+        friction_parts[c] = work
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def joint_parts(
+        X: wp.array(dtype=V),
+        u: wp.array(dtype=V),
+        v: wp.array(dtype=V),
+        tri_nodes: wp.array(dtype=wp.vec3i),
+        joint_edges: wp.array(dtype=wp.vec4i),
+        joint_state: wp.array(dtype=wp.int32),
+        joint_constants: wp.array(dtype=wp.types.vector(3, S)),
+        slip: wp.array(dtype=S),
+        dt: S,
+        first: int,
+        parts: wp.array(dtype=V),
+        friction_parts: wp.array(dtype=wp.float64),
+    ):
+        """joint_contact into slots first + j; an intact joint leaves its slots at zero (joints never heal)."""
+        j = wp.tid()
+        if joint_state[j] == 0:
+            return
+        e = joint_edges[j]
+        c = joint_constants[j]
+        touching, f0, f1, f2, f3, f4, f5, trial, work = couple_parts(
+            X, u, v, tri_nodes[e[0]], tri_nodes[e[2]], c[0], c[1], c[2], slip[j], dt)
+        slip[j] = trial
+        store_parts(parts, 6 * (first + j), f0, f1, f2, f3, f4, f5)
+        friction_parts[first + j] = work
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def contact_entries(
+        couples: wp.array(dtype=wp.vec2i),
+        count: wp.array(dtype=wp.int32),
+        tri_nodes: wp.array(dtype=wp.vec3i),
+        joint_edges: wp.array(dtype=wp.vec4i),
+        first: int,
+        n_nodes: int,
+        node_key: wp.array(dtype=wp.int32),
+        slot: wp.array(dtype=wp.int32),
+    ):
+        """Entry e = 6 p + k (p: couple or first + joint, k: node a0 a1 a2 b0 b1 b2): its node (n_nodes if unused)."""
+        e = wp.tid()
+        p = e // 6
+        k = e - 6 * p
+        tri = int(-1)
+        if p < first:
+            if p < wp.min(count[0], first):
+                ij = couples[p]
+                tri = ij[0]
+                if k >= 3:
+                    tri = ij[1]
+        else:
+            je = joint_edges[p - first]
+            tri = je[0]
+            if k >= 3:
+                tri = je[2]
+        node = n_nodes
+        if tri >= 0:
+            node = tri_nodes[tri][k % 3]
+        node_key[e] = node
+        slot[e] = e
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def contact_segments(node_key: wp.array(dtype=wp.int32), n_entries: int, n_nodes: int,
+                         seg_start: wp.array(dtype=wp.int32), seg_end: wp.array(dtype=wp.int32)):
+        """Range [seg_start[n], seg_end[n]) of node n in the entries sorted by node (both zeroed first)."""
+        e = wp.tid()
+        n = node_key[e]
+        if n >= n_nodes:
+            return
+        if e == 0 or node_key[e - 1] != n:
+            seg_start[n] = e
+        if e == n_entries - 1 or node_key[e + 1] != n:
+            seg_end[n] = e + 1
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def gather_contact(seg_start: wp.array(dtype=wp.int32), seg_end: wp.array(dtype=wp.int32),
+                       slot: wp.array(dtype=wp.int32), parts: wp.array(dtype=V), f_contact: wp.array(dtype=V)):
+        """f_contact[n] += the node's entries [N/m], in ascending slot order."""
+        n = wp.tid()
+        f = V(S(0.0), S(0.0))
+        for e in range(seg_start[n], seg_end[n]):
+            f += parts[slot[e]]
+        f_contact[n] = f_contact[n] + f
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def friction_partials(friction_parts: wp.array(dtype=wp.float64), n: int, lanes: int,
+                          friction_work: wp.array(dtype=wp.float64), partial: wp.array(dtype=wp.float64)):
+        """Lane l sums entries l, l + lanes, ... in order (lane 0 from the running total) [J/m]."""
+        lane = wp.tid()
+        s = wp.float64(0.0)
+        if lane == 0:
+            s = friction_work[0]
+        for i in range(lane, n, lanes):
+            s += friction_parts[i]
+        partial[lane] = s
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def friction_total(partial: wp.array(dtype=wp.float64), lanes: int, friction_work: wp.array(dtype=wp.float64)):
+        s = partial[0]
+        for lane in range(1, lanes):
+            s += partial[lane]
+        friction_work[0] = s
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def permute_couples(order: wp.array(dtype=wp.int32), count: wp.array(dtype=wp.int32),
+                        couples: wp.array(dtype=wp.vec2i), out: wp.array(dtype=wp.vec2i)):
+        """out[c] = couples[order[c]] for the listed couples (order from the key sort)."""
+        c = wp.tid()
+        if c < wp.min(count[0], couples.shape[0]):
+            out[c] = couples[order[c]]
+
     @wp.kernel(enable_backward=False, module="unique")
     def couple_keys(couples: wp.array(dtype=wp.vec2i), count: wp.array(dtype=wp.int32), n_tri: wp.int64,
                     keys: wp.array(dtype=wp.int64), order: wp.array(dtype=wp.int32)):
@@ -199,4 +373,8 @@ def make_contact_forces(scalar):
         slip[c] = s
 
     return types.SimpleNamespace(contact_forces=contact_forces, joint_contact=joint_contact, couple_keys=couple_keys,
-                                 gather_history=gather_history, restore_history=restore_history)
+                                 gather_history=gather_history, restore_history=restore_history,
+                                 contact_parts=contact_parts, joint_parts=joint_parts, contact_entries=contact_entries,
+                                 contact_segments=contact_segments, gather_contact=gather_contact,
+                                 friction_partials=friction_partials, friction_total=friction_total,
+                                 permute_couples=permute_couples)

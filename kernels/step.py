@@ -368,10 +368,17 @@ def make_step(scalar):
         clock_time[0] = clock_time[0] + wp.float64(dt)
         clock_step[0] = clock_step[0] + 1
 
+    # the same source with float atomics made order-fixed on CUDA (Warp's deterministic
+    # mode: records sorted and reduced after the kernel); a few loads per node, so cheap
+    apply_loads_deterministic = wp.kernel(
+        apply_loads.func, name="apply_loads_deterministic", enable_backward=False, module="unique",
+        module_options={"deterministic": wp.DeterministicMode.RUN_TO_RUN})
+
     return types.SimpleNamespace(
         amplitude=amplitude,
         integrate_node=integrate_node,
         apply_loads=apply_loads,
+        apply_loads_deterministic=apply_loads_deterministic,
         split_step=split_step,
         corner_forces=corner_forces,
         shared_node_step=shared_node_step,

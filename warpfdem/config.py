@@ -96,6 +96,7 @@ SCHEMA = {
         "nodal_damping": (0.0, _num(0)),  # [1/s]
         "graph_steps": (50, _int(1)),
         "max_steps": (5_000_000, _int(1)),
+        "deterministic": (False, _bool),  # bit-identical reruns on CUDA (fixed-order contact sums; slower)
     },
     "output": {
         "dir": ("", _str),  # "" = runs/<kind>

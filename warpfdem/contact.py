@@ -436,11 +436,25 @@ class Contact:
     set grows when joints broke (the joint kernel raises state.joint_broke), and the
     couples are re-detected when the Verlet buffer is used up; the slip history of
     every couple that persists is carried over by its key (i * n_triangles + j).
+
+    deterministic: bit-identical reruns on CUDA. Each couple and broken joint writes its
+    nodal forces and friction work to its own slots, and every node sums its slots in a
+    fixed (ascending) order through per-node lists rebuilt at each detection, instead of
+    float atomics; on CUDA the couple list is sorted by key after each detection (the
+    broad phase's atomic slot counter leaves it in launch order). The CPU gives the same
+    results in both modes (there the sums are formed in the order the atomics form them).
+    sort_couples: sort the couple list after detection (None = deterministic on CUDA).
     """
 
-    def __init__(self, model, solver=None, buffer: float | None = None, capacity: int | None = None):
+    def __init__(self, model, solver=None, buffer: float | None = None, capacity: int | None = None,
+                 deterministic: bool = False, sort_couples: bool | None = None):
         self.model = model
         self.solver = solver
+        self.deterministic = bool(deterministic)
+        self.sort_couples = self.deterministic and model.device.is_cuda if sort_couples is None else bool(sort_couples)
+        # friction-work sum lanes: one on the CPU (the atomics' order), a block's worth on CUDA
+        self.lanes = 256 if model.device.is_cuda else 1
+        self._lists_stale = True
         self.bp = BroadPhase(model, buffer=buffer, capacity=capacity, solver=solver)
         self.k = contact_force_kernels(model.scalar)
         self.max_normal_penalty = float(contact_table(model)[:, 0].max())
@@ -461,10 +475,27 @@ class Contact:
             self.keys = wp.zeros(2 * n, dtype=wp.int64)
             self.order = wp.zeros(2 * n, dtype=wp.int32)
             self.sorted_slip = wp.zeros(n, dtype=self.model.scalar)
+            if self.sort_couples:
+                self.new_keys = wp.zeros(2 * n, dtype=wp.int64)
+                self.new_order = wp.zeros(2 * n, dtype=wp.int32)
+                self.sorted_couples = wp.zeros(n, dtype=wp.vec2i)
+            if self.deterministic:
+                slots = n + self.model.n_joints  # couples, then broken joints
+                self.parts = wp.zeros(6 * slots, dtype=self.model.vec)
+                self.friction_parts = wp.zeros(slots, dtype=wp.float64)
+                self.friction_partial = wp.zeros(self.lanes, dtype=wp.float64)
+                self.node_key = wp.zeros(12 * slots, dtype=wp.int32)  # radix sort needs 2x
+                self.slot = wp.zeros(12 * slots, dtype=wp.int32)
+                self.seg_start = wp.zeros(max(self.model.n_nodes, 1), dtype=wp.int32)
+                self.seg_end = wp.zeros(max(self.model.n_nodes, 1), dtype=wp.int32)
+        self._lists_stale = True
 
     def launch(self, state):
         """Per-step work (force hook of the Solver): travel check and couple forces."""
         self.bp.check_travel(state)
+        if self.deterministic:
+            self._launch_fixed_order(state)
+            return
         wp.launch(self.k.contact_forces, self.bp.capacity, device=self.model.device, inputs=[
             self.model.X, state.u, state.v, self.model.tri_nodes, self.model.tri_material, self.model.tri_rigid,
             self.table, self.bp.couple_list, self.bp.count, self.slip, self.model.scalar(self.solver.dt),
@@ -474,6 +505,57 @@ class Contact:
                 self.model.X, state.u, state.v, self.model.tri_nodes, self.joint_edges, state.joint_state,
                 self.joint_constants, self.joint_slip, self.model.scalar(self.solver.dt),
                 state.f_contact, self.friction_work])
+
+    def _launch_fixed_order(self, state):
+        """Deterministic mode: forces and friction work into slots, then fixed-order sums."""
+        m, k, dev = self.model, self.k, self.model.device
+        dt = m.scalar(self.solver.dt)
+        cap = self.bp.capacity
+        wp.launch(k.contact_parts, cap, device=dev, inputs=[
+            m.X, state.u, state.v, m.tri_nodes, m.tri_material, m.tri_rigid, self.table, self.bp.couple_list,
+            self.bp.count, self.slip, dt, self.parts, self.friction_parts])
+        if m.n_joints:
+            wp.launch(k.joint_parts, m.n_joints, device=dev, inputs=[
+                m.X, state.u, state.v, m.tri_nodes, self.joint_edges, state.joint_state, self.joint_constants,
+                self.joint_slip, dt, cap, self.parts, self.friction_parts])
+        wp.launch(k.gather_contact, m.n_nodes, device=dev, inputs=[
+            self.seg_start, self.seg_end, self.slot, self.parts, state.f_contact])
+        wp.launch(k.friction_partials, self.lanes, device=dev, inputs=[
+            self.friction_parts, cap + m.n_joints, self.lanes, self.friction_work, self.friction_partial])
+        wp.launch(k.friction_total, 1, device=dev, inputs=[self.friction_partial, self.lanes, self.friction_work])
+
+    def _build_node_lists(self):
+        """Per node, its force slots in ascending order (deterministic mode; after each detection).
+
+        Entries (node, slot) of every listed couple and every joint, sorted by node with a
+        stable radix sort, so a node's slots stay ascending; then each node's range.
+        """
+        m, k, dev = self.model, self.k, self.model.device
+        cap = self.bp.capacity
+        n_entries = 6 * (cap + m.n_joints)
+        wp.launch(k.contact_entries, n_entries, device=dev, inputs=[
+            self.bp.couple_list, self.bp.count, m.tri_nodes, self.joint_edges, cap, m.n_nodes,
+            self.node_key, self.slot])
+        wp.utils.radix_sort_pairs(self.node_key, self.slot, n_entries)
+        self.seg_start.zero_()
+        self.seg_end.zero_()
+        wp.launch(k.contact_segments, n_entries, device=dev, inputs=[
+            self.node_key, n_entries, m.n_nodes, self.seg_start, self.seg_end])
+        self._lists_stale = False
+
+    def _sort_couples(self):
+        """Put the couple list in key order (i * n_triangles + j): the order no longer depends on thread timing."""
+        k, dev, cap = self.k, self.model.device, self.bp.capacity
+        wp.launch(k.couple_keys, cap, device=dev, inputs=[
+            self.bp.couple_list, self.bp.count, wp.int64(self.model.n_triangles), self.new_keys, self.new_order])
+        wp.utils.radix_sort_pairs(self.new_keys, self.new_order, cap)
+        wp.launch(k.permute_couples, cap, device=dev, inputs=[
+            self.new_order, self.bp.count, self.bp.couple_list, self.sorted_couples])
+        wp.copy(self.bp.couple_list, self.sorted_couples)
+
+    def invalidate(self):
+        """Arrays were replaced or reloaded (e.g. a checkpoint): rebuild the per-node lists before the next chunk."""
+        self._lists_stale = True
 
     def safe_steps(self, state, limit: int) -> int:
         """How many steps the next chunk may take without outrunning the Verlet buffer.
@@ -493,6 +575,8 @@ class Contact:
         if first or self.bp.needs_redetection():
             self._redetect(state)
             return True
+        if self.deterministic and self._lists_stale:
+            self._build_node_lists()
         return False
 
     def _redetect(self, state):
@@ -507,10 +591,14 @@ class Contact:
         self.bp.detect(state)
         if self.bp.capacity != n_old:
             self._alloc_history()
+        if self.sort_couples:
+            self._sort_couples()
         wp.launch(k.restore_history, self.bp.capacity, device=dev, inputs=[
             self.bp.couple_list, self.bp.count, n_tri, old_keys, n_old, old_slip, self.slip])
         if self.bp.capacity != n_old and self.solver is not None:
             self.solver.invalidate_graphs()
+        if self.deterministic:
+            self._build_node_lists()
 
     def friction_dissipation(self) -> float:
         """Energy dissipated by sliding friction so far [J/m]."""

@@ -263,7 +263,7 @@ def run_test(cfg: dict, out_dir: str | None = None, device=None, resume: bool = 
     model = scene.model
     sc = cfg["solver"]
     solver = Solver(model, time_step=sc["time_step"], safety=sc["time_step_safety"],
-                    nodal_damping=sc["nodal_damping"], graph_steps=sc["graph_steps"], contact=True)
+                    nodal_damping=sc["nodal_damping"], graph_steps=sc["graph_steps"], contact=True, deterministic=sc["deterministic"])
     state = model.state()
     ckpt_path = os.path.join(out_dir, CHECKPOINT_FILE)
     resumed = None

@@ -30,11 +30,15 @@ class Solver:
     allow_unstable_time_step: test-only override that accepts dt above the limit.
     contact: False (no contact), True, or a dict of warpfdem.contact.Contact options
         (buffer [m], capacity). Only triangles with a free edge take part.
+    deterministic: two runs on the same CUDA device give bit-identical results: contact
+        and load forces are summed in a fixed order (gathers, sorted couple list) instead
+        of by float atomics; slower. The CPU is deterministic in both modes (same results).
     """
 
     def __init__(self, model, time_step: float | None = None, safety: float = DEFAULT_SAFETY,
                  nodal_damping: float = 0.0, track_work: bool = True, graph_steps: int = 50,
-                 allow_unstable_time_step: bool = False, use_graphs: bool | None = None, contact=False):
+                 allow_unstable_time_step: bool = False, use_graphs: bool | None = None, contact=False,
+                 deterministic: bool = False):
         if not (0 < safety <= 1):
             raise ConfigError(f"solver.time_step_safety = {safety!r}: must be in (0, 1]")
         if not (nodal_damping >= 0 and math.isfinite(nodal_damping)):
@@ -43,10 +47,12 @@ class Solver:
         self.k = kernels_for(model.scalar)
         self.force_hooks = []  # callables(state) that launch kernels adding into state.f_contact
         self.contact = None
+        self.deterministic = bool(deterministic)
         if contact:
             from .contact import Contact
 
-            self.contact = Contact(model, solver=self, **(contact if isinstance(contact, dict) else {}))
+            self.contact = Contact(model, solver=self, deterministic=self.deterministic,
+                                   **(contact if isinstance(contact, dict) else {}))
             self.force_hooks.append(self.contact.launch)
         p_n = self.contact.max_normal_penalty if self.contact else 0.0
         self.dt_critical, self.limiting_node = critical_time_step(model.host, contact_penalty=p_n)
@@ -82,7 +88,8 @@ class Solver:
                 m.X, st.u, m.joint_nodes, m.joint_prop, m.joint_props, st.damage, st.joint_state,
                 st.mode_ratio, st.joint_force, st.joint_broke])
         if m.n_loads:
-            wp.launch(k.step.apply_loads, m.n_loads, device=dev, inputs=[
+            apply_loads = k.step.apply_loads_deterministic if self.deterministic else k.step.apply_loads
+            wp.launch(apply_loads, m.n_loads, device=dev, inputs=[
                 m.X, st.u, m.load_nodes, m.load_kind, m.load_value, m.load_prog, m.programs,
                 st.clock_time, st.f_ext])
         for hook in self.force_hooks:
@@ -106,6 +113,8 @@ class Solver:
     def invalidate_graphs(self):
         """Forget captured graphs (after re-allocating arrays a graph refers to)."""
         self._graphs.clear()
+        if self.contact is not None:
+            self.contact.invalidate()  # its fixed-order gather lists refer to the same arrays
 
     def step(self, state, steps: int = 1):
         """Advance `steps` steps on the device (no blow-up check).
