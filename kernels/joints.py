@@ -65,6 +65,54 @@ def make_joints(scalar):
         return S(2.0) * xc - xc * xc
 
     @wp.func
+    def point_constants(h: S, ft: S, g1: S, g2: S, pf: S, ksoft: S):
+        """Per-joint constants shared by its three points (divisions done once per joint).
+
+        Returns (k_n = p_f/h [Pa/m], o_p [m], 1/o_p [1/m], 1/o_t [1/m], 2h/p_f [m/Pa],
+        k_soft/G_II [m/J]): o_t = G_I/(k f_t) and s_t = G_II/(k f_s), so with f_s known per
+        point, (|s| - s_p)/s_t = (|s| - s_p) f_s k/G_II needs no division.
+        """
+        kn = pf / h
+        op = S(2.0) * ft / kn
+        return kn, op, S(1.0) / op, ksoft * ft / g1, S(2.0) / kn, ksoft / g2
+
+    @wp.func
+    def point_traction(o: S, s: S, Dprev: S, ft: S, coh: S, tanphi: S,
+                       kn: S, op: S, inv_op: S, inv_ot: S, sp_per_fs: S, inv_g2k: S):
+        """traction() with the per-joint constants of point_constants()."""
+        fs = coh
+        if o < S(0.0):
+            fs = coh - kn * o * tanphi
+        sp = fs * sp_per_fs
+        sabs = wp.abs(s)
+        a = wp.max((o - op) * inv_ot, S(0.0))
+        b = wp.max((sabs - sp) * fs * inv_g2k, S(0.0))
+        Dcur = S(0.0)
+        if a > S(0.0) or b > S(0.0):
+            Dcur = wp.min(wp.sqrt(a * a + b * b), S(1.0))
+        Dmax = wp.max(Dprev, Dcur)
+        z = S(1.0)
+        if Dmax > S(0.0):  # intact points (the vast majority) skip the exponential
+            z = softening(Dmax)
+        sigma = S(0.0)
+        tau = S(0.0)
+        if o < S(0.0):
+            sigma = kn * o
+        if Dmax <= S(0.0) or Dcur >= Dmax:
+            # on the loading envelope (or never damaged: elastic and reversible)
+            if o >= S(0.0):
+                sigma = hardening_branch(o * inv_op) * z * ft
+            tau = hardening_branch(sabs / sp) * z * fs
+        else:
+            # below the envelope: secant to the envelope point at Dmax, per component
+            if o >= S(0.0):
+                sigma = z * ft * wp.min(o / (op + Dmax / inv_ot), S(1.0))
+            tau = z * fs * wp.min(sabs / (sp + Dmax / (fs * inv_g2k)), S(1.0))
+        if s < S(0.0):
+            tau = -tau
+        return sigma, tau, Dmax, a, b
+
+    @wp.func
     def traction(o: S, s: S, h: S, Dprev: S, ft: S, coh: S, tanphi: S, g1: S, g2: S, pf: S, ksoft: S):
         """Normal and shear traction [Pa] at one integration point.
 
@@ -72,36 +120,8 @@ def make_joints(scalar):
         Dprev: largest damage reached so far. Returns (sigma, tau, Dmax, a, b) with a, b
         the Mode I and Mode II damage components of the current state.
         """
-        fs, op, sp = strengths(o, h, ft, coh, tanphi, pf)
-        ot = g1 / (ksoft * ft)
-        st = g2 / (ksoft * fs)
-        sabs = wp.abs(s)
-        a = wp.max((o - op) / ot, S(0.0))
-        b = wp.max((sabs - sp) / st, S(0.0))
-        Dcur = wp.min(wp.sqrt(a * a + b * b), S(1.0))
-        Dmax = wp.max(Dprev, Dcur)
-        z = S(1.0)
-        if Dmax > S(0.0):  # intact points (the vast majority) skip the exponential
-            z = softening(Dmax)
-        sigma = S(0.0)
-        tau = S(0.0)
-        if Dmax <= S(0.0) or Dcur >= Dmax:
-            # on the loading envelope (or never damaged: elastic and reversible)
-            if o < S(0.0):
-                sigma = (pf / h) * o
-            else:
-                sigma = hardening_branch(o / op) * z * ft
-            tau = hardening_branch(sabs / sp) * z * fs
-        else:
-            # below the envelope: secant to the envelope point at Dmax, per component
-            if o < S(0.0):
-                sigma = (pf / h) * o
-            else:
-                sigma = z * ft * wp.min(o / (op + Dmax * ot), S(1.0))
-            tau = z * fs * wp.min(sabs / (sp + Dmax * st), S(1.0))
-        if s < S(0.0):
-            tau = -tau
-        return sigma, tau, Dmax, a, b
+        kn, op, inv_op, inv_ot, sp_per_fs, inv_g2k = point_constants(h, ft, g1, g2, pf, ksoft)
+        return point_traction(o, s, Dprev, ft, coh, tanphi, kn, op, inv_op, inv_ot, sp_per_fs, inv_g2k)
 
     @wp.func
     def stored_energy(o: S, s: S, h: S, Dmax: S, ft: S, coh: S, tanphi: S, g1: S, g2: S, pf: S, ksoft: S):
@@ -171,9 +191,13 @@ def make_joints(scalar):
         dm = S(0.5) * (d1 + d2)
         ft, coh, tanphi, g1, g2, pf, ks = joint_constants(props, joint_prop[j])
         Dp = damage[j]
-        sg1, ta1, D1, a1, b1 = traction(wp.dot(d1, n), wp.dot(d1, t), h, Dp[0], ft, coh, tanphi, g1, g2, pf, ks)
-        sgm, tam, Dm, am, bm = traction(wp.dot(dm, n), wp.dot(dm, t), h, Dp[1], ft, coh, tanphi, g1, g2, pf, ks)
-        sg2, ta2, D2, a2, b2 = traction(wp.dot(d2, n), wp.dot(d2, t), h, Dp[2], ft, coh, tanphi, g1, g2, pf, ks)
+        kn, op, inv_op, inv_ot, sp_fs, inv_g2k = point_constants(h, ft, g1, g2, pf, ks)
+        sg1, ta1, D1, a1, b1 = point_traction(wp.dot(d1, n), wp.dot(d1, t), Dp[0], ft, coh, tanphi,
+                                              kn, op, inv_op, inv_ot, sp_fs, inv_g2k)
+        sgm, tam, Dm, am, bm = point_traction(wp.dot(dm, n), wp.dot(dm, t), Dp[1], ft, coh, tanphi,
+                                              kn, op, inv_op, inv_ot, sp_fs, inv_g2k)
+        sg2, ta2, D2, a2, b2 = point_traction(wp.dot(d2, n), wp.dot(d2, t), Dp[2], ft, coh, tanphi,
+                                              kn, op, inv_op, inv_ot, sp_fs, inv_g2k)
         damage[j] = V3(D1, Dm, D2)
         nbroken = int(0)
         amax = S(0.0)
