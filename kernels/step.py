@@ -123,7 +123,7 @@ def make_step(scalar):
     def check_node(status: wp.array(dtype=wp.int32), un: V, vn: V, dt: S, h: S, step: int, where: int):
         if not (wp.isfinite(un[0]) and wp.isfinite(un[1]) and wp.isfinite(vn[0]) and wp.isfinite(vn[1])):
             flag_blowup(status, STATUS_NONFINITE, step, where)
-        elif wp.length(vn) * dt > S(0.5) * h:
+        elif wp.dot(vn, vn) * (dt * dt) > S(0.25) * (h * h):  # |v| dt > h/2, without a sqrt
             # a node crossing half its element in one step: the integration is unstable
             flag_blowup(status, STATUS_RUNAWAY, step, where)
 
