@@ -45,11 +45,12 @@ def _mixed_builder():
 
 
 @pytest.mark.parametrize("precision", ["float32", "float64"])
-@pytest.mark.parametrize("contact", [True, False])
+@pytest.mark.parametrize("contact", [True, False, "deterministic"])
 def test_estimate_within_2x_of_allocated(device, precision, contact):
+    deterministic = contact == "deterministic"
     for model in (labtests.build_scene(config.validate(ucs_data(device, precision))).model,
                   _mixed_builder().finalize(device, precision)):
-        sol = wf.Solver(model, contact=contact)
+        sol = wf.Solver(model, contact=bool(contact), deterministic=deterministic)
         st = model.state()
         sol.run(st, 10, interval=10)  # allocates the solver's buffers, detects the couples
         objs = [model, st] + ([sol.contact, sol.contact.bp] if contact else [])
@@ -57,11 +58,13 @@ def test_estimate_within_2x_of_allocated(device, precision, contact):
         if contact:
             grid_dim = int(min(1024, max(4, np.ceil(np.sqrt(model.n_triangles)))))
             real += 2 * grid_dim ** 2 * 4 + 2 * 2 * (3 * model.n_triangles // 2) * 4  # hash grid (native)
-        est = memory.estimate(model, precision, contact=contact)
-        assert est == memory.estimate(model.host, precision, contact=contact)
+        modes = dict(contact=bool(contact), deterministic=deterministic,
+                     sort_couples=bool(contact) and sol.contact.sort_couples)
+        est = memory.estimate(model, precision, **modes)
+        assert est == memory.estimate(model.host, precision, **modes)
         assert 0.5 * real <= est <= 2.0 * real, f"estimate {est} vs allocated {real} ({model})"
         # the interval temporaries are the only part not held: the rest is close
-        held = est - memory.breakdown(model, precision, contact)["temporaries"]
+        held = est - memory.breakdown(model, precision, **modes)["temporaries"]
         assert 0.9 * real <= held <= 1.1 * real, f"held estimate {held} vs allocated {real}"
 
 

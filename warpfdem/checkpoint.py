@@ -21,9 +21,10 @@ run draws random numbers (the mesh seed is in the config). A fingerprint of the 
 checked by :func:`load`, so a checkpoint cannot be loaded into another scene.
 
 Taken between two ``Solver.step`` calls (e.g. in a ``Solver.run`` callback), a loaded
-checkpoint continues bit-identically on the CPU (every launch is sequential there); on
-CUDA the float atomics of the contact and load kernels make the continuation equal
-within float tolerance only, as two uninterrupted CUDA runs are.
+checkpoint continues bit-identically on the CPU (every launch is sequential there) and,
+with solver.deterministic, on CUDA (fixed-order contact and load sums); in CUDA's fast
+mode the float atomics of the contact and load kernels make the continuation equal
+within float tolerance only, as two uninterrupted fast CUDA runs are.
 
 Writing: a temporary file in the same folder, fsync, then os.replace, so a kill at any
 instant leaves either the previous checkpoint or the new one, never a partial file.

@@ -55,7 +55,8 @@ def counts_of(scene) -> dict:
     return c
 
 
-def breakdown(scene, precision: str = "float32", contact: bool = True, capacity: int | None = None) -> dict:
+def breakdown(scene, precision: str = "float32", contact: bool = True, capacity: int | None = None,
+              deterministic: bool = False, sort_couples: bool = False) -> dict:
     """Bytes per group (model, state, solver, contact, temporaries) of :func:`estimate`."""
     if precision not in ("float32", "float64"):
         raise ConfigError(f"solver.precision = {precision!r}: must be float32 or float64")
@@ -88,19 +89,27 @@ def breakdown(scene, precision: str = "float32", contact: bool = True, capacity:
                 + 2 * dim * dim * i4 + 2 * 2 * (3 * one(m) // 2) * i4  # hash grid cells, points
                 + one(nj) * (s + 4 * i4 + 3 * s)  # joint_slip, joint_edges, joint_constants
                 + c["n_materials"] * 3 * s + 64)
+        if sort_couples:  # the sorted copy of the couple list (deterministic mode on CUDA)
+            cont += cap * (2 * i8 + 2 * i4 + 2 * i4)  # new_keys, new_order, sorted_couples
+        if deterministic:  # fixed-order sums: per-slot parts and per-node slot lists
+            slots = cap + nj
+            cont += (slots * (6 * v + 8 + 2 * 12 * i4)  # parts, friction_parts, node_key, slot
+                     + 2 * one(n) * i4 + 256 * 8)  # seg_start, seg_end, friction lanes
     # measurement at an output interval: stress + energy per triangle, mid-step u, kinetic energy
     temporaries = m * (3 * s + 8) + n * (v + 8) + nj * 8
     return dict(model=model, state=state, solver=solver, contact=cont, temporaries=temporaries)
 
 
-def estimate(scene, precision: str = "float32", contact: bool = True, capacity: int | None = None) -> int:
+def estimate(scene, precision: str = "float32", contact: bool = True, capacity: int | None = None,
+             deterministic: bool = False, sort_couples: bool = False) -> int:
     """Bytes of device memory a scene allocates (Model + State + Solver + Contact + interval temporaries).
 
     scene: a Model, a Model.host dict or a dict of counts (n_nodes, n_triangles, n_split,
     n_continuous, n_shared_nodes, n_joints, n_loads, ...); contact: whether the solver runs
-    contact; capacity: its initial couple-list size (None = 4 per triangle).
+    contact; capacity: its initial couple-list size (None = 4 per triangle); deterministic,
+    sort_couples: the extra arrays of the Solver's deterministic mode (sorted on CUDA).
     """
-    return int(sum(breakdown(scene, precision, contact, capacity).values()))
+    return int(sum(breakdown(scene, precision, contact, capacity, deterministic, sort_couples).values()))
 
 
 def parse_bytes(text) -> int:
@@ -148,12 +157,14 @@ def _gib(b) -> str:
     return f"{g:.3g} GiB" if b >= 2 ** 27 else f"{b / 2 ** 20:.3g} MiB"
 
 
-def check(scene, device, precision: str = "float32", contact: bool = True, limit=None) -> int:
+def check(scene, device, precision: str = "float32", contact: bool = True, limit=None,
+          deterministic: bool = False) -> int:
     """Raise DeviceMemoryError if the scene's estimate exceeds the device's memory; returns the estimate.
 
     limit: bytes (or a string with a unit) instead of the device's available memory.
     """
-    need = estimate(scene, precision, contact)
+    need = estimate(scene, precision, contact, deterministic=deterministic,
+                    sort_couples=deterministic and getattr(device, "is_cuda", False))
     if limit is not None:
         have, what = parse_bytes(limit), "allowed (memory_limit)"
     else:
@@ -163,6 +174,7 @@ def check(scene, device, precision: str = "float32", contact: bool = True, limit
         raise DeviceMemoryError(
             f"scene needs ~{_gib(need)} ({need} bytes) on {device}, {_gib(have)} ({have} bytes) {what}: "
             f"{c['n_triangles']} triangles, {c['n_nodes']} nodes, {c['n_joints']} joints, {precision}"
-            f"{', contact' if contact else ''}; use a coarser mesh (mesh.element_size)"
+            f"{', contact' if contact else ''}{', deterministic' if deterministic else ''}; "
+            f"use a coarser mesh (mesh.element_size)"
             f"{', float32' if precision == 'float64' else ''} or a device with more memory")
     return need

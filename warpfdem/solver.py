@@ -48,6 +48,11 @@ class Solver:
         self.force_hooks = []  # callables(state) that launch kernels adding into state.f_contact
         self.contact = None
         self.deterministic = bool(deterministic)
+        if contact and self.deterministic:
+            # its fixed-order sums need per-slot buffers that finalize() did not count
+            from .memory import check as check_memory
+
+            check_memory(model.host, model.device, model.precision, contact=True, deterministic=True)
         if contact:
             from .contact import Contact
 
