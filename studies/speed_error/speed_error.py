@@ -118,7 +118,7 @@ def cached_mesh(cache, test, cfg):
     if os.path.isfile(path):
         return path
     try:
-        import gmsh  # noqa: F401
+        import gmsh  # noqa: F401 (only whether it is installed)
     except ImportError:
         raise SystemExit(f"speed_error: no cached mesh {path} and no gmsh here: fill the cache with "
                          f"`python3 studies/speed_error/speed_error.py --mesh-only` where gmsh is installed") from None
@@ -359,6 +359,7 @@ def plot(path):
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker  # noqa: F401 (matplotlib.ticker below)
 
     with open(path) as f:
         doc = json.load(f)
@@ -388,6 +389,11 @@ def plot(path):
             ax.axvline(ref["wall_seconds"], c="0.7", lw=0.8, ls=":", label="reference wall time")
         ax.set_xscale("log")
         ax.set_yscale("log")
+        plain = matplotlib.ticker.FuncFormatter(lambda v, _: f"{v:g}")
+        for axis in (ax.xaxis, ax.yaxis):
+            axis.set_major_locator(matplotlib.ticker.LogLocator(base=10, subs=(1.0, 2.0, 5.0)))
+            axis.set_major_formatter(plain)
+            axis.set_minor_formatter(matplotlib.ticker.NullFormatter())
         ax.set_xlabel("wall time [s]")
         ax.set_ylabel("error vs reference [%]" + (" (max of E, peak)" if test != "bd" else " (BD strength)"))
         ax.set_title(f"{test.upper()} ({doc['device']}, {doc['mode']})", fontsize=9)
@@ -416,8 +422,12 @@ def main(argv=None):
     ap.add_argument("--plot", metavar="RESULTS.json", help="draw the Pareto plot of a results file, then stop")
     args = ap.parse_args(argv)
     if args.plot:
+        if not os.path.isfile(args.plot):
+            raise SystemExit(f"--plot {args.plot}: no such results file")
         plot(args.plot)
         return
+    if not (args.budget_seconds >= 0 and math.isfinite(args.budget_seconds)):
+        raise SystemExit(f"--budget-seconds {args.budget_seconds:g}: must be >= 0 (0 = no limit)")
     tests = [t.strip() for t in args.tests.split(",") if t.strip()]
     for t in tests:
         if t not in TESTS:
