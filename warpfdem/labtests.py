@@ -41,7 +41,12 @@ CONFIG_FILE = "config.json"  # the validated config, saved at the start (what --
 
 @dataclass
 class Scene:
-    """A built lab-test scene and the node sets its measurements use."""
+    """A built lab-test scene and the node sets its measurements use.
+
+    In a batch (warpfdem.batch) several scenes share one model: `bodies` are then this
+    specimen's (specimen, bottom platen, top platen) body ids and `joints` the indices of
+    its joints; a single run has the defaults (bodies 0, 1, 2; every joint).
+    """
 
     kind: str
     model: object
@@ -53,34 +58,70 @@ class Scene:
     right_nodes: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
     load_start: float = 0.0  # [s] platens start moving
     ramp: float = 0.0  # [s]
+    bodies: tuple = (BODY_SPECIMEN, BODY_BOTTOM, BODY_TOP)
+    joints: np.ndarray | None = None  # this specimen's joint indices; None = all of the model's
+    center_x: float = 0.0  # [m] x of the specimen's centre (BD: the loaded diameter)
+
+
+@dataclass
+class SpecimenParts:
+    """What add_specimen put into a ModelBuilder: body ids, extent and timing of one specimen."""
+
+    kind: str
+    bodies: tuple  # (specimen, bottom platen, top platen)
+    xmin: float
+    xmax: float
+    ymin: float
+    ymax: float
+    load_start: float
+    ramp: float
+
+    @property
+    def width(self):
+        return self.xmax - self.xmin
+
+    @property
+    def height(self):
+        return self.ymax - self.ymin
 
 
 def _platen(x0, x1, y0, thickness, h):
-    nx = max(2, int(math.ceil((x1 - x0) / h)))
+    nx = max(2, int(math.ceil((x1 - x0) / h - 1e-9)))  # not one more for a specimen shifted by round-off
     return meshmod.structured_rectangle(x1 - x0, thickness, nx, 1, origin=(x0, y0), pattern="alternating")
 
 
-def build_scene(cfg: dict, device=None) -> Scene:
-    """Specimen and platens for cfg["test"]["kind"] from a validated configuration."""
-    t, mc, sc = cfg["test"], cfg["mesh"], cfg["solver"]
-    mat: Material = cfg["material_obj"]
-    kind = t["kind"]
+def specimen_mesh(cfg: dict):
+    """The specimen's TriMesh of a validated configuration (mesh.file, or generated with gmsh)."""
+    t, mc = cfg["test"], cfg["mesh"]
     h = mc["element_size"]
     if mc["file"]:
         specimen = meshmod.load(mc["file"])
-    elif kind == "bd":
+    elif t["kind"] == "bd":
         specimen = meshmod.disc(t["diameter"], h, seed=mc["seed"], center=(0.0, 0.0))
     else:
         specimen = meshmod.rectangle(t["width"], t["height"], h, seed=mc["seed"])
+    n_el = len(specimen.triangles)
+    if n_el > 2_000_000:
+        raise ConfigError(f"mesh.element_size = {h}: {n_el} triangles is more than this driver allows (2e6)")
+    return specimen
+
+
+def platen_margin(width: float) -> float:
+    """How far [m] each platen reaches beyond the specimen on either side."""
+    return 0.1 * width
+
+
+def add_specimen(b: ModelBuilder, cfg: dict, specimen) -> SpecimenParts:
+    """Add one specimen (its materials, two rigid platens, load programmes, confinement) to b."""
+    t, sc = cfg["test"], cfg["solver"]
+    mat: Material = cfg["material_obj"]
+    kind = t["kind"]
+    h = cfg["mesh"]["element_size"]
     P = specimen.points
     xmin, xmax = P[:, 0].min(), P[:, 0].max()
     ymin, ymax = P[:, 1].min(), P[:, 1].max()
     W, H = xmax - xmin, ymax - ymin
-    n_el = len(specimen.triangles)
-    if n_el > 2_000_000:
-        raise ConfigError(f"mesh.element_size = {h}: {n_el} triangles is more than this driver allows (2e6)")
 
-    b = ModelBuilder(plane=sc["plane"])
     n_mat = int(specimen.material.max()) + 1 if len(specimen.material) else 1
     spec_mat = b.add_material(mat)
     mats = [spec_mat] + [b.add_material(mat) for _ in range(n_mat - 1)]
@@ -96,32 +137,49 @@ def build_scene(cfg: dict, device=None) -> Scene:
         load_start = 2.0 * t_conf  # ramp, then hold as long
     prog = b.add_program(load_start, ramp)
 
-    b.add_body(specimen, mats)
+    body = b.add_body(specimen, mats)
     thick = max(2.0 * h, 0.04 * W)
-    margin = 0.1 * W
+    margin = platen_margin(W)
     v = t["platen_velocity"]
-    b.add_body(_platen(xmin - margin, xmax + margin, ymin - thick, thick, h), platen_mat,
-               rigid=True, velocity=(0.0, v), program=prog)
-    b.add_body(_platen(xmin - margin, xmax + margin, ymax, thick, h), platen_mat,
-               rigid=True, velocity=(0.0, -v), program=prog)
+    bottom = b.add_body(_platen(xmin - margin, xmax + margin, ymin - thick, thick, h), platen_mat,
+                        rigid=True, velocity=(0.0, v), program=prog)
+    top = b.add_body(_platen(xmin - margin, xmax + margin, ymax, thick, h), platen_mat,
+                     rigid=True, velocity=(0.0, -v), program=prog)
     if kind == "biaxial":
         eps = 1e-6 * W
         lateral = lambda M: (M[:, 0] < xmin + eps) | (M[:, 0] > xmax - eps)  # noqa: E731
-        b.add_edge_pressure(lateral, t["confining_pressure"], program=conf, body=BODY_SPECIMEN)
-    dev = None if sc["device"] == "auto" else sc["device"]
-    model = b.finalize(dev if device is None else device, sc["precision"])
+        b.add_edge_pressure(lateral, t["confining_pressure"], program=conf, body=body)
+    return SpecimenParts(kind, (body, bottom, top), xmin, xmax, ymin, ymax, load_start, ramp)
 
+
+def scene_of(model, parts: SpecimenParts) -> Scene:
+    """The Scene (node and joint sets) of one specimen of a finalized model."""
     X = model.host["X"]
     body = model.host["origin"][:, 0]
-    top = np.nonzero(body == BODY_TOP)[0]
-    bottom = np.nonzero(body == BODY_BOTTOM)[0]
-    scene = Scene(kind, model, W, H, top, bottom, load_start=load_start, ramp=ramp)
-    if kind != "bd":
+    spec, bottom, top = parts.bodies
+    W, H = parts.width, parts.height
+    scene = Scene(parts.kind, model, W, H, np.nonzero(body == top)[0], np.nonzero(body == bottom)[0],
+                  load_start=parts.load_start, ramp=parts.ramp, bodies=parts.bodies,
+                  center_x=0.5 * (parts.xmin + parts.xmax))
+    jn = model.host["joint_nodes"]
+    if len(jn) and (body[jn[:, 0]] != spec).any():  # other bodies have joints: keep this one's
+        scene.joints = np.nonzero(body[jn[:, 0]] == spec)[0]
+    if parts.kind != "bd":
         eps = 1e-6 * W
-        band = (body == BODY_SPECIMEN) & (np.abs(X[:, 1] - (ymin + 0.5 * H)) <= 0.1 * H)
-        scene.left_nodes = np.nonzero(band & (X[:, 0] < xmin + eps))[0]
-        scene.right_nodes = np.nonzero(band & (X[:, 0] > xmax - eps))[0]
+        band = (body == spec) & (np.abs(X[:, 1] - (parts.ymin + 0.5 * H)) <= 0.1 * H)
+        scene.left_nodes = np.nonzero(band & (X[:, 0] < parts.xmin + eps))[0]
+        scene.right_nodes = np.nonzero(band & (X[:, 0] > parts.xmax - eps))[0]
     return scene
+
+
+def build_scene(cfg: dict, device=None) -> Scene:
+    """Specimen and platens for cfg["test"]["kind"] from a validated configuration."""
+    sc = cfg["solver"]
+    b = ModelBuilder(plane=sc["plane"])
+    parts = add_specimen(b, cfg, specimen_mesh(cfg))
+    dev = None if sc["device"] == "auto" else sc["device"]
+    model = b.finalize(dev if device is None else device, sc["precision"])
+    return scene_of(model, parts)
 
 
 def window_slope(x, y, peak_index, lo=0.4, hi=0.6, ref=None):
@@ -134,21 +192,77 @@ def window_slope(x, y, peak_index, lo=0.4, hi=0.6, ref=None):
     return float(np.polyfit(xs[sel], ys[sel], 1)[0])
 
 
-def crack_length(model, joint_state) -> float:
-    """Total reference length of the broken joints [m]."""
+def crack_length(model, joint_state, joints=None) -> float:
+    """Total reference length of the broken joints [m] (of the joint indices `joints`; None = all)."""
     jn = model.host["joint_nodes"]
     if len(jn) == 0:
         return 0.0
     X = model.host["X"]
-    broken = joint_state[: len(jn)] != 0
+    js = np.asarray(joint_state)[: len(jn)]
+    if joints is not None:
+        jn, js = jn[joints], js[joints]
+    broken = js != 0
     return float(np.linalg.norm(X[jn[broken, 1]] - X[jn[broken, 0]], axis=1).sum())
 
 
-def measure(scene: Scene, solver: Solver, state) -> dict:
-    """One row of the history: stresses, strains, fracture counts, energies (host reads)."""
-    m = scene.model
-    u = state.u.numpy()
-    R = state.reaction.numpy()
+def read_host(state) -> dict:
+    """The arrays the measurements read (u, reaction, joint_state), copied to the host once."""
+    return dict(u=state.u.numpy(), reaction=state.reaction.numpy(),
+                joint_state=state.joint_state.numpy()[: state.model.n_joints])
+
+
+def specimen_joint_state(scene: Scene, joint_state) -> np.ndarray:
+    """The joint states (0 intact, 1 Mode I, 2 Mode II, 3 mixed) of the scene's specimen."""
+    js = np.asarray(joint_state)[: scene.model.n_joints]
+    return js if scene.joints is None else js[scene.joints]
+
+
+def fracture_counts(js) -> dict:
+    return dict(total=int((js > 0).sum()), mode1=int((js == 1).sum()), mode2=int((js == 2).sum()),
+                mixed=int((js == 3).sum()))
+
+
+def fracture_patterns(X, joint_nodes, joint_state, kind: str, diameter: float | None = None,
+                      center_x: float = 0.0, bins_deg: float = 15.0) -> dict:
+    """Fracture-pattern measures of one specimen's joints (reference coordinates X [m]).
+
+    All tests: mode shares (mode I / mode II / mixed of the broken joints) and the
+    histogram of the broken joints' orientation, measured from the loading (vertical) axis
+    in degrees, 0 (axial) to 90 (horizontal). BD: central_share = share of the broken
+    joints whose midpoint lies within |x - center_x| < 0.15 D of the loaded diameter.
+    """
+    js = np.asarray(joint_state)[: len(joint_nodes)]
+    broken = js > 0
+    n = int(broken.sum())
+    out = dict(broken=n)
+    for name, code in (("mode1", 1), ("mode2", 2), ("mixed", 3)):
+        out[f"{name}_share"] = float((js == code).sum() / n) if n else float("nan")
+    a, b = X[joint_nodes[broken, 0]], X[joint_nodes[broken, 1]]
+    d = b - a
+    ang = np.degrees(np.arctan2(np.abs(d[:, 0]), np.abs(d[:, 1])))
+    edges = np.arange(0.0, 90.0 + 1e-9, bins_deg)
+    hist, _ = np.histogram(ang, bins=edges)
+    out["orientation_bins_deg"] = edges.tolist()
+    out["orientation_counts"] = hist.astype(int).tolist()
+    if kind == "bd":
+        mid = 0.5 * (a + b)
+        D = diameter if diameter else float(X[:, 0].max() - X[:, 0].min())
+        out["central_share"] = float((np.abs(mid[:, 0] - center_x) < 0.15 * D).mean()) if n else 0.0
+    return out
+
+
+ENERGY_COLUMNS = ("kinetic", "elastic", "joint_elastic", "fracture", "damping", "friction", "contact_elastic",
+                  "external_work", "balance_error")
+
+
+def measure(scene: Scene, solver: Solver, state, host: dict | None = None, energies: bool = True) -> dict:
+    """One row of the history: stresses, strains, fracture counts, energies (host reads).
+
+    host: the arrays of read_host(state), when the caller measures several specimens of one
+    model at once; energies=False leaves out the (whole-model) energy columns.
+    """
+    host = host or read_host(state)
+    u, R = host["u"], host["reaction"]
     force_top = -float(R[scene.top_nodes, 1].sum())  # the specimen pushes the top platen up
     force_bottom = float(R[scene.bottom_nodes, 1].sum())
     force = 0.5 * (force_top + force_bottom)  # [N/m]
@@ -160,14 +274,39 @@ def measure(scene: Scene, solver: Solver, state) -> dict:
         row["tensile_stress"] = 2.0 * force / (math.pi * scene.width)  # at the disc centre (Hondros)
     if len(scene.left_nodes) and len(scene.right_nodes):
         row["lateral_strain"] = float(u[scene.right_nodes, 0].mean() - u[scene.left_nodes, 0].mean()) / scene.width
-    js = state.joint_state.numpy()[: m.n_joints]
-    row.update(broken=int((js > 0).sum()), mode1=int((js == 1).sum()), mode2=int((js == 2).sum()),
-               mixed=int((js == 3).sum()))
-    e = solver.energies(state)
-    for k in ("kinetic", "elastic", "joint_elastic", "fracture", "damping", "friction", "contact_elastic",
-              "external_work", "balance_error"):
-        row[k] = e[k]
+    counts = fracture_counts(specimen_joint_state(scene, host["joint_state"]))
+    row.update(broken=counts["total"], mode1=counts["mode1"], mode2=counts["mode2"], mixed=counts["mixed"])
+    if energies:
+        e = solver.energies(state)
+        for k in ENERGY_COLUMNS:
+            row[k] = e[k]
     return row
+
+
+def sampling_interval(cfg: dict, scene: Scene, dt: float, graph_steps: int) -> tuple[float, int]:
+    """(estimated steps to about the peak, history interval in steps).
+
+    About output.history_points rows up to a peak estimated from the strengths; the
+    interval is a multiple of graph_steps (whole captured graphs between reads).
+    """
+    mat, t = cfg["material_obj"], cfg["test"]
+    bd = t["kind"] == "bd"
+    strength = mat.tensile_strength if bd else 4.0 * mat.cohesion + t["confining_pressure"]
+    strain_est = strength / mat.youngs_modulus * (3.0 if bd else 1.5)
+    time_est = scene.load_start + scene.ramp + strain_est * scene.height / (2.0 * t["platen_velocity"])
+    steps_est = time_est / dt
+    per_row = int(round(steps_est / cfg["output"]["history_points"] / graph_steps))
+    return steps_est, max(graph_steps, per_row * graph_steps)
+
+
+def stop_reason(scene: Scene, test: dict, row: dict, peak: float) -> str | None:
+    """Why the test ends at this row ("complete": past the post-peak drop; or the strain limit), else None."""
+    after_peak = row["time"] > scene.load_start + scene.ramp and peak > 0 and row["broken"] > 0
+    if after_peak and row["axial_stress"] < test["stop_after_peak"] * peak:
+        return "complete"
+    if row["axial_strain"] > test["max_axial_strain"]:
+        return "complete: strain limit"
+    return None
 
 
 def postprocess(kind: str, rows: list[dict], scene: Scene, material: Material, plane: str) -> dict:
@@ -247,8 +386,12 @@ def _check_resumed_config(out_dir, cfg):
                                   f"{saved[sec][key]!r}")
 
 
-def run_test(cfg: dict, out_dir: str | None = None, device=None, resume: bool = False) -> dict:
+def run_test(cfg: dict, out_dir: str | None = None, device=None, resume: bool = False,
+             interval: int | None = None) -> dict:
     """Run the laboratory test of a validated configuration; returns the summary.
+
+    interval: steps between history rows (None: about output.history_points rows to the
+    peak, sampling_interval); a batch (warpfdem.batch) and its single-run check share one.
 
     Every output.checkpoint_every intervals the full state goes to out_dir/checkpoint.npz
     (warpfdem.checkpoint). resume=True continues the run in out_dir from its checkpoint
@@ -276,12 +419,8 @@ def run_test(cfg: dict, out_dir: str | None = None, device=None, resume: bool = 
         t0 -= resumed["wall_seconds"]
     ckpt_every = cfg["output"]["checkpoint_every"]
     mat = cfg["material_obj"]
-    # sampling: about history_points rows up to a peak estimated from the strengths
-    strength = mat.tensile_strength if kind == "bd" else 4.0 * mat.cohesion + cfg["test"]["confining_pressure"]
-    strain_est = strength / mat.youngs_modulus * (3.0 if kind == "bd" else 1.5)
-    time_est = scene.load_start + scene.ramp + strain_est * scene.height / (2.0 * cfg["test"]["platen_velocity"])
-    steps_est = time_est / solver.dt
-    interval = max(solver.graph_steps, int(round(steps_est / cfg["output"]["history_points"] / solver.graph_steps)) * solver.graph_steps)
+    steps_est, auto_interval = sampling_interval(cfg, scene, solver.dt, solver.graph_steps)
+    interval = interval or auto_interval
     n_snap = cfg["output"]["snapshots"]
     summary_base = dict(test=kind, confining_pressure=cfg["test"]["confining_pressure"],
                         time_step=solver.dt, triangles=model.n_triangles, joints=model.n_joints,
@@ -323,12 +462,9 @@ def run_test(cfg: dict, out_dir: str | None = None, device=None, resume: bool = 
             sys.stderr.write(f"\r{kind}: step {st.step:>9d}  t {st.time:.3e} s  stress {shown / 1e6:8.3f} MPa"
                              f"  broken {row['broken']:>6d}  ETA ~{eta:5.0f} s ")
             sys.stderr.flush()
-        after_peak = st.time > scene.load_start + scene.ramp and peak[0] > 0 and row["broken"] > 0
-        if after_peak and row["axial_stress"] < tcfg["stop_after_peak"] * peak[0]:
-            status = "complete"
-            return False
-        if row["axial_strain"] > tcfg["max_axial_strain"]:
-            status = "complete: strain limit"
+        reason = stop_reason(scene, tcfg, row, peak[0])
+        if reason:
+            status = reason
             return False
         if ckpt_every and len(rows) % ckpt_every == 0:
             checkpoint.save(ckpt_path, solver, st, dict(
@@ -346,14 +482,13 @@ def run_test(cfg: dict, out_dir: str | None = None, device=None, resume: bool = 
         if progress:
             sys.stderr.write("\n")
     writer.write_state(state, solver)
-    js = state.joint_state.numpy()[: model.n_joints]
+    js = specimen_joint_state(scene, state.joint_state.numpy())
     summary = dict(summary_base)
     summary.update(postprocess(kind, rows, scene, mat, sc["plane"]))
     last = rows[-1] if rows else {}
     summary.update(
         status=status,
-        broken_joints=dict(total=int((js > 0).sum()), mode1=int((js == 1).sum()), mode2=int((js == 2).sum()),
-                           mixed=int((js == 3).sum())),
+        broken_joints=fracture_counts(js),
         crack_length=crack_length(model, js), steps=state.step, simulated_time=state.time,
         energy_balance_error=last.get("balance_error", float("nan")), wall_seconds=time.perf_counter() - t0,
     )
