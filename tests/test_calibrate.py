@@ -164,3 +164,34 @@ def test_full_procedure_tiny_converges_and_writes_outputs(tmp_path):
     for s in res["verification"]["sims"]:
         assert (tmp_path / s["dir"] / "fracture.png").exists()
         assert (tmp_path / s["dir"] / "stress_strain.png").exists()
+
+
+def test_compressive_step_recovers_internal_friction(tmp_path):
+    """phi_i against the biaxial envelope: target peaks (UCS and 5 MPa confinement) made with phi_i = 28 deg;
+    from 24 deg the step finds an envelope slope within its tolerance (half of tolerances.biaxial, 3.5 %)
+    and phi_i within 1.5 deg of 28 (the slope rises about 0.08 per degree here).
+
+    The scene: the tiny 20 x 40 mm specimen (h = 4 mm), platens at 0.5 m/s, confinement ramped over
+    3 P-wave transits; the UCS and the biaxial run of each candidate are batched in one model. Below
+    phi_i of about 30 deg the confined peak is the intact one and the slope is monotone and close to
+    Mohr-Coulomb's (1 + sin phi) / (1 - sin phi) (2.09 at 26 deg, 2.33 at 29 deg against 2.56, 2.88);
+    above it the confined specimen no longer fails before the broken, interlocked mesh carries the load
+    (slope 13 at 32 deg, 25 at 35 deg), still monotone, so the bounds [20, 34] stay searchable.
+    """
+    d = tiny(test=dict(platen_velocity=0.5, confining_time=3.5e-5),
+             targets=dict(biaxial=[dict(confining_pressure=5e6, peak=100e6)]),
+             bounds=dict(internal_friction_deg=[20.0, 34.0]), calibration=dict(max_evaluations=10, batch=True))
+    c = cal.Calibrator(cal.validate_targets(d), str(tmp_path))
+
+    def mc_factor(phi):
+        return math.cos(math.radians(phi)) / (1 - math.sin(math.radians(phi)))
+
+    c.p.update(internal_friction_deg=24.0, cohesion=20e6 * mc_factor(28.0) / mc_factor(24.0))
+    known = c.material(internal_friction_deg=28.0, cohesion=20e6)  # = the step's c_for(28)
+    ucs, bi = c.simulate("probe", [("ucs", known, 0.0), ("biaxial", known, 5e6)])
+    c.tg["targets"].update(ucs=ucs["peak_stress"], biaxial=[dict(confining_pressure=5e6, peak=bi["peak_stress"])])
+    target = cal.envelope_slope(ucs["peak_stress"], c.tg["targets"]["biaxial"])
+    r = c._phi_search()
+    assert r.converged, r.history
+    assert abs(r.value / target - 1) <= c.tg["tolerances"]["biaxial"] / 2
+    assert abs(c.p["internal_friction_deg"] - 28.0) <= 1.5, r.history

@@ -40,10 +40,12 @@ loops). Targets that cannot be met together are detected up front where the labo
 values contradict each other (ConfigError naming them), and otherwise end the search with
 status "conflict" and a message naming the target and the parameter bound that stopped it.
 
-Candidate evaluation: sequential by default; the independent runs of a step (the biaxial
-confinements, the verification runs) go to separate processes with calibration.workers > 1
-(ProcessPoolExecutor, spawn). Batching K candidate specimens side by side in one model (one
-GPU run for K candidates) is a later optimisation, not done here.
+Candidate evaluation: the independent runs of a step (the UCS and biaxial confinements of
+one phi_i candidate, the verification runs) go side by side into one model
+(warpfdem.batch: one GPU run for all of them) with calibration.batch = true, the default
+("auto") on CUDA; otherwise to separate processes with calibration.workers > 1
+(ProcessPoolExecutor, spawn), else one after the other. Runs with pictures (the final
+verification) are single runs: a batch writes no per-specimen run.h5.
 """
 from __future__ import annotations
 
@@ -73,6 +75,12 @@ _str = configmod._str
 
 MATERIAL_KEYS = tuple(f.name for f in fields(Material))
 
+
+def _batch_option(key, v):
+    if v not in (True, False, "auto"):
+        raise ConfigError(f"{key} = {v!r}: must be true, false or \"auto\" (batch on CUDA, processes on the CPU)")
+    return v
+
 #: section -> key -> (default, check) of a targets file. Units SI. None default = optional.
 TARGETS_SCHEMA = {
     "targets": {
@@ -101,6 +109,8 @@ TARGETS_SCHEMA = {
         "platen_velocity_bd": (0.0, _num(0)),  # 0 = platen_velocity
         "platen_friction_deg": (5.0, _num(0, 90, hi_open=True)),
         "stop_after_peak": (0.7, _num(0, 1, hi_open=True)),
+        "max_axial_strain": (0.02, _num(0, 1, lo_open=True)),
+        "confining_time": (0.0, _num(0)),  # [s] biaxial confinement ramp (and hold); 0 = automatic
     },
     "mesh": {
         "element_size": (0.0, _num(0)),  # [m] 0 = min(W, D) / 20
@@ -117,6 +127,7 @@ TARGETS_SCHEMA = {
         "max_evaluations": (8, _int(2)),  # per 1-D search
         "max_rounds": (3, _int(1)),  # re-check loops
         "workers": (1, _int(1)),  # processes for independent runs
+        "batch": ("auto", _batch_option),  # independent runs side by side in one model (warpfdem.batch)
         "quasi_static_check": (False, _bool),
         "history_points": (200, _int(10)),
         "verify_pictures": (True, _bool),
@@ -347,38 +358,16 @@ def _drop_bulk(run_dir):
 
 
 def fracture_patterns(run_h5: str, kind: str, diameter: float | None = None, bins_deg: float = 15.0) -> dict:
-    """Fracture-pattern measures of a finished lab-test run (its last state).
+    """labtests.fracture_patterns of a finished lab-test run's last state (its run.h5).
 
-    BD: central_share = share of the broken joints whose midpoint lies within |x| < 0.15 D
-    of the loaded (vertical) diameter. All tests: mode shares (mode I / mode II / mixed of
-    the broken joints) and the histogram of the broken joints' orientation, measured from
-    the loading (vertical) axis in degrees, 0 (axial) to 90 (horizontal).
+    The disc of a single BD run is centred at the origin (labtests.build_scene).
     """
     from .io import read_run
+    from .labtests import fracture_patterns as patterns
 
     run = read_run(run_h5)
     js = np.asarray(run.snapshot(-1)["joint_state"])
-    jn = run.mesh["joint_nodes"]
-    X = run.mesh["points"]
-    js = js[: len(jn)]
-    broken = js > 0
-    n = int(broken.sum())
-    out = dict(broken=n)
-    for name, code in (("mode1", 1), ("mode2", 2), ("mixed", 3)):
-        out[f"{name}_share"] = float((js == code).sum() / n) if n else float("nan")
-    a, b = X[jn[broken, 0]], X[jn[broken, 1]]
-    d = b - a
-    ang = np.degrees(np.arctan2(np.abs(d[:, 0]), np.abs(d[:, 1])))
-    edges = np.arange(0.0, 90.0 + 1e-9, bins_deg)
-    hist, _ = np.histogram(ang, bins=edges)
-    out["orientation_bins_deg"] = edges.tolist()
-    out["orientation_counts"] = hist.astype(int).tolist()
-    if kind == "bd":
-        mid = 0.5 * (a + b)
-        D = diameter if diameter else float(X[:, 0].max() - X[:, 0].min())
-        # the disc is centred at the origin (labtests.build_scene)
-        out["central_share"] = float((np.abs(mid[:, 0]) < 0.15 * D).mean()) if n else 0.0
-    return out
+    return patterns(run.mesh["points"], run.mesh["joint_nodes"], js, kind, diameter, 0.0, bins_deg)
 
 
 def _run_one(data: dict, out_dir: str, keep: bool) -> dict:
@@ -520,9 +509,9 @@ class Calibrator:
         v = te["platen_velocity_bd"] if (kind == "bd" and te["platen_velocity_bd"] > 0) else te["platen_velocity"]
         test = dict(kind=kind, width=sp["ucs_width"], height=sp["ucs_height"], diameter=sp["bd_diameter"],
                     platen_velocity=v * velocity_factor, platen_friction_deg=te["platen_friction_deg"],
-                    stop_after_peak=te["stop_after_peak"])
+                    stop_after_peak=te["stop_after_peak"], max_axial_strain=te["max_axial_strain"])
         if kind == "biaxial":
-            test["confining_pressure"] = confinement
+            test.update(confining_pressure=confinement, confining_time=te["confining_time"])
         return dict(test=test, mesh=dict(element_size=self.h, seed=self.seed), material=dict(material),
                     solver=dict(self.solver),
                     output=dict(pictures=pictures, progress=False, snapshots=10 if pictures else 0,
@@ -531,7 +520,8 @@ class Calibrator:
     # -- simulations
     def simulate(self, step: str, jobs: list[tuple[str, dict, float]], keep=False, pictures=False, tag="",
                  velocity_factor=1.0) -> list[dict]:
-        """Run lab tests [(kind, material, confinement)]; in worker processes when calibration.workers > 1."""
+        """Run lab tests [(kind, material, confinement)]: batched (self.batched()), in worker processes
+        (calibration.workers > 1) or one after the other."""
         items = []
         for kind, mat, conf in jobs:
             n = len(self.sims) + len(items)
@@ -540,7 +530,11 @@ class Calibrator:
             items.append((kind, mat, conf, d, self.config_data(kind, mat, conf, pictures, velocity_factor)))
         workers = min(self.tg["calibration"]["workers"], len(items))
         t0 = time.perf_counter()
-        if workers > 1:
+        if len(items) > 1 and not pictures and self.batched():
+            from .batch import run_batch
+
+            results = run_batch([configmod.validate(it[4]) for it in items], out_dirs=[it[3] for it in items])
+        elif workers > 1:
             import multiprocessing as mp
             from concurrent.futures import ProcessPoolExecutor
 
@@ -559,6 +553,15 @@ class Calibrator:
                      + (f", BD {r['tensile_strength'] / 1e6:.3f} MPa" if kind == "bd" else "")
                      + f"  ({r.get('wall_seconds', 0):.0f} s)")
         return results
+
+    def batched(self) -> bool:
+        """Independent runs go into one batched model (calibration.batch; "auto": on CUDA only)."""
+        opt = self.tg["calibration"]["batch"]
+        if opt != "auto":
+            return bool(opt)
+        from .device import resolve_device
+
+        return resolve_device(self.solver["device"]).is_cuda
 
     def _record(self, step, row):
         self.history.setdefault(step, []).append(row)
