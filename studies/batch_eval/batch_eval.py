@@ -1,0 +1,133 @@
+"""Batched candidate evaluation (issue 6): K UCS candidates side by side in one model
+(warpfdem.batch.run_batch) against the same K candidates run one after the other
+(warpfdem.labtests.run_test), for K = 1, 2, 4, 8.
+
+Candidates differ in cohesion (0.8 ... 1.2 x 20 MPa). The single runs get the batch's time
+step and history interval, so both sides do the same work per candidate; the table gives
+the wall time of each side, the speed-up and the largest relative peak difference.
+
+    python studies/batch_eval/batch_eval.py --write-meshes          # here (needs gmsh)
+    python studies/batch_eval/batch_eval.py --device cuda           # GPU host (meshes from files)
+    python studies/batch_eval/batch_eval.py --device cpu --ks 1,2 --element-size 0.004   # small CPU run
+
+Meshes are read from .gpu_meshes/batch/ (git-ignored; --write-meshes writes them with
+meshio), so the GPU host needs no gmsh. Results: results/<device>-<date>.json and .md.
+"""
+import argparse
+import datetime
+import os
+import sys
+import tempfile
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(os.path.dirname(HERE))
+sys.path.insert(0, os.path.dirname(HERE))
+MESH_DIR = os.path.join(ROOT, ".gpu_meshes", "batch")
+
+MAT = dict(density=2200.0, youngs_modulus=23e9, poisson_ratio=0.21, tensile_strength=6e6, cohesion=20e6,
+           internal_friction_deg=32.0, mode1_energy=12.5, mode2_energy=62.5, fracture_penalty=230e9,
+           contact_penalty=230e9, damping=0.1)
+
+
+def mesh_path(width, height, h):
+    return os.path.join(MESH_DIR, f"ucs_{width * 1e3:g}x{height * 1e3:g}_h{h * 1e3:g}.vtu")
+
+
+def write_meshes(width, height, sizes):
+    from warpfdem import mesh
+
+    os.makedirs(MESH_DIR, exist_ok=True)
+    for h in sizes:
+        m = mesh.rectangle(width, height, h, seed=1)
+        mesh.to_meshio(m).write(mesh_path(width, height, h))
+        print(f"wrote {mesh_path(width, height, h)} ({len(m.triangles)} triangles)")
+
+
+def configs(k, args, time_step=0.0):
+    from warpfdem import config
+
+    out = []
+    for i in range(k):
+        f = 0.8 + 0.4 * i / max(k - 1, 1)
+        out.append(config.validate(dict(
+            test=dict(kind="ucs", width=args.width, height=args.height, platen_velocity=args.velocity,
+                      platen_friction_deg=5.0),
+            mesh=dict(element_size=args.element_size, file=mesh_path(args.width, args.height, args.element_size)),
+            material=dict(MAT, cohesion=20e6 * f),
+            solver=dict(device=args.device, precision=args.precision, time_step=time_step),
+            output=dict(pictures=False, progress=False, snapshots=0, history_points=100, checkpoint_every=0))))
+    return out
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--device", default="cuda")
+    ap.add_argument("--precision", default="float32")
+    ap.add_argument("--ks", default="1,2,4,8")
+    ap.add_argument("--width", type=float, default=0.05)
+    ap.add_argument("--height", type=float, default=0.1)
+    ap.add_argument("--element-size", type=float, default=0.0025)
+    ap.add_argument("--velocity", type=float, default=0.1)
+    ap.add_argument("--write-meshes", action="store_true")
+    args = ap.parse_args()
+    if args.write_meshes:
+        write_meshes(args.width, args.height, [args.element_size])
+        return
+    import benchtools
+    import warp as wp
+    from warpfdem import batch, labtests
+    from warpfdem.device import resolve_device
+
+    dev = resolve_device(args.device)
+    name, details = benchtools.device_description(dev)
+    runs = []
+    tmp = tempfile.mkdtemp(prefix="batch_eval_")
+    for k in [int(x) for x in args.ks.split(",")]:
+        t = time.perf_counter()
+        res = batch.run_batch(configs(k, args))
+        wp.synchronize_device(dev)
+        t_batch = time.perf_counter() - t
+        dt, interval = res[0]["time_step"], res[0]["batch"]["interval"]
+        t = time.perf_counter()
+        singles = [labtests.run_test(c, out_dir=os.path.join(tmp, f"k{k}_{i}"), interval=interval)
+                   for i, c in enumerate(configs(k, args, time_step=dt))]
+        wp.synchronize_device(dev)
+        t_single = time.perf_counter() - t
+        diff = max(abs(r["peak_stress"] / s["peak_stress"] - 1) for r, s in zip(res, singles))
+        runs.append(dict(k=k, batch_wall_s=t_batch, singles_wall_s=t_single, speedup=t_single / t_batch,
+                         max_peak_rel_diff=diff, steps_batch=max(r["steps"] for r in res),
+                         steps_singles=sum(s["steps"] for s in singles), time_step=dt,
+                         triangles_per_specimen=res[0]["triangles"],
+                         peaks_mpa=[r["peak_stress"] / 1e6 for r in res], status=[r["status"] for r in res]))
+        print(f"K={k}: batch {t_batch:.1f} s, {k} single runs {t_single:.1f} s, speed-up {t_single / t_batch:.2f}, "
+              f"max peak difference {diff:.2e}", flush=True)
+    doc = dict(study="batch_eval", device=name, device_kind="cpu" if dev.is_cpu else "cuda", details=details,
+               date=datetime.date.today().isoformat(), commit=benchtools.git_commit(), precision=args.precision,
+               specimen=dict(width=args.width, height=args.height, element_size=args.element_size,
+                             platen_velocity=args.velocity), runs=runs,
+               command=" ".join(sys.argv))
+
+    def merge(old, new):
+        done = {r["k"] for r in new["runs"]}
+        new["runs"] += [r for r in old["runs"] if r["k"] not in done and old.get("specimen") == new["specimen"]]
+
+    def markdown(d):
+        L = [f"# batch_eval on {d['device']} ({d['precision']}, {d['date']}, commit {d['commit']})", "",
+             f"UCS {d['specimen']['width'] * 1e3:g} x {d['specimen']['height'] * 1e3:g} mm, h = "
+             f"{d['specimen']['element_size'] * 1e3:g} mm, platens {d['specimen']['platen_velocity']:g} m/s; "
+             f"`{d['command']}`", "",
+             "| K | batch [s] | K single runs [s] | speed-up | max peak difference | steps (batch / singles) |",
+             "|---|---|---|---|---|---|"]
+        for r in d["runs"]:
+            L.append(f"| {r['k']} | {r['batch_wall_s']:.1f} | {r['singles_wall_s']:.1f} | {r['speedup']:.2f} | "
+                     f"{r['max_peak_rel_diff']:.1e} | {r['steps_batch']} / {r['steps_singles']} |")
+        return "\n".join(L) + "\n"
+
+    path, md = benchtools.write_results(doc, os.path.join(HERE, "results"), merge, lambda r: r["k"], markdown)
+    print(md)
+    print("wrote", path)
+
+
+if __name__ == "__main__":
+    main()
