@@ -171,6 +171,31 @@ def _pairs(mesh: TriMesh, check: bool = True):
     return a, b, ea, eb, np.sort(eb_only)
 
 
+def spatial_order(mesh: TriMesh, bits: int = 16) -> np.ndarray:
+    """Permutation of the triangles along a Morton (Z-order) curve of their centroids.
+
+    Neighbouring triangles then sit close in memory, so the kernels that read a triangle
+    and its neighbours (joints, contact) touch few cache lines; mesh generators number
+    triangles in front or row order, which puts a triangle's neighbours up to a front
+    (or a whole mesh, for split cells) away.
+    """
+    c = mesh.centroids
+    if len(c) == 0:
+        return np.zeros(0, np.int64)
+    lo, span = c.min(0), np.ptp(c, axis=0).max()
+    q = ((c - lo) / (span if span > 0 else 1.0) * ((1 << bits) - 1)).astype(np.uint64)
+    code = np.zeros(len(c), np.uint64)
+    for b in range(bits):  # interleave the bits of x (even) and y (odd)
+        code |= ((q[:, 0] >> np.uint64(b)) & np.uint64(1)) << np.uint64(2 * b)
+        code |= ((q[:, 1] >> np.uint64(b)) & np.uint64(1)) << np.uint64(2 * b + 1)
+    return np.argsort(code, kind="stable")
+
+
+def reorder_triangles(mesh: TriMesh, order: np.ndarray) -> TriMesh:
+    """The mesh with its triangles (and their material and body ids) in the given order."""
+    return TriMesh(mesh.points, mesh.triangles[order], mesh.material[order], mesh.body[order])
+
+
 def interior_edges(mesh: TriMesh) -> np.ndarray:
     """Edges shared by two triangles, shape (k, 4) int64: (tri_a, local_a, tri_b, local_b).
 

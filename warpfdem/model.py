@@ -69,10 +69,12 @@ class ModelBuilder:
     midpoints of the free edges for edge loads.
     """
 
-    def __init__(self, plane: str = "strain", gravity=(0.0, 0.0)):
+    def __init__(self, plane: str = "strain", gravity=(0.0, 0.0), reorder: bool = True):
         if plane not in PLANES:
             raise ConfigError(f"solver.plane = {plane!r}: must be one of {PLANES}")
         self.plane = plane
+        #: number each body's triangles along a space-filling curve (memory locality on the GPU)
+        self.reorder = bool(reorder)
         self.gravity = tuple(float(g) for g in gravity)
         self.materials: list[Material] = []
         self._bodies: list[_Body] = []
@@ -113,6 +115,8 @@ class ModelBuilder:
         if not isinstance(mesh, TriMesh):
             raise ConfigError("add_body expects a warpfdem.mesh.TriMesh")
         mesh, _ = meshmod.check_and_repair(mesh)
+        if self.reorder:
+            mesh = meshmod.reorder_triangles(mesh, meshmod.spatial_order(mesh))
         mats = [material] * (int(mesh.material.max()) + 1 if len(mesh.material) else 1) if np.isscalar(material) else list(material)
         for m in mats:
             if not 0 <= m < len(self.materials):
@@ -197,6 +201,7 @@ def _assemble(b: ModelBuilder) -> dict:
         tri_body_split.append(np.full(len(m.triangles), bi))
         origin_split.append(np.stack([np.full(m.triangles.size, bi), m.triangles.reshape(-1)], 1))
         ie = meshmod.interior_edges(m)
+        ie = ie[np.argsort(ie[:, 0], kind="stable")]  # joints in the order of their first triangle
         if len(ie):
             ta, ea, tb, eb = (ie[:, k] for k in range(4))
             ta = ta + tri_offset

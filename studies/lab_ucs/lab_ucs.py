@@ -41,7 +41,7 @@ ELEMENT_SIZE = 0.0005  # [m]
 
 def overrides(args):
     over = [f"mesh.element_size={args.element_size}", f'solver.precision="{args.precision}"',
-            "output.pictures=false", "output.progress=false", "output.checkpoint_every=0"]
+            "output.pictures=false", "output.checkpoint_every=0"]  # progress lines: ~20 per run
     if args.device:
         over.append(f'solver.device="{args.device}"')
     if args.mesh:
