@@ -119,6 +119,45 @@ def make_contact_forces(scalar):
         return trial
 
     @wp.func
+    def corner_bonded(t: int, k: int, tri_edge_joint: wp.array(dtype=wp.int32), joint_state: wp.array(dtype=wp.int32)):
+        """1 if neither joint on the two edges of split triangle t meeting at corner k has broken
+        (a free edge has no joint and counts as bonded: it was free from the start)."""
+        ca = tri_edge_joint[3 * t + k]  # edge k -> k+1; the joint-force slot 4 j + s, or -1
+        cb = tri_edge_joint[3 * t + (k + 2) % 3]  # edge k-1 -> k
+        ok = int(1)
+        if ca >= 0:
+            if joint_state[ca // 4] != 0:
+                ok = 0
+        if cb >= 0:
+            if joint_state[cb // 4] != 0:
+                ok = 0
+        return ok
+
+    @wp.func
+    def bonded(ti: int, tj: int, corner_vertex: wp.array(dtype=wp.vec3i),
+               tri_edge_joint: wp.array(dtype=wp.int32), joint_state: wp.array(dtype=wp.int32)):
+        """1 if split triangles ti, tj share a mesh vertex where either keeps all its joints intact.
+
+        Such a corner is still held by the material around it (its edge neighbours' joints, or
+        their contact once broken), so contact between vertex-only neighbours there would act on
+        overlaps the joints' own deformation makes, and the distributed-potential force on the
+        wedge-shaped overlaps of two corners hinged at one vertex is not conservative (it
+        created energy: tests/test_contact_dynamics.py, studies/stability). Their contact starts
+        on the step the last joint at either corner breaks (both corners free).
+        """
+        vi = corner_vertex[ti]
+        vj = corner_vertex[tj]
+        for a in range(3):
+            if vi[a] >= 0:
+                for b in range(3):
+                    if vi[a] == vj[b]:
+                        if corner_bonded(ti, a, tri_edge_joint, joint_state) != 0:
+                            return 1
+                        if corner_bonded(tj, b, tri_edge_joint, joint_state) != 0:
+                            return 1
+        return 0
+
+    @wp.func
     def store_parts(
         parts: wp.array(dtype=V), first: int, f0: V, f1: V, f2: V, f3: V, f4: V, f5: V,
     ):
@@ -141,6 +180,9 @@ def make_contact_forces(scalar):
         couples: wp.array(dtype=wp.vec2i),
         count: wp.array(dtype=wp.int32),
         slip: wp.array(dtype=S),
+        corner_vertex: wp.array(dtype=wp.vec3i),
+        tri_edge_joint: wp.array(dtype=wp.int32),
+        joint_state: wp.array(dtype=wp.int32),
         dt: S,
         f_contact: wp.array(dtype=V),
         friction_work: wp.array(dtype=wp.float64),
@@ -150,6 +192,8 @@ def make_contact_forces(scalar):
         if c >= count[0]:
             return
         ij = couples[c]
+        if bonded(ij[0], ij[1], corner_vertex, tri_edge_joint, joint_state) != 0:
+            return
         pn, pt, mu = pair_constants(table, tri_material[ij[0]], tri_material[ij[1]], tri_rigid[ij[0]], tri_rigid[ij[1]])
         slip[c] = couple_forces(X, u, v, tri_nodes[ij[0]], tri_nodes[ij[1]], pn, pt, mu, slip[c], dt,
                                 f_contact, friction_work)
@@ -203,6 +247,9 @@ def make_contact_forces(scalar):
         couples: wp.array(dtype=wp.vec2i),
         count: wp.array(dtype=wp.int32),
         slip: wp.array(dtype=S),
+        corner_vertex: wp.array(dtype=wp.vec3i),
+        tri_edge_joint: wp.array(dtype=wp.int32),
+        joint_state: wp.array(dtype=wp.int32),
         dt: S,
         parts: wp.array(dtype=V),
         friction_parts: wp.array(dtype=wp.float64),
@@ -213,6 +260,11 @@ def make_contact_forces(scalar):
             friction_parts[c] = wp.float64(0.0)
             return
         ij = couples[c]
+        if bonded(ij[0], ij[1], corner_vertex, tri_edge_joint, joint_state) != 0:
+            zero = V(S(0.0), S(0.0))
+            store_parts(parts, 6 * c, zero, zero, zero, zero, zero, zero)
+            friction_parts[c] = wp.float64(0.0)
+            return
         pn, pt, mu = pair_constants(table, tri_material[ij[0]], tri_material[ij[1]], tri_rigid[ij[0]], tri_rigid[ij[1]])
         touching, f0, f1, f2, f3, f4, f5, trial, work = couple_parts(
             X, u, v, tri_nodes[ij[0]], tri_nodes[ij[1]], pn, pt, mu, slip[c], dt)

@@ -246,8 +246,15 @@ def _block_on_wall(device, friction_deg):
 # It does not converge away with the time step (same at safety 0.025).
 # Partly fixed: the joint-face contact now takes p_n matched to the joint's compressive
 # penalty (contact.joint_face_constants), which brings the frictionless case from 1.075 to
-# 1.038 KE0. The rest is still open (suspects: the potential's lower stiffness near the
-# edge ends, and vertex-sharing triangles that enter the broad phase already overlapping).
+# 1.038 KE0. The rest comes from couples of vertex-only neighbours (triangles that share a
+# mesh vertex but no edge): dropping those couples altogether gives max KE = KE0 and stored
+# contact energy -0.013 KE0 here (studies/stability: no energy created in the shatter and
+# sliver cases either). Since 2026-12-12 such a couple is skipped while either corner still
+# has an intact joint (contact_forces.bonded); that cut the energy created in the
+# p = 1000 E UCS of studies/stability by 3x but not here (1.040 KE0): the two corners
+# meet overlapping when the last joint between them breaks, and the distributed-potential
+# force on the wedge overlap of two corners hinged at one vertex gives back more than the
+# overlap stored. Open.
 CASES = {
     "default": dict(friction_deg=30.0),
     "frictionless": dict(friction_deg=0.0),

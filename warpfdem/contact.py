@@ -426,6 +426,18 @@ def joint_face_constants(model) -> np.ndarray:
     return np.stack([pn, pn * ratio, mu], 1)
 
 
+def corner_vertices(model) -> np.ndarray:
+    """(n_triangles, 3) int32: the mesh vertex (unique over bodies) at each corner of a split
+    triangle, -1 for continuous and rigid triangles (contact.bonded reads it)."""
+    out = np.full((model.n_triangles, 3), -1, np.int32)
+    ns = model.n_split
+    if ns:
+        org = model.host["origin"][: 3 * ns]
+        _, vertex = np.unique(org, axis=0, return_inverse=True)
+        out[:ns] = vertex.reshape(ns, 3)
+    return out
+
+
 class Contact:
     """Contact of the active triangles: broad phase, normal force, Coulomb friction with history.
 
@@ -465,6 +477,7 @@ class Contact:
             self.joint_edges = wp.array(model.host["joint_edges"].reshape(-1, 4), dtype=wp.vec4i)
             self.joint_constants = wp.array(joint_face_constants(model).reshape(-1, 3),
                                             dtype=wp.types.vector(3, model.scalar))
+            self.corner_vertex = wp.array(corner_vertices(model), dtype=wp.vec3i)
         self._alloc_history()
         self._history_capacity = self.bp.capacity
 
@@ -498,7 +511,8 @@ class Contact:
             return
         wp.launch(self.k.contact_forces, self.bp.capacity, device=self.model.device, inputs=[
             self.model.X, state.u, state.v, self.model.tri_nodes, self.model.tri_material, self.model.tri_rigid,
-            self.table, self.bp.couple_list, self.bp.count, self.slip, self.model.scalar(self.solver.dt),
+            self.table, self.bp.couple_list, self.bp.count, self.slip, self.corner_vertex,
+            self.model.tri_edge_joint, state.joint_state, self.model.scalar(self.solver.dt),
             state.f_contact, self.friction_work])
         if self.model.n_joints:
             wp.launch(self.k.joint_contact, self.model.n_joints, device=self.model.device, inputs=[
@@ -513,7 +527,8 @@ class Contact:
         cap = self.bp.capacity
         wp.launch(k.contact_parts, cap, device=dev, inputs=[
             m.X, state.u, state.v, m.tri_nodes, m.tri_material, m.tri_rigid, self.table, self.bp.couple_list,
-            self.bp.count, self.slip, dt, self.parts, self.friction_parts])
+            self.bp.count, self.slip, self.corner_vertex, m.tri_edge_joint, state.joint_state, dt,
+            self.parts, self.friction_parts])
         if m.n_joints:
             wp.launch(k.joint_parts, m.n_joints, device=dev, inputs=[
                 m.X, state.u, state.v, m.tri_nodes, self.joint_edges, state.joint_state, self.joint_constants,
