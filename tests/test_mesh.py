@@ -560,3 +560,19 @@ def test_load_untagged_and_repairs(tmp_path):
     assert_valid(m)
     assert m.n_nodes == 4 and abs(m.signed_areas.sum() - 1.0) <= REL
     assert any("reoriented 1" in r for r in rep) and any("dropped 1 unused" in r for r in rep)
+
+
+@pytest.mark.parametrize("n_rings", [1, 3, 12])
+def test_ring_disc_tiles_the_inscribed_polygon(n_rings):
+    # 6 n^2 counter-clockwise triangles that tile the regular 6n-gon of radius R exactly:
+    # area 1/2 (6 n) R^2 sin(2 pi / 6n), boundary = its 6n edges, a conforming mesh
+    R = 0.025
+    m = M.ring_disc(2 * R, n_rings, center=(0.1, -0.2))
+    k = 6 * n_rings
+    assert m.n_triangles == 6 * n_rings ** 2 and m.n_nodes == 1 + 3 * n_rings * (n_rings + 1)
+    assert (m.signed_areas > 0).all()
+    assert abs(m.signed_areas.sum() - 0.5 * k * R ** 2 * np.sin(2 * np.pi / k)) < 1e-12 * R ** 2
+    assert len(M.boundary_edges(m)) == k
+    r = np.linalg.norm(m.points - (0.1, -0.2), axis=1)
+    assert r.max() == pytest.approx(R, rel=1e-12)
+    assert M.mesh_quality(m).aspect_ratio.max() < 4.0

@@ -756,6 +756,48 @@ def structured_rectangle(width, height, nx, ny, origin=(0.0, 0.0), pattern="alte
 TAG_KEYS = ("gmsh:physical", "cell_tags", "medit:ref")
 
 
+def ring_disc(diameter, n_rings, center=(0.0, 0.0), material=0, body=0) -> TriMesh:
+    """Structured triangles of a disc (pure numpy, no gmsh): 6 n_rings^2 triangles.
+
+    Ring k = 1 .. n_rings (radius k R / n_rings) holds 6 k nodes at equal angles; the
+    centre is node 0. Two consecutive rings are stitched by walking both in angle order
+    (the next triangle takes the node whose angle comes first), so every triangle is
+    nearly equilateral and the element size is about R / n_rings everywhere. For
+    benchmarks and hosts without gmsh; lab tests use the unstructured `disc`.
+    """
+    dia = _positive("diameter", diameter)
+    cx, cy = _point2("center", center)
+    n = _int_arg("n_rings", n_rings, minimum=1)
+    material, body = _int_arg("material", material), _int_arg("body", body)
+    if 6 * n * n > MAX_GENERATED_TRIANGLES:
+        raise ConfigError(f"ring_disc: {6 * n * n} triangles exceed the limit {MAX_GENERATED_TRIANGLES}")
+    R = 0.5 * dia
+    pts = [np.zeros((1, 2))]
+    start = [0]  # first node of ring k
+    for k in range(1, n + 1):
+        a = 2.0 * np.pi * np.arange(6 * k) / (6 * k)
+        start.append(start[-1] + (1 if k == 1 else 6 * (k - 1)))
+        pts.append(R * k / n * np.stack([np.cos(a), np.sin(a)], 1))
+    tri = []
+    for k in range(1, n + 1):
+        n_in, n_out = max(6 * (k - 1), 1), 6 * k
+        s_in, s_out = start[k - 1], start[k]
+        i = j = 0
+        while j < n_out or (k > 1 and i < n_in):
+            # advance the ring whose next node comes first in angle (the inner ring's
+            # centre "ring" has one node and never advances)
+            take_outer = j < n_out and (k == 1 or i >= n_in or (j + 1) / n_out <= (i + 1) / n_in)
+            a, b = s_in + i % n_in, s_out + j % n_out
+            if take_outer:
+                tri.append((a, b, s_out + (j + 1) % n_out))
+                j += 1
+            else:
+                tri.append((a, b, s_in + (i + 1) % n_in))
+                i += 1
+    P = np.concatenate(pts) + np.array([cx, cy])
+    return _finish(P, np.asarray(tri, np.int64), material, body)
+
+
 def load(path, material_tags=None, *, tol=DEFAULT_TOL, return_repairs=False):
     """Read a triangle mesh from any file meshio reads (msh 2.2/4.1, vtk, vtu, xdmf, ...).
 

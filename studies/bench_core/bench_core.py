@@ -74,6 +74,7 @@ WIDTH = HEIGHT = 1.0  # [m]
 STEP_KERNELS = ("joint_forces", "split_step", "advance_clock", "node_travel", "joint_contact", "contact_forces")
 CONTACT_KERNELS = ("node_travel", "joint_contact", "contact_forces")
 SCENES = ("intact", "fractured")
+SHAPES = ("square", "disc")
 
 
 @functools.lru_cache(maxsize=None)
@@ -133,21 +134,29 @@ def rectangle_mesh(nx, ny):
     return wf.TriMesh(pts, tri), "numpy structured (right diagonal)"
 
 
-def build(n_target, device, precision, track_work, scene="intact"):
+def build(n_target, device, precision, track_work, scene="intact", shape="square"):
     """The benchmark scene: "intact" (stretched, every joint intact) or "fractured".
 
     "fractured": the same mesh with every joint broken (Mode II) and contact on, so every
     triangle is a free fragment in the broad phase and every broken joint's faces are
     in compression (the block is pre-compressed and the top pushed down): the most
     contact work a scene of this size can ask for.
+    shape: "square" (1 m x 1 m, the UCS-like specimen: structured_rectangle) or "disc"
+    (1 m diameter Brazilian disc: warpfdem.mesh.ring_disc), loaded on caps of 2 % of D.
     """
-    nx = max(2, int(round(math.sqrt(n_target / 2.0))))
-    ny = nx
-    m, mesh_kind = rectangle_mesh(nx, ny)
+    if shape == "disc":
+        n_rings = max(2, int(round(math.sqrt(n_target / 6.0))))
+        m = meshmod.ring_disc(WIDTH, n_rings, center=(0.5 * WIDTH, 0.5 * HEIGHT))
+        mesh_kind, nx, ny = f"warpfdem.mesh.ring_disc({n_rings} rings)", n_rings, n_rings
+        tol = 0.02 * HEIGHT
+    else:
+        nx = max(2, int(round(math.sqrt(n_target / 2.0))))
+        ny = nx
+        m, mesh_kind = rectangle_mesh(nx, ny)
+        tol = 1e-6 * HEIGHT
     mat = wf.Material()  # granite-like defaults: E 30 GPa, f_t 5 MPa, no damping
     b = wf.ModelBuilder(plane="strain")
     b.add_body(m, b.add_material(mat), breakable=True)
-    tol = 1e-6 * HEIGHT
     b.fix(lambda X: X[:, 1] < tol)
     sign = 1.0 if scene == "intact" else -1.0  # fractured: compressed, the pieces stay pressed together
     b.prescribe_velocity(lambda X: X[:, 1] > HEIGHT - tol, (0.0, sign))  # scaled below
@@ -169,7 +178,7 @@ def build(n_target, device, precision, track_work, scene="intact"):
     state.set_velocity(np.stack([np.zeros(len(X)), sign * v_top * X[:, 1] / HEIGHT], 1))
     # the benchmark does not check the energy balance: skip the initial-energy kernels
     state.initial_energy = 0.0
-    info = dict(scene=scene, nx=nx, ny=ny, mesh=mesh_kind, n_triangles=model.n_triangles, n_nodes=model.n_nodes,
+    info = dict(scene=scene, shape=shape, nx=nx, ny=ny, mesh=mesh_kind, n_triangles=model.n_triangles, n_nodes=model.n_nodes,
                 n_joints=model.n_joints, dt=solver.dt, v_top=v_top, prestrain=eps0,
                 build_seconds=round(t_build, 3))
     return model, solver, state, info
@@ -205,15 +214,15 @@ def graph_of(device, launch_fn, n):
     return cap.graph
 
 
-def bench_size(n_target, device, precision, args, scene="intact"):
+def bench_size(n_target, device, precision, args, scene="intact", shape="square"):
     t_start = time.perf_counter()
     S = scalar_type(precision)
-    model, solver, state, info = build(n_target, device, precision, args.track_work, scene)
+    model, solver, state, info = build(n_target, device, precision, args.track_work, scene, shape)
     nt = model.n_triangles
     cuda = device.is_cuda
     unit = solver.graph_steps if solver.use_graphs else 1
     target, repeats = args.target_seconds, args.repeats
-    print(f"[{precision}, {scene}] {nt} triangles, {model.n_joints} joints, dt = {solver.dt:.3g} s "
+    print(f"[{precision}, {scene}, {shape}] {nt} triangles, {model.n_joints} joints, dt = {solver.dt:.3g} s "
           f"(model built in {info['build_seconds']:.1f} s)", flush=True)
 
     # warm-up: compile, capture the graph, a few steps
@@ -371,7 +380,7 @@ def markdown(doc):
              "free fragment in the broad phase), pre-compressed and the top pushed down; the step time "
              "includes the re-detections between chunks; contact = node_travel + contact_forces + joint_contact",
              "",
-             "| precision | scene | triangles | joints | steps timed | step [us] | spread | tri-steps/s | ns/tri-step | "
+             "| precision | scene, shape | triangles | joints | steps timed | step [us] | spread | tri-steps/s | ns/tri-step | "
              "ref [us] | ref tri-steps/s | ratio | joint_forces [us] | split_step [us] | contact [us] | couples | broken |",
              "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in doc["runs"]:
@@ -384,23 +393,25 @@ def markdown(doc):
         contact_us = sum(bd[n]["us_per_launch"] for n in CONTACT_KERNELS if n in bd)
         couples = r.get("contact", {}).get("couples", "-")
         lines.append(
-            f"| {r['precision']} | {r.get('scene', 'intact')} | {r['n_triangles']} | {r['n_joints']} | {f['steps_per_repeat']} | "
+            f"| {r['precision']} | {r.get('scene', 'intact')}, {r.get('shape', 'square')} | {r['n_triangles']} | {r['n_joints']} | {f['steps_per_repeat']} | "
             f"{f['seconds_per_step'] * 1e6:.4g} | {100 * f['spread']:.0f}% | {fmt_rate(f['tri_steps_per_s'])} | {f['ns_per_tri_step']:.3g} | "
             f"{ref['seconds_per_step'] * 1e6:.4g} | {fmt_rate(ref['tri_steps_per_s'])} | {r['ratio']:.2f} | "
             f"{k('joint_forces')} | {k('split_step')} | {contact_us:.3g} | {couples} | {r['broken_joints']} |")
     lines += ["", "Modelled minimum traffic (each array element touched once) over the measured time:", "",
-              "| precision | triangles | ref GB/s | split_step GB/s | joint_forces GB/s | track_work |",
-              "|---|---:|---:|---:|---:|---|"]
+              "| precision | scene, shape | triangles | ref GB/s | split_step GB/s | joint_forces GB/s | track_work |",
+              "|---|---|---:|---:|---:|---:|---|"]
     for r in doc["runs"]:
         bd = {kernel_name(b["kernel"], STEP_KERNELS): b for b in r["breakdown"]}
 
         def g(name):
             return f"{bd[name]['modelled_GB_per_s']:.3g}" if name in bd and "modelled_GB_per_s" in bd[name] else "-"
 
-        lines.append(f"| {r['precision']} | {r['n_triangles']} | {r['reference']['modelled_GB_per_s']:.3g} | "
+        lines.append(f"| {r['precision']} | {r.get('scene', 'intact')}, {r.get('shape', 'square')} | "
+                     f"{r['n_triangles']} | {r['reference']['modelled_GB_per_s']:.3g} | "
                      f"{g('split_step')} | {g('joint_forces')} | {r['track_work']} |")
     if doc.get("errors"):
-        lines += ["", "Errors:", ""] + [f"- {e['precision']}, {e.get('scene', 'intact')}, {e['size']} triangles: `{e['error']}`"
+        lines += ["", "Errors:", ""] + [f"- {e['precision']}, {e.get('scene', 'intact')}, {e.get('shape', 'square')}, "
+                                        f"{e['size']} triangles: `{e['error']}`"
                                         for e in doc["errors"]]
     lines += ["", f"Command: `{doc['command']}` ({doc['wall_seconds']} s)"]
     return "\n".join(lines) + "\n"
@@ -408,7 +419,7 @@ def markdown(doc):
 
 def _merge(old, doc):
     def kind(r):
-        return r["precision"], r.get("scene", "intact")
+        return r["precision"], r.get("scene", "intact"), r.get("shape", "square")
 
     new_kinds = {kind(r) for r in doc["runs"]} | {kind(e) for e in doc["errors"]}
     doc["runs"] = [r for r in old.get("runs", []) if kind(r) not in new_kinds] + doc["runs"]
@@ -422,7 +433,7 @@ def _merge(old, doc):
 
 
 def write_results(doc, out_dir):
-    return benchtools.write_results(doc, out_dir, _merge, lambda r: (r["precision"], r.get("scene", "intact"), r["n_triangles"]), markdown)
+    return benchtools.write_results(doc, out_dir, _merge, lambda r: (r.get("shape", "square"), r["precision"], r.get("scene", "intact"), r["n_triangles"]), markdown)
 
 
 # ------------------------------------------------------------------------------- main
@@ -437,6 +448,7 @@ def main(argv=None):
     p.add_argument("--device", default="auto", help="cpu | cuda | cuda:N | auto (CUDA if present)")
     p.add_argument("--precision", default="float32", help="float32, float64 or a comma list")
     p.add_argument("--scene", default="intact", help="intact, fractured or a comma list")
+    p.add_argument("--shape", default="square", help="square (UCS-like), disc (BD) or a comma list")
     p.add_argument("--sizes", default=None, help="comma list of triangle counts (default: 3 sizes per device)")
     p.add_argument("--steps", type=int, default=0, help="fixed steps per repeat (default: adaptive)")
     p.add_argument("--target-seconds", type=float, default=None, help="time of one repeat (adaptive steps)")
@@ -463,14 +475,20 @@ def main(argv=None):
     for scene in scenes:
         if scene not in SCENES:
             p.error(f"--scene {scene!r}: expected one of {', '.join(SCENES)}")
-    for scene in scenes:
-        for prec in precisions:
-            for n in sizes:
-                try:
-                    runs.append(bench_size(n, device, prec, args, scene))
-                except Exception as exc:  # report and go on with the other sizes
-                    traceback.print_exc()
-                    errors.append(dict(precision=prec, scene=scene, size=n, error=f"{type(exc).__name__}: {exc}"))
+    shapes = [s.strip() for s in args.shape.split(",") if s.strip()]
+    for shape in shapes:
+        if shape not in SHAPES:
+            p.error(f"--shape {shape!r}: expected one of {', '.join(SHAPES)}")
+    for shape in shapes:
+        for scene in scenes:
+            for prec in precisions:
+                for n in sizes:
+                    try:
+                        runs.append(bench_size(n, device, prec, args, scene, shape))
+                    except Exception as exc:  # report and go on with the other sizes
+                        traceback.print_exc()
+                        errors.append(dict(precision=prec, scene=scene, shape=shape, size=n,
+                                           error=f"{type(exc).__name__}: {exc}"))
     command = " ".join([os.path.basename(sys.argv[0])] + list(argv if argv is not None else sys.argv[1:]))
     for r in runs:
         r["command"] = command
