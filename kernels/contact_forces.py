@@ -23,6 +23,9 @@ CT_FRICTION = 2  # tan(phi_f) [-]
 CT_COLUMNS = 3
 
 NO_KEY = 9223372036854775807  # int64 max: sorts after every real key
+#: slip history of a couple of vertex-only neighbours not yet armed (see arm_state)
+UNARMED = 1.0e30
+UNARMED_TEST = 0.5e30  # slip above this: unarmed (a real slip is a few element sizes at most)
 
 
 def make_contact_forces(scalar):
@@ -134,6 +137,17 @@ def make_contact_forces(scalar):
         return ok
 
     @wp.func
+    def shares_vertex(ti: int, tj: int, corner_vertex: wp.array(dtype=wp.vec3i)):
+        """1 if split triangles ti, tj have a mesh vertex in common (vertex-only neighbours)."""
+        vi = corner_vertex[ti]
+        vj = corner_vertex[tj]
+        for a in range(3):
+            if vi[a] >= 0:
+                if vi[a] == vj[0] or vi[a] == vj[1] or vi[a] == vj[2]:
+                    return 1
+        return 0
+
+    @wp.func
     def bonded(ti: int, tj: int, corner_vertex: wp.array(dtype=wp.vec3i),
                tri_edge_joint: wp.array(dtype=wp.int32), joint_state: wp.array(dtype=wp.int32)):
         """1 if split triangles ti, tj share a mesh vertex where either keeps all its joints intact.
@@ -156,6 +170,26 @@ def make_contact_forces(scalar):
                         if corner_bonded(tj, b, tri_edge_joint, joint_state) != 0:
                             return 1
         return 0
+
+    @wp.func
+    def arm_state(ti: int, tj: int, slip: S, corner_vertex: wp.array(dtype=wp.vec3i),
+                  tri_edge_joint: wp.array(dtype=wp.int32), joint_state: wp.array(dtype=wp.int32)):
+        """(active, slip) of a couple before its forces: vertex-only neighbours are armed only
+        once their corners are free (not bonded) and apart.
+
+        Two corners hinged at one vertex usually overlap already when the last joint there
+        breaks; pushing that overlap apart gave back energy the couple never stored (bug B,
+        tests/test_contact_dynamics.py). Like an initially overlapping pair in DEM, such a
+        couple waits (slip = UNARMED) until it first stops touching, then acts as any other.
+        Returns active = 2 for "unarmed: compute the overlap, apply nothing unless apart".
+        """
+        if shares_vertex(ti, tj, corner_vertex) == 0:
+            return int(1), slip
+        if bonded(ti, tj, corner_vertex, tri_edge_joint, joint_state) != 0:
+            return int(0), S(UNARMED)
+        if slip >= S(UNARMED_TEST):
+            return int(2), S(0.0)
+        return int(1), slip
 
     @wp.func
     def store_parts(
@@ -192,11 +226,27 @@ def make_contact_forces(scalar):
         if c >= count[0]:
             return
         ij = couples[c]
-        if bonded(ij[0], ij[1], corner_vertex, tri_edge_joint, joint_state) != 0:
+        active, s = arm_state(ij[0], ij[1], slip[c], corner_vertex, tri_edge_joint, joint_state)
+        if active == 0:
+            slip[c] = s
             return
         pn, pt, mu = pair_constants(table, tri_material[ij[0]], tri_material[ij[1]], tri_rigid[ij[0]], tri_rigid[ij[1]])
-        slip[c] = couple_forces(X, u, v, tri_nodes[ij[0]], tri_nodes[ij[1]], pn, pt, mu, slip[c], dt,
-                                f_contact, friction_work)
+        a = tri_nodes[ij[0]]
+        b = tri_nodes[ij[1]]
+        touching, f0, f1, f2, f3, f4, f5, trial, work = couple_parts(X, u, v, a, b, pn, pt, mu, s, dt)
+        if active == 2 and touching != 0:
+            return  # still overlapping since the corners came free: stays unarmed
+        slip[c] = trial
+        if touching == 0:
+            return
+        if work > wp.float64(0.0):
+            wp.atomic_add(friction_work, 0, work)
+        wp.atomic_add(f_contact, a[0], f0)
+        wp.atomic_add(f_contact, a[1], f1)
+        wp.atomic_add(f_contact, a[2], f2)
+        wp.atomic_add(f_contact, b[0], f3)
+        wp.atomic_add(f_contact, b[1], f4)
+        wp.atomic_add(f_contact, b[2], f5)
 
     @wp.kernel(enable_backward=False, module="unique")
     def joint_contact(
@@ -260,14 +310,20 @@ def make_contact_forces(scalar):
             friction_parts[c] = wp.float64(0.0)
             return
         ij = couples[c]
-        if bonded(ij[0], ij[1], corner_vertex, tri_edge_joint, joint_state) != 0:
-            zero = V(S(0.0), S(0.0))
+        zero = V(S(0.0), S(0.0))
+        active, s = arm_state(ij[0], ij[1], slip[c], corner_vertex, tri_edge_joint, joint_state)
+        if active == 0:
+            slip[c] = s
             store_parts(parts, 6 * c, zero, zero, zero, zero, zero, zero)
             friction_parts[c] = wp.float64(0.0)
             return
         pn, pt, mu = pair_constants(table, tri_material[ij[0]], tri_material[ij[1]], tri_rigid[ij[0]], tri_rigid[ij[1]])
         touching, f0, f1, f2, f3, f4, f5, trial, work = couple_parts(
-            X, u, v, tri_nodes[ij[0]], tri_nodes[ij[1]], pn, pt, mu, slip[c], dt)
+            X, u, v, tri_nodes[ij[0]], tri_nodes[ij[1]], pn, pt, mu, s, dt)
+        if active == 2 and touching != 0:  # still overlapping since the corners came free: stays unarmed
+            store_parts(parts, 6 * c, zero, zero, zero, zero, zero, zero)
+            friction_parts[c] = wp.float64(0.0)
+            return
         slip[c] = trial
         store_parts(parts, 6 * c, f0, f1, f2, f3, f4, f5)
         friction_parts[c] = work
@@ -403,8 +459,10 @@ def make_contact_forces(scalar):
     def restore_history(
         couples: wp.array(dtype=wp.vec2i), count: wp.array(dtype=wp.int32), n_tri: wp.int64,
         old_keys: wp.array(dtype=wp.int64), n_old: int, old_slip: wp.array(dtype=S), slip: wp.array(dtype=S),
+        corner_vertex: wp.array(dtype=wp.vec3i),
     ):
-        """Give each new couple the slip history it had under the previous detection (binary search by key)."""
+        """Give each couple the slip history it had under the previous detection (binary search by
+        key); a couple seen for the first time starts at 0, or UNARMED for vertex-only neighbours."""
         c = wp.tid()
         if c >= wp.min(count[0], couples.shape[0]):
             return
@@ -419,6 +477,8 @@ def make_contact_forces(scalar):
             else:
                 hi = mid
         s = S(0.0)
+        if shares_vertex(ij[0], ij[1], corner_vertex) != 0:
+            s = S(UNARMED)
         if lo < n_old:
             if old_keys[lo] == key:
                 s = old_slip[lo]

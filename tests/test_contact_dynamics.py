@@ -246,15 +246,14 @@ def _block_on_wall(device, friction_deg):
 # It does not converge away with the time step (same at safety 0.025).
 # Partly fixed: the joint-face contact now takes p_n matched to the joint's compressive
 # penalty (contact.joint_face_constants), which brings the frictionless case from 1.075 to
-# 1.038 KE0. The rest comes from couples of vertex-only neighbours (triangles that share a
-# mesh vertex but no edge): dropping those couples altogether gives max KE = KE0 and stored
-# contact energy -0.013 KE0 here (studies/stability: no energy created in the shatter and
-# sliver cases either). Since 2026-12-12 such a couple is skipped while either corner still
-# has an intact joint (contact_forces.bonded); that cut the energy created in the
-# p = 1000 E UCS of studies/stability by 3x but not here (1.040 KE0): the two corners
-# meet overlapping when the last joint between them breaks, and the distributed-potential
-# force on the wedge overlap of two corners hinged at one vertex gives back more than the
-# overlap stored. Open.
+# 1.038 KE0. Most of the rest came from couples of vertex-only neighbours (triangles that
+# share a mesh vertex but no edge): their two corners, hinged at the vertex, overlap when the
+# last joint there breaks, and pushing that overlap apart gave back energy the couple never
+# stored. Since 2026-12-12 such a couple is skipped while either corner keeps an intact
+# joint and then waits, unarmed, until it first stops touching (contact_forces.arm_state):
+# max KE is now KE0 here (was 1.040) and studies/stability's shatter and sliver cases create
+# no energy. Still open: the contact ends holding -1.3 % KE0 (limit -1 %), the same as with
+# vertex-only couples left out altogether, so it comes from the joint faces.
 CASES = {
     "default": dict(friction_deg=30.0),
     "frictionless": dict(friction_deg=0.0),
@@ -279,7 +278,8 @@ def test_shattering_block_stays_stable(device, case):
       value is energy created by contact forces, which the balance cannot see: contact_work
       enters it with its sign). Checked where friction does not mask it ("frictionless");
     - energy balance error < 1e-3 (measured 2e-5 .. 5e-5).
-    Case "frictionless" is bug B (see above): KE reaches 1.038 KE0 (1.075 before the matched face penalty).
+    Case "frictionless" is bug B (see above): KE now stays <= KE0 (1.038 before the vertex-only
+    couples were armed late, 1.075 before the matched face penalty) but the contact ends at -1.3 % KE0.
     """
     cfg = CASES[case]
     model, st = _block_on_wall(device, cfg["friction_deg"])

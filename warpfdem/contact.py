@@ -609,7 +609,7 @@ class Contact:
         if self.sort_couples:
             self._sort_couples()
         wp.launch(k.restore_history, self.bp.capacity, device=dev, inputs=[
-            self.bp.couple_list, self.bp.count, n_tri, old_keys, n_old, old_slip, self.slip])
+            self.bp.couple_list, self.bp.count, n_tri, old_keys, n_old, old_slip, self.slip, self.corner_vertex])
         if self.bp.capacity != n_old and self.solver is not None:
             self.solver.invalidate_graphs()
         if self.deterministic:
