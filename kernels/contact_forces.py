@@ -65,6 +65,13 @@ def make_contact_forces(scalar):
         xb1 = (X[b[1]] - o) + (u[b[1]] - ou)
         xb2 = (X[b[2]] - o) + (u[b[2]] - ou)
         zero = V(S(0.0), S(0.0))
+        # bounding boxes apart: no overlap, no force (most listed couples, since the Verlet
+        # list holds every pair within the buffer): skip the clipping
+        if (wp.min(wp.min(xa0[0], xa1[0]), xa2[0]) > wp.max(wp.max(S(0.0), xb1[0]), xb2[0])
+                or wp.max(wp.max(xa0[0], xa1[0]), xa2[0]) < wp.min(wp.min(S(0.0), xb1[0]), xb2[0])
+                or wp.min(wp.min(xa0[1], xa1[1]), xa2[1]) > wp.max(wp.max(S(0.0), xb1[1]), xb2[1])
+                or wp.max(wp.max(xa0[1], xa1[1]), xa2[1]) < wp.min(wp.min(S(0.0), xb1[1]), xb2[1])):
+            return int(0), zero, zero, zero, zero, zero, zero, S(0.0), wp.float64(0.0)
         fa0, fa1, fa2, fb0, fb1, fb2 = geo.pair_forces(xa0, xa1, xa2, zero, xb1, xb2, pn)
         N = fa0 + fa1 + fa2
         nN = wp.length(N)
