@@ -110,14 +110,9 @@ def make_contact_forces(scalar):
                 fb2 - Fb * wb2, trial, work)
 
     @wp.func
-    def couple_forces(
-        X: wp.array(dtype=V), u: wp.array(dtype=V), v: wp.array(dtype=V), a: wp.vec3i, b: wp.vec3i,
-        pn: S, pt: S, mu: S, slip: S, dt: S, f_contact: wp.array(dtype=V), friction_work: wp.array(dtype=wp.float64),
-    ):
-        """Normal + friction forces between triangles a and b added into f_contact (atomics); returns the new slip [m]."""
-        touching, f0, f1, f2, f3, f4, f5, trial, work = couple_parts(X, u, v, a, b, pn, pt, mu, slip, dt)
-        if touching == 0:
-            return trial
+    def add_forces(f_contact: wp.array(dtype=V), friction_work: wp.array(dtype=wp.float64), a: wp.vec3i, b: wp.vec3i,
+                   f0: V, f1: V, f2: V, f3: V, f4: V, f5: V, work: wp.float64):
+        """Scatter a couple's 6 nodal forces [N/m] and friction work [J/m] (atomics: the fast mode)."""
         if work > wp.float64(0.0):
             wp.atomic_add(friction_work, 0, work)
         wp.atomic_add(f_contact, a[0], f0)
@@ -126,6 +121,16 @@ def make_contact_forces(scalar):
         wp.atomic_add(f_contact, b[0], f3)
         wp.atomic_add(f_contact, b[1], f4)
         wp.atomic_add(f_contact, b[2], f5)
+
+    @wp.func
+    def couple_forces(
+        X: wp.array(dtype=V), u: wp.array(dtype=V), v: wp.array(dtype=V), a: wp.vec3i, b: wp.vec3i,
+        pn: S, pt: S, mu: S, slip: S, dt: S, f_contact: wp.array(dtype=V), friction_work: wp.array(dtype=wp.float64),
+    ):
+        """Normal + friction forces between triangles a and b added into f_contact (atomics); returns the new slip [m]."""
+        touching, f0, f1, f2, f3, f4, f5, trial, work = couple_parts(X, u, v, a, b, pn, pt, mu, slip, dt)
+        if touching != 0:
+            add_forces(f_contact, friction_work, a, b, f0, f1, f2, f3, f4, f5, work)
         return trial
 
     @wp.func
@@ -199,6 +204,26 @@ def make_contact_forces(scalar):
         return int(1), slip
 
     @wp.func
+    def listed_couple(
+        X: wp.array(dtype=V), u: wp.array(dtype=V), v: wp.array(dtype=V), tri_nodes: wp.array(dtype=wp.vec3i),
+        tri_material: wp.array(dtype=wp.int32), tri_rigid: wp.array(dtype=wp.int32), table: wp.array2d(dtype=S),
+        ij: wp.vec2i, slip: S, corner_vertex: wp.array(dtype=wp.vec3i), tri_edge_joint: wp.array(dtype=wp.int32),
+        joint_state: wp.array(dtype=wp.int32), dt: S,
+    ):
+        """A couple of the broad phase's list: (apply, its 6 nodal forces [N/m], new slip [m],
+        friction work [J/m]); apply = 0 (forces zero) when apart, bonded or still unarmed."""
+        zero = V(S(0.0), S(0.0))
+        active, s = arm_state(ij[0], ij[1], slip, corner_vertex, tri_edge_joint, joint_state)
+        if active == 0:
+            return int(0), zero, zero, zero, zero, zero, zero, s, wp.float64(0.0)
+        pn, pt, mu = pair_constants(table, tri_material[ij[0]], tri_material[ij[1]], tri_rigid[ij[0]], tri_rigid[ij[1]])
+        touching, f0, f1, f2, f3, f4, f5, trial, work = couple_parts(
+            X, u, v, tri_nodes[ij[0]], tri_nodes[ij[1]], pn, pt, mu, s, dt)
+        if active == 2 and touching != 0:  # still overlapping since the corners came free: stays unarmed
+            return int(0), zero, zero, zero, zero, zero, zero, slip, wp.float64(0.0)
+        return touching, f0, f1, f2, f3, f4, f5, trial, work
+
+    @wp.func
     def store_parts(
         parts: wp.array(dtype=V), first: int, f0: V, f1: V, f2: V, f3: V, f4: V, f5: V,
     ):
@@ -233,27 +258,12 @@ def make_contact_forces(scalar):
         if c >= count[0]:
             return
         ij = couples[c]
-        active, s = arm_state(ij[0], ij[1], slip[c], corner_vertex, tri_edge_joint, joint_state)
-        if active == 0:
-            slip[c] = s
-            return
-        pn, pt, mu = pair_constants(table, tri_material[ij[0]], tri_material[ij[1]], tri_rigid[ij[0]], tri_rigid[ij[1]])
-        a = tri_nodes[ij[0]]
-        b = tri_nodes[ij[1]]
-        touching, f0, f1, f2, f3, f4, f5, trial, work = couple_parts(X, u, v, a, b, pn, pt, mu, s, dt)
-        if active == 2 and touching != 0:
-            return  # still overlapping since the corners came free: stays unarmed
-        slip[c] = trial
-        if touching == 0:
-            return
-        if work > wp.float64(0.0):
-            wp.atomic_add(friction_work, 0, work)
-        wp.atomic_add(f_contact, a[0], f0)
-        wp.atomic_add(f_contact, a[1], f1)
-        wp.atomic_add(f_contact, a[2], f2)
-        wp.atomic_add(f_contact, b[0], f3)
-        wp.atomic_add(f_contact, b[1], f4)
-        wp.atomic_add(f_contact, b[2], f5)
+        apply, f0, f1, f2, f3, f4, f5, s, work = listed_couple(
+            X, u, v, tri_nodes, tri_material, tri_rigid, table, ij, slip[c], corner_vertex, tri_edge_joint,
+            joint_state, dt)
+        slip[c] = s
+        if apply != 0:
+            add_forces(f_contact, friction_work, tri_nodes[ij[0]], tri_nodes[ij[1]], f0, f1, f2, f3, f4, f5, work)
 
     @wp.kernel(enable_backward=False, module="unique")
     def joint_contact(
@@ -316,22 +326,10 @@ def make_contact_forces(scalar):
         if c >= count[0]:
             friction_parts[c] = wp.float64(0.0)
             return
-        ij = couples[c]
-        zero = V(S(0.0), S(0.0))
-        active, s = arm_state(ij[0], ij[1], slip[c], corner_vertex, tri_edge_joint, joint_state)
-        if active == 0:
-            slip[c] = s
-            store_parts(parts, 6 * c, zero, zero, zero, zero, zero, zero)
-            friction_parts[c] = wp.float64(0.0)
-            return
-        pn, pt, mu = pair_constants(table, tri_material[ij[0]], tri_material[ij[1]], tri_rigid[ij[0]], tri_rigid[ij[1]])
-        touching, f0, f1, f2, f3, f4, f5, trial, work = couple_parts(
-            X, u, v, tri_nodes[ij[0]], tri_nodes[ij[1]], pn, pt, mu, s, dt)
-        if active == 2 and touching != 0:  # still overlapping since the corners came free: stays unarmed
-            store_parts(parts, 6 * c, zero, zero, zero, zero, zero, zero)
-            friction_parts[c] = wp.float64(0.0)
-            return
-        slip[c] = trial
+        apply, f0, f1, f2, f3, f4, f5, s, work = listed_couple(
+            X, u, v, tri_nodes, tri_material, tri_rigid, table, couples[c], slip[c], corner_vertex, tri_edge_joint,
+            joint_state, dt)
+        slip[c] = s
         store_parts(parts, 6 * c, f0, f1, f2, f3, f4, f5)
         friction_parts[c] = work
 
