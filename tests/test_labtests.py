@@ -178,3 +178,26 @@ def test_examples_start_cleanly(example):
     st = scene.model.state()
     sol.run(st, 400, interval=100)
     assert np.isfinite(st.u.numpy()).all()
+
+
+def test_elastic_window_fit_quality_flags_a_ringing_curve():
+    # a straight pre-peak curve of slope 20 GPa: slope recovered, R^2 = 1, no warning;
+    # the same curve ringing by +-8 % of the peak stress: R^2 well below 0.98 and a warning
+    # naming youngs_modulus (postprocess); R^2 cross-checked against numpy's correlation
+    eps = np.linspace(0.0, 4e-3, 200)
+    E, peak_at = 20e9, 150
+    sig = np.where(np.arange(200) <= peak_at, E * eps, E * eps[peak_at] * (1 - 2 * (eps - eps[peak_at])))
+    rows = [dict(axial_stress=s_, axial_strain=e_, lateral_strain=0.2 * e_) for s_, e_ in zip(sig, eps)]
+    out = labtests.postprocess("ucs", rows, None, None, "stress")
+    assert out["apparent_youngs_modulus"] == pytest.approx(E, rel=1e-9)
+    assert out["apparent_poisson_ratio"] == pytest.approx(0.2, rel=1e-9)
+    assert out["elastic_fit_r2"] == pytest.approx(1.0, abs=1e-12) and "warnings" not in out
+    ring = sig + 0.08 * sig.max() * np.sin(np.arange(200) * 2.1)
+    rows = [dict(axial_stress=s_, axial_strain=e_, lateral_strain=0.2 * e_) for s_, e_ in zip(ring, eps)]
+    out = labtests.postprocess("ucs", rows, None, None, "stress")
+    k = int(np.argmax(ring))
+    sel = (ring[: k + 1] >= 0.4 * ring[k]) & (ring[: k + 1] <= 0.6 * ring[k])
+    r = np.corrcoef(eps[: k + 1][sel], ring[: k + 1][sel])[0, 1]
+    assert out["elastic_fit_r2"] == pytest.approx(r * r, rel=1e-9)
+    assert out["elastic_fit_r2"] < labtests.ELASTIC_FIT_MIN_R2
+    assert out["warnings"] and out["warnings"][0].startswith("youngs_modulus:")

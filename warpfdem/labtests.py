@@ -182,14 +182,28 @@ def build_scene(cfg: dict, device=None) -> Scene:
     return scene_of(model, parts)
 
 
-def window_slope(x, y, peak_index, lo=0.4, hi=0.6, ref=None):
-    """Least-squares slope of y against x over the pre-peak samples where ref is lo..hi of its peak."""
+#: below this coefficient of determination the elastic window is reported as noisy
+ELASTIC_FIT_MIN_R2 = 0.98
+
+
+def window_fit(x, y, peak_index, lo=0.4, hi=0.6, ref=None):
+    """(slope, R^2) of the least-squares line of y against x over the pre-peak samples where
+    ref is lo..hi of its peak; (nan, nan) with fewer than 3 samples there."""
     ref = y if ref is None else ref
     r, xs, ys = ref[: peak_index + 1], x[: peak_index + 1], y[: peak_index + 1]
     sel = (r >= lo * ref[peak_index]) & (r <= hi * ref[peak_index])
     if sel.sum() < 3:
-        return float("nan")
-    return float(np.polyfit(xs[sel], ys[sel], 1)[0])
+        return float("nan"), float("nan")
+    slope, icpt = np.polyfit(xs[sel], ys[sel], 1)
+    res = ys[sel] - (slope * xs[sel] + icpt)
+    tot = ys[sel] - ys[sel].mean()
+    r2 = 1.0 - float(res @ res) / float(tot @ tot) if float(tot @ tot) > 0 else float("nan")
+    return float(slope), r2
+
+
+def window_slope(x, y, peak_index, lo=0.4, hi=0.6, ref=None):
+    """Least-squares slope of y against x over the pre-peak samples where ref is lo..hi of its peak."""
+    return window_fit(x, y, peak_index, lo, hi, ref)[0]
 
 
 def crack_length(model, joint_state, joints=None) -> float:
@@ -315,9 +329,15 @@ def postprocess(kind: str, rows: list[dict], scene: Scene, material: Material, p
     e = np.array([r["axial_strain"] for r in rows])
     k = int(np.argmax(s)) if len(s) else 0
     out = dict(peak_stress=float(s[k]) if len(s) else float("nan"), peak_strain=float(e[k]) if len(s) else float("nan"))
-    E_app = nu_app = float("nan")
+    E_app = nu_app = r2 = float("nan")
     if kind != "bd" and len(s) > 3:
-        E_app = window_slope(e, s, k)
+        E_app, r2 = window_fit(e, s, k)
+        out["elastic_fit_r2"] = r2
+        if r2 < ELASTIC_FIT_MIN_R2:  # nan (too few samples) compares False: no warning for that
+            out["warnings"] = [
+                f"youngs_modulus: the stress-strain curve is not straight over 40-60 % of the peak "
+                f"(R^2 = {r2:.3f} < {ELASTIC_FIT_MIN_R2}): the specimen rings or yields early; E and nu "
+                f"from this window are unreliable (more damping, a slower platen or more history points)"]
         if "lateral_strain" in rows[0]:
             lat = np.array([r["lateral_strain"] for r in rows])
             nu_app = window_slope(e, lat, k, ref=s)
