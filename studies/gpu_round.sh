@@ -1,0 +1,42 @@
+#!/usr/bin/env bash
+# Every GPU study of studies/ in one device call, from a committed tree (device time is scarce:
+# a machine stays warm ~30 s between calls, so stage once and run everything here).
+#
+# Here (with gmsh), once:
+#   bash ../shared/gpu/stage-wheels.sh warp-lang==1.19.0 meshio      # -> .gpu/p0 .. p2
+#   python3 studies/lab_ucs/lab_ucs.py --write-mesh .gpu_meshes/ucs_lab.vtu
+#   python3 studies/speed_error/speed_error.py --mesh-only            # .gpu_meshes/speed_error
+#   python3 studies/stability/stability.py --write-meshes             # .gpu_meshes/stability
+#   python3 studies/batch_eval/batch_eval.py --write-meshes           # .gpu_meshes/batch
+#   rm -rf .gpu_run && mkdir .gpu_run && git archive HEAD > .gpu_run/src.tar && git rev-parse --short HEAD > .gpu_run/commit
+#   cp -r studies/gpu_round.sh .gpu_meshes/* .gpu_run/                # /.gpu_run/ in .git/info/exclude
+# Then one `run` per wheel part (carry [".gpu/pN"], `bash .gpu/pN/take.sh`), the last one as
+#   bash .gpu/p2/take.sh && bash .gpu_run/gpu_round.sh 560            (carry [".gpu/p2", ".gpu_run"])
+# Results come back as $OUT/results.tgz (+ log.txt); unpack into the studies' results/ folders.
+set -u
+D=${1:-560}  # seconds: every step is cut to what is left of this
+rm -rf /tmp/src && mkdir -p /tmp/src && tar -xf .gpu_run/src.tar -C /tmp/src && cp -r .gpu_run /tmp/src/.gpu_meshes && cd /tmp/src
+export PYTHONPATH=/tmp/site PYTHONUNBUFFERED=1 BENCH_GIT_COMMIT=$(cat .gpu_meshes/commit)
+L=$OUT/log.txt
+R=/tmp/res; mkdir -p $R
+T0=$(date +%s)
+el() { echo "[$(( $(date +%s) - T0 )) s] $*" >>$L; tar -C /tmp -czf $OUT/results.tgz res; }
+cap() { local l=$(( D - ($(date +%s) - T0) )); [ $l -gt $1 ] && l=$1; [ $l -lt 5 ] && l=1; echo $l; }
+python3 -m pip install -q --no-index --no-deps --no-build-isolation --target /tmp/site --upgrade . >>$L 2>&1
+nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv >>$L 2>&1
+el "== bench_core"
+timeout $(cap 150) python3 studies/bench_core/bench_core.py --device cuda --scene intact,fractured --shape square,disc --precision float32,float64 --repeats 3 --out $R/bench >>$L 2>&1
+el "== lab ucs"
+timeout $(cap 110) python3 studies/lab_ucs/lab_ucs.py --device cuda --mesh .gpu_meshes/ucs_lab.vtu --out $R/lab >>$L 2>&1
+el "== batch"
+timeout $(cap 60) python3 studies/batch_eval/batch_eval.py --device cuda --ks 1,8 >>$L 2>&1; mkdir -p $R/batch; cp studies/batch_eval/results/*nvidia* $R/batch/ 2>/dev/null
+el "== determinism"
+timeout $(cap 45) python3 studies/determinism/determinism.py --device cuda --ucs-h 0.001 --out $R/det >>$L 2>&1
+el "== stability"
+timeout $(cap 90) python3 studies/stability/stability.py --device cuda --cases big,shatter,platen10,spin,sliver50 --work /tmp/stabwork --out $R/stab >>$L 2>&1
+el "== bench_contact"
+timeout $(cap 40) python3 studies/bench_contact/bench_contact.py --device cuda --precision float32 --out $R/contact >>$L 2>&1
+el "== speed_error"
+l=$(cap 400); [ $l -gt 40 ] && timeout $l python3 studies/speed_error/speed_error.py --device cuda --budget-seconds $(( l - 35 )) --out $R/se >>$L 2>&1
+el "== done"
+tail -c 7000 $L
