@@ -1,11 +1,12 @@
 """Laboratory-test drivers (spec section 6): BD elastic stage and splitting, UCS elastic constants and peak, biaxial."""
+import dataclasses
 import math
 
 import numpy as np
 import pytest
 
 import warpfdem as wf
-from warpfdem import config, labtests, linear
+from warpfdem import calibrate, config, labtests
 
 MORTAR = dict(density=2200.0, youngs_modulus=26e9, poisson_ratio=0.2, tensile_strength=6e6, cohesion=22e6,
               internal_friction_deg=35.0, fracture_friction_deg=30.0, mode1_energy=30.0, mode2_energy=150.0,
@@ -84,38 +85,6 @@ def test_bd_fails_along_loaded_diameter(device):
     assert share > 0.6, f"only {share:.0%} of {broken.sum()} broken joints near the loaded diameter"
 
 
-def _ucs_prediction(scene, cfg):
-    """E', nu' of the same specimen mesh from the linear static solve: frictionless rigid platens.
-
-    Specimen only: bottom nodes held in y (one pinned in x), top nodes displaced uniformly
-    in y, all else free; E' = (reaction / W) / (delta / H), nu' from the mid-height sides.
-    """
-    b = wf.ModelBuilder(plane=cfg["solver"]["plane"])
-    from warpfdem import mesh
-
-    m = mesh.rectangle(cfg["test"]["width"], cfg["test"]["height"], cfg["mesh"]["element_size"], seed=cfg["mesh"]["seed"])
-    b.add_body(m, b.add_material(cfg["material_obj"]))
-    model = b.finalize("cpu", "float64")
-    X = model.host["X"]
-    W, H = cfg["test"]["width"], cfg["test"]["height"]
-    delta = -1e-6
-    fixed = {}
-    for n in np.nonzero(X[:, 1] < 1e-12)[0]:
-        fixed[2 * n + 1] = 0.0
-    fixed[2 * int(np.nonzero((X[:, 1] < 1e-12) & (X[:, 0] < 1e-12))[0][0])] = 0.0
-    top = np.nonzero(X[:, 1] > H - 1e-12)[0]
-    for n in top:
-        fixed[2 * n + 1] = delta
-    u = linear.static_solve(model, fixed)
-    K = linear.stiffness(model)
-    f = (K @ u.reshape(-1)).reshape(-1, 2)
-    sigma = -f[top, 1].sum() / W
-    eps = -delta / H
-    band = np.abs(X[:, 1] - H / 2) <= 0.1 * H
-    lat = (u[band & (X[:, 0] > W - 1e-12), 0].mean() - u[band & (X[:, 0] < 1e-12), 0].mean()) / W
-    return sigma / eps, lat / eps
-
-
 def test_ucs_elastic_constants_peak_and_post_peak(device, tmp_path):
     """UCS: E', nu' of the elastic stage within 2 % of the engine's prediction; peak reached, drop detected.
 
@@ -129,7 +98,10 @@ def test_ucs_elastic_constants_peak_and_post_peak(device, tmp_path):
     """
     cfg = cfg_for("ucs", device, platen_friction_deg=0.0)
     summary = labtests.run_test(cfg, out_dir=str(tmp_path))
-    E_pred, nu_pred = _ucs_prediction(labtests.build_scene(cfg), cfg)
+    # the linear static solve of the same specimen mesh between frictionless rigid platens
+    _, _, E_pred, nu_pred = calibrate.linear_elastic_constants(
+        dataclasses.asdict(cfg["material_obj"]), cfg["test"]["width"], cfg["test"]["height"],
+        cfg["mesh"]["element_size"], cfg["mesh"]["seed"], cfg["solver"]["plane"])
     hist = np.genfromtxt(tmp_path / "history.csv", delimiter=",", names=True)
     s, e, lat = hist["axial_stress"], hist["axial_strain"], hist["lateral_strain"]
     k = int(np.argmax(s))
