@@ -90,6 +90,18 @@ def _encode_attr(value):
     return value, False
 
 
+def _set_attrs(h5attrs, attrs: dict):
+    """Write attrs into an HDF5 attribute set, keeping its "json_attrs" list (the names stored as JSON) true."""
+    names = set(json.loads(h5attrs["json_attrs"])) if "json_attrs" in h5attrs else set()
+    for k, v in attrs.items():
+        v, is_json = _encode_attr(v)
+        if k in h5attrs:
+            del h5attrs[k]
+        h5attrs[k] = v
+        names.add(k) if is_json else names.discard(k)
+    h5attrs["json_attrs"] = json.dumps(sorted(names))
+
+
 def _json_default(o):
     if isinstance(o, np.generic):
         return o.item()
@@ -375,13 +387,7 @@ class RunWriter:
         except ImportError:  # pragma: no cover
             pass
         root.update(attrs or {})
-        json_names = []
-        for k, v in root.items():
-            v, is_json = _encode_attr(v)
-            f.attrs[k] = v
-            if is_json:
-                json_names.append(k)
-        f.attrs["json_attrs"] = json.dumps(json_names)
+        _set_attrs(f.attrs, root)
         g = f.create_group("mesh")
         for k, v in self.mesh.items():
             g.create_dataset(k, data=v)
@@ -429,14 +435,7 @@ class RunWriter:
             for c in SNAPSHOT_FIELDS:
                 sg[c].resize(keep, axis=0)
         self.n_snapshots = keep
-        names = set(json.loads(f.attrs["json_attrs"]))
-        for k, v in dict(attrs or {}, complete=0).items():
-            v, is_json = _encode_attr(v)
-            if k in f.attrs:
-                del f.attrs[k]
-            f.attrs[k] = v
-            names.add(k) if is_json else names.discard(k)
-        f.attrs["json_attrs"] = json.dumps(sorted(names))
+        _set_attrs(f.attrs, dict(attrs or {}, complete=0))
         f.flush()
         self._maybe_start_swmr()
         self.xdmf = None
@@ -599,14 +598,7 @@ class RunWriter:
         try:
             self.f.close()
             with h5py.File(self.path, "r+") as f:
-                names = set(json.loads(f.attrs["json_attrs"]))
-                for k, v in (attrs or {}).items():
-                    v, is_json = _encode_attr(v)
-                    if k in f.attrs:
-                        del f.attrs[k]
-                    f.attrs[k] = v
-                    names.add(k) if is_json else names.discard(k)
-                f.attrs["json_attrs"] = json.dumps(sorted(names))
+                _set_attrs(f.attrs, attrs or {})
                 f.attrs["complete"] = int(bool(complete))
         finally:
             self._release_lock()
