@@ -58,11 +58,6 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 
-try:
-    import tomllib
-except ModuleNotFoundError:  # Python < 3.11
-    import tomli as tomllib
-
 from . import config as configmod
 from .errors import ConfigError, WarpFDEMError
 from .materials import Material
@@ -143,13 +138,7 @@ class CalibrationError(WarpFDEMError):
 def load_targets(path: str | None = None, data: dict | None = None) -> dict:
     """Read and validate a targets file; returns the filled tables (SI units)."""
     if data is None:
-        if not path or not os.path.isfile(path):
-            raise ConfigError(f"targets file {path!r} does not exist")
-        try:
-            with open(path, "rb") as f:
-                data = tomllib.load(f)
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"targets file {path!r} is not valid TOML: {exc}") from None
+        data = configmod.read_toml(path, "targets file")
     return validate_targets(data)
 
 

@@ -117,6 +117,17 @@ def _parse_value(text: str):
         return text
 
 
+def read_toml(path: str, what: str) -> dict:
+    """The tables of a TOML file; ConfigError naming `what` ("config file", ...) if missing or invalid."""
+    if not path or not os.path.isfile(path):
+        raise ConfigError(f"{what} {path!r} does not exist")
+    try:
+        with open(path, "rb") as f:
+            return tomllib.load(f)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{what} {path!r} is not valid TOML: {exc}") from None
+
+
 def load(path: str | None = None, overrides=(), data: dict | None = None) -> dict:
     """Read, override and validate a configuration; returns {section: {key: value}} with defaults filled.
 
@@ -125,13 +136,7 @@ def load(path: str | None = None, overrides=(), data: dict | None = None) -> dic
     if data is None:
         if path is None:
             raise ConfigError("no configuration given")
-        if not os.path.isfile(path):
-            raise ConfigError(f"config file {path!r} does not exist")
-        try:
-            with open(path, "rb") as f:
-                data = tomllib.load(f)
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"config file {path!r} is not valid TOML: {exc}") from None
+        data = read_toml(path, "config file")
     data = copy.deepcopy(data)
     for item in overrides:
         if "=" not in item or "." not in item.split("=", 1)[0]:
