@@ -64,6 +64,22 @@ def device_description(device):
     return name, dict(cores=os.cpu_count(), note="Warp's CPU backend runs each launch on one thread")
 
 
+def provenance(device, argv=None) -> dict:
+    """Where and how a result was measured: device (name, kind, alias, details), versions, commit, date, command."""
+    import datetime
+    import sys
+
+    import warpfdem
+
+    name, info = device_description(device)
+    args = list(argv if argv is not None else sys.argv[1:])
+    return dict(device=name, device_kind="cuda" if device.is_cuda else "cpu", device_alias=str(device),
+                device_info=info, warp_version=wp.config.version, warpfdem_version=warpfdem.__version__,
+                git_commit=git_commit(), python=platform.python_version(), platform=platform.platform(),
+                date=datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d"),
+                command=" ".join([os.path.basename(sys.argv[0])] + args))
+
+
 def slug(text):
     return re.sub(r"[^a-z0-9]+", "-", text.lower()).strip("-")
 

@@ -31,11 +31,9 @@ already in the same files are kept).
 """
 
 import argparse
-import datetime as _dt
 import json
 import math
 import os
-import platform
 import sys
 import time
 import traceback
@@ -45,7 +43,7 @@ import warp as wp
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import benchtools  # noqa: E402
-from benchtools import device_description, git_commit, record_launches, sync, time_once  # noqa: E402
+from benchtools import device_description, record_launches, sync, time_once  # noqa: E402
 
 wp.config.log_level = wp.LOG_WARNING
 wp.config.quiet = True
@@ -292,7 +290,7 @@ def main(argv=None):
     args.repeats = args.repeats or DEFAULT_REPEATS[kind]
     precisions = [s.strip() for s in args.precision.split(",") if s.strip()]
     scenes = [s.strip() for s in args.scene.split(",") if s.strip()]
-    name, dinfo = device_description(device)
+    name, _ = device_description(device)
     print(f"bench_contact on {name} ({device}), Warp {wp.config.version}, sizes {sizes}, {precisions}, {scenes}",
           flush=True)
     t_all = time.perf_counter()
@@ -305,12 +303,8 @@ def main(argv=None):
                 except Exception as exc:  # report and go on with the other sizes
                     traceback.print_exc()
                     errors.append(dict(precision=prec, scene=scene, size=n, error=f"{type(exc).__name__}: {exc}"))
-    doc = dict(device=name, device_kind=kind, device_alias=str(device), device_info=dinfo,
-               warp_version=wp.config.version, warpfdem_version=wf.__version__, git_commit=git_commit(),
-               python=platform.python_version(), platform=platform.platform(),
-               date=_dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d"),
-               command=" ".join([os.path.basename(sys.argv[0])] + list(argv if argv is not None else sys.argv[1:])),
-               wall_seconds=round(time.perf_counter() - t_all, 1), runs=runs, errors=errors)
+    doc = dict(benchtools.provenance(device, argv), wall_seconds=round(time.perf_counter() - t_all, 1),
+               runs=runs, errors=errors)
     path, md = write_results(doc, args.out)
     print()
     print(md)

@@ -29,12 +29,10 @@ give one table).
 """
 
 import argparse
-import datetime as _dt
 import functools
 import json
 import math
 import os
-import platform
 import sys
 import time
 import traceback
@@ -44,7 +42,7 @@ import warp as wp
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import benchtools  # noqa: E402
-from benchtools import device_description, git_commit, kernel_name, record_launches, sync, time_once  # noqa: E402
+from benchtools import device_description, kernel_name, record_launches, sync, time_once  # noqa: E402
 
 wp.config.log_level = wp.LOG_WARNING  # no banner, no per-module load lines
 
@@ -465,7 +463,7 @@ def main(argv=None):
     args.target_seconds = args.target_seconds or DEFAULT_TARGET[kind]
     args.repeats = args.repeats or DEFAULT_REPEATS[kind]
     precisions = [s.strip() for s in args.precision.split(",") if s.strip()]
-    name, dinfo = device_description(device)
+    name, _ = device_description(device)
     print(f"bench_core on {name} ({device}), Warp {wp.config.version}, sizes {sizes}, {precisions}", flush=True)
 
     t_all = time.perf_counter()
@@ -489,15 +487,10 @@ def main(argv=None):
                         traceback.print_exc()
                         errors.append(dict(precision=prec, scene=scene, shape=shape, size=n,
                                            error=f"{type(exc).__name__}: {exc}"))
-    command = " ".join([os.path.basename(sys.argv[0])] + list(argv if argv is not None else sys.argv[1:]))
+    doc = dict(benchtools.provenance(device, argv), wall_seconds=round(time.perf_counter() - t_all, 1),
+               runs=runs, errors=errors)
     for r in runs:
-        r["command"] = command
-    doc = dict(device=name, device_kind=kind, device_alias=str(device), device_info=dinfo,
-               warp_version=wp.config.version, warpfdem_version=wf.__version__, git_commit=git_commit(),
-               python=platform.python_version(), platform=platform.platform(),
-               date=_dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d"),
-               command=command,
-               wall_seconds=round(time.perf_counter() - t_all, 1), runs=runs, errors=errors)
+        r["command"] = doc["command"]
     path, md = write_results(doc, args.out)
     print()
     print(md)

@@ -26,11 +26,9 @@ not re-run are kept from an earlier file of the same device and date).
 from __future__ import annotations
 
 import argparse
-import datetime as _dt
 import json
 import math
 import os
-import platform
 import sys
 import tempfile
 import time
@@ -479,7 +477,7 @@ def main(argv=None):
     device = resolve_device(None if args.device == "auto" else ("cuda:0" if args.device == "cuda" else args.device))
     big = args.big_size or (2e5 if args.quick else 1e6)
     work = args.work or tempfile.mkdtemp(prefix="stability-")
-    name, dinfo = benchtools.device_description(device)
+    name, _ = benchtools.device_description(device)
     print(f"stability study on {name} ({device}), Warp {wp.config.version}, quick={args.quick}, cases {cases}",
           flush=True)
     t_all = time.perf_counter()
@@ -499,11 +497,7 @@ def main(argv=None):
               f"{rec.get('balance_error_max', float('nan')):.2e}; {rec.get('verdict', 'FAIL')}; "
               f"{rec['wall_seconds']:.1f} s", flush=True)
         runs.append(rec)
-    doc = dict(device=name, device_kind="cuda" if device.is_cuda else "cpu", device_alias=str(device),
-               device_info=dinfo, warp_version=wp.config.version, warpfdem_version=wf.__version__,
-               git_commit=benchtools.git_commit(), python=platform.python_version(), quick=args.quick,
-               date=_dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d"),
-               command=" ".join(["stability.py"] + list(argv if argv is not None else sys.argv[1:])),
+    doc = dict(benchtools.provenance(device, argv), quick=args.quick,
                wall_seconds=round(time.perf_counter() - t_all, 1), balance_tol=BALANCE_TOL,
                balance_tol_contact=BALANCE_TOL_CONTACT, runs=runs)
     order = list(CASES)
