@@ -19,10 +19,8 @@ coarse example's steps with 1/h).
 write it once with `python3 studies/lab_ucs/lab_ucs.py --write-mesh FILE`.
 """
 import argparse
-import datetime
 import json
 import os
-import platform
 import sys
 import tempfile
 import time
@@ -80,17 +78,14 @@ def main(argv=None):
     import warp as wp
 
     dev = wp.get_device(s["device"])
-    name, info = benchtools.device_description(dev)
-    row = dict(device=name, device_alias=s["device"], device_info=info, warp_version=wp.config.version,
-               git_commit=benchtools.git_commit(), date=datetime.date.today().isoformat(),
-               python=platform.python_version(), precision=s["precision"], element_size=args.element_size,
+    row = dict(benchtools.provenance(dev, argv), precision=s["precision"], element_size=args.element_size,
                mesh=os.path.basename(args.mesh) if args.mesh else "gmsh", triangles=s["triangles"],
                joints=s["joints"], time_step=s["time_step"], steps=s["steps"], status=s["status"],
                wall_seconds=wall, run_seconds=s["wall_seconds"], steps_per_second=s["steps"] / s["wall_seconds"],
                peak_stress=s.get("peak_stress"), youngs_modulus=s.get("youngs_modulus"),
                poisson_ratio=s.get("poisson_ratio"), broken_joints=s["broken_joints"],
-               energy_balance_error=s.get("energy_balance_error"), run_h5_MiB=round(run_h5_mb, 1),
-               command=" ".join(["lab_ucs.py"] + list(argv if argv is not None else sys.argv[1:])))
+               energy_balance_error=s.get("energy_balance_error"), run_h5_MiB=round(run_h5_mb, 1))
+    name = row["device"]
     if args.max_steps:
         if args.full_run:
             with open(args.full_run) as f:
