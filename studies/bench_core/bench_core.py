@@ -115,23 +115,6 @@ def reference_kernel(scalar):
 # ------------------------------------------------------------------------------- scene
 
 
-def rectangle_mesh(nx, ny):
-    """Structured triangulation of the rectangle (warpfdem.mesh if it has the generator)."""
-    gen = getattr(meshmod, "structured_rectangle", None)
-    if gen is not None:
-        return gen(WIDTH, HEIGHT, nx, ny), "warpfdem.mesh.structured_rectangle(alternating)"
-    xs = np.linspace(0.0, WIDTH, nx + 1)
-    ys = np.linspace(0.0, HEIGHT, ny + 1)
-    X, Y = np.meshgrid(xs, ys)
-    pts = np.stack([X.ravel(), Y.ravel()], 1)
-    j, i = np.meshgrid(np.arange(ny), np.arange(nx), indexing="ij")
-    n00 = (j * (nx + 1) + i).ravel()
-    n10, n01 = n00 + 1, n00 + nx + 1
-    n11 = n01 + 1
-    tri = np.concatenate([np.stack([n00, n10, n11], 1), np.stack([n00, n11, n01], 1)])
-    return wf.TriMesh(pts, tri), "numpy structured (right diagonal)"
-
-
 def build(n_target, device, precision, track_work, scene="intact", shape="square"):
     """The benchmark scene: "intact" (stretched, every joint intact) or "fractured".
 
@@ -150,7 +133,8 @@ def build(n_target, device, precision, track_work, scene="intact", shape="square
     else:
         nx = max(2, int(round(math.sqrt(n_target / 2.0))))
         ny = nx
-        m, mesh_kind = rectangle_mesh(nx, ny)
+        m = meshmod.structured_rectangle(WIDTH, HEIGHT, nx, ny)
+        mesh_kind = "warpfdem.mesh.structured_rectangle(alternating)"
         tol = 1e-6 * HEIGHT
     mat = wf.Material()  # granite-like defaults: E 30 GPa, f_t 5 MPa, no damping
     b = wf.ModelBuilder(plane="strain")
