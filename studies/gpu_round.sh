@@ -26,6 +26,8 @@ python3 -m pip install -q --no-index --no-deps --no-build-isolation --target /tm
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv >>$L 2>&1
 el "== bench_core"
 timeout $(cap 150) python3 studies/bench_core/bench_core.py --device cuda --scene intact,fractured --shape square,disc --precision float32,float64 --repeats 3 --out $R/bench >>$L 2>&1
+el "== bench_core without work accounting (what track_work costs)"
+timeout $(cap 40) python3 studies/bench_core/bench_core.py --device cuda --scene intact --sizes 1e6 --repeats 2 --no-track-work --out $R/bench_notw >>$L 2>&1
 el "== lab ucs"
 timeout $(cap 110) python3 studies/lab_ucs/lab_ucs.py --device cuda --mesh .gpu_meshes/ucs_lab.vtu --out $R/lab >>$L 2>&1
 el "== batch"
