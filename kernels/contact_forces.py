@@ -137,14 +137,14 @@ def make_contact_forces(scalar):
     def corner_bonded(t: int, k: int, tri_edge_joint: wp.array(dtype=wp.int32), joint_state: wp.array(dtype=wp.int32)):
         """1 if neither joint on the two edges of split triangle t meeting at corner k has broken
         (a free edge has no joint and counts as bonded: it was free from the start)."""
-        ca = tri_edge_joint[3 * t + k]  # edge k -> k+1; the joint-force slot 4 j + s, or -1
+        ca = tri_edge_joint[3 * t + k]  # edge k -> k+1; 2 j + side, or -1 (no joint)
         cb = tri_edge_joint[3 * t + (k + 2) % 3]  # edge k-1 -> k
         ok = int(1)
         if ca >= 0:
-            if joint_state[ca // 4] != 0:
+            if joint_state[ca // 2] != 0:
                 ok = 0
         if cb >= 0:
-            if joint_state[cb // 4] != 0:
+            if joint_state[cb // 2] != 0:
                 ok = 0
         return ok
 

@@ -150,19 +150,22 @@ def make_joints(scalar):
         return e
 
     @wp.func
-    def joint_frame(X0: V, X1: V, X2: V, X3: V, u0: V, u1: V, u2: V, u3: V):
-        """Length h [m], tangent t, normal n (into A), and end separations d1, d2 = x_A - x_B [m]."""
-        e = S(0.5) * ((X1 + X2) - (X0 + X3)) + S(0.5) * ((u1 + u2) - (u0 + u3))
+    def joint_frame(e_ref: V, u0: V, u1: V, u2: V, u3: V):
+        """Length h [m], tangent t, normal n (into A), and end separations d1, d2 = x_A - x_B [m].
+
+        e_ref = X1 - X0: the joint's reference edge [m]. Node pairs coincide in the reference
+        configuration (X3 = X0, X2 = X1, checked by the builder), so separations are
+        differences of displacements alone: no X is read, and nothing cancels in float32.
+        """
+        e = e_ref + S(0.5) * ((u1 + u2) - (u0 + u3))
         h = wp.length(e)
         t = e / h
         n = V(-t[1], t[0])
-        d1 = (X0 - X3) + (u0 - u3)
-        d2 = (X1 - X2) + (u1 - u2)
-        return h, t, n, d1, d2
+        return h, t, n, u0 - u3, u1 - u2
 
     @wp.func
-    def joint_kinematics(X: wp.array(dtype=V), u: wp.array(dtype=V), nd: wp.vec4i):
-        return joint_frame(X[nd[0]], X[nd[1]], X[nd[2]], X[nd[3]], u[nd[0]], u[nd[1]], u[nd[2]], u[nd[3]])
+    def joint_kinematics(joint_edge: wp.array(dtype=V), u: wp.array(dtype=V), nd: wp.vec4i, j: int):
+        return joint_frame(joint_edge[j], u[nd[0]], u[nd[1]], u[nd[2]], u[nd[3]])
 
     @wp.func
     def joint_constants(props: wp.array2d(dtype=S), p: int):
@@ -172,7 +175,7 @@ def make_joints(scalar):
 
     @wp.kernel(enable_backward=False, module="unique")
     def joint_forces(
-        X: wp.array(dtype=V),
+        joint_edge: wp.array(dtype=V),
         u: wp.array(dtype=V),
         joint_nodes: wp.array(dtype=wp.vec4i),
         joint_prop: wp.array(dtype=wp.int32),
@@ -183,11 +186,16 @@ def make_joints(scalar):
         joint_force: wp.array(dtype=V),
         broke: wp.array(dtype=wp.int32),
     ):
-        """Cohesive forces of every intact joint into joint_force[4j + slot]; breakage."""
+        """Cohesive forces of every intact joint; breakage.
+
+        joint_force[2j], joint_force[2j + 1]: the forces [N/m] on nodes i0, i1 of side A; side
+        B's nodes i3, i2 take their negatives (split_step reads them so), which halves the
+        bytes written per joint.
+        """
         j = wp.tid()
         if joint_state[j] != JOINT_INTACT:
             return
-        h, t, n, d1, d2 = joint_kinematics(X, u, joint_nodes[j])
+        h, t, n, d1, d2 = joint_kinematics(joint_edge, u, joint_nodes[j], j)
         dm = S(0.5) * (d1 + d2)
         ft, coh, tanphi, g1, g2, pf, ks = joint_constants(props, joint_prop[j])
         Dp = damage[j]
@@ -198,7 +206,8 @@ def make_joints(scalar):
                                               kn, op, inv_op, inv_ot, sp_fs, inv_g2k)
         sg2, ta2, D2, a2, b2 = point_traction(wp.dot(d2, n), wp.dot(d2, t), Dp[2], ft, coh, tanphi,
                                               kn, op, inv_op, inv_ot, sp_fs, inv_g2k)
-        damage[j] = V3(D1, Dm, D2)
+        if D1 != Dp[0] or Dm != Dp[1] or D2 != Dp[2]:  # most joints are undamaged: skip the store
+            damage[j] = V3(D1, Dm, D2)
         nbroken = int(0)
         amax = S(0.0)
         bmax = S(0.0)
@@ -214,7 +223,6 @@ def make_joints(scalar):
             nbroken += 1
             amax = wp.max(amax, a2)
             bmax = wp.max(bmax, b2)
-        zero = V(S(0.0), S(0.0))
         if nbroken >= 2:
             mode = JOINT_MIXED
             if amax >= S(1.0) and amax >= bmax:
@@ -224,24 +232,20 @@ def make_joints(scalar):
             joint_state[j] = mode
             mode_ratio[j] = amax * amax / (amax * amax + bmax * bmax)
             broke[0] = 1  # tells the host (at the next output interval) that free surface appeared
-            for k in range(4):
-                joint_force[4 * j + k] = zero
+            joint_force[2 * j] = V(S(0.0), S(0.0))
+            joint_force[2 * j + 1] = V(S(0.0), S(0.0))
             return
         w_end = h / S(6.0)
         w_mid = h / S(3.0)
         tr1 = sg1 * n + ta1 * t
         trm = sgm * n + tam * t
         tr2 = sg2 * n + ta2 * t
-        f0 = -(w_end * tr1 + w_mid * trm)
-        f1 = -(w_end * tr2 + w_mid * trm)
-        joint_force[4 * j + 0] = f0
-        joint_force[4 * j + 1] = f1
-        joint_force[4 * j + 2] = -f1
-        joint_force[4 * j + 3] = -f0
+        joint_force[2 * j] = -(w_end * tr1 + w_mid * trm)
+        joint_force[2 * j + 1] = -(w_end * tr2 + w_mid * trm)
 
     @wp.kernel(enable_backward=False, module="unique")
     def joint_energy(
-        X: wp.array(dtype=V),
+        joint_edge: wp.array(dtype=V),
         u: wp.array(dtype=V),
         joint_nodes: wp.array(dtype=wp.vec4i),
         joint_prop: wp.array(dtype=wp.int32),
@@ -255,7 +259,7 @@ def make_joints(scalar):
         energy[j] = wp.float64(0.0)
         if joint_state[j] != JOINT_INTACT:
             return
-        h, t, n, d1, d2 = joint_kinematics(X, u, joint_nodes[j])
+        h, t, n, d1, d2 = joint_kinematics(joint_edge, u, joint_nodes[j], j)
         dm = S(0.5) * (d1 + d2)
         ft, coh, tanphi, g1, g2, pf, ks = joint_constants(props, joint_prop[j])
         D = damage[j]

@@ -113,6 +113,21 @@ def make_step(scalar):
         )
 
     @wp.func
+    def edge_joint_force(joint_force: wp.array(dtype=V), c: int):
+        """Joint forces [N/m] on the start and end node of a triangle edge.
+
+        c = tri_edge_joint of the edge: -1 (no joint), 2j (side A: nodes i0, i1 take
+        joint_force[2j], [2j + 1]) or 2j + 1 (side B: nodes i2, i3 take -[2j + 1], -[2j]).
+        """
+        fa = V(S(0.0), S(0.0))
+        fb = V(S(0.0), S(0.0))
+        if c >= 0:
+            sign = 1 - 2 * (c & 1)
+            fa = joint_force[c] * S(sign)
+            fb = joint_force[c + sign] * S(sign)
+        return fa, fb
+
+    @wp.func
     def flag_blowup(status: wp.array(dtype=wp.int32), kind: int, step: int, where: int):
         old = wp.atomic_min(status, 1, step)
         if old > step:
@@ -204,21 +219,12 @@ def make_step(scalar):
             mat[m_id, MAT_LAMBDA], mat[m_id, MAT_MU], mat[m_id, MAT_VISCOSITY],
         )
         # forces of the joints on this triangle's edges (edge k runs from node k to k+1)
-        fj0 = V(S(0.0), S(0.0))
-        fj1 = V(S(0.0), S(0.0))
-        fj2 = V(S(0.0), S(0.0))
-        c = tri_edge_joint[n0]
-        if c >= 0:
-            fj0 += joint_force[c]
-            fj1 += joint_force[c + 1]
-        c = tri_edge_joint[n1]
-        if c >= 0:
-            fj1 += joint_force[c]
-            fj2 += joint_force[c + 1]
-        c = tri_edge_joint[n2]
-        if c >= 0:
-            fj2 += joint_force[c]
-            fj0 += joint_force[c + 1]
+        fj0, fj1 = edge_joint_force(joint_force, tri_edge_joint[n0])
+        fj1b, fj2 = edge_joint_force(joint_force, tri_edge_joint[n1])
+        fj2b, fj0b = edge_joint_force(joint_force, tri_edge_joint[n2])
+        fj0 += fj0b
+        fj1 += fj1b
+        fj2 += fj2b
         m = mat[m_id, MAT_DENSITY] * A0 / S(3.0)
         g = gravity * m
         fx0 = V(S(0.0), S(0.0))

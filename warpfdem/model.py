@@ -285,8 +285,8 @@ def _assemble(b: ModelBuilder) -> dict:
             raise MeshError("joint node pairs do not coincide: the mesh is not consistently oriented")
     tri_edge_joint = np.full(n_split_nodes, -1, dtype=np.int32)
     j = np.arange(len(jt))
-    tri_edge_joint[3 * jt[:, 4] + jt[:, 5]] = 4 * j
-    tri_edge_joint[3 * jt[:, 6] + jt[:, 7]] = 4 * j + 2
+    tri_edge_joint[3 * jt[:, 4] + jt[:, 5]] = 2 * j  # side A (see step.edge_joint_force)
+    tri_edge_joint[3 * jt[:, 6] + jt[:, 7]] = 2 * j + 1  # side B
 
     # reference geometry
     P = X[tri_nodes]
@@ -384,7 +384,7 @@ def _assemble(b: ModelBuilder) -> dict:
         X=X, origin=origin, mass=mass, h_node=h_node,
         n_split=n_split, tri_nodes=tri_nodes, tri_kind=tri_kind, tri_body=tri_body, tri_material=tri_material,
         tri_area=area, tri_h_min=h_min, tri_flags=tri_flags, tri_edge_joint=tri_edge_joint,
-        mat=mat, joint_nodes=joint_nodes, joint_edges=jt[:, 4:8].astype(np.int32),
+        mat=mat, joint_nodes=joint_nodes, joint_edge=X[joint_nodes[:, 1]] - X[joint_nodes[:, 0]], joint_edges=jt[:, 4:8].astype(np.int32),
         joint_prop=joint_prop.reshape(-1).astype(np.int32), joint_props=jp,
         cont_tri=cont_tri, cont_mat=cont_mat, shared_nodes=shared_nodes,
         corner_start=corner_start, corners=order.astype(np.int32),
@@ -447,6 +447,7 @@ class Model:
             self.tri_edge_joint = a(host["tri_edge_joint"], wp.int32)
             self.mat = a(host["mat"], S)
             self.joint_nodes = a(host["joint_nodes"], wp.vec4i)
+            self.joint_edge = a(host["joint_edge"].reshape(-1, 2), V)  # reference edge X1 - X0 [m]
             self.joint_prop = a(host["joint_prop"], wp.int32)
             self.joint_props = a(host["joint_props"].reshape(-1, 7) if len(host["joint_props"]) else np.zeros((1, 7)), S)
             self.cont_tri = a(host["cont_tri"], wp.vec3i)

@@ -90,7 +90,7 @@ class Solver:
         dev = m.device
         if m.n_joints:
             wp.launch(k.joints.joint_forces, m.n_joints, device=dev, inputs=[
-                m.X, st.u, m.joint_nodes, m.joint_prop, m.joint_props, st.damage, st.joint_state,
+                m.joint_edge, st.u, m.joint_nodes, m.joint_prop, m.joint_props, st.damage, st.joint_state,
                 st.mode_ratio, st.joint_force, st.joint_broke])
         if m.n_loads:
             apply_loads = k.step.apply_loads_deterministic if self.deterministic else k.step.apply_loads
@@ -244,7 +244,7 @@ class Solver:
             if m.n_joints:
                 ej = wp.zeros(m.n_joints, dtype=wp.float64)
                 wp.launch(self.k.joints.joint_energy, m.n_joints, inputs=[
-                    m.X, u_mid, m.joint_nodes, m.joint_prop, m.joint_props, state.damage, state.joint_state, ej])
+                    m.joint_edge, u_mid, m.joint_nodes, m.joint_prop, m.joint_props, state.damage, state.joint_state, ej])
                 je = float(ej.numpy().sum())
         _, e_tri = self.triangle_fields(state, u_mid)
         return {"kinetic": float(ke.numpy().sum()),

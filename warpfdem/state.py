@@ -30,7 +30,7 @@ class State:
             self.f_ext = wp.zeros(n, dtype=V)
             self.f_contact = wp.zeros(n, dtype=V)
             self.reaction = wp.zeros(n, dtype=V)
-            self.joint_force = wp.zeros(max(4 * nj, 1), dtype=V)
+            self.joint_force = wp.zeros(max(2 * nj, 1), dtype=V)
             self.damage = wp.zeros(max(nj, 1), dtype=wp.types.vector(3, S))
             self.joint_state = wp.zeros(max(nj, 1), dtype=wp.int32)
             self.mode_ratio = wp.zeros(max(nj, 1), dtype=S)

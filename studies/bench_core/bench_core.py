@@ -305,11 +305,14 @@ def bench_size(n_target, device, precision, args, scene="intact", shape="square"
     nj = model.n_joints
     ref_bytes = n_split * 30 * sb  # X read, u and v read + write, 3 nodes
     # split_step: X, u rw, v rw, tri_edge_joint, material + flags, work rw (float64 vec4) per
-    # triangle; the joint forces read once. f_ext is touched only on loaded triangles (none
-    # here, since 628d0af); prescribed-velocity data and reactions only on the few BC triangles.
+    # triangle; the joint forces (2 per joint) read once. f_ext is touched only on loaded
+    # triangles (none here, since 628d0af); prescribed-velocity data and reactions only on the
+    # few BC triangles.
     split_bytes = n_split * (3 * (2 + 4 + 4) * sb + 3 * 4 + 8 + (64 if args.track_work else 0)) \
-        + 2 * nj * 4 * sb
-    joint_bytes = nj * (30 * sb + 24)  # state, nodes, prop; X, u of 4 nodes; damage rw; 4 forces
+        + nj * 2 * 2 * sb
+    # joint_forces: state, nodes, prop; reference edge, u of 4 nodes, damage read (written only
+    # where it grows), 2 forces written
+    joint_bytes = nj * ((2 + 8 + 3 + 4) * sb + 24)
     model_bytes = dict(reference=ref_bytes, split_step=split_bytes, joint_forces=joint_bytes)
     for b in breakdown:
         nbytes = model_bytes.get(kernel_name(b["kernel"], STEP_KERNELS))
