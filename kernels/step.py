@@ -9,7 +9,10 @@ nodes: no atomics, no force array round trip. Nodes shared by several triangles
 buffer, then a gather per node (deterministic, no atomics).
 
 Work accounting uses the trapezoidal rule consistent with central difference:
-dW = f^n . (v^{n-1/2} + v^{n+1/2})/2 dt, accumulated in float64 per slot.
+dW = f^n . (v^{n-1/2} + v^{n+1/2})/2 dt, accumulated in float64 per slot. split_step sums
+its triangles' increments over each thread block (a tile reduction) and one lane adds the
+sum to the block's slot: on CUDA that is 64 B per block instead of per triangle a step; on
+the CPU a block is one thread, so the slot is the triangle's own.
 """
 
 import types
@@ -41,6 +44,9 @@ W_EXT = 0
 W_JOINT = 1
 W_DAMP = 2
 W_CONTACT = 3
+
+#: threads per block of split_step on CUDA (its launch is rounded up to whole blocks)
+SPLIT_BLOCK = 256
 
 
 def make_step(scalar):
@@ -200,9 +206,16 @@ def make_step(scalar):
         work: wp.array(dtype=wp.vec4d),
         reaction: wp.array(dtype=V),
         status: wp.array(dtype=wp.int32),
+        n_split: int,
     ):
-        """One step of a split triangle: CST + its joints' forces + integration of its nodes."""
-        t = wp.tid()
+        """One step of a split triangle: CST + its joints' forces + integration of its nodes.
+
+        Launched over n_split rounded up to whole blocks: the lanes past the end redo the
+        last triangle and store nothing (every lane must reach the block's work sum).
+        """
+        lane = wp.tid()
+        own = lane < n_split
+        t = wp.min(lane, n_split - 1)
         n0 = 3 * t
         n1 = n0 + 1
         n2 = n0 + 2
@@ -231,6 +244,8 @@ def make_step(scalar):
         fx1 = V(S(0.0), S(0.0))
         fx2 = V(S(0.0), S(0.0))
         flags = tri_flags[t]
+        if not own:
+            flags = 0  # a padding lane: reads no loads, so clears none
         if flags & TRI_HAS_LOAD:  # read-and-clear only where loads land: most triangles carry none
             fx0 = f_ext[n0]
             fx1 = f_ext[n1]
@@ -241,7 +256,7 @@ def make_step(scalar):
         fc0 = V(S(0.0), S(0.0))
         fc1 = V(S(0.0), S(0.0))
         fc2 = V(S(0.0), S(0.0))
-        if has_contact != 0:
+        if has_contact != 0 and own:
             fc0 = f_contact[n0]
             fc1 = f_contact[n1]
             fc2 = f_contact[n2]
@@ -262,25 +277,32 @@ def make_step(scalar):
         un0, vn0, r0, d0 = integrate_node(u0, v0, m, fe0 + fv0 + fj0 + fx0 + fc0 + g, bc0, vb0, dt, alpha)
         un1, vn1, r1, d1 = integrate_node(u1, v1, m, fe1 + fv1 + fj1 + fx1 + fc1 + g, bc1, vb1, dt, alpha)
         un2, vn2, r2, d2 = integrate_node(u2, v2, m, fe2 + fv2 + fj2 + fx2 + fc2 + g, bc2, vb2, dt, alpha)
-        u[n0] = un0
-        u[n1] = un1
-        u[n2] = un2
-        v[n0] = vn0
-        v[n1] = vn1
-        v[n2] = vn2
-        if flags & TRI_HAS_BC:
-            reaction[n0] = r0
-            reaction[n1] = r1
-            reaction[n2] = r2
-        if track_work != 0:
-            w = work_increment(fx0 + g, fj0, fv0, fc0, r0, v0, vn0, dt, d0)
-            w += work_increment(fx1 + g, fj1, fv1, fc1, r1, v1, vn1, dt, d1)
-            w += work_increment(fx2 + g, fj2, fv2, fc2, r2, v2, vn2, dt, d2)
-            work[t] = work[t] + w
-        step = clock_step[0]
-        check_node(status, un0, vn0, dt, h, step, t)
-        check_node(status, un1, vn1, dt, h, step, t)
-        check_node(status, un2, vn2, dt, h, step, t)
+        if own:
+            u[n0] = un0
+            u[n1] = un1
+            u[n2] = un2
+            v[n0] = vn0
+            v[n1] = vn1
+            v[n2] = vn2
+            if flags & TRI_HAS_BC:
+                reaction[n0] = r0
+                reaction[n1] = r1
+                reaction[n2] = r2
+            step = clock_step[0]
+            check_node(status, un0, vn0, dt, h, step, t)
+            check_node(status, un1, vn1, dt, h, step, t)
+            check_node(status, un2, vn2, dt, h, step, t)
+        if track_work != 0:  # uniform over the launch, so every lane of a block reaches the sum
+            w = wp.vec4d()
+            if own:
+                w = work_increment(fx0 + g, fj0, fv0, fc0, r0, v0, vn0, dt, d0)
+                w += work_increment(fx1 + g, fj1, fv1, fc1, r1, v1, vn1, dt, d1)
+                w += work_increment(fx2 + g, fj2, fv2, fc2, r2, v2, vn2, dt, d2)
+            block_sum = wp.tile_sum(wp.tile(w, preserve_type=True))
+            width = wp.block_dim()
+            if lane % width == 0:
+                slot = lane // width
+                work[slot] = work[slot] + block_sum[0]
 
     @wp.kernel(enable_backward=False, module="unique")
     def corner_forces(

@@ -29,7 +29,8 @@ def record_launches(fn):
     real = wp.launch
 
     def fake(kernel, dim=None, inputs=(), outputs=(), device=None, **kw):
-        calls.append(dict(kernel=kernel, dim=dim, inputs=list(inputs), outputs=list(outputs), device=device))
+        calls.append(dict(kernel=kernel, dim=dim, inputs=list(inputs), outputs=list(outputs), device=device,
+                          block_dim=kw.get("block_dim", 256)))
 
     wp.launch = fake
     try:

@@ -7,7 +7,7 @@ import numpy as np
 import warp as wp
 
 from warpfdem.kernels import kernels_for
-from warpfdem.kernels.step import STATUS_NONFINITE, STATUS_NO_STEP, W_CONTACT, W_DAMP, W_EXT, W_JOINT
+from warpfdem.kernels.step import SPLIT_BLOCK, STATUS_NONFINITE, STATUS_NO_STEP, W_CONTACT, W_DAMP, W_EXT, W_JOINT
 
 from .errors import BlowUpError, ConfigError, TimeStepError
 from .timestep import DEFAULT_SAFETY, critical_time_step
@@ -103,10 +103,11 @@ class Solver:
             wp.launch(k.step.corner_forces, m.n_continuous, device=dev, inputs=[
                 m.X, st.u, st.v, m.cont_tri, m.cont_mat, m.mat, st.corner_elastic, st.corner_viscous])
         if m.n_split:
-            wp.launch(k.step.split_step, m.n_split, device=dev, inputs=[
+            block = SPLIT_BLOCK if wp.get_device(dev).is_cuda else 1
+            wp.launch(k.step.split_step, -(-m.n_split // block) * block, block_dim=block, device=dev, inputs=[
                 m.X, st.u, st.v, st.f_ext, st.f_contact, has_contact, st.joint_force, m.tri_edge_joint,
                 m.tri_material_split, m.tri_flags, m.mat, m.node_bc, m.node_bc_vel, m.node_bc_prog,
-                m.programs, st.clock_time, st.clock_step, dt, g, alpha, tw, st.work, st.reaction, st.status])
+                m.programs, st.clock_time, st.clock_step, dt, g, alpha, tw, st.work, st.reaction, st.status, m.n_split])
         if m.n_shared_nodes:
             wp.launch(k.step.shared_node_step, m.n_shared_nodes, device=dev, inputs=[
                 m.shared_nodes, m.corner_start, m.corners, st.corner_elastic, st.corner_viscous,

@@ -181,7 +181,8 @@ def bench_size(n_target, device, precision, scene, args):
     breakdown = []
     for c in record_launches(lambda: contact.launch(state)):
         def one(c=c):
-            wp.launch(c["kernel"], dim=c["dim"], inputs=c["inputs"], outputs=c["outputs"], device=c["device"])
+            wp.launch(c["kernel"], dim=c["dim"], inputs=c["inputs"], outputs=c["outputs"], device=c["device"],
+                      block_dim=c["block_dim"])
         t_k, n_k, _ = per_launch(one, device, args.target_seconds / 2, reps, cuda)
         breakdown.append(dict(kernel=kname(c["kernel"].key), dim=int(c["dim"]), us_per_launch=t_k * 1e6,
                               launches=n_k))

@@ -260,7 +260,8 @@ def bench_size(n_target, device, precision, args, scene="intact", shape="square"
             state.joint_force.zero_()
             state.f_contact.zero_()
         def launch(c=c):
-            wp.launch(c["kernel"], dim=c["dim"], inputs=c["inputs"], outputs=c["outputs"], device=c["device"])
+            wp.launch(c["kernel"], dim=c["dim"], inputs=c["inputs"], outputs=c["outputs"], device=c["device"],
+                      block_dim=c["block_dim"])
         if cuda:
             g = graph_of(device, launch, unit)
             fn = lambda k, g=g: [wp.capture_launch(g) for _ in range(k)]  # noqa: E731
