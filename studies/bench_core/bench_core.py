@@ -50,6 +50,7 @@ import warpfdem as wf
 from warpfdem import mesh as meshmod
 from warpfdem.device import resolve_device, scalar_type
 from warpfdem.kernels.cst import make_cst
+from warpfdem.kernels.step import SPLIT_BLOCK
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 DEFAULT_OUT = os.path.join(HERE, "results")
@@ -305,11 +306,12 @@ def bench_size(n_target, device, precision, args, scene="intact", shape="square"
     sb = 4 if precision == "float32" else 8
     nj = model.n_joints
     ref_bytes = n_split * 30 * sb  # X read, u and v read + write, 3 nodes
-    # split_step: X, u rw, v rw, tri_edge_joint, material + flags, work rw (float64 vec4) per
-    # triangle; the joint forces (2 per joint) read once. f_ext is touched only on loaded
+    # split_step: X, u rw, v rw, tri_edge_joint, material + flags per triangle, work rw
+    # (float64 vec4) per block of SPLIT_BLOCK triangles on CUDA, per triangle on the CPU; the
+    # joint forces (2 per joint) read once. f_ext is touched only on loaded
     # triangles (none here, since 628d0af); prescribed-velocity data and reactions only on the
     # few BC triangles.
-    split_bytes = n_split * (3 * (2 + 4 + 4) * sb + 3 * 4 + 8 + (64 if args.track_work else 0)) \
+    split_bytes = n_split * (3 * (2 + 4 + 4) * sb + 3 * 4 + 8 + (64 / (SPLIT_BLOCK if cuda else 1) if args.track_work else 0)) \
         + nj * 2 * 2 * sb
     # joint_forces: state, nodes, prop; reference edge, u of 4 nodes, damage read (written only
     # where it grows), 2 forces written
