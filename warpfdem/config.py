@@ -97,6 +97,7 @@ SCHEMA = {
         "graph_steps": (50, _int(1)),
         "max_steps": (5_000_000, _int(1)),
         "deterministic": (False, _bool),  # bit-identical reruns on CUDA (fixed-order contact sums; slower)
+        "profile": (False, _bool),  # wait for the device after each phase: summary.phase_seconds attributes device time
     },
     "output": {
         "dir": ("", _str),  # "" = runs/<kind>

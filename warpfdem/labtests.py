@@ -426,7 +426,8 @@ def run_test(cfg: dict, out_dir: str | None = None, device=None, resume: bool = 
     model = scene.model
     sc = cfg["solver"]
     solver = Solver(model, time_step=sc["time_step"], safety=sc["time_step_safety"],
-                    nodal_damping=sc["nodal_damping"], graph_steps=sc["graph_steps"], contact=True, deterministic=sc["deterministic"])
+                    nodal_damping=sc["nodal_damping"], graph_steps=sc["graph_steps"], contact=True, deterministic=sc["deterministic"],
+                    profile=sc["profile"])
     state = model.state()
     ckpt_path = os.path.join(out_dir, CHECKPOINT_FILE)
     resumed = None
@@ -511,6 +512,7 @@ def run_test(cfg: dict, out_dir: str | None = None, device=None, resume: bool = 
         broken_joints=fracture_counts(js),
         crack_length=crack_length(model, js), steps=state.step, simulated_time=state.time,
         energy_balance_error=last.get("balance_error", float("nan")), wall_seconds=time.perf_counter() - t0,
+        phase_seconds=dict(solver.phase_seconds, profiled=solver.profile),
     )
     write_history_csv(os.path.join(out_dir, "history.csv"), rows)
     writer.close(attrs=dict(summary=_json_safe(summary)), complete=status.startswith("complete"))

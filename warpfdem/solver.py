@@ -2,6 +2,8 @@
 from __future__ import annotations
 
 import math
+import time
+from collections import defaultdict
 
 import numpy as np
 import warp as wp
@@ -33,12 +35,16 @@ class Solver:
     deterministic: two runs on the same CUDA device give bit-identical results: contact
         and load forces are summed in a fixed order (gathers, sorted couple list) instead
         of by float atomics; slower. The CPU is deterministic in both modes (same results).
+    profile: wait for the device at the end of every phase, so that `phase_seconds` (host
+        wall time per phase: steps, contact, checks, callback) attributes device time to
+        the phase that launched it. Without it the phases are timed all the same, but device
+        work shows up in whichever phase next reads from the device.
     """
 
     def __init__(self, model, time_step: float | None = None, safety: float = DEFAULT_SAFETY,
                  nodal_damping: float = 0.0, track_work: bool = True, graph_steps: int = 50,
                  allow_unstable_time_step: bool = False, use_graphs: bool | None = None, contact=False,
-                 deterministic: bool = False):
+                 deterministic: bool = False, profile: bool = False):
         if not (0 < safety <= 1):
             raise ConfigError(f"solver.time_step_safety = {safety!r}: must be in (0, 1]")
         if not (nodal_damping >= 0 and math.isfinite(nodal_damping)):
@@ -78,6 +84,16 @@ class Solver:
         self.use_graphs = model.device.is_cuda if use_graphs is None else bool(use_graphs)
         self._graphs = {}
         self.graph_replays = 0  # chunks run by replaying a captured graph
+        self.profile = bool(profile)
+        self.phase_seconds = defaultdict(float)  # [s] host wall time per phase (see profile)
+
+    def _phase_end(self, phase, t0):
+        """Add the time since t0 to `phase` (after waiting for the device when profiling); returns now."""
+        if self.profile:
+            wp.synchronize_device(self.model.device)
+        t = time.perf_counter()
+        self.phase_seconds[phase] += t - t0
+        return t
 
     # --- the step -------------------------------------------------------------------------
     def _launch_step(self, st):
@@ -134,12 +150,14 @@ class Solver:
             raise ConfigError("this State belongs to another Model")
         self._prepare(state)
         done = 0
+        t = time.perf_counter()
         while done < steps:
             n = min(self.graph_steps, steps - done)
             if self.contact is not None:
                 self.contact.refresh(state)
                 # fast fragments: shorter chunks, so that couples are re-detected in time
                 n = self.contact.safe_steps(state, n)
+                t = self._phase_end("contact", t)
             if self.use_graphs and n == self.graph_steps:
                 graph = self._graphs.get(id(state))
                 if graph is None:
@@ -152,6 +170,7 @@ class Solver:
             else:
                 for _ in range(n):
                     self._launch_step(state)
+            t = self._phase_end("steps", t)
             done += n
 
     def _prepare(self, state):
@@ -192,11 +211,16 @@ class Solver:
             n = min(interval, steps - done)
             self.step(state, n)
             done += n
+            t = time.perf_counter()
             self.check(state)
             if self.track_work:
                 self._check_runaway(state)
-            if callback is not None and callback(state) is False:
-                break
+            t = self._phase_end("checks", t)
+            if callback is not None:
+                go_on = callback(state)
+                self._phase_end("callback", t)
+                if go_on is False:
+                    break
         return state
 
     def reaction(self, state, nodes) -> np.ndarray:

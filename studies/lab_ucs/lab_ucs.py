@@ -46,6 +46,8 @@ def overrides(args):
         over.append(f'mesh.file="{os.path.abspath(args.mesh)}"')
     if args.max_steps:
         over.append(f"solver.max_steps={args.max_steps}")
+    if args.profile:
+        over.append("solver.profile=true")
     return over
 
 
@@ -56,6 +58,8 @@ def main(argv=None):
     ap.add_argument("--element-size", type=float, default=ELEMENT_SIZE, help="[m]")
     ap.add_argument("--mesh", default=None, help="specimen mesh file (instead of gmsh)")
     ap.add_argument("--max-steps", type=int, default=0, help="stop after this many steps (rate only)")
+    ap.add_argument("--profile", action="store_true",
+                    help="wait for the device after each phase, so phase_seconds attributes device time")
     ap.add_argument("--full-run", default=None, help="JSON of a complete run: its steps scale the rate")
     ap.add_argument("--write-mesh", default=None, help="write the specimen mesh to this file and exit")
     ap.add_argument("--out", default=os.path.join(HERE, "results"))
@@ -84,7 +88,8 @@ def main(argv=None):
                wall_seconds=wall, run_seconds=s["wall_seconds"], steps_per_second=s["steps"] / s["wall_seconds"],
                peak_stress=s.get("peak_stress"), youngs_modulus=s.get("youngs_modulus"),
                poisson_ratio=s.get("poisson_ratio"), broken_joints=s["broken_joints"],
-               energy_balance_error=s.get("energy_balance_error"), run_h5_MiB=round(run_h5_mb, 1))
+               energy_balance_error=s.get("energy_balance_error"), run_h5_MiB=round(run_h5_mb, 1),
+               phase_seconds=s.get("phase_seconds"))
     name = row["device"]
     if args.max_steps:
         if args.full_run:
@@ -98,7 +103,7 @@ def main(argv=None):
                    estimate_basis=basis)
     os.makedirs(args.out, exist_ok=True)
     stem = os.path.join(args.out, f"{benchtools.slug(name) if dev.is_cuda else 'cpu'}-{row['date']}"
-                        + ("-partial" if args.max_steps else ""))
+                        + ("-partial" if args.max_steps else "") + ("-profiled" if args.profile else ""))
     with open(stem + ".json", "w") as f:
         json.dump(row, f, indent=1)
     peak = row["peak_stress"]
@@ -110,6 +115,11 @@ def main(argv=None):
              f"{row['steps']} | {row['status'][:40]} | {wall:.1f} | {row['steps_per_second']:.4g} | "
              f"{(peak or 0) / 1e6:.2f} | {(row['youngs_modulus'] or 0) / 1e9:.2f} | {row['poisson_ratio'] or 0:.3f} | "
              f"{row['broken_joints']['total']} | {row['energy_balance_error']:.2e} |"]
+    ph = row["phase_seconds"] or {}
+    lines += ["", "Host wall time per phase of the run loop [s]"
+              + (" (device waited for after each phase)" if ph.get("profiled") else
+                 " (not profiled: device time lands in the phase that next reads from the device)") + ": "
+              + ", ".join(f"{k} {v:.2f}" for k, v in ph.items() if k != "profiled")]
     if args.max_steps:
         lines += ["", f"Partial run ({args.max_steps} steps): the whole run would take about "
                       f"{row['full_run_seconds_estimate']:.0f} s here ({row['estimate_basis']})."]
