@@ -50,27 +50,54 @@ def make_contact_forces(scalar):
         return pn, pt, mu
 
     @wp.func
+    def relative_corners(X: wp.array(dtype=V), u: wp.array(dtype=V), a: wp.vec3i, b: wp.vec3i):
+        """Corners of a and b relative to b's first node [m] (b0 is the origin), from X and u
+        separately: float32 keeps small overlaps."""
+        o = X[b[0]]
+        ou = u[b[0]]
+        return ((X[a[0]] - o) + (u[a[0]] - ou), (X[a[1]] - o) + (u[a[1]] - ou), (X[a[2]] - o) + (u[a[2]] - ou),
+                (X[b[1]] - o) + (u[b[1]] - ou), (X[b[2]] - o) + (u[b[2]] - ou))
+
+    @wp.func
+    def boxes_apart(xa0: V, xa1: V, xa2: V, xb1: V, xb2: V):
+        """True if the bounding boxes of a and b (b0 at the origin) do not overlap."""
+        return (wp.min(wp.min(xa0[0], xa1[0]), xa2[0]) > wp.max(wp.max(S(0.0), xb1[0]), xb2[0])
+                or wp.max(wp.max(xa0[0], xa1[0]), xa2[0]) < wp.min(wp.min(S(0.0), xb1[0]), xb2[0])
+                or wp.min(wp.min(xa0[1], xa1[1]), xa2[1]) > wp.max(wp.max(S(0.0), xb1[1]), xb2[1])
+                or wp.max(wp.max(xa0[1], xa1[1]), xa2[1]) < wp.min(wp.min(S(0.0), xb1[1]), xb2[1]))
+
+    @wp.func
+    def outside_edge(e0: V, e1: V, p0: V, p1: V, p2: V):
+        """True if p0, p1, p2 all lie on or outside the edge e0 -> e1 of a CCW triangle."""
+        d = e1 - e0
+        return (geo.cross2(d, p0 - e0) <= S(0.0) and geo.cross2(d, p1 - e0) <= S(0.0)
+                and geo.cross2(d, p2 - e0) <= S(0.0))
+
+    @wp.func
+    def triangles_overlap(xa0: V, xa1: V, xa2: V, xb1: V, xb2: V):
+        """True if the CCW triangles a and b (b0 at the origin) overlap with positive area:
+        no edge of either separates them (separating axes; touching counts as apart)."""
+        xb0 = V(S(0.0), S(0.0))
+        if (outside_edge(xa0, xa1, xb0, xb1, xb2) or outside_edge(xa1, xa2, xb0, xb1, xb2)
+                or outside_edge(xa2, xa0, xb0, xb1, xb2)):
+            return False
+        if (outside_edge(xb0, xb1, xa0, xa1, xa2) or outside_edge(xb1, xb2, xa0, xa1, xa2)
+                or outside_edge(xb2, xb0, xa0, xa1, xa2)):
+            return False
+        return True
+
+    @wp.func
     def couple_parts(
         X: wp.array(dtype=V), u: wp.array(dtype=V), v: wp.array(dtype=V), a: wp.vec3i, b: wp.vec3i,
         pn: S, pt: S, mu: S, slip: S, dt: S,
     ):
         """Contact of triangles a and b: (touching, the 6 nodal forces [N/m] on a0 a1 a2 b0 b1 b2,
         the new slip [m], the friction work of this step [J/m])."""
-        # coordinates relative to b's first node, from X and u separately (float32 keeps small overlaps)
-        o = X[b[0]]
-        ou = u[b[0]]
-        xa0 = (X[a[0]] - o) + (u[a[0]] - ou)
-        xa1 = (X[a[1]] - o) + (u[a[1]] - ou)
-        xa2 = (X[a[2]] - o) + (u[a[2]] - ou)
-        xb1 = (X[b[1]] - o) + (u[b[1]] - ou)
-        xb2 = (X[b[2]] - o) + (u[b[2]] - ou)
+        xa0, xa1, xa2, xb1, xb2 = relative_corners(X, u, a, b)
         zero = V(S(0.0), S(0.0))
         # bounding boxes apart: no overlap, no force (most listed couples, since the Verlet
         # list holds every pair within the buffer): skip the clipping
-        if (wp.min(wp.min(xa0[0], xa1[0]), xa2[0]) > wp.max(wp.max(S(0.0), xb1[0]), xb2[0])
-                or wp.max(wp.max(xa0[0], xa1[0]), xa2[0]) < wp.min(wp.min(S(0.0), xb1[0]), xb2[0])
-                or wp.min(wp.min(xa0[1], xa1[1]), xa2[1]) > wp.max(wp.max(S(0.0), xb1[1]), xb2[1])
-                or wp.max(wp.max(xa0[1], xa1[1]), xa2[1]) < wp.min(wp.min(S(0.0), xb1[1]), xb2[1])):
+        if boxes_apart(xa0, xa1, xa2, xb1, xb2):
             return int(0), zero, zero, zero, zero, zero, zero, S(0.0), wp.float64(0.0)
         fa0, fa1, fa2, fb0, fb1, fb2 = geo.pair_forces(xa0, xa1, xa2, zero, xb1, xb2, pn)
         N = fa0 + fa1 + fa2
@@ -216,12 +243,15 @@ def make_contact_forces(scalar):
         active, s = arm_state(ij[0], ij[1], slip, corner_vertex, tri_edge_joint, joint_state)
         if active == 0:
             return int(0), zero, zero, zero, zero, zero, zero, s, wp.float64(0.0)
+        if active == 2:
+            # unarmed: only whether the corners still overlap matters (no forces either way),
+            # which the separating-axis test answers without the force integrals
+            xa0, xa1, xa2, xb1, xb2 = relative_corners(X, u, tri_nodes[ij[0]], tri_nodes[ij[1]])
+            if triangles_overlap(xa0, xa1, xa2, xb1, xb2):
+                return int(0), zero, zero, zero, zero, zero, zero, slip, wp.float64(0.0)
+            return int(0), zero, zero, zero, zero, zero, zero, S(0.0), wp.float64(0.0)  # apart: armed
         pn, pt, mu = pair_constants(table, tri_material[ij[0]], tri_material[ij[1]], tri_rigid[ij[0]], tri_rigid[ij[1]])
-        touching, f0, f1, f2, f3, f4, f5, trial, work = couple_parts(
-            X, u, v, tri_nodes[ij[0]], tri_nodes[ij[1]], pn, pt, mu, s, dt)
-        if active == 2 and touching != 0:  # still overlapping since the corners came free: stays unarmed
-            return int(0), zero, zero, zero, zero, zero, zero, slip, wp.float64(0.0)
-        return touching, f0, f1, f2, f3, f4, f5, trial, work
+        return couple_parts(X, u, v, tri_nodes[ij[0]], tri_nodes[ij[1]], pn, pt, mu, s, dt)
 
     @wp.func
     def store_parts(
