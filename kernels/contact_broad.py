@@ -72,7 +72,8 @@ def make_broad_phase(scalar):
         r = wp.max(wp.max(wp.length(x0 - c), wp.length(x1 - c)), wp.length(x2 - c))
         points[a] = V3(c[0], c[1], S(0.0))
         radius[a] = r
-        wp.atomic_max(r_max, 0, r)
+        if r > r_max[0]:  # read first: few threads need the (serialising) atomic
+            wp.atomic_max(r_max, 0, r)
 
     @wp.kernel(enable_backward=False, module="unique")
     def find_couples(
@@ -140,8 +141,13 @@ def make_broad_phase(scalar):
         i = wp.tid()
         n = nodes[i]
         d = wp.length(u[n] - u_ref[n])
-        wp.atomic_max(max_travel, 0, d)
-        wp.atomic_max(max_speed, 0, wp.length(v[n]))
+        speed = wp.length(v[n])
+        # read first: every thread max-ing into one address serialises (a CAS loop for
+        # floats on CUDA); only the few nodes above the running maximum need the atomic
+        if d > max_travel[0]:
+            wp.atomic_max(max_travel, 0, d)
+        if speed > max_speed[0]:
+            wp.atomic_max(max_speed, 0, speed)
         if S(2.0) * d > buffer:
             redetect[0] = 1
 

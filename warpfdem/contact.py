@@ -205,6 +205,7 @@ class BroadPhase:
             self.redetect = wp.array(np.array([1], np.int32), dtype=wp.int32)
             self.grid = wp.HashGrid(dim, dim, 1, device=self.device, dtype=S)
         self.grid.reserve(max(n_tri, 1))
+        self.detections = 0  # couple detections run so far
 
     # --- bookkeeping --------------------------------------------------------------------
     def _changed(self):
@@ -262,6 +263,7 @@ class BroadPhase:
         the list is incomplete until :meth:`grow_if_needed` / :meth:`detect` runs.
         """
         k, dev, n = self.k, self.device, self.n_active
+        self.detections += 1
         self.count.zero_()
         self.r_max.zero_()
         if n:

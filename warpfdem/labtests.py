@@ -513,6 +513,7 @@ def run_test(cfg: dict, out_dir: str | None = None, device=None, resume: bool = 
         crack_length=crack_length(model, js), steps=state.step, simulated_time=state.time,
         energy_balance_error=last.get("balance_error", float("nan")), wall_seconds=time.perf_counter() - t0,
         phase_seconds=dict(solver.phase_seconds, profiled=solver.profile),
+        loop_counters=dict(solver.counters, detections=getattr(solver.contact.bp, "detections", 0) if solver.contact else 0),
     )
     write_history_csv(os.path.join(out_dir, "history.csv"), rows)
     writer.close(attrs=dict(summary=_json_safe(summary)), complete=status.startswith("complete"))

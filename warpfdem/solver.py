@@ -86,6 +86,7 @@ class Solver:
         self.graph_replays = 0  # chunks run by replaying a captured graph
         self.profile = bool(profile)
         self.phase_seconds = defaultdict(float)  # [s] host wall time per phase (see profile)
+        self.counters = defaultdict(int)  # chunks, short_chunks (< graph_steps), graph_captures
 
     def _phase_end(self, phase, t0):
         """Add the time since t0 to `phase` (after waiting for the device when profiling); returns now."""
@@ -158,18 +159,27 @@ class Solver:
                 # fast fragments: shorter chunks, so that couples are re-detected in time
                 n = self.contact.safe_steps(state, n)
                 t = self._phase_end("contact", t)
-            if self.use_graphs and n == self.graph_steps:
-                graph = self._graphs.get(id(state))
+            if self.use_graphs:
+                if n < self.graph_steps:
+                    # a short chunk (fast fragments) replays the graph of the largest power of
+                    # two that fits: a few graphs serve every length, no step runs uncaptured
+                    n = 1 << (n.bit_length() - 1)
+                key = (id(state), n)
+                graph = self._graphs.get(key)
                 if graph is None:
                     with wp.ScopedCapture(device=self.model.device) as cap:
                         for _ in range(n):
                             self._launch_step(state)
-                    graph = self._graphs[id(state)] = cap.graph
+                    graph = self._graphs[key] = cap.graph
+                    self.counters["graph_captures"] += 1
                 wp.capture_launch(graph)
                 self.graph_replays += 1
             else:
                 for _ in range(n):
                     self._launch_step(state)
+            self.counters["chunks"] += 1
+            if n < self.graph_steps:
+                self.counters["short_chunks"] += 1
             t = self._phase_end("steps", t)
             done += n
 
