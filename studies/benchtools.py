@@ -1,10 +1,12 @@
 """Helpers shared by the benchmark scripts in studies/: honest timing, launch recording, provenance."""
+import math
 import os
 import platform
 import re
 import subprocess
 import time
 
+import numpy as np
 import warp as wp
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -38,6 +40,65 @@ def record_launches(fn):
     finally:
         wp.launch = real
     return calls
+
+
+def measure(fn_units, unit_items, device, target, repeats, max_units=None):
+    """Median seconds per item of fn_units(k) (k units of unit_items items each).
+
+    One warm call of one unit estimates the cost; k is chosen so a repeat takes about
+    `target` seconds. Returns (seconds per item, items per repeat, samples per item).
+    """
+    t1 = time_once(lambda: fn_units(1), device)
+    k = max(1, int(math.ceil(target / max(t1, 1e-9))))
+    if max_units is not None:
+        k = max(1, min(k, max_units))
+    samples = [time_once(lambda: fn_units(k), device) / (k * unit_items) for _ in range(repeats)]
+    return float(np.median(samples)), k * unit_items, samples
+
+
+def graph_of(device, launch_fn, n):
+    """A CUDA graph of n calls of launch_fn()."""
+    with wp.ScopedCapture(device=device) as cap:
+        for _ in range(n):
+            launch_fn()
+    return cap.graph
+
+
+def kernel_breakdown(solver, state, device, unit, target, repeats):
+    """Each kernel of one Solver step timed alone, on a snapshot of the state (restored after each).
+
+    unit: launches per timed unit (a CUDA graph of `unit` launches on CUDA). Returns a list of
+    dict(kernel, dim, us_per_launch, launches, share).
+    """
+    calls = record_launches(lambda: solver._launch_step(state))
+    saved = [(a, wp.clone(a)) for a in (state.u, state.v, state.joint_force, state.f_contact)]
+    if solver.contact is not None:  # contact kernels alone advance the slip histories
+        saved += [(a, wp.clone(a)) for a in (solver.contact.slip, solver.contact.joint_slip)]
+    breakdown = []
+    for c in calls:
+        if "split_step" in c["kernel"].key:
+            # alone, split_step would integrate against frozen joint forces: the triangles
+            # would drift apart without bound. Zero them (same code path, bounded motion).
+            state.joint_force.zero_()
+            state.f_contact.zero_()
+
+        def launch(c=c):
+            wp.launch(c["kernel"], dim=c["dim"], inputs=c["inputs"], outputs=c["outputs"], device=c["device"],
+                      block_dim=c["block_dim"])
+        if device.is_cuda:
+            g = graph_of(device, launch, unit)
+            fn = lambda k, g=g: [wp.capture_launch(g) for _ in range(k)]  # noqa: E731
+        else:
+            fn = lambda k, launch=launch: [launch() for _ in range(k)]  # noqa: E731
+        t_k, n_k, _ = measure(fn, unit, device, target, repeats)
+        breakdown.append(dict(kernel=c["kernel"].key, dim=int(c["dim"]), us_per_launch=t_k * 1e6,
+                              launches=n_k))
+        for a, copy in saved:
+            wp.copy(a, copy)
+    s_sum = sum(b["us_per_launch"] for b in breakdown)
+    for b in breakdown:
+        b["share"] = b["us_per_launch"] / s_sum if s_sum > 0 else float("nan")
+    return breakdown
 
 
 def kernel_name(key, names):

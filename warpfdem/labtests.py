@@ -186,6 +186,14 @@ def build_scene(cfg: dict, device=None) -> Scene:
 ELASTIC_FIT_MIN_R2 = 0.98
 
 
+def make_solver(cfg: dict, scene: Scene) -> Solver:
+    """The Solver of a lab test from the config's solver table (contact on: platens, fragments)."""
+    sc = cfg["solver"]
+    return Solver(scene.model, time_step=sc["time_step"], safety=sc["time_step_safety"],
+                  nodal_damping=sc["nodal_damping"], graph_steps=sc["graph_steps"], contact=True,
+                  deterministic=sc["deterministic"], profile=sc["profile"])
+
+
 def window_fit(x, y, peak_index, lo=0.4, hi=0.6, ref=None):
     """(slope, R^2) of the least-squares line of y against x over the pre-peak samples where
     ref is lo..hi of its peak; (nan, nan) with fewer than 3 samples there."""
@@ -425,9 +433,7 @@ def run_test(cfg: dict, out_dir: str | None = None, device=None, resume: bool = 
     scene = build_scene(cfg, device)
     model = scene.model
     sc = cfg["solver"]
-    solver = Solver(model, time_step=sc["time_step"], safety=sc["time_step_safety"],
-                    nodal_damping=sc["nodal_damping"], graph_steps=sc["graph_steps"], contact=True, deterministic=sc["deterministic"],
-                    profile=sc["profile"])
+    solver = make_solver(cfg, scene)
     state = model.state()
     ckpt_path = os.path.join(out_dir, CHECKPOINT_FILE)
     resumed = None

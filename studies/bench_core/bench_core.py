@@ -42,7 +42,7 @@ import warp as wp
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import benchtools  # noqa: E402
-from benchtools import device_description, kernel_name, record_launches, sync, time_once  # noqa: E402
+from benchtools import device_description, graph_of, kernel_breakdown, kernel_name, measure, sync, time_once  # noqa: E402
 
 wp.config.log_level = wp.LOG_WARNING  # no banner, no per-module load lines
 
@@ -174,29 +174,6 @@ def build(n_target, device, precision, track_work, scene="intact", shape="square
 
 
 
-def measure(fn_units, unit_items, device, target, repeats, max_units=None):
-    """Median seconds per item of fn_units(k) (k units of unit_items items each).
-
-    One warm call of one unit estimates the cost; k is chosen so a repeat takes about
-    `target` seconds. Returns (seconds per item, items per repeat, samples per item).
-    """
-    t1 = time_once(lambda: fn_units(1), device)
-    k = max(1, int(math.ceil(target / max(t1, 1e-9))))
-    if max_units is not None:
-        k = max(1, min(k, max_units))
-    samples = [time_once(lambda: fn_units(k), device) / (k * unit_items) for _ in range(repeats)]
-    return float(np.median(samples)), k * unit_items, samples
-
-
-
-
-def graph_of(device, launch_fn, n):
-    with wp.ScopedCapture(device=device) as cap:
-        for _ in range(n):
-            launch_fn()
-    return cap.graph
-
-
 def bench_size(n_target, device, precision, args, scene="intact", shape="square"):
     t_start = time.perf_counter()
     S = scalar_type(precision)
@@ -248,34 +225,7 @@ def bench_size(n_target, device, precision, args, scene="intact", shape="square"
                 samples_us=[round(s * 1e6, 3) for s in samples],
                 tri_steps_per_s=nt / t_step, ns_per_tri_step=1e9 * t_step / nt)
 
-    # per-kernel breakdown (the kernels of one step, each alone, on a snapshot of the state)
-    calls = record_launches(lambda: solver._launch_step(state))
-    saved = [(a, wp.clone(a)) for a in (state.u, state.v, state.joint_force, state.f_contact)]
-    if solver.contact is not None:  # contact kernels alone advance the slip histories
-        saved += [(a, wp.clone(a)) for a in (solver.contact.slip, solver.contact.joint_slip)]
-    breakdown = []
-    for c in calls:
-        if "split_step" in c["kernel"].key:
-            # alone, split_step would integrate against frozen joint forces: the triangles
-            # would drift apart without bound. Zero them (same code path, bounded motion).
-            state.joint_force.zero_()
-            state.f_contact.zero_()
-        def launch(c=c):
-            wp.launch(c["kernel"], dim=c["dim"], inputs=c["inputs"], outputs=c["outputs"], device=c["device"],
-                      block_dim=c["block_dim"])
-        if cuda:
-            g = graph_of(device, launch, unit)
-            fn = lambda k, g=g: [wp.capture_launch(g) for _ in range(k)]  # noqa: E731
-        else:
-            fn = lambda k, launch=launch: [launch() for _ in range(k)]  # noqa: E731
-        t_k, n_k, _ = measure(fn, unit, device, target / 2, repeats)
-        breakdown.append(dict(kernel=c["kernel"].key, dim=int(c["dim"]), us_per_launch=t_k * 1e6,
-                              launches=n_k))
-        for a, copy in saved:
-            wp.copy(a, copy)
-    s_sum = sum(b["us_per_launch"] for b in breakdown)
-    for b in breakdown:
-        b["share"] = b["us_per_launch"] / s_sum if s_sum > 0 else float("nan")
+    breakdown = kernel_breakdown(solver, state, device, unit, target / 2, repeats)
 
     # CST-only reference on a copy of the current (non-zero) state
     ref = reference_kernel(S)
@@ -467,6 +417,14 @@ def main(argv=None):
     for shape in shapes:
         if shape not in SHAPES:
             p.error(f"--shape {shape!r}: expected one of {', '.join(SHAPES)}")
+    def save():
+        """Write the results so far (a killed run keeps every finished case)."""
+        doc = dict(benchtools.provenance(device, argv), wall_seconds=round(time.perf_counter() - t_all, 1),
+                   runs=runs, errors=errors)
+        for r in runs:
+            r["command"] = doc["command"]
+        return doc, write_results(doc, args.out)
+
     for shape in shapes:
         for scene in scenes:
             for prec in precisions:
@@ -477,11 +435,8 @@ def main(argv=None):
                         traceback.print_exc()
                         errors.append(dict(precision=prec, scene=scene, shape=shape, size=n,
                                            error=f"{type(exc).__name__}: {exc}"))
-    doc = dict(benchtools.provenance(device, argv), wall_seconds=round(time.perf_counter() - t_all, 1),
-               runs=runs, errors=errors)
-    for r in runs:
-        r["command"] = doc["command"]
-    path, md = write_results(doc, args.out)
+                    save()
+    doc, (path, md) = save()
     print()
     print(md)
     print(f"wrote {path} (and .md); {doc['wall_seconds']} s")

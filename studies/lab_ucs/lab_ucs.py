@@ -51,6 +51,26 @@ def overrides(args):
     return over
 
 
+KERNELS = ("joint_forces", "apply_loads", "node_travel", "joint_contact", "contact_forces", "corner_forces",
+           "split_step", "shared_node_step", "advance_clock")
+
+
+def step_breakdown(cfg, dev, steps):
+    """Time of one step and of each of its kernels alone, on a fresh copy of the scene after `steps` steps."""
+    from warpfdem import labtests
+
+    scene = labtests.build_scene(cfg)
+    solver = labtests.make_solver(cfg, scene)
+    state = scene.model.state()
+    solver.step(state, steps)
+    unit = solver.graph_steps if solver.use_graphs else 1
+    n = 20 * unit
+    step_s = benchtools.time_once(lambda: solver.step(state, n), dev) / n
+    kernels = benchtools.kernel_breakdown(solver, state, dev, unit, 0.05, 3)
+    return dict(steps=steps, step_us=1e6 * step_s, launches=len(kernels), kernels=kernels,
+                kernels_us=sum(k["us_per_launch"] for k in kernels))
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--device", default=None, help="cpu | cuda | cuda:N (default: the config's auto)")
@@ -60,6 +80,9 @@ def main(argv=None):
     ap.add_argument("--max-steps", type=int, default=0, help="stop after this many steps (rate only)")
     ap.add_argument("--profile", action="store_true",
                     help="wait for the device after each phase, so phase_seconds attributes device time")
+    ap.add_argument("--breakdown-steps", type=int, default=20000,
+                    help="after the run, step a fresh copy of the scene this far (platens engaged) and time "
+                         "each kernel of its step alone (0: skip)")
     ap.add_argument("--full-run", default=None, help="JSON of a complete run: its steps scale the rate")
     ap.add_argument("--write-mesh", default=None, help="write the specimen mesh to this file and exit")
     ap.add_argument("--out", default=os.path.join(HERE, "results"))
@@ -90,6 +113,8 @@ def main(argv=None):
                poisson_ratio=s.get("poisson_ratio"), broken_joints=s["broken_joints"],
                energy_balance_error=s.get("energy_balance_error"), run_h5_MiB=round(run_h5_mb, 1),
                phase_seconds=s.get("phase_seconds"))
+    if args.breakdown_steps:
+        row["breakdown"] = step_breakdown(cfg, dev, args.breakdown_steps)
     name = row["device"]
     if args.max_steps:
         if args.full_run:
@@ -120,6 +145,14 @@ def main(argv=None):
               + (" (device waited for after each phase)" if ph.get("profiled") else
                  " (not profiled: device time lands in the phase that next reads from the device)") + ": "
               + ", ".join(f"{k} {v:.2f}" for k, v in ph.items() if k != "profiled")]
+    if row.get("breakdown"):
+        b = row["breakdown"]
+        lines += ["", f"Kernels of one step after {b['steps']} steps of a fresh copy (each alone, "
+                      f"{'CUDA graph' if dev.is_cuda else 'launches'}): the step takes {b['step_us']:.1f} us "
+                      f"({b['launches']} launches); the kernels alone sum to {b['kernels_us']:.1f} us", "",
+                  "| kernel | threads | us per launch | share |", "|---|---:|---:|---:|"]
+        lines += [f"| {benchtools.kernel_name(k['kernel'], KERNELS)} | "
+                  f"{k['dim']} | {k['us_per_launch']:.2f} | {100 * k['share']:.0f} % |" for k in b["kernels"]]
     if args.max_steps:
         lines += ["", f"Partial run ({args.max_steps} steps): the whole run would take about "
                       f"{row['full_run_seconds_estimate']:.0f} s here ({row['estimate_basis']})."]
