@@ -173,7 +173,9 @@ def reference(tmp_path_factory):
 
 
 def _strip(summary):
-    return json.dumps(labtests._json_safe({k: v for k, v in summary.items() if k != "wall_seconds"}))
+    """The summary less what depends on the host and the run loop (timings, chunk counters)."""
+    loop = ("wall_seconds", "phase_seconds", "loop_counters")
+    return json.dumps(labtests._json_safe({k: v for k, v in summary.items() if k not in loop}))
 
 
 def _toml(data):

@@ -299,7 +299,7 @@ def measure(scene: Scene, solver: Solver, state, host: dict | None = None, energ
     counts = fracture_counts(specimen_joint_state(scene, host["joint_state"]))
     row.update(broken=counts["total"], mode1=counts["mode1"], mode2=counts["mode2"], mixed=counts["mixed"])
     if energies:
-        e = solver.energies(state)
+        e = solver.latest_energies(state)
         for k in ENERGY_COLUMNS:
             row[k] = e[k]
     return row

@@ -87,6 +87,7 @@ class Solver:
         self.profile = bool(profile)
         self.phase_seconds = defaultdict(float)  # [s] host wall time per phase (see profile)
         self.counters = defaultdict(int)  # chunks, short_chunks (< graph_steps), graph_captures
+        self._interval_energies = None  # (state, energies) of the run loop's current interval
 
     def _phase_end(self, phase, t0):
         """Add the time since t0 to `phase` (after waiting for the device when profiling); returns now."""
@@ -136,6 +137,7 @@ class Solver:
     def invalidate_graphs(self):
         """Forget captured graphs (after re-allocating arrays a graph refers to)."""
         self._graphs.clear()
+        self._interval_energies = None
         if self.contact is not None:
             self.contact.invalidate()  # its fixed-order gather lists refer to the same arrays
 
@@ -150,6 +152,7 @@ class Solver:
         if state.model is not self.model:
             raise ConfigError("this State belongs to another Model")
         self._prepare(state)
+        self._interval_energies = None
         done = 0
         t = time.perf_counter()
         while done < steps:
@@ -237,8 +240,17 @@ class Solver:
         """Total reaction force [N/m] on the given prescribed nodes (what a load cell on them reads)."""
         return state.reaction.numpy()[np.asarray(nodes)].astype(np.float64).sum(0)
 
+    def latest_energies(self, state) -> dict:
+        """energies(state), reusing the ones the run loop's runaway check computed this interval
+        (the callback of Solver.run measures at the same step: half the host reads)."""
+        cached = self._interval_energies
+        if cached is not None and cached[0] is state:
+            return dict(cached[1])
+        return self.energies(state)
+
     def _check_runaway(self, state):
         e = self.energies(state)
+        self._interval_energies = (state, dict(e))  # valid until the next step() call
         budget = abs(e["initial"]) + abs(e["external_work"]) + abs(e["elastic"]) + abs(e["joint_elastic"])
         if e["kinetic"] > RUNAWAY_ENERGY_FACTOR * budget and e["kinetic"] > 0:
             step = state.step
