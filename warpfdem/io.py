@@ -48,6 +48,7 @@ import fcntl
 import json
 import os
 import struct
+import time
 from dataclasses import dataclass, field
 
 import h5py
@@ -349,8 +350,11 @@ class RunWriter:
 
     def __init__(self, path_h5, model, attrs: dict | None = None, *, history_columns=None, xdmf=True,
                  chunk_rows: int = 256, append: bool = False, keep_history: int | None = None,
-                 keep_snapshots: int | None = None):
+                 keep_snapshots: int | None = None, flush_seconds: float = 0.0):
         self.path = os.fspath(path_h5)
+        self.flush_seconds = float(flush_seconds)
+        self._pending = []  # history rows not yet in the file (see append_history)
+        self._last_flush = time.monotonic()
         self.mesh, self.plane = mesh_arrays(model)
         self.n_nodes = len(self.mesh["points"])
         self.n_triangles = len(self.mesh["triangles"])
@@ -519,7 +523,13 @@ class RunWriter:
 
     # --- appends ------------------------------------------------------------------------
     def append_history(self, row: dict):
-        """Append one row of scalar columns (the first row fixes the columns); flushed."""
+        """Append one row of scalar columns (the first row fixes the columns).
+
+        Rows reach the file (flushed) in batches: at once with flush_seconds = 0, else once
+        flush_seconds have passed since the last batch, and always at flush_history() and
+        close(). Writing ~25 resizable columns costs milliseconds; a run writing a row every
+        few chunks spent a third of its time there.
+        """
         self._check_open()
         if self._history_cols is None:
             self._create_history(row)
@@ -527,20 +537,31 @@ class RunWriter:
         if set(row) != set(cols):
             missing, extra = sorted(set(cols) - set(row)), sorted(set(row) - set(cols))
             raise ValueError(f"history row columns differ from the first row's: missing {missing}, extra {extra}")
+        self._pending.append([row[k] for k in cols])
+        self.n_history += 1
+        if time.monotonic() - self._last_flush >= self.flush_seconds:
+            self.flush_history()
+
+    def flush_history(self):
+        """Write the pending history rows and flush the file."""
+        self._last_flush = time.monotonic()
+        if not self._pending:
+            return
         g = self.f["history"]
-        i = self.n_history
-        for k in cols:
+        n = self.n_history
+        i0 = n - len(self._pending)
+        for j, k in enumerate(self._history_cols):
             d = g[k]
-            d.resize((i + 1,))
-            d[i] = row[k]
-        for k in cols:
+            d.resize((n,))
+            d[i0:n] = np.array([r[j] for r in self._pending], dtype=d.dtype)
+        for k in self._history_cols:
             g[k].flush()
         d = g[HISTORY_MARKER]
-        d.resize((i + 1,))
-        d[i] = i
+        d.resize((n,))
+        d[i0:n] = np.arange(i0, n)
         d.flush()
         self.f.flush()
-        self.n_history = i + 1
+        self._pending = []
 
     def write_snapshot(self, step, time, u, stress, damage, joint_state, mode_ratio):
         """Append one snapshot (arrays may be numpy or Warp; padding beyond the model's sizes
@@ -594,7 +615,10 @@ class RunWriter:
         """Close the file; then store `attrs` (e.g. the run's summary) and complete = 1."""
         if self._closed:
             return
-        self._closed = True
+        try:
+            self.flush_history()
+        finally:
+            self._closed = True
         try:
             self.f.close()
             with h5py.File(self.path, "r+") as f:

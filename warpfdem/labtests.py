@@ -35,6 +35,8 @@ BODY_SPECIMEN = 0
 BODY_BOTTOM = 1
 BODY_TOP = 2
 
+#: history rows reach run.h5 in batches at least this often [s] (and before every checkpoint)
+HISTORY_FLUSH_SECONDS = 2.0
 CHECKPOINT_FILE = "checkpoint.npz"  # in the run directory, every output.checkpoint_every intervals
 CONFIG_FILE = "config.json"  # the validated config, saved at the start (what --resume DIR runs)
 
@@ -453,14 +455,15 @@ def run_test(cfg: dict, out_dir: str | None = None, device=None, resume: bool = 
                         time_step=solver.dt, triangles=model.n_triangles, joints=model.n_joints,
                         device=str(model.device), precision=model.precision, config=_config_for_summary(cfg))
     if resumed is None:
-        writer = RunWriter(os.path.join(out_dir, "run.h5"), model, summary_base)
+        writer = RunWriter(os.path.join(out_dir, "run.h5"), model, summary_base, flush_seconds=HISTORY_FLUSH_SECONDS)
         save_config(out_dir, cfg)
         if os.path.exists(ckpt_path):  # an earlier run's: it does not belong to this run.h5
             os.unlink(ckpt_path)
     else:
         summary_base["resumed_at_steps"] = resumed["resumed_at_steps"] + [resumed["step"]]
         writer = RunWriter(os.path.join(out_dir, "run.h5"), model, summary_base, append=True,
-                           keep_history=resumed["n_history"], keep_snapshots=resumed["n_snapshots"])
+                           keep_history=resumed["n_history"], keep_snapshots=resumed["n_snapshots"],
+                           flush_seconds=HISTORY_FLUSH_SECONDS)
     summary_path = os.path.join(out_dir, "summary.json")
     # until the run ends, summary.json says it is incomplete (a killed run leaves it so)
     write_summary(summary_path, dict(summary_base, status="incomplete"))
@@ -494,6 +497,7 @@ def run_test(cfg: dict, out_dir: str | None = None, device=None, resume: bool = 
             status = reason
             return False
         if ckpt_every and len(rows) % ckpt_every == 0:
+            writer.flush_history()  # the checkpoint's n_history rows must be in the file
             checkpoint.save(ckpt_path, solver, st, dict(
                 rows=rows, n_history=writer.n_history, n_snapshots=writer.n_snapshots, step=st.step,
                 wall_seconds=time.perf_counter() - t0, resumed_at_steps=summary_base.get("resumed_at_steps", [])))
