@@ -466,6 +466,13 @@ def make_contact_forces(scalar):
         friction_work[0] = s
 
     @wp.kernel(enable_backward=False, module="unique")
+    def chunk_flags(joint_broke: wp.array(dtype=wp.int32), redetect: wp.array(dtype=wp.int32),
+                    max_travel: wp.array(dtype=S), max_speed: wp.array(dtype=S), flags: wp.array(dtype=wp.vec4d)):
+        """(a joint broke, re-detection due, largest travel [m], largest speed [m/s]) in one array."""
+        flags[0] = wp.vec4d(wp.float64(joint_broke[0]), wp.float64(redetect[0]), wp.float64(max_travel[0]),
+                            wp.float64(max_speed[0]))
+
+    @wp.kernel(enable_backward=False, module="unique")
     def permute_couples(order: wp.array(dtype=wp.int32), count: wp.array(dtype=wp.int32),
                         couples: wp.array(dtype=wp.vec2i), out: wp.array(dtype=wp.vec2i)):
         """out[c] = couples[order[c]] for the listed couples (order from the key sort)."""
@@ -524,4 +531,4 @@ def make_contact_forces(scalar):
                                  contact_parts=contact_parts, joint_parts=joint_parts, contact_entries=contact_entries,
                                  contact_segments=contact_segments, gather_contact=gather_contact,
                                  friction_partials=friction_partials, friction_total=friction_total,
-                                 permute_couples=permute_couples)
+                                 permute_couples=permute_couples, chunk_flags=chunk_flags)

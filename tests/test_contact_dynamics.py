@@ -386,7 +386,7 @@ def _tip_to_tip(device, speed, gap=0.5e-3):
 # Formerly bug A: couples were re-detected only between chunks of graph_steps (50) steps,
 # so a node faster than buffer / (2 graph_steps dt) could cross the Verlet buffer inside a
 # chunk: at +-100 m/s the tips overlapped 0.12 mm unseen and were thrown apart with 1.77 KE0.
-# Solver.step now sizes each chunk from the largest speed (Contact.safe_steps).
+# Solver.step now sizes each chunk from the largest speed (Contact.plan_chunk).
 @pytest.mark.parametrize("speed", [30.0, 100.0])
 def test_fast_approach_gains_no_energy(device, speed):
     """Tip-to-tip impact at +-speed (no friction, no damping): after separation KE <= 1.01 KE0 and

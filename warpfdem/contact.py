@@ -330,16 +330,11 @@ class BroadPhase:
                 state.u, self.u_ref, state.v, self.active_nodes, self.scalar(self.buffer), self.max_travel,
                 self.max_speed, self.redetect])
 
-    def safe_steps(self, dt: float, limit: int) -> int:
-        """Steps that can run before the Verlet buffer may be used up (host read of 2 numbers).
-
-        From the largest travel since the detection and the largest speed seen over the
-        last chunk (reset here): (buffer/2 - travel) / (speed dt), with a margin of 2 for
-        acceleration within the chunk; at least 1, at most `limit`.
-        """
-        travel = float(self.max_travel.numpy()[0])
-        speed = float(self.max_speed.numpy()[0])
-        self.max_speed.zero_()
+    def steps_for(self, travel: float, speed: float, dt: float, limit: int) -> int:
+        """Steps that can run before the Verlet buffer may be used up: from the largest travel
+        since the detection and the largest speed seen over the last chunk,
+        (buffer/2 - travel) / (speed dt) with a margin of 2 for acceleration within the
+        chunk; at least 1, at most `limit`."""
         room = 0.5 * self.buffer - travel
         if speed <= 0.0:
             return limit
@@ -480,6 +475,7 @@ class Contact:
             self.joint_constants = wp.array(joint_face_constants(model).reshape(-1, 3),
                                             dtype=wp.types.vector(3, model.scalar))
             self.corner_vertex = wp.array(corner_vertices(model), dtype=wp.vec3i)
+            self.flags = wp.zeros(1, dtype=wp.vec4d)  # plan_chunk's packed read
         self._alloc_history()
         self._history_capacity = self.bp.capacity
 
@@ -574,27 +570,50 @@ class Contact:
         """Arrays were replaced or reloaded (e.g. a checkpoint): rebuild the per-node lists before the next chunk."""
         self._lists_stale = True
 
-    def safe_steps(self, state, limit: int) -> int:
-        """How many steps the next chunk may take without outrunning the Verlet buffer.
-
-        The travel check runs once here so the current speeds count (a body launched fast
-        is seen before its first chunk), on top of the largest speed of the last chunk.
-        """
-        self.bp.check_travel(state)
-        return self.bp.safe_steps(self.solver.dt, limit)
-
     def refresh(self, state) -> bool:
         """Between chunks: grow the active set after breakage, re-detect when due; True if it re-detected."""
+        broke, redetect, travel, _ = self._read_flags(state)
+        return self._refresh(state, broke, redetect, travel)[0]
+
+    def plan_chunk(self, state, limit: int) -> int:
+        """Between chunks: refresh() and the steps the next chunk may take without outrunning
+        the Verlet buffer (BroadPhase.steps_for), with one host read."""
+        if self.bp._active_mask is None:
+            self.refresh(state)  # the first chunk: the active set (whose nodes the travel check reads)
+        self.bp.check_travel(state)  # the current speeds count (a body launched fast is seen now)
+        broke, redetect, travel, speed = self._read_flags(state)
+        self.bp.max_speed.zero_()
+        _, travel = self._refresh(state, broke, redetect, travel)
+        if broke:  # the active set may have grown: the new nodes' speeds count too (a second read)
+            self.bp.check_travel(state)
+            speed = max(speed, self._read_flags(state)[3])
+            self.bp.max_speed.zero_()
+        return self.bp.steps_for(travel, speed, self.solver.dt, limit)
+
+    def _read_flags(self, state):
+        """(a joint broke, re-detection due, largest travel [m], largest speed [m/s]).
+
+        Packed into one small array on the device and read together: one round trip per
+        chunk instead of four (each one drains the GPU's queue).
+        """
+        bp = self.bp
+        wp.launch(self.k.chunk_flags, 1, device=self.model.device, inputs=[
+            state.joint_broke, bp.redetect, bp.max_travel, bp.max_speed, self.flags])
+        broke, redetect, travel, speed = (float(x) for x in self.flags.numpy()[0])
+        return broke != 0, redetect != 0, travel, speed
+
+    def _refresh(self, state, broke: bool, redetect: bool, travel: float):
+        """Act on the flags: (re-detected, the travel since the current detection [m])."""
         first = self.bp._active_mask is None
-        if first or int(state.joint_broke.numpy()[0]):
+        if first or broke:
             state.joint_broke.zero_()
-            self.bp.update_active(state)
-        if first or self.bp.needs_redetection():
+            redetect = self.bp.update_active(state) or redetect
+        if first or redetect:
             self._redetect(state)
-            return True
+            return True, 0.0
         if self.deterministic and self._lists_stale:
             self._build_node_lists()
-        return False
+        return False, travel
 
     def _redetect(self, state):
         k, dev = self.k, self.model.device

@@ -158,9 +158,8 @@ class Solver:
         while done < steps:
             n = min(self.graph_steps, steps - done)
             if self.contact is not None:
-                self.contact.refresh(state)
                 # fast fragments: shorter chunks, so that couples are re-detected in time
-                n = self.contact.safe_steps(state, n)
+                n = self.contact.plan_chunk(state, n)
                 t = self._phase_end("contact", t)
             if self.use_graphs:
                 if n < self.graph_steps:
