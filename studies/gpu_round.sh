@@ -11,10 +11,12 @@
 #   rm -rf .gpu_run && mkdir .gpu_run && git archive HEAD > .gpu_run/src.tar && git rev-parse --short HEAD > .gpu_run/commit
 #   cp -r studies/gpu_round.sh .gpu_meshes/* .gpu_run/                # /.gpu_run/ in .git/info/exclude
 # Then one `run` per wheel part (carry [".gpu/pN"], `bash .gpu/pN/take.sh`), the last one as
-#   bash .gpu/p2/take.sh && bash .gpu_run/gpu_round.sh 560            (carry [".gpu/p2", ".gpu_run"])
+#   bash .gpu/p2/take.sh && bash .gpu_run/gpu_round.sh 560 [PARTS]   (carry [".gpu/p2", ".gpu_run"])
+# PARTS: a comma list of bench, lab, notw, small, tests, batch, det, stab, contact, se (default: all).
 # Results come back as $OUT/results.tgz (+ log.txt); unpack into the studies' results/ folders.
 set -u
 D=${1:-560}  # seconds: every step is cut to what is left of this
+PARTS=",${2:-bench,lab,notw,small,tests,batch,det,stab,contact,se},"
 rm -rf /tmp/src && mkdir -p /tmp/src && tar -xf .gpu_run/src.tar -C /tmp/src && cp -r .gpu_run /tmp/src/.gpu_meshes && cd /tmp/src
 export PYTHONPATH=/tmp/site PYTHONUNBUFFERED=1 BENCH_GIT_COMMIT=$(cat .gpu_meshes/commit)
 L=$OUT/log.txt
@@ -22,23 +24,34 @@ R=/tmp/res; mkdir -p $R
 T0=$(date +%s)
 el() { echo "[$(( $(date +%s) - T0 )) s] $*" >>$L; tar -C /tmp -czf $OUT/results.tgz res; }
 cap() { local l=$(( D - ($(date +%s) - T0) )); [ $l -gt $1 ] && l=$1; [ $l -lt 5 ] && l=1; echo $l; }
+want() { [[ $PARTS == *",$1,"* ]]; }
 python3 -m pip install -q --no-index --no-deps --no-build-isolation --target /tmp/site --upgrade . >>$L 2>&1
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv >>$L 2>&1
-el "== bench_core"
-timeout $(cap 150) python3 studies/bench_core/bench_core.py --device cuda --scene intact,fractured --shape square,disc --precision float32,float64 --repeats 3 --out $R/bench >>$L 2>&1
-el "== bench_core without work accounting (what track_work costs)"
-timeout $(cap 40) python3 studies/bench_core/bench_core.py --device cuda --scene intact --sizes 1e6 --repeats 2 --no-track-work --out $R/bench_notw >>$L 2>&1
-el "== lab ucs"
-timeout $(cap 110) python3 studies/lab_ucs/lab_ucs.py --device cuda --mesh .gpu_meshes/ucs_lab.vtu --out $R/lab >>$L 2>&1
-el "== batch"
-timeout $(cap 60) python3 studies/batch_eval/batch_eval.py --device cuda --ks 1,8 >>$L 2>&1; mkdir -p $R/batch; cp studies/batch_eval/results/*nvidia* $R/batch/ 2>/dev/null
-el "== determinism"
-timeout $(cap 45) python3 studies/determinism/determinism.py --device cuda --ucs-h 0.001 --out $R/det >>$L 2>&1
-el "== stability"
-timeout $(cap 90) python3 studies/stability/stability.py --device cuda --cases big,shatter,platen10,spin,sliver50 --work /tmp/stabwork --out $R/stab >>$L 2>&1
-el "== bench_contact"
-timeout $(cap 40) python3 studies/bench_contact/bench_contact.py --device cuda --precision float32 --out $R/contact >>$L 2>&1
-el "== speed_error"
-l=$(cap 400); [ $l -gt 40 ] && timeout $l python3 studies/speed_error/speed_error.py --device cuda --budget-seconds $(( l - 35 )) --out $R/se >>$L 2>&1
+if want bench; then el "== bench_core"
+  timeout $(cap 150) python3 studies/bench_core/bench_core.py --device cuda --scene intact,fractured --sizes 1e4,1e5,1e6 --repeats 3 --out $R/bench >>$L 2>&1
+  timeout $(cap 60) python3 studies/bench_core/bench_core.py --device cuda --scene intact --shape square,disc --precision float64 --sizes 1e6 --repeats 3 --out $R/bench >>$L 2>&1; fi
+if want notw; then el "== bench_core without work accounting (what track_work costs)"
+  timeout $(cap 40) python3 studies/bench_core/bench_core.py --device cuda --scene intact --sizes 1e6 --repeats 2 --no-track-work --out $R/bench_notw >>$L 2>&1; fi
+if want lab; then el "== lab ucs"
+  timeout $(cap 110) python3 studies/lab_ucs/lab_ucs.py --device cuda --mesh .gpu_meshes/ucs_lab.vtu --out $R/lab >>$L 2>&1; fi
+if want small; then el "== the examples, profiled (host phases of small scenes)"
+  mkdir -p $R/small
+  for t in ucs:ucs-50x100mm-h2.5mm-seed1 bd:bd-d50mm-h2mm-seed1; do
+    timeout $(cap 40) python3 -m warpfdem.cli run examples/${t%%:*}.toml --device cuda --out /tmp/small_${t%%:*} \
+      --set solver.profile=true --set output.pictures=false --set "mesh.file=\"$PWD/.gpu_meshes/speed_error/${t##*:}.vtu\"" >>$L 2>&1
+    cp /tmp/small_${t%%:*}/summary.json $R/small/${t%%:*}-summary.json 2>/dev/null; done; fi
+if want tests; then el "== tests on CUDA (block-summed work, graphs, contact, energy balance)"
+  WARPFDEM_TEST_DEVICES=cuda:0 timeout $(cap 100) python3 -m pytest -q -x -p no:cacheprovider tests/test_energy.py \
+    tests/test_elastic.py tests/test_graphs.py tests/test_contact_dynamics.py tests/test_joints.py >>$L 2>&1; echo "pytest rc $?" >>$L; fi
+if want batch; then el "== batch"
+  timeout $(cap 60) python3 studies/batch_eval/batch_eval.py --device cuda --ks 1,8 >>$L 2>&1; mkdir -p $R/batch; cp studies/batch_eval/results/*nvidia* $R/batch/ 2>/dev/null; fi
+if want det; then el "== determinism"
+  timeout $(cap 45) python3 studies/determinism/determinism.py --device cuda --ucs-h 0.001 --out $R/det >>$L 2>&1; fi
+if want stab; then el "== stability"
+  timeout $(cap 90) python3 studies/stability/stability.py --device cuda --cases big,shatter,platen10,spin,sliver50 --work /tmp/stabwork --out $R/stab >>$L 2>&1; fi
+if want contact; then el "== bench_contact"
+  timeout $(cap 40) python3 studies/bench_contact/bench_contact.py --device cuda --precision float32 --out $R/contact >>$L 2>&1; fi
+if want se; then el "== speed_error"
+  l=$(cap 400); [ $l -gt 40 ] && timeout $l python3 studies/speed_error/speed_error.py --device cuda --budget-seconds $(( l - 35 )) --out $R/se >>$L 2>&1; fi
 el "== done"
 tail -c 7000 $L
