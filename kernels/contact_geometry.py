@@ -180,37 +180,36 @@ def make_contact_geometry(scalar):
             lo = wp.min(lo, scalar(1.0))
             hi = wp.max(hi, lo)  # empty -> zero-length interval, 0 <= lo <= hi <= 1
 
-            if hi > lo:  # most edges miss B: an empty interval integrates to exactly 0
-                # kinks of min_k lambda_k: lambda_i = lambda_j, clamped into [lo, hi]
-                k0 = crossing(la[0] - la[1], lb[0] - lb[1], lo, hi)
-                k1 = crossing(la[1] - la[2], lb[1] - lb[2], lo, hi)
-                k2 = crossing(la[2] - la[0], lb[2] - lb[0], lo, hi)
-                # sort k0 <= k1 <= k2 (3-comparator network)
-                u = wp.min(k0, k1)
-                w = wp.max(k0, k1)
-                k0 = u
-                k1 = w
-                u = wp.min(k1, k2)
-                w = wp.max(k1, k2)
-                k1 = u
-                k2 = w
-                u = wp.min(k0, k1)
-                w = wp.max(k0, k1)
-                k0 = u
-                k1 = w
+            # kinks of min_k lambda_k: lambda_i = lambda_j, clamped into [lo, hi]
+            k0 = crossing(la[0] - la[1], lb[0] - lb[1], lo, hi)
+            k1 = crossing(la[1] - la[2], lb[1] - lb[2], lo, hi)
+            k2 = crossing(la[2] - la[0], lb[2] - lb[0], lo, hi)
+            # sort k0 <= k1 <= k2 (3-comparator network)
+            u = wp.min(k0, k1)
+            w = wp.max(k0, k1)
+            k0 = u
+            k1 = w
+            u = wp.min(k1, k2)
+            w = wp.max(k1, k2)
+            k1 = u
+            k2 = w
+            u = wp.min(k0, k1)
+            w = wp.max(k0, k1)
+            k0 = u
+            k1 = w
 
-                # Simpson's rule on the four linear pieces [lo,k0],[k0,k1],[k1,k2],[k2,hi]
-                half = scalar(0.5)
-                f_lo = sample(lo, la, lb)
-                f_k0 = sample(k0, la, lb)
-                f_k1 = sample(k1, la, lb)
-                f_k2 = sample(k2, la, lb)
-                f_hi = sample(hi, la, lb)
-                acc = (k0 - lo) * (f_lo + scalar(4.0) * sample(half * (lo + k0), la, lb) + f_k0)
-                acc = acc + (k1 - k0) * (f_k0 + scalar(4.0) * sample(half * (k0 + k1), la, lb) + f_k1)
-                acc = acc + (k2 - k1) * (f_k1 + scalar(4.0) * sample(half * (k1 + k2), la, lb) + f_k2)
-                acc = acc + (hi - k2) * (f_k2 + scalar(4.0) * sample(half * (k2 + hi), la, lb) + f_hi)
-                out = acc * (scalar(1.0) / scalar(6.0))
+            # Simpson's rule on the four linear pieces [lo,k0],[k0,k1],[k1,k2],[k2,hi]
+            half = scalar(0.5)
+            f_lo = sample(lo, la, lb)
+            f_k0 = sample(k0, la, lb)
+            f_k1 = sample(k1, la, lb)
+            f_k2 = sample(k2, la, lb)
+            f_hi = sample(hi, la, lb)
+            acc = (k0 - lo) * (f_lo + scalar(4.0) * sample(half * (lo + k0), la, lb) + f_k0)
+            acc = acc + (k1 - k0) * (f_k0 + scalar(4.0) * sample(half * (k0 + k1), la, lb) + f_k1)
+            acc = acc + (k2 - k1) * (f_k1 + scalar(4.0) * sample(half * (k1 + k2), la, lb) + f_k2)
+            acc = acc + (hi - k2) * (f_k2 + scalar(4.0) * sample(half * (k2 + hi), la, lb) + f_hi)
+            out = acc * (scalar(1.0) / scalar(6.0))
         return out
 
     @wp.func
