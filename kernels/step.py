@@ -10,8 +10,8 @@ buffer, then a gather per node (deterministic, no atomics).
 
 Work accounting uses the trapezoidal rule consistent with central difference:
 dW = f^n . (v^{n-1/2} + v^{n+1/2})/2 dt, accumulated in float64 per slot. split_step sums
-its triangles' increments over each thread block (a tile reduction) and one lane adds the
-sum to the block's slot: on CUDA that is 64 B per block instead of per triangle a step; on
+its triangles' increments (in the scalar type) over each thread block (a tile reduction)
+and one lane adds the sum to the block's float64 slot: on CUDA that is 64 B per block instead of per triangle a step; on
 the CPU a block is one thread, so the slot is the triangle's own.
 """
 
@@ -53,6 +53,7 @@ def make_step(scalar):
     """Step kernels for one float type."""
     S = scalar
     V = wp.types.vector(2, S)
+    V4 = wp.types.vector(4, S)
     cst = make_cst(S)
 
     @wp.func
@@ -109,14 +110,13 @@ def make_step(scalar):
 
     @wp.func
     def work_increment(fe: V, fj: V, fv: V, fc: V, r: V, v: V, vn: V, dt: S, damp: S):
-        """(external, joint, damping, contact) work increments of one node [J/m], float64."""
+        """(external, joint, damping, contact) work increments of one node this step [J/m].
+
+        In the scalar type: one step's increment needs no more digits than its forces have;
+        the running totals are float64 (the slots of `work`).
+        """
         va = S(0.5) * (v + vn) * dt
-        return wp.vec4d(
-            wp.float64(wp.dot(fe + r, va)),
-            -wp.float64(wp.dot(fj, va)),
-            -wp.float64(wp.dot(fv, va)) + wp.float64(damp),
-            -wp.float64(wp.dot(fc, va)),
-        )
+        return V4(wp.dot(fe + r, va), -wp.dot(fj, va), damp - wp.dot(fv, va), -wp.dot(fc, va))
 
     @wp.func
     def edge_joint_force(joint_force: wp.array(dtype=V), c: int):
@@ -293,16 +293,17 @@ def make_step(scalar):
             check_node(status, un1, vn1, dt, h, step, t)
             check_node(status, un2, vn2, dt, h, step, t)
         if track_work != 0:  # uniform over the launch, so every lane of a block reaches the sum
-            w = wp.vec4d()
+            w = V4()
             if own:
                 w = work_increment(fx0 + g, fj0, fv0, fc0, r0, v0, vn0, dt, d0)
                 w += work_increment(fx1 + g, fj1, fv1, fc1, r1, v1, vn1, dt, d1)
                 w += work_increment(fx2 + g, fj2, fv2, fc2, r2, v2, vn2, dt, d2)
-            block_sum = wp.tile_sum(wp.tile(w, preserve_type=True))
+            block_sum = wp.tile_sum(wp.tile(w, preserve_type=True))[0]
             width = wp.block_dim()
             if lane % width == 0:
                 slot = lane // width
-                work[slot] = work[slot] + block_sum[0]
+                work[slot] = work[slot] + wp.vec4d(wp.float64(block_sum[0]), wp.float64(block_sum[1]),
+                                                   wp.float64(block_sum[2]), wp.float64(block_sum[3]))
 
     @wp.kernel(enable_backward=False, module="unique")
     def corner_forces(
@@ -388,7 +389,9 @@ def make_step(scalar):
             reaction[n] = r
         if track_work != 0:
             zero = V(S(0.0), S(0.0))
-            work[work_offset + i] = work[work_offset + i] + work_increment(fx + g, zero, fv, fc, r, v0, vn, dt, d)
+            dw = work_increment(fx + g, zero, fv, fc, r, v0, vn, dt, d)
+            work[work_offset + i] = work[work_offset + i] + wp.vec4d(
+                wp.float64(dw[0]), wp.float64(dw[1]), wp.float64(dw[2]), wp.float64(dw[3]))
         check_node(status, un, vn, dt, h_node[i], clock_step[0], -1 - n)
 
     @wp.kernel(enable_backward=False, module="unique")
