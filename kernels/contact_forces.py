@@ -282,18 +282,23 @@ def make_contact_forces(scalar):
         dt: S,
         f_contact: wp.array(dtype=V),
         friction_work: wp.array(dtype=wp.float64),
+        lanes: int,
     ):
-        """Normal and friction forces of every couple of the broad phase, added into f_contact."""
-        c = wp.tid()
-        if c >= count[0]:
-            return
-        ij = couples[c]
-        apply, f0, f1, f2, f3, f4, f5, s, work = listed_couple(
-            X, u, v, tri_nodes, tri_material, tri_rigid, table, ij, slip[c], corner_vertex, tri_edge_joint,
-            joint_state, dt)
-        slip[c] = s
-        if apply != 0:
-            add_forces(f_contact, friction_work, tri_nodes[ij[0]], tri_nodes[ij[1]], f0, f1, f2, f3, f4, f5, work)
+        """Normal and friction forces of every couple of the broad phase, added into f_contact.
+
+        Launched over `lanes` threads that stride through the listed couples: the launch is
+        fixed (captured in a graph) while the count changes, and a list sized for the worst
+        case (capacity) would otherwise start mostly idle threads every step.
+        """
+        for c in range(wp.tid(), wp.min(count[0], couples.shape[0]), lanes):
+            ij = couples[c]
+            apply, f0, f1, f2, f3, f4, f5, s, work = listed_couple(
+                X, u, v, tri_nodes, tri_material, tri_rigid, table, ij, slip[c], corner_vertex, tri_edge_joint,
+                joint_state, dt)
+            slip[c] = s
+            if apply != 0:
+                add_forces(f_contact, friction_work, tri_nodes[ij[0]], tri_nodes[ij[1]], f0, f1, f2, f3, f4, f5,
+                           work)
 
     @wp.kernel(enable_backward=False, module="unique")
     def joint_contact(

@@ -372,6 +372,9 @@ class BroadPhase:
 
 # ------------------------------------------------------------------- contact forces
 
+#: threads of the fast contact_forces launch on CUDA (an H100 holds ~270k threads at once)
+CONTACT_LANES = 131072
+
 @functools.lru_cache(maxsize=None)
 def contact_force_kernels(scalar):
     from warpfdem.kernels.contact_forces import make_contact_forces
@@ -507,11 +510,14 @@ class Contact:
         if self.deterministic:
             self._launch_fixed_order(state)
             return
-        wp.launch(self.k.contact_forces, self.bp.capacity, device=self.model.device, inputs=[
+        # CUDA: about as many threads as the GPU holds at once, striding through the list;
+        # CPU: one thread walks it in order (the same order of sums as one thread per couple)
+        lanes = min(self.bp.capacity, CONTACT_LANES) if self.model.device.is_cuda else 1
+        wp.launch(self.k.contact_forces, lanes, device=self.model.device, inputs=[
             self.model.X, state.u, state.v, self.model.tri_nodes, self.model.tri_material, self.model.tri_rigid,
             self.table, self.bp.couple_list, self.bp.count, self.slip, self.corner_vertex,
             self.model.tri_edge_joint, state.joint_state, self.model.scalar(self.solver.dt),
-            state.f_contact, self.friction_work])
+            state.f_contact, self.friction_work, lanes])
         if self.model.n_joints:
             wp.launch(self.k.joint_contact, self.model.n_joints, device=self.model.device, inputs=[
                 self.model.X, state.u, state.v, self.model.tri_nodes, self.joint_edges, state.joint_state,
