@@ -84,3 +84,23 @@ def test_balance_counts_energy_stored_in_joints_at_the_start(device):
     e = sol.energies(st)
     assert st.initial_joint_energy > 0.1 * st.initial_energy
     assert e["balance_error"] < 5e-3, f"balance error {e['balance_error']:.3e}"
+
+
+def test_work_sums_over_many_thread_blocks(device):
+    """A block of 960 split triangles (on CUDA, 3.75 thread blocks of split_step: the last one
+    part padding) pulled at the top in float32: the external work, summed per block, closes
+    the energy balance to 0.2 %; a block sum that lost lanes, or counted padding lanes, would not."""
+    b = wf.ModelBuilder()
+    W, H = 0.024, 0.02
+    b.add_body(mesh.structured_rectangle(W, H, 24, 20, pattern="right"), b.add_material(
+        wf.Material(youngs_modulus=E, poisson_ratio=NU, density=RHO, damping=0.1)))
+    b.fix(lambda X: X[:, 1] < 1e-9)
+    b.prescribe_velocity(lambda X: X[:, 1] > H - 1e-9, (0.0, 0.02), components="y")
+    model = b.finalize(device, "float32")
+    assert model.n_split == 960
+    st = model.state()
+    sol = wf.Solver(model)
+    sol.run(st, 3000, interval=1000)
+    e = sol.energies(st)
+    assert e["external_work"] > 0 and e["elastic"] > 0.3 * e["external_work"]
+    assert e["balance_error"] < 2e-3, f"balance error {e['balance_error']:.3e}"
