@@ -12,7 +12,8 @@
 #   cp -r studies/gpu_round.sh .gpu_meshes/* .gpu_run/                # /.gpu_run/ in .git/info/exclude
 # Then one `run` per wheel part (carry [".gpu/pN"], `bash .gpu/pN/take.sh`), the last one as
 #   bash .gpu/p2/take.sh && bash .gpu_run/gpu_round.sh 560 [PARTS]   (carry [".gpu/p2", ".gpu_run"])
-# PARTS: a comma list of bench, lab, notw, small, tests, batch, det, stab, contact, se (default: all).
+# PARTS: a comma list of bench, bench6, lab, notw, small, tests, batch, det, stab, stab2, contact, se
+# (default: all but bench6 and stab2, the short forms of bench and stab).
 # Results come back as $OUT/results.tgz (+ log.txt); unpack into the studies' results/ folders.
 set -u
 D=${1:-560}  # seconds: every step is cut to what is left of this
@@ -30,28 +31,35 @@ nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv >>$L 2>&1
 if want bench; then el "== bench_core"
   timeout $(cap 150) python3 studies/bench_core/bench_core.py --device cuda --scene intact,fractured --sizes 1e4,1e5,1e6 --repeats 3 --out $R/bench >>$L 2>&1
   timeout $(cap 60) python3 studies/bench_core/bench_core.py --device cuda --scene intact --shape square,disc --precision float64 --sizes 1e6 --repeats 3 --out $R/bench >>$L 2>&1; fi
+if want bench6; then el "== bench_core, 1e6 triangles, float32 (the targets' size)"
+  timeout $(cap 60) python3 studies/bench_core/bench_core.py --device cuda --scene intact,fractured --sizes 1e6 --repeats 3 --out $R/bench >>$L 2>&1; fi
 if want notw; then el "== bench_core without work accounting (what track_work costs)"
   timeout $(cap 40) python3 studies/bench_core/bench_core.py --device cuda --scene intact --sizes 1e6 --repeats 2 --no-track-work --out $R/bench_notw >>$L 2>&1; fi
 if want lab; then el "== lab ucs"
   timeout $(cap 110) python3 studies/lab_ucs/lab_ucs.py --device cuda --mesh .gpu_meshes/ucs_lab.vtu --out $R/lab >>$L 2>&1; fi
+# the CLI and pytest run from a folder without warpfdem/ in it: the source tree's copy lacks
+# warpfdem.kernels (installed from kernels/) and would shadow the installed package
+T=/tmp/t; rm -rf $T && mkdir -p $T && cp -r tests examples $T/
 if want small; then el "== the examples, profiled (host phases of small scenes)"
   mkdir -p $R/small
   for t in ucs:ucs-50x100mm-h2.5mm-seed1 bd:bd-d50mm-h2mm-seed1; do
-    timeout $(cap 40) python3 -m warpfdem.cli run examples/${t%%:*}.toml --device cuda --out /tmp/small_${t%%:*} \
-      --set solver.profile=true --set output.pictures=false --set "mesh.file=\"$PWD/.gpu_meshes/speed_error/${t##*:}.vtu\"" >>$L 2>&1
+    (cd $T && timeout $(cap 40) python3 -m warpfdem.cli run examples/${t%%:*}.toml --device cuda --out /tmp/small_${t%%:*} \
+      --set solver.profile=true --set output.pictures=false --set "mesh.file=\"/tmp/src/.gpu_meshes/speed_error/${t##*:}.vtu\"") >>$L 2>&1
     cp /tmp/small_${t%%:*}/summary.json $R/small/${t%%:*}-summary.json 2>/dev/null; done; fi
-if want tests; then el "== tests on CUDA (block-summed work, graphs, contact, energy balance)"
-  WARPFDEM_TEST_DEVICES=cuda:0 timeout $(cap 100) python3 -m pytest -q -x -p no:cacheprovider tests/test_energy.py \
-    tests/test_elastic.py tests/test_graphs.py tests/test_contact_dynamics.py tests/test_joints.py >>$L 2>&1; echo "pytest rc $?" >>$L; fi
+if want tests; then el "== tests on CUDA (block-summed work, determinism, joints; those needing gmsh fail here: no gmsh)"
+  (cd $T && WARPFDEM_TEST_DEVICES=cuda:0 timeout $(cap 100) python3 -m pytest -q -rA -p no:cacheprovider \
+    tests/test_energy.py tests/test_determinism.py tests/test_joints.py tests/test_graphs.py) >>$L 2>&1; echo "pytest rc $?" >>$L; fi
 if want batch; then el "== batch"
   timeout $(cap 60) python3 studies/batch_eval/batch_eval.py --device cuda --ks 1,8 >>$L 2>&1; mkdir -p $R/batch; cp studies/batch_eval/results/*nvidia* $R/batch/ 2>/dev/null; fi
 if want det; then el "== determinism"
   timeout $(cap 45) python3 studies/determinism/determinism.py --device cuda --ucs-h 0.001 --out $R/det >>$L 2>&1; fi
 if want stab; then el "== stability"
   timeout $(cap 90) python3 studies/stability/stability.py --device cuda --cases big,shatter,platen10,spin,sliver50 --work /tmp/stabwork --out $R/stab >>$L 2>&1; fi
+if want stab2; then el "== stability, two cases (energy balance of the block-summed work on CUDA)"
+  timeout $(cap 40) python3 studies/stability/stability.py --device cuda --cases big,platen10 --work /tmp/stabwork --out $R/stab >>$L 2>&1; fi
 if want contact; then el "== bench_contact"
   timeout $(cap 40) python3 studies/bench_contact/bench_contact.py --device cuda --precision float32 --out $R/contact >>$L 2>&1; fi
 if want se; then el "== speed_error"
-  l=$(cap 400); [ $l -gt 40 ] && timeout $l python3 studies/speed_error/speed_error.py --device cuda --budget-seconds $(( l - 35 )) --out $R/se >>$L 2>&1; fi
+  l=$(cap 420); [ $l -gt 40 ] && timeout $l python3 studies/speed_error/speed_error.py --device cuda --budget-seconds $(( l - 35 )) --out $R/se >>$L 2>&1; fi
 el "== done"
 tail -c 7000 $L
