@@ -94,11 +94,15 @@ def make_contact_forces(scalar):
         """Contact of triangles a and b: (touching, the 6 nodal forces [N/m] on a0 a1 a2 b0 b1 b2,
         the new slip [m], the friction work of this step [J/m])."""
         xa0, xa1, xa2, xb1, xb2 = relative_corners(X, u, a, b)
+        return corner_couple(xa0, xa1, xa2, xb1, xb2, v, a, b, pn, pt, mu, slip, dt)
+
+    @wp.func
+    def corner_couple(
+        xa0: V, xa1: V, xa2: V, xb1: V, xb2: V, v: wp.array(dtype=V), a: wp.vec3i, b: wp.vec3i,
+        pn: S, pt: S, mu: S, slip: S, dt: S,
+    ):
+        """couple_parts from the corners relative to b0 (relative_corners)."""
         zero = V(S(0.0), S(0.0))
-        # bounding boxes apart: no overlap, no force (most listed couples, since the Verlet
-        # list holds every pair within the buffer): skip the clipping
-        if boxes_apart(xa0, xa1, xa2, xb1, xb2):
-            return int(0), zero, zero, zero, zero, zero, zero, S(0.0), wp.float64(0.0)
         fa0, fa1, fa2, fb0, fb1, fb2 = geo.pair_forces(xa0, xa1, xa2, zero, xb1, xb2, pn)
         N = fa0 + fa1 + fa2
         nN = wp.length(N)
@@ -243,15 +247,22 @@ def make_contact_forces(scalar):
         active, s = arm_state(ij[0], ij[1], slip, corner_vertex, tri_edge_joint, joint_state)
         if active == 0:
             return int(0), zero, zero, zero, zero, zero, zero, s, wp.float64(0.0)
+        a = tri_nodes[ij[0]]
+        b = tri_nodes[ij[1]]
+        xa0, xa1, xa2, xb1, xb2 = relative_corners(X, u, a, b)
         if active == 2:
             # unarmed: only whether the corners still overlap matters (no forces either way),
             # which the separating-axis test answers without the force integrals
-            xa0, xa1, xa2, xb1, xb2 = relative_corners(X, u, tri_nodes[ij[0]], tri_nodes[ij[1]])
             if triangles_overlap(xa0, xa1, xa2, xb1, xb2):
                 return int(0), zero, zero, zero, zero, zero, zero, slip, wp.float64(0.0)
             return int(0), zero, zero, zero, zero, zero, zero, S(0.0), wp.float64(0.0)  # apart: armed
+        # bounding boxes apart: no overlap, no force (most listed couples, since the Verlet list
+        # holds every pair within the buffer): skip the clipping. Not for a broken joint's faces
+        # (couple_parts), whose boxes always overlap: there the test only cost time.
+        if boxes_apart(xa0, xa1, xa2, xb1, xb2):
+            return int(0), zero, zero, zero, zero, zero, zero, S(0.0), wp.float64(0.0)
         pn, pt, mu = pair_constants(table, tri_material[ij[0]], tri_material[ij[1]], tri_rigid[ij[0]], tri_rigid[ij[1]])
-        return couple_parts(X, u, v, tri_nodes[ij[0]], tri_nodes[ij[1]], pn, pt, mu, s, dt)
+        return corner_couple(xa0, xa1, xa2, xb1, xb2, v, a, b, pn, pt, mu, s, dt)
 
     @wp.func
     def store_parts(
@@ -286,9 +297,8 @@ def make_contact_forces(scalar):
     ):
         """Normal and friction forces of every couple of the broad phase, added into f_contact.
 
-        Launched over `lanes` threads that stride through the listed couples: the launch is
-        fixed (captured in a graph) while the count changes, and a list sized for the worst
-        case (capacity) would otherwise start mostly idle threads every step.
+        Launched over `lanes` threads (warpfdem.contact.Contact._size_launch: about the listed
+        count, not the list's capacity) that stride through the listed couples.
         """
         for c in range(wp.tid(), wp.min(count[0], couples.shape[0]), lanes):
             ij = couples[c]

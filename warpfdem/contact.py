@@ -372,8 +372,8 @@ class BroadPhase:
 
 # ------------------------------------------------------------------- contact forces
 
-#: threads of the fast contact_forces launch on CUDA (an H100 holds ~270k threads at once)
-CONTACT_LANES = 131072
+#: fewest threads of the fast contact_forces launch on CUDA (see Contact._size_launch)
+CONTACT_MIN_LANES = 1024
 
 @functools.lru_cache(maxsize=None)
 def contact_force_kernels(scalar):
@@ -479,6 +479,7 @@ class Contact:
                                             dtype=wp.types.vector(3, model.scalar))
             self.corner_vertex = wp.array(corner_vertices(model), dtype=wp.vec3i)
             self.flags = wp.zeros(1, dtype=wp.vec4d)  # plan_chunk's packed read
+        self._lanes = 1  # threads of the contact_forces launch (_size_launch)
         self._alloc_history()
         self._history_capacity = self.bp.capacity
 
@@ -510,9 +511,7 @@ class Contact:
         if self.deterministic:
             self._launch_fixed_order(state)
             return
-        # CUDA: about as many threads as the GPU holds at once, striding through the list;
-        # CPU: one thread walks it in order (the same order of sums as one thread per couple)
-        lanes = min(self.bp.capacity, CONTACT_LANES) if self.model.device.is_cuda else 1
+        lanes = self._lanes
         wp.launch(self.k.contact_forces, lanes, device=self.model.device, inputs=[
             self.model.X, state.u, state.v, self.model.tri_nodes, self.model.tri_material, self.model.tri_rigid,
             self.table, self.bp.couple_list, self.bp.count, self.slip, self.corner_vertex,
@@ -639,8 +638,28 @@ class Contact:
             self.bp.couple_list, self.bp.count, n_tri, old_keys, n_old, old_slip, self.slip, self.corner_vertex])
         if self.bp.capacity != n_old and self.solver is not None:
             self.solver.invalidate_graphs()
+        self._size_launch()
         if self.deterministic:
             self._build_node_lists()
+
+    def _size_launch(self):
+        """Threads of the fast contact_forces launch, after a detection (the count changes only there).
+
+        CUDA: the listed count rounded up to a power of two (one thread per couple, and a
+        graph re-capture only when the bucket changes), not the capacity: a list sized for
+        the worst case would start mostly idle threads every step (at the lab-scale UCS
+        191 400 threads for a few thousand couples, 12 of the step's 40 us). The kernel
+        strides, so fewer threads than couples would still be correct. CPU: one thread
+        walks the list in order (the same sums as one thread per couple).
+        """
+        lanes = 1
+        if self.model.device.is_cuda:
+            n = max(self.bp.n_couples, CONTACT_MIN_LANES)
+            lanes = min(1 << (n - 1).bit_length(), max(self.bp.capacity, 1))
+        if lanes != self._lanes:
+            self._lanes = lanes
+            if self.solver is not None:
+                self.solver.invalidate_graphs()
 
     def friction_dissipation(self) -> float:
         """Energy dissipated by sliding friction so far [J/m]."""
