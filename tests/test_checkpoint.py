@@ -261,3 +261,18 @@ def test_two_runs_are_identical_and_checkpoints_do_not_perturb(reference, tmp_pa
     for k in h_ref:
         assert np.array_equal(h_ref[k], h_off[k]), k
     assert off["peak_stress"] == ref["peak_stress"]
+
+
+def test_profiled_run_times_its_phases_and_changes_nothing(reference, tmp_path):
+    """solver.profile = true only waits for the device: same history bit for bit; the summary's
+    phase_seconds cover the run loop and its counters count the chunks and detections."""
+    ref_dir, ref = reference
+    data = ucs_data()
+    data["solver"]["profile"] = True
+    prof = labtests.run_test(config.validate(data), out_dir=str(tmp_path / "prof"))
+    assert (tmp_path / "prof" / "history.csv").read_text() == (ref_dir / "history.csv").read_text()
+    ph, n = prof["phase_seconds"], prof["loop_counters"]
+    assert ph["profiled"] and not ref["phase_seconds"]["profiled"]
+    assert ph["steps"] > 0 and ph["contact"] > 0 and ph["callback"] > 0
+    assert sum(v for k, v in ph.items() if k != "profiled") <= prof["wall_seconds"]
+    assert n["chunks"] * 50 >= prof["steps"] and n["detections"] >= 1

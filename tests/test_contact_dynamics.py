@@ -397,8 +397,11 @@ def test_fast_approach_gains_no_energy(device, speed):
     model, st = _tip_to_tip(device, speed)
     m = model.host["mass"]
     ke0 = 0.5 * float((m * (st.v.numpy() ** 2).sum(1)).sum())
-    sol = wf.Solver(model, contact=True)
+    # graphs on (CPU graphs replay too): the chunks the speed check shortens replay
+    # power-of-two graphs (Solver.step), which must see the same physics
+    sol = wf.Solver(model, contact=True, use_graphs=True)
     sol.run(st, 5000, interval=50)
+    assert sol.counters["short_chunks"] > 0, "the speed check should have shortened chunks"
     A = model.host["origin"][:, 0] == 0
     x = st.positions()
     assert x[~A, 0].min() - x[A, 0].max() > 1e-3, "the triangles must have separated"

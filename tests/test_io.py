@@ -150,6 +150,23 @@ def test_history_columns_fixed_and_csv(tmp_path):
     np.testing.assert_array_equal(read_history_csv(tmp_path / "rows.csv")["b"], [0.5, 1.5])
 
 
+def test_batched_history_rows_reach_the_file_at_flush_and_close(tmp_path):
+    """flush_seconds > 0: rows wait in memory until flush_history() or close(), then all land in order."""
+    m = synthetic_mesh()
+    w = RunWriter(tmp_path / "run.h5", m, xdmf=False, flush_seconds=3600.0)
+    for k in range(5):
+        w.append_history(dict(step=k, stress=0.5 * k))
+    assert w.n_history == 5 and len(w.f["history"]["step"]) == 0  # nothing written yet
+    w.flush_history()
+    assert len(w.f["history"]["step"]) == 5
+    for k in range(5, 8):
+        w.append_history(dict(step=k, stress=0.5 * k))
+    w.close()
+    run = read_run(tmp_path / "run.h5")
+    np.testing.assert_array_equal(run.history["step"], np.arange(8))
+    np.testing.assert_allclose(run.history["stress"], 0.5 * np.arange(8))
+
+
 # ------------------------------------------------------------------------ SIGKILL
 WRITER = textwrap.dedent("""
     import sys
