@@ -646,11 +646,12 @@ class Contact:
         """Threads of the fast contact_forces launch, after a detection (the count changes only there).
 
         CUDA: the listed count rounded up to a power of two (one thread per couple, and a
-        graph re-capture only when the bucket changes), not the capacity: a list sized for
-        the worst case would start mostly idle threads every step (at the lab-scale UCS
-        191 400 threads for a few thousand couples, 12 of the step's 40 us). The kernel
-        strides, so fewer threads than couples would still be correct. CPU: one thread
-        walks the list in order (the same sums as one thread per couple).
+        graph re-capture only when the bucket changes) rather than the list's capacity
+        (sized for the worst case: 191 400 threads for ~3 000 couples at the lab-scale UCS).
+        One thread per couple: striding fewer threads through 6.5e6 couples was 40 % slower
+        on the H100. The kernel strides all the same, so fewer threads than couples stay
+        correct. CPU: one thread walks the list in order (the same sums as one thread per
+        couple).
         """
         lanes = 1
         if self.model.device.is_cuda:

@@ -121,7 +121,7 @@ class Solver:
             wp.launch(k.step.corner_forces, m.n_continuous, device=dev, inputs=[
                 m.X, st.u, st.v, m.cont_tri, m.cont_mat, m.mat, st.corner_elastic, st.corner_viscous])
         if m.n_split:
-            block = SPLIT_BLOCK if wp.get_device(dev).is_cuda else 1
+            block = SPLIT_BLOCK if m.device.is_cuda else 1  # a CPU block is one lane
             wp.launch(k.step.split_step, -(-m.n_split // block) * block, block_dim=block, device=dev, inputs=[
                 m.X, st.u, st.v, st.f_ext, st.f_contact, has_contact, st.joint_force, m.tri_edge_joint,
                 m.tri_material_split, m.tri_flags, m.mat, m.node_bc, m.node_bc_vel, m.node_bc_prog,
