@@ -112,7 +112,7 @@ def main(argv=None):
                peak_stress=s.get("peak_stress"), youngs_modulus=s.get("youngs_modulus"),
                poisson_ratio=s.get("poisson_ratio"), broken_joints=s["broken_joints"],
                energy_balance_error=s.get("energy_balance_error"), run_h5_MiB=round(run_h5_mb, 1),
-               phase_seconds=s.get("phase_seconds"))
+               phase_seconds=s.get("phase_seconds"), loop_counters=s.get("loop_counters"))
     if args.breakdown_steps:
         row["breakdown"] = step_breakdown(cfg, dev, args.breakdown_steps)
     name = row["device"]
@@ -144,7 +144,8 @@ def main(argv=None):
     lines += ["", "Host wall time per phase of the run loop [s]"
               + (" (device waited for after each phase)" if ph.get("profiled") else
                  " (not profiled: device time lands in the phase that next reads from the device)") + ": "
-              + ", ".join(f"{k} {v:.2f}" for k, v in ph.items() if k != "profiled")]
+              + ", ".join(f"{k} {v:.2f}" for k, v in ph.items() if k != "profiled")
+              + "; " + ", ".join(f"{k} {v}" for k, v in (row["loop_counters"] or {}).items())]
     if row.get("breakdown"):
         b = row["breakdown"]
         lines += ["", f"Kernels of one step after {b['steps']} steps of a fresh copy (each alone, "
