@@ -19,12 +19,18 @@ def make_fields(scalar):
         u: wp.array(dtype=V),
         tri_nodes: wp.array(dtype=wp.vec3i),
         tri_material: wp.array(dtype=wp.int32),
+        tri_rigid: wp.array(dtype=wp.int32),
         mat: wp.array2d(dtype=S),
         stress: wp.array(dtype=V3),
         elastic_energy: wp.array(dtype=wp.float64),
     ):
-        """Cauchy stress (xx, yy, xy) [Pa] and stored elastic energy [J/m] of each triangle."""
+        """Cauchy stress (xx, yy, xy) [Pa] and stored elastic energy [J/m] of each triangle
+        (zero for rigid bodies' triangles: they carry no element forces)."""
         t = wp.tid()
+        if tri_rigid[t] != 0:
+            stress[t] = V3(S(0.0), S(0.0), S(0.0))
+            elastic_energy[t] = wp.float64(0.0)
+            return
         nd = tri_nodes[t]
         X0 = X[nd[0]]
         u0 = u[nd[0]]

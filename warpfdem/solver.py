@@ -88,6 +88,7 @@ class Solver:
         self.phase_seconds = defaultdict(float)  # [s] host wall time per phase (see profile)
         self.counters = defaultdict(int)  # chunks, short_chunks (< graph_steps), graph_captures
         self._interval_energies = None  # (state, energies) of the run loop's current interval
+        self._scratch_arrays = None  # see _scratch
 
     def _phase_end(self, phase, t0):
         """Add the time since t0 to `phase` (after waiting for the device when profiling); returns now."""
@@ -261,40 +262,63 @@ class Solver:
 
     # --- measurements (output intervals only) -------------------------------------------
     def triangle_fields(self, state, u=None):
-        """(stress (m, 3) [Pa] as xx, yy, xy, elastic energy (m,) [J/m]) of every triangle."""
-        m = self.model
-        with wp.ScopedDevice(m.device):
-            stress = wp.zeros(m.n_triangles, dtype=wp.types.vector(3, m.scalar))
-            energy = wp.zeros(m.n_triangles, dtype=wp.float64)
-            wp.launch(self.k.fields.triangle_fields, m.n_triangles,
-                      inputs=[m.X, state.u if u is None else u, m.tri_nodes, m.tri_material, m.mat, stress, energy])
-        s, e = stress.numpy().astype(np.float64), energy.numpy()
-        rigid = m.host["tri_kind"] == 2
-        s[rigid] = 0.0
-        e[rigid] = 0.0
-        return s, e
+        """(stress (m, 3) [Pa] as xx, yy, xy, elastic energy (m,) [J/m]) of every triangle (host arrays)."""
+        stress, energy = self._launch_triangle_fields(state.u if u is None else u)
+        return stress.numpy().astype(np.float64), energy.numpy().copy()  # copies: the scratch is reused
+
+    def _launch_triangle_fields(self, u):
+        """Stress and energy of every triangle into the solver's scratch arrays (device, no host read)."""
+        m, sc = self.model, self._scratch()
+        wp.launch(self.k.fields.triangle_fields, m.n_triangles, device=m.device, inputs=[
+            m.X, u, m.tri_nodes, m.tri_material, m.tri_rigid, m.mat, sc["stress"], sc["tri_energy"]])
+        return sc["stress"], sc["tri_energy"]
+
+    def _scratch(self):
+        """Arrays the output-interval measurements reuse (allocated once)."""
+        if self._scratch_arrays is None:
+            m = self.model
+            with wp.ScopedDevice(m.device):
+                self._scratch_arrays = dict(
+                    u_mid=wp.zeros_like(m.X), node_energy=wp.zeros(m.n_nodes, dtype=wp.float64),
+                    joint_energy=wp.zeros(max(m.n_joints, 1), dtype=wp.float64),
+                    stress=wp.zeros(m.n_triangles, dtype=wp.types.vector(3, m.scalar)),
+                    tri_energy=wp.zeros(m.n_triangles, dtype=wp.float64),
+                    sums=wp.zeros(3, dtype=wp.float64), work_sum=wp.zeros(1, dtype=wp.vec4d))
+        return self._scratch_arrays
 
     def _stored_energies(self, state):
         """Kinetic energy at v^{n+1/2} with the stored energies at u^{n+1/2}.
 
         Pairing the half-step velocity with the mid-step displacement makes the measured
         total second-order accurate in dt (KE(v^{n+1/2}) + U(u^{n+1}) oscillates at first order).
+        Summed on the device: one host read of three numbers (the per-element arrays of a
+        1e6-triangle model are tens of MB).
         """
-        m = self.model
-        with wp.ScopedDevice(m.device):
-            u_mid = wp.empty_like(state.u)
-            wp.launch(self.k.fields.midstep_displacement, m.n_nodes, inputs=[state.u, state.v, m.scalar(self.dt), u_mid])
-            ke = wp.zeros(m.n_nodes, dtype=wp.float64)
-            wp.launch(self.k.fields.kinetic_energy, m.n_nodes, inputs=[state.v, m.mass, ke])
-            je = 0.0
-            if m.n_joints:
-                ej = wp.zeros(m.n_joints, dtype=wp.float64)
-                wp.launch(self.k.joints.joint_energy, m.n_joints, inputs=[
-                    m.joint_edge, u_mid, m.joint_nodes, m.joint_prop, m.joint_props, state.damage, state.joint_state, ej])
-                je = float(ej.numpy().sum())
-        _, e_tri = self.triangle_fields(state, u_mid)
-        return {"kinetic": float(ke.numpy().sum()),
-                "elastic": float(e_tri.sum()), "joint_elastic": je}
+        m, sc = self.model, self._scratch()
+        dev = m.device
+        u_mid, sums = sc["u_mid"], sc["sums"]
+        wp.launch(self.k.fields.midstep_displacement, m.n_nodes, device=dev,
+                  inputs=[state.u, state.v, m.scalar(self.dt), u_mid])
+        wp.launch(self.k.fields.kinetic_energy, m.n_nodes, device=dev, inputs=[state.v, m.mass, sc["node_energy"]])
+        wp.utils.array_sum(sc["node_energy"], out=sums[0:1])
+        _, e_tri = self._launch_triangle_fields(u_mid)
+        wp.utils.array_sum(e_tri, out=sums[1:2])
+        sums[2:3].zero_()
+        if m.n_joints:
+            ej = sc["joint_energy"]
+            wp.launch(self.k.joints.joint_energy, m.n_joints, device=dev, inputs=[
+                m.joint_edge, u_mid, m.joint_nodes, m.joint_prop, m.joint_props, state.damage, state.joint_state, ej])
+            wp.utils.array_sum(ej[: m.n_joints], out=sums[2:3])
+        kinetic, elastic, joint = (float(x) for x in sums.numpy())
+        return {"kinetic": kinetic, "elastic": elastic, "joint_elastic": joint}
+
+    def _work_totals(self, state) -> np.ndarray:
+        """The four work totals [J/m] (W_EXT, W_JOINT, W_DAMP, W_CONTACT), summed on the device."""
+        if not self.model.n_work_slots:
+            return np.zeros(4)
+        out = self._scratch()["work_sum"]
+        wp.utils.array_sum(state.work[: self.model.n_work_slots], out=out)
+        return out.numpy()[0].astype(np.float64)
 
     def energies(self, state) -> dict:
         """Energy accounting [J/m]: stored, dissipated, external work, and the balance error.
@@ -307,7 +331,7 @@ class Solver:
         (the work of their reactions, in external_work, includes accelerating them).
         """
         e = self._stored_energies(state)
-        w = state.work.numpy()[: max(self.model.n_work_slots, 1)].sum(0) if self.model.n_work_slots else np.zeros(4)
+        w = self._work_totals(state)
         e["external_work"] = float(w[W_EXT])
         e0_joint = getattr(state, "initial_joint_energy", 0.0)
         # joints hold what they held at the start plus the work done on them since
