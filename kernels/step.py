@@ -11,8 +11,8 @@ buffer, then a gather per node (deterministic, no atomics).
 Work accounting uses the trapezoidal rule consistent with central difference:
 dW = f^n . (v^{n-1/2} + v^{n+1/2})/2 dt, accumulated in float64 per slot. split_step sums
 its triangles' increments (in the scalar type) over each thread block (a tile reduction)
-and one lane adds the sum to the block's float64 slot: on CUDA that is 64 B per block instead of per triangle a step; on
-the CPU a block is one thread, so the slot is the triangle's own.
+and one lane adds the sum to the block's float64 slot: on CUDA 64 B per block and step
+instead of per triangle; on the CPU a block is one thread, so the slot is the triangle's.
 """
 
 import types
