@@ -118,3 +118,17 @@ def test_block_sticks_on_incline_below_friction_angle(device):
     assert abs(x2 - x1) < slip_el, f"slipped {x2 - x1:.3e} m after settling (elastic slip {slip_el:.3e} m)"
     slide = 0.5 * G * np.sin(np.radians(theta)) * st.time ** 2
     assert abs(x2) < 1e-3 * slide
+
+
+def test_contact_launch_sizes():
+    """contact_forces' launch on CUDA: the count rounded up to a power of two, between 1024 and the
+    capacity (the H100 cases: 6.5e6 couples in a list of 8.1e6, ~3000 in 191 400); the CPU walks
+    the list with one thread."""
+    from warpfdem.contact import contact_lanes
+
+    assert contact_lanes(6_483_904, 8_104_880, True) == 8_104_880
+    assert contact_lanes(3_000, 191_400, True) == 4096
+    assert contact_lanes(4096, 191_400, True) == 4096 and contact_lanes(4097, 191_400, True) == 8192
+    assert contact_lanes(10, 191_400, True) == 1024 and contact_lanes(10, 500, True) == 500
+    assert contact_lanes(0, 0, True) == 1
+    assert contact_lanes(6_483_904, 8_104_880, False) == 1

@@ -375,6 +375,15 @@ class BroadPhase:
 #: fewest threads of the fast contact_forces launch on CUDA (see Contact._size_launch)
 CONTACT_MIN_LANES = 1024
 
+
+def contact_lanes(n_couples: int, capacity: int, cuda: bool) -> int:
+    """Threads of the fast contact_forces launch: on CUDA the listed count rounded up to a
+    power of two (at least CONTACT_MIN_LANES, at most the list's capacity); 1 on the CPU."""
+    if not cuda:
+        return 1
+    n = max(int(n_couples), CONTACT_MIN_LANES)
+    return min(1 << (n - 1).bit_length(), max(int(capacity), 1))
+
 @functools.lru_cache(maxsize=None)
 def contact_force_kernels(scalar):
     from warpfdem.kernels.contact_forces import make_contact_forces
@@ -479,7 +488,9 @@ class Contact:
                                             dtype=wp.types.vector(3, model.scalar))
             self.corner_vertex = wp.array(corner_vertices(model), dtype=wp.vec3i)
             self.flags = wp.zeros(1, dtype=wp.vec4d)  # plan_chunk's packed read
-        self._lanes = 1  # threads of the contact_forces launch (_size_launch)
+        # threads of the contact_forces launch: one per list slot until the first detection
+        # sizes it (_size_launch); correct for any count, since the kernel strides
+        self._lanes = self.bp.capacity if model.device.is_cuda else 1
         self._alloc_history()
         self._history_capacity = self.bp.capacity
 
@@ -653,10 +664,7 @@ class Contact:
         correct. CPU: one thread walks the list in order (the same sums as one thread per
         couple).
         """
-        lanes = 1
-        if self.model.device.is_cuda:
-            n = max(self.bp.n_couples, CONTACT_MIN_LANES)
-            lanes = min(1 << (n - 1).bit_length(), max(self.bp.capacity, 1))
+        lanes = contact_lanes(self.bp.n_couples, self.bp.capacity, self.model.device.is_cuda)
         if lanes != self._lanes:
             self._lanes = lanes
             if self.solver is not None:
