@@ -64,33 +64,38 @@ def graph_of(device, launch_fn, n):
     return cap.graph
 
 
-def kernel_breakdown(solver, state, device, unit, target, repeats):
-    """Each kernel of one Solver step timed alone, on a snapshot of the state (restored after each).
+def per_launch(launch, device, unit, target, repeats):
+    """(median seconds per launch, launches per repeat, samples per launch) of launch().
 
-    unit: launches per timed unit (a CUDA graph of `unit` launches on CUDA). Returns a list of
-    dict(kernel, dim, us_per_launch, launches, share).
+    On CUDA replayed from a graph of `unit` launches; on the CPU launched one at a time.
+    One launch first, outside any capture, loads the kernels' modules.
     """
-    calls = record_launches(lambda: solver._launch_step(state))
-    saved = [(a, wp.clone(a)) for a in (state.u, state.v, state.joint_force, state.f_contact)]
-    if solver.contact is not None:  # contact kernels alone advance the slip histories
-        saved += [(a, wp.clone(a)) for a in (solver.contact.slip, solver.contact.joint_slip)]
+    launch()
+    sync(device)
+    if device.is_cuda:
+        g = graph_of(device, launch, unit)
+        return measure(lambda k: [wp.capture_launch(g) for _ in range(k)], unit, device, target, repeats)
+    return measure(lambda k: [launch() for _ in range(k)], 1, device, target, repeats)
+
+
+def kernel_breakdown(record, device, unit, target, repeats, saved=(), before=None):
+    """Each kernel launched by record() timed alone (per_launch), on the state it finds.
+
+    saved: arrays restored after each kernel's timing (the kernels advance the state);
+    before(kernel key): called before a kernel is timed. Returns a list of dict(kernel (its
+    key), dim, us_per_launch, launches, share).
+    """
+    calls = record_launches(record)
+    saved = [(a, wp.clone(a)) for a in saved]
     breakdown = []
     for c in calls:
-        if "split_step" in c["kernel"].key:
-            # alone, split_step would integrate against frozen joint forces: the triangles
-            # would drift apart without bound. Zero them (same code path, bounded motion).
-            state.joint_force.zero_()
-            state.f_contact.zero_()
+        if before is not None:
+            before(c["kernel"].key)
 
         def launch(c=c):
             wp.launch(c["kernel"], dim=c["dim"], inputs=c["inputs"], outputs=c["outputs"], device=c["device"],
                       block_dim=c["block_dim"])
-        if device.is_cuda:
-            g = graph_of(device, launch, unit)
-            fn = lambda k, g=g: [wp.capture_launch(g) for _ in range(k)]  # noqa: E731
-        else:
-            fn = lambda k, launch=launch: [launch() for _ in range(k)]  # noqa: E731
-        t_k, n_k, _ = measure(fn, unit, device, target, repeats)
+        t_k, n_k, _ = per_launch(launch, device, unit, target, repeats)
         breakdown.append(dict(kernel=c["kernel"].key, dim=int(c["dim"]), us_per_launch=t_k * 1e6,
                               launches=n_k))
         for a, copy in saved:
@@ -99,6 +104,21 @@ def kernel_breakdown(solver, state, device, unit, target, repeats):
     for b in breakdown:
         b["share"] = b["us_per_launch"] / s_sum if s_sum > 0 else float("nan")
     return breakdown
+
+
+def step_breakdown(solver, state, device, unit, target, repeats):
+    """kernel_breakdown of one Solver step, with the dynamic state restored after each kernel."""
+    saved = [state.u, state.v, state.joint_force, state.f_contact]
+    if solver.contact is not None:  # contact kernels alone advance the slip histories
+        saved += [solver.contact.slip, solver.contact.joint_slip]
+
+    def before(key):
+        if "split_step" in key:
+            # alone, split_step would integrate against frozen joint forces: the triangles
+            # would drift apart without bound. Zero them (same code path, bounded motion).
+            state.joint_force.zero_()
+            state.f_contact.zero_()
+    return kernel_breakdown(lambda: solver._launch_step(state), device, unit, target, repeats, saved, before)
 
 
 def kernel_name(key, names):

@@ -43,7 +43,7 @@ import warp as wp
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import benchtools  # noqa: E402
-from benchtools import device_description, record_launches, sync, time_once  # noqa: E402
+from benchtools import device_description, kernel_breakdown, kernel_name, per_launch, sync, time_once  # noqa: E402
 
 wp.config.log_level = wp.LOG_WARNING
 wp.config.quiet = True
@@ -115,37 +115,9 @@ def timed(fn, device, repeats):
     return float(np.median(samples)), samples
 
 
-def per_launch(launch, device, target, repeats, cuda):
-    """Median seconds per launch of `launch` (graph-replayed on CUDA); returns (s, launches per repeat)."""
-    if cuda:
-        launch()  # load modules outside the capture
-        sync(device)
-        with wp.ScopedCapture(device=device) as cap:
-            for _ in range(GRAPH_LAUNCHES):
-                launch()
-        g = cap.graph
-        unit, run1 = GRAPH_LAUNCHES, (lambda: wp.capture_launch(g))
-    else:
-        unit, run1 = 1, launch
-    t1 = time_once(run1, device)
-    k = max(1, int(math.ceil(target / max(t1, 1e-9))))
-
-    def run():
-        for _ in range(k):
-            run1()
-
-    t, samples = timed(run, device, repeats)
-    return t / (k * unit), k * unit, [s / (k * unit) for s in samples]
-
-
-
-
-def kname(key):
-    # joint_contact's key also contains "contact_forces" (its factory's name): test it first
-    for name in ("node_travel", "joint_contact", "contact_forces"):
-        if name in key.replace("make_contact_forces", ""):
-            return name
-    return key
+#: the kernels of Contact.launch; joint_contact's key also contains "contact_forces" (its
+#: factory's name), so it is matched first
+CONTACT_KERNELS = ("node_travel", "joint_contact", "contact_forces")
 
 
 def bench_size(n_target, device, precision, scene, args):
@@ -177,15 +149,11 @@ def bench_size(n_target, device, precision, scene, args):
     assert bp.capacity == cap0 and bp.n_couples == n_couples, "the scene must not change while timing"
 
     state.f_contact.zero_()
-    t_launch, n_launch, s_launch = per_launch(lambda: contact.launch(state), device, args.target_seconds, reps, cuda)
-    breakdown = []
-    for c in record_launches(lambda: contact.launch(state)):
-        def one(c=c):
-            wp.launch(c["kernel"], dim=c["dim"], inputs=c["inputs"], outputs=c["outputs"], device=c["device"],
-                      block_dim=c["block_dim"])
-        t_k, n_k, _ = per_launch(one, device, args.target_seconds / 2, reps, cuda)
-        breakdown.append(dict(kernel=kname(c["kernel"].key), dim=int(c["dim"]), us_per_launch=t_k * 1e6,
-                              launches=n_k))
+    t_launch, n_launch, s_launch = per_launch(lambda: contact.launch(state), device, GRAPH_LAUNCHES,
+                                              args.target_seconds, reps)
+    breakdown = kernel_breakdown(lambda: contact.launch(state), device, GRAPH_LAUNCHES, args.target_seconds / 2, reps)
+    for b in breakdown:
+        b["kernel"] = kernel_name(b["kernel"], CONTACT_KERNELS)
     state.f_contact.zero_()
     finite = bool(np.isfinite(contact.slip.numpy()).all())
 

@@ -42,7 +42,7 @@ import warp as wp
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import benchtools  # noqa: E402
-from benchtools import device_description, graph_of, kernel_breakdown, kernel_name, measure, sync, time_once  # noqa: E402
+from benchtools import device_description, kernel_name, measure, per_launch, step_breakdown, sync, time_once  # noqa: E402
 
 wp.config.log_level = wp.LOG_WARNING  # no banner, no per-module load lines
 
@@ -225,7 +225,7 @@ def bench_size(n_target, device, precision, args, scene="intact", shape="square"
                 samples_us=[round(s * 1e6, 3) for s in samples],
                 tri_steps_per_s=nt / t_step, ns_per_tri_step=1e9 * t_step / nt)
 
-    breakdown = kernel_breakdown(solver, state, device, unit, target / 2, repeats)
+    breakdown = step_breakdown(solver, state, device, unit, target / 2, repeats)
 
     # CST-only reference on a copy of the current (non-zero) state
     ref = reference_kernel(S)
@@ -238,14 +238,7 @@ def bench_size(n_target, device, precision, args, scene="intact", shape="square"
     def ref_launch():
         wp.launch(ref, dim=n_split, inputs=ref_inputs, device=device)
 
-    ref_launch()  # compile / load outside capture
-    sync(device)
-    if cuda:
-        g_ref = graph_of(device, ref_launch, unit)
-        fn_ref = lambda k: [wp.capture_launch(g_ref) for _ in range(k)]  # noqa: E731
-    else:
-        fn_ref = lambda k: [ref_launch() for _ in range(k)]  # noqa: E731
-    t_ref, n_ref, ref_samples = measure(fn_ref, unit, device, target, repeats)
+    t_ref, n_ref, ref_samples = per_launch(ref_launch, device, unit, target, repeats)
     ref_finite = bool(np.isfinite(u_r.numpy()).all() and np.isfinite(v_r.numpy()).all())
     reference = dict(seconds_per_step=t_ref, steps_per_repeat=n_ref,
                      samples_us=[round(s * 1e6, 3) for s in ref_samples],

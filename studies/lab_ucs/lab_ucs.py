@@ -66,7 +66,7 @@ def step_breakdown(cfg, dev, steps):
     unit = solver.graph_steps if solver.use_graphs else 1
     n = 20 * unit
     step_s = benchtools.time_once(lambda: solver.step(state, n), dev) / n
-    kernels = benchtools.kernel_breakdown(solver, state, dev, unit, 0.05, 3)
+    kernels = benchtools.step_breakdown(solver, state, dev, unit, 0.05, 3)
     return dict(steps=steps, step_us=1e6 * step_s, launches=len(kernels), kernels=kernels,
                 kernels_us=sum(k["us_per_launch"] for k in kernels))
 
