@@ -302,8 +302,7 @@ def make_step(scalar):
             width = wp.block_dim()
             if lane % width == 0:
                 slot = lane // width
-                work[slot] = work[slot] + wp.vec4d(wp.float64(block_sum[0]), wp.float64(block_sum[1]),
-                                                   wp.float64(block_sum[2]), wp.float64(block_sum[3]))
+                work[slot] = work[slot] + wp.vec4d(block_sum)
 
     @wp.kernel(enable_backward=False, module="unique")
     def corner_forces(
@@ -389,9 +388,8 @@ def make_step(scalar):
             reaction[n] = r
         if track_work != 0:
             zero = V(S(0.0), S(0.0))
-            dw = work_increment(fx + g, zero, fv, fc, r, v0, vn, dt, d)
             work[work_offset + i] = work[work_offset + i] + wp.vec4d(
-                wp.float64(dw[0]), wp.float64(dw[1]), wp.float64(dw[2]), wp.float64(dw[3]))
+                work_increment(fx + g, zero, fv, fc, r, v0, vn, dt, d))
         check_node(status, un, vn, dt, h_node[i], clock_step[0], -1 - n)
 
     @wp.kernel(enable_backward=False, module="unique")
