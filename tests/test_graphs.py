@@ -27,7 +27,8 @@ def test_captured_steps_equal_direct_launches(device):
         sol.run(st, 9000, interval=1000)
         out.append([st.u.numpy(), st.v.numpy(), st.damage.numpy(), st.joint_state.numpy()])
         if graphs:
-            assert sol.graph_replays > 50, f"only {sol.graph_replays} chunks replayed a graph"
+            replays = sol.counters["graph_replays"]
+            assert replays > 50, f"only {replays} chunks replayed a graph"
     assert (out[1][3] > 0).sum() > 0, "the run must break joints"
     for a, b in zip(*out):
         assert np.array_equal(a, b)

@@ -83,10 +83,11 @@ class Solver:
         self.graph_steps = int(graph_steps)
         self.use_graphs = model.device.is_cuda if use_graphs is None else bool(use_graphs)
         self._graphs = {}
-        self.graph_replays = 0  # chunks run by replaying a captured graph
         self.profile = bool(profile)
         self.phase_seconds = defaultdict(float)  # [s] host wall time per phase (see profile)
-        self.counters = defaultdict(int)  # chunks, short_chunks (< graph_steps), graph_captures
+        # chunks, short_chunks (< graph_steps), graph_captures, graph_replays (chunks run by
+        # replaying a captured graph)
+        self.counters = defaultdict(int)
         self._interval_energies = None  # (state, energies) of the run loop's current interval
         self._scratch_arrays = None  # see _scratch
 
@@ -176,7 +177,7 @@ class Solver:
                     graph = self._graphs[key] = cap.graph
                     self.counters["graph_captures"] += 1
                 wp.capture_launch(graph)
-                self.graph_replays += 1
+                self.counters["graph_replays"] += 1
             else:
                 for _ in range(n):
                     self._launch_step(state)
