@@ -32,7 +32,6 @@ from .errors import BlowUpError, ConfigError, WarpFDEMError
 from .io import write_history_csv
 from .mesh import TriMesh
 from .model import ModelBuilder
-from .solver import Solver
 
 #: solver keys every specimen of a batch must share (one model, one solver)
 SHARED_SOLVER_KEYS = ("device", "precision", "plane", "time_step", "time_step_safety", "nodal_damping",
@@ -109,9 +108,7 @@ def run_batch(cfgs: list[dict], device=None, interval: int | None = None, gap: f
     t0 = time.perf_counter()
     model, scenes, slots = build_batch(cfgs, device, gap)
     sc = cfgs[0]["solver"]
-    solver = Solver(model, time_step=sc["time_step"], safety=sc["time_step_safety"],
-                    nodal_damping=sc["nodal_damping"], graph_steps=sc["graph_steps"], contact=True,
-                    deterministic=sc.get("deterministic", False))
+    solver = labtests.make_solver(cfgs[0], model)  # the solver keys are shared (SHARED_SOLVER_KEYS)
     state = model.state()
     if interval is None:
         interval = min(labtests.sampling_interval(cfg, s, solver.dt, solver.graph_steps)[1]

@@ -188,10 +188,11 @@ def build_scene(cfg: dict, device=None) -> Scene:
 ELASTIC_FIT_MIN_R2 = 0.98
 
 
-def make_solver(cfg: dict, scene: Scene) -> Solver:
-    """The Solver of a lab test from the config's solver table (contact on: platens, fragments)."""
+def make_solver(cfg: dict, model) -> Solver:
+    """The Solver of a lab test's model (one specimen, or a batch of them) from the validated
+    config's solver table (contact on: platens, fragments)."""
     sc = cfg["solver"]
-    return Solver(scene.model, time_step=sc["time_step"], safety=sc["time_step_safety"],
+    return Solver(model, time_step=sc["time_step"], safety=sc["time_step_safety"],
                   nodal_damping=sc["nodal_damping"], graph_steps=sc["graph_steps"], contact=True,
                   deterministic=sc["deterministic"], profile=sc["profile"])
 
@@ -435,7 +436,7 @@ def run_test(cfg: dict, out_dir: str | None = None, device=None, resume: bool = 
     scene = build_scene(cfg, device)
     model = scene.model
     sc = cfg["solver"]
-    solver = make_solver(cfg, scene)
+    solver = make_solver(cfg, model)
     state = model.state()
     ckpt_path = os.path.join(out_dir, CHECKPOINT_FILE)
     resumed = None

@@ -60,7 +60,7 @@ def step_breakdown(cfg, dev, steps):
     from warpfdem import labtests
 
     scene = labtests.build_scene(cfg)
-    solver = labtests.make_solver(cfg, scene)
+    solver = labtests.make_solver(cfg, scene.model)
     state = scene.model.state()
     solver.step(state, steps)
     unit = solver.graph_steps if solver.use_graphs else 1
