@@ -98,10 +98,7 @@ def ucs_config(device, precision, h, mesh_file):
 def run_ucs(device, precision, cfg, deterministic, steps=None):
     """UCS to 0.9 x peak after the peak (steps None) or exactly `steps` steps (after one warm-up chunk)."""
     scene = labtests.build_scene(cfg, device)
-    sc = cfg["solver"]
-    sol = wf.Solver(scene.model, time_step=sc["time_step"], safety=sc["time_step_safety"],
-                    nodal_damping=sc["nodal_damping"], graph_steps=sc["graph_steps"], contact=True,
-                    deterministic=deterministic)
+    sol = labtests.make_solver(dict(cfg, solver=dict(cfg["solver"], deterministic=deterministic)), scene.model)
     state = scene.model.state()
     sol.step(state, sol.graph_steps)
     sync(device)

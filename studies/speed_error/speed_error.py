@@ -155,12 +155,9 @@ def run_config(r, device, cache):
 def planned_time_step(cfg):
     """(dt [s], model triangles) of a config, from the scene the driver builds (no run)."""
     from warpfdem import labtests
-    from warpfdem.solver import Solver
 
     scene = labtests.build_scene(cfg)
-    sc = cfg["solver"]
-    solver = Solver(scene.model, time_step=sc["time_step"], safety=sc["time_step_safety"], contact=True)
-    return solver.dt, scene.model.n_triangles
+    return labtests.make_solver(cfg, scene.model).dt, scene.model.n_triangles
 
 
 def execute(r, cfg):
