@@ -43,12 +43,17 @@ triangle at the same point ``x``.
 Discretisation (exact, no quadrature error)
 -------------------------------------------
 For an edge ``a -> b`` of triangle A and the other triangle B, ``x(s) = a + s (b - a)``,
-``s in [0, 1]``. The barycentric coordinates of B are linear in ``s``. The edge is
-clipped to the part inside B (``lambda_k >= 0``, Liang-Barsky), the clipped interval is
-split at the (at most three) parameters where ``lambda_i = lambda_j``; on each piece
-``phi_B`` is linear, so the integrands ``phi_B * N_a``, ``phi_B * N_b`` (``N`` the
-linear shape functions of the edge, ``N_a = 1 - s``, ``N_b = s``) and
-``phi_B * lambda_k^B`` are quadratic in ``s`` and Simpson's rule per piece is exact.
+``s in [0, 1]``. The barycentric coordinates of B are linear in ``s``:
+``lambda(s) = lambda(a) + s (lambda(b) - lambda(a))``, with ``lambda`` of each vertex of A
+computed once and shared by its two edges. The edge is clipped to the part inside B
+(``lambda_k >= 0``, Liang-Barsky), the clipped interval is split at the (at most three)
+parameters where ``lambda_i = lambda_j``; on each piece ``phi_B`` is linear, so the two
+moments ``I_0 = integral phi_B ds`` and ``I_1 = integral phi_B s ds`` are exact from the
+piece's end values (trapezoid for ``I_0``, the linear-times-linear rule for ``I_1``).
+Every other integrand is linear in ``s`` too, so it follows from the two moments:
+``integral phi_B (1 - s) = I_0 - I_1``, ``integral phi_B s = I_1`` (the shape functions
+``N_a = 1 - s``, ``N_b = s`` of the edge) and
+``integral phi_B lambda_k = lambda_k(a) I_0 + (lambda_k(b) - lambda_k(a)) I_1``.
 With ``m = (b - a)`` rotated clockwise, ``(m_y, -m_x)`` (outward normal of a CCW
 triangle's edge, length = edge length, so ``ds = |b - a| ds_param`` is folded in and no
 square root is needed), the nodal forces are::
@@ -61,7 +66,7 @@ square root is needed), the nodal forces are::
 of B at every point). This is done for the three contactor edges against the target
 and for the three target edges against the contactor.
 
-Conservation. At every quadrature point the five weights sum to zero
+Conservation. At every point of an edge the five weights sum to zero
 (``N_a + N_b = 1 = sum_k lambda_k``), so the six nodal forces of a pair sum to zero by
 construction (to rounding). Since ``N_a a + N_b b = x = sum_k lambda_k t_k``, the
 moment of the nodal loads about any point equals that of the line load and its
@@ -97,13 +102,9 @@ def make_contact_geometry(scalar):
 
     - ``V``: ``wp.types.vector(2, scalar)``
     - ``cross2(a, b) -> scalar``
-    - ``edge_integrals(a, b, t0, t1, t2) -> vector(5)``: the exact integrals over the edge
-      parameter ``s in [0, 1]`` of ``phi_B * (1 - s, s, lambda_0, lambda_1, lambda_2)``,
-      ``phi_B`` the potential of the CCW triangle ``(t0, t1, t2)`` along
-      ``a + s (b - a)``. Multiply by the edge length for the physical integral.
-    - ``edge_forces(a, b, t0, t1, t2, p_n) -> (fa, fb, f0, f1, f2)``: nodal forces from
-      the line load that edge ``a -> b`` (of a CCW triangle) carries inside
-      ``(t0, t1, t2)``, and its reaction on ``t0, t1, t2``.
+    - ``edge_moments(la, lb) -> V``: the exact moments ``(I_0, I_1)`` of ``phi_B`` over the
+      edge parameter ``s in [0, 1]``, from the barycentric coordinates (in B) of the edge's
+      ends. Multiply by the edge length for the physical integral.
     - ``pair_forces(xc0, xc1, xc2, xt0, xt1, xt2, p_n) -> (fc0, fc1, fc2, ft0, ft1, ft2)``
     - ``pair_forces_kernel(xc, xt, p_n, f_c, f_t)``: one thread per pair; arrays of
       shape ``[pairs, 3]`` and dtype ``V``.
@@ -115,39 +116,30 @@ def make_contact_geometry(scalar):
 
     V = wp.types.vector(2, scalar)
     V3 = wp.types.vector(3, scalar)
-    V5 = wp.types.vector(5, scalar)
 
     @wp.func
     def cross2(a: V, b: V) -> scalar:
         return a[0] * b[1] - a[1] * b[0]
 
     @wp.func
-    def sample(s: scalar, la: V3, lb: V3) -> V5:
-        # phi_B * (N_a, N_b, lambda_0, lambda_1, lambda_2) at edge parameter s
-        lam = (scalar(1.0) - s) * la + s * lb
-        phi = scalar(3.0) * wp.max(scalar(0.0), wp.min(lam[0], wp.min(lam[1], lam[2])))
-        return V5(phi * (scalar(1.0) - s), phi * s, phi * lam[0], phi * lam[1], phi * lam[2])
+    def barycentric(p: V, t0: V, t1: V, t2: V, inv_area2: scalar) -> V3:
+        """Barycentric coordinates of p in the triangle (t0, t1, t2), 1/(doubled area) given."""
+        return V3(cross2(t2 - t1, p - t1), cross2(t0 - t2, p - t2), cross2(t1 - t0, p - t0)) * inv_area2
 
     @wp.func
-    def clip_lower(la: scalar, lb: scalar, lo: scalar) -> scalar:
-        # raise lo so that la + s (lb - la) >= 0 for s >= lo (only where it increases)
-        den = lb - la
-        r = lo
-        if den > scalar(0.0):
-            r = wp.max(lo, -la / den)
-        return r
-
-    @wp.func
-    def clip_upper(la: scalar, lb: scalar, hi: scalar) -> scalar:
-        # lower hi so that la + s (lb - la) >= 0 for s <= hi (decreasing or constant)
-        den = lb - la
-        r = hi
-        if den < scalar(0.0):
-            r = wp.min(hi, -la / den)
-        elif den == scalar(0.0):
-            if la < scalar(0.0):
-                r = scalar(-1.0)
-        return r
+    def clip(l: scalar, dl: scalar, lo: scalar, hi: scalar):
+        """Shrink [lo, hi] to where l + s dl >= 0 (one barycentric coordinate along the edge)."""
+        new_lo = lo
+        new_hi = hi
+        if dl != scalar(0.0):
+            root = -l / dl
+            if dl > scalar(0.0):
+                new_lo = wp.max(lo, root)
+            else:
+                new_hi = wp.min(hi, root)
+        elif l < scalar(0.0):
+            new_hi = scalar(-1.0)  # parallel to that edge and outside: empty
+        return new_lo, new_hi
 
     @wp.func
     def crossing(da: scalar, db: scalar, lo: scalar, hi: scalar) -> scalar:
@@ -160,71 +152,85 @@ def make_contact_geometry(scalar):
         return r
 
     @wp.func
-    def edge_integrals(a: V, b: V, t0: V, t1: V, t2: V) -> V5:
-        out = V5()
-        area2 = cross2(t1 - t0, t2 - t0)
-        if area2 > scalar(0.0):
-            inv = scalar(1.0) / area2
-            la = V3(cross2(t2 - t1, a - t1), cross2(t0 - t2, a - t2), cross2(t1 - t0, a - t0)) * inv
-            lb = V3(cross2(t2 - t1, b - t1), cross2(t0 - t2, b - t2), cross2(t1 - t0, b - t0)) * inv
-
-            # clip s in [0, 1] to the part inside B (Liang-Barsky)
-            lo = scalar(0.0)
-            lo = clip_lower(la[0], lb[0], lo)
-            lo = clip_lower(la[1], lb[1], lo)
-            lo = clip_lower(la[2], lb[2], lo)
-            hi = scalar(1.0)
-            hi = clip_upper(la[0], lb[0], hi)
-            hi = clip_upper(la[1], lb[1], hi)
-            hi = clip_upper(la[2], lb[2], hi)
-            lo = wp.min(lo, scalar(1.0))
-            hi = wp.max(hi, lo)  # empty -> zero-length interval, 0 <= lo <= hi <= 1
-
-            # kinks of min_k lambda_k: lambda_i = lambda_j, clamped into [lo, hi]
-            k0 = crossing(la[0] - la[1], lb[0] - lb[1], lo, hi)
-            k1 = crossing(la[1] - la[2], lb[1] - lb[2], lo, hi)
-            k2 = crossing(la[2] - la[0], lb[2] - lb[0], lo, hi)
-            # sort k0 <= k1 <= k2 (3-comparator network)
-            u = wp.min(k0, k1)
-            w = wp.max(k0, k1)
-            k0 = u
-            k1 = w
-            u = wp.min(k1, k2)
-            w = wp.max(k1, k2)
-            k1 = u
-            k2 = w
-            u = wp.min(k0, k1)
-            w = wp.max(k0, k1)
-            k0 = u
-            k1 = w
-
-            # Simpson's rule on the four linear pieces [lo,k0],[k0,k1],[k1,k2],[k2,hi]
-            half = scalar(0.5)
-            f_lo = sample(lo, la, lb)
-            f_k0 = sample(k0, la, lb)
-            f_k1 = sample(k1, la, lb)
-            f_k2 = sample(k2, la, lb)
-            f_hi = sample(hi, la, lb)
-            acc = (k0 - lo) * (f_lo + scalar(4.0) * sample(half * (lo + k0), la, lb) + f_k0)
-            acc = acc + (k1 - k0) * (f_k0 + scalar(4.0) * sample(half * (k0 + k1), la, lb) + f_k1)
-            acc = acc + (k2 - k1) * (f_k1 + scalar(4.0) * sample(half * (k1 + k2), la, lb) + f_k2)
-            acc = acc + (hi - k2) * (f_k2 + scalar(4.0) * sample(half * (k2 + hi), la, lb) + f_hi)
-            out = acc * (scalar(1.0) / scalar(6.0))
-        return out
+    def potential(s: scalar, la: V3, dl: V3) -> scalar:
+        """phi_B at edge parameter s: 3 max(0, min_k lambda_k)."""
+        lam = la + s * dl
+        return scalar(3.0) * wp.max(scalar(0.0), wp.min(lam[0], wp.min(lam[1], lam[2])))
 
     @wp.func
-    def edge_forces(a: V, b: V, t0: V, t1: V, t2: V, p_n: scalar):
-        j = edge_integrals(a, b, t0, t1, t2)
-        m = b - a
-        g = p_n * V(m[1], -m[0])  # p_n * outward normal * edge length
-        return -j[0] * g, -j[1] * g, j[2] * g, j[3] * g, j[4] * g
+    def piece(s0: scalar, s1: scalar, p0: scalar, p1: scalar) -> V:
+        """(2 integral phi ds, 6 integral phi s ds) over [s0, s1] where phi is linear from p0 to p1
+        (the factors are taken out once per edge)."""
+        h = s1 - s0
+        return V(h * (p0 + p1), h * (p0 * (scalar(2.0) * s0 + s1) + p1 * (s0 + scalar(2.0) * s1)))
+
+    @wp.func
+    def edge_moments(la: V3, lb: V3) -> V:
+        """(I_0, I_1) = integral over s in [0, 1] of phi_B (1, s) along the edge whose ends have
+        barycentric coordinates la, lb in B."""
+        dl = lb - la
+        # clip s in [0, 1] to the part inside B (Liang-Barsky)
+        lo = scalar(0.0)
+        hi = scalar(1.0)
+        lo, hi = clip(la[0], dl[0], lo, hi)
+        lo, hi = clip(la[1], dl[1], lo, hi)
+        lo, hi = clip(la[2], dl[2], lo, hi)
+        lo = wp.min(lo, scalar(1.0))
+        hi = wp.max(hi, lo)  # empty -> zero-length interval, 0 <= lo <= hi <= 1
+
+        # kinks of min_k lambda_k: lambda_i = lambda_j, clamped into [lo, hi]
+        k0 = crossing(la[0] - la[1], lb[0] - lb[1], lo, hi)
+        k1 = crossing(la[1] - la[2], lb[1] - lb[2], lo, hi)
+        k2 = crossing(la[2] - la[0], lb[2] - lb[0], lo, hi)
+        # sort k0 <= k1 <= k2 (3-comparator network)
+        u = wp.min(k0, k1)
+        w = wp.max(k0, k1)
+        k0 = u
+        k1 = w
+        u = wp.min(k1, k2)
+        w = wp.max(k1, k2)
+        k1 = u
+        k2 = w
+        u = wp.min(k0, k1)
+        w = wp.max(k0, k1)
+        k0 = u
+        k1 = w
+
+        # phi_B is linear on each of the pieces [lo,k0],[k0,k1],[k1,k2],[k2,hi]
+        p_lo = potential(lo, la, dl)
+        p_k0 = potential(k0, la, dl)
+        p_k1 = potential(k1, la, dl)
+        p_k2 = potential(k2, la, dl)
+        p_hi = potential(hi, la, dl)
+        m = piece(lo, k0, p_lo, p_k0) + piece(k0, k1, p_k0, p_k1) + piece(k1, k2, p_k1, p_k2) + piece(
+            k2, hi, p_k2, p_hi)
+        return V(scalar(0.5) * m[0], m[1] * (scalar(1.0) / scalar(6.0)))
+
+    @wp.func
+    def edge_load(a: V, b: V, la: V3, lb: V3, p_n: scalar):
+        """Nodal forces of the line load that edge a -> b (of a CCW triangle, ends at barycentric
+        coordinates la, lb of the other triangle) carries inside it: on a, b, then the reactions
+        on the other triangle's 3 nodes."""
+        m = edge_moments(la, lb)
+        e = b - a
+        g = p_n * V(e[1], -e[0])  # p_n * outward normal * edge length
+        w = la * m[0] + (lb - la) * m[1]  # integral phi_B lambda_k ds
+        return -(m[0] - m[1]) * g, -m[1] * g, w[0] * g, w[1] * g, w[2] * g
 
     @wp.func
     def edges_inside(a0: V, a1: V, a2: V, b0: V, b1: V, b2: V, p_n: scalar):
         """Line loads of triangle A's three edges inside B: forces on A's nodes, then the reactions on B's."""
-        fa0, fa1, r0, r1, r2 = edge_forces(a0, a1, b0, b1, b2, p_n)
-        g1, g2, q0, q1, q2 = edge_forces(a1, a2, b0, b1, b2, p_n)
-        h2, h0, s0, s1, s2 = edge_forces(a2, a0, b0, b1, b2, p_n)
+        zero = V()
+        area2 = cross2(b1 - b0, b2 - b0)
+        if area2 <= scalar(0.0):  # degenerate or inverted B carries no potential
+            return zero, zero, zero, zero, zero, zero
+        inv = scalar(1.0) / area2
+        l0 = barycentric(a0, b0, b1, b2, inv)
+        l1 = barycentric(a1, b0, b1, b2, inv)
+        l2 = barycentric(a2, b0, b1, b2, inv)
+        fa0, fa1, r0, r1, r2 = edge_load(a0, a1, l0, l1, p_n)
+        g1, g2, q0, q1, q2 = edge_load(a1, a2, l1, l2, p_n)
+        h2, h0, s0, s1, s2 = edge_load(a2, a0, l2, l0, p_n)
         return fa0 + h0, fa1 + g1, g2 + h2, r0 + q0 + s0, r1 + q1 + s1, r2 + q2 + s2
 
     @wp.func
@@ -263,8 +269,7 @@ def make_contact_geometry(scalar):
         scalar=scalar,
         V=V,
         cross2=cross2,
-        edge_integrals=edge_integrals,
-        edge_forces=edge_forces,
+        edge_moments=edge_moments,
         pair_forces=pair_forces,
         pair_forces_kernel=pair_forces_kernel,
     )
