@@ -26,6 +26,10 @@ NO_KEY = 9223372036854775807  # int64 max: sorts after every real key
 #: slip history of a couple of vertex-only neighbours not yet armed (see arm_state)
 UNARMED = 1.0e30
 UNARMED_TEST = 0.5e30  # slip above this: unarmed (a real slip is a few element sizes at most)
+#: slots of the friction-work accumulator (its total is their sum): threads add into slot
+#: tid % FRICTION_SLOTS, since float64 atomics on one address serialise (on an H100 about
+#: 1.7 ns each: with every couple slipping that alone was the fractured contact step)
+FRICTION_SLOTS = 1024
 
 
 def make_contact_forces(scalar):
@@ -141,28 +145,20 @@ def make_contact_forces(scalar):
                 fb2 - Fb * wb2, trial, work)
 
     @wp.func
-    def add_forces(f_contact: wp.array(dtype=V), friction_work: wp.array(dtype=wp.float64), a: wp.vec3i, b: wp.vec3i,
-                   f0: V, f1: V, f2: V, f3: V, f4: V, f5: V, work: wp.float64):
-        """Scatter a couple's 6 nodal forces [N/m] and friction work [J/m] (atomics: the fast mode)."""
+    def add_work(friction_work: wp.array(dtype=wp.float64), lane: int, work: wp.float64):
+        """Add friction work [J/m] into the lane's slot of the accumulator (atomics: the fast mode)."""
         if work > wp.float64(0.0):
-            wp.atomic_add(friction_work, 0, work)
+            wp.atomic_add(friction_work, lane % friction_work.shape[0], work)
+
+    @wp.func
+    def add_forces(f_contact: wp.array(dtype=V), a: wp.vec3i, b: wp.vec3i, f0: V, f1: V, f2: V, f3: V, f4: V, f5: V):
+        """Scatter a couple's 6 nodal forces [N/m] (atomics: the fast mode)."""
         wp.atomic_add(f_contact, a[0], f0)
         wp.atomic_add(f_contact, a[1], f1)
         wp.atomic_add(f_contact, a[2], f2)
         wp.atomic_add(f_contact, b[0], f3)
         wp.atomic_add(f_contact, b[1], f4)
         wp.atomic_add(f_contact, b[2], f5)
-
-    @wp.func
-    def couple_forces(
-        X: wp.array(dtype=V), u: wp.array(dtype=V), v: wp.array(dtype=V), a: wp.vec3i, b: wp.vec3i,
-        pn: S, pt: S, mu: S, slip: S, dt: S, f_contact: wp.array(dtype=V), friction_work: wp.array(dtype=wp.float64),
-    ):
-        """Normal + friction forces between triangles a and b added into f_contact (atomics); returns the new slip [m]."""
-        touching, f0, f1, f2, f3, f4, f5, trial, work = couple_parts(X, u, v, a, b, pn, pt, mu, slip, dt)
-        if touching != 0:
-            add_forces(f_contact, friction_work, a, b, f0, f1, f2, f3, f4, f5, work)
-        return trial
 
     @wp.func
     def corner_bonded(t: int, k: int, tri_edge_joint: wp.array(dtype=wp.int32), joint_state: wp.array(dtype=wp.int32)):
@@ -298,17 +294,21 @@ def make_contact_forces(scalar):
         """Normal and friction forces of every couple of the broad phase, added into f_contact.
 
         Launched over `lanes` threads (warpfdem.contact.Contact._size_launch: about the listed
-        count, not the list's capacity) that stride through the listed couples.
+        count, not the list's capacity) that stride through the listed couples; each lane adds
+        its couples' friction work [J/m] into its slot of friction_work once, at the end.
         """
-        for c in range(wp.tid(), wp.min(count[0], couples.shape[0]), lanes):
+        lane = wp.tid()
+        work_sum = wp.float64(0.0)
+        for c in range(lane, wp.min(count[0], couples.shape[0]), lanes):
             ij = couples[c]
             apply, f0, f1, f2, f3, f4, f5, s, work = listed_couple(
                 X, u, v, tri_nodes, tri_material, tri_rigid, table, ij, slip[c], corner_vertex, tri_edge_joint,
                 joint_state, dt)
             slip[c] = s
             if apply != 0:
-                add_forces(f_contact, friction_work, tri_nodes[ij[0]], tri_nodes[ij[1]], f0, f1, f2, f3, f4, f5,
-                           work)
+                add_forces(f_contact, tri_nodes[ij[0]], tri_nodes[ij[1]], f0, f1, f2, f3, f4, f5)
+                work_sum += work
+        add_work(friction_work, lane, work_sum)
 
     @wp.kernel(enable_backward=False, module="unique")
     def joint_contact(
@@ -336,8 +336,13 @@ def make_contact_forces(scalar):
             return
         e = joint_edges[j]
         c = joint_constants[j]
-        slip[j] = couple_forces(X, u, v, tri_nodes[e[0]], tri_nodes[e[2]], c[0], c[1], c[2], slip[j], dt,
-                                f_contact, friction_work)
+        a = tri_nodes[e[0]]
+        b = tri_nodes[e[2]]
+        touching, f0, f1, f2, f3, f4, f5, trial, work = couple_parts(X, u, v, a, b, c[0], c[1], c[2], slip[j], dt)
+        slip[j] = trial
+        if touching != 0:
+            add_forces(f_contact, a, b, f0, f1, f2, f3, f4, f5)
+            add_work(friction_work, j, work)
 
     # --- deterministic mode: every contribution to its own slot, then fixed-order sums ----------
     # A couple c writes its 6 nodal forces to parts[6c .. 6c+5] and its friction work to

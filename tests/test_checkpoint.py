@@ -90,6 +90,16 @@ def test_resume_equals_uninterrupted_with_contact_and_broken_joints(device, prec
     B = dynamic_arrays(sol2, st2)
     assert_same(A, B, exact=not scene.model.device.is_cuda)
 
+    # a checkpoint that kept the friction work in one slot (before FRICTION_SLOTS) loads with the same total
+    z = dict(np.load(path))
+    total = float(z["contact.friction_work"].sum())
+    assert total > 0.0, "no friction work at the checkpoint: the slot conversion would not be exercised"
+    z["contact.friction_work"] = np.array([total])
+    np.savez(tmp_path / "one_slot.npz", **z)
+    _, sol4, st4 = _scene(cfg)
+    checkpoint.load(tmp_path / "one_slot.npz", sol4, st4)
+    assert sol4.contact.friction_dissipation() == total
+
     # control: the same without the friction history gives another result
     _, sol3, st3 = _scene(cfg)
     checkpoint.load(path, sol3, st3)

@@ -73,7 +73,9 @@ def test_deterministic_reruns_are_bit_identical(device):
         fast = _run(device, False)
         for k in FIELDS:
             assert np.array_equal(a[k], fast[k]), f"on the CPU the fast mode differs in {k}"
-        assert a["friction"] == fast["friction"]
+        # the same terms, grouped differently: the fast mode adds each lane's (each joint's)
+        # friction work into a slot, the deterministic mode sums the couples one by one
+        assert a["friction"] == pytest.approx(fast["friction"], rel=1e-12, abs=0.0)
     else:
         f1, f2 = _run(device, False), _run(device, False)
         du = float(np.abs(f1["u"] - f2["u"]).max())

@@ -127,6 +127,14 @@ def _assign(dst, values, what):
     dst.assign(values)
 
 
+def _friction_slots(values, slots):
+    """A friction-work accumulator of another slot count (an older checkpoint: one slot) as
+    `slots` slots with the same total [J/m]."""
+    out = np.zeros(slots, np.float64)
+    out[0] = float(np.asarray(values, np.float64).sum())
+    return out
+
+
 def load(path, solver, state) -> dict:
     """Restore a checkpoint into a State (and the Solver's contact) of the same scene; returns its `extra`.
 
@@ -172,7 +180,10 @@ def load(path, solver, state) -> dict:
             for k in BROAD_PHASE_ARRAYS:
                 _assign(getattr(bp, k), z[f"bp.{k}"], f"broad phase {k}")
             for k in CONTACT_ARRAYS:
-                _assign(getattr(c, k), z[f"contact.{k}"], f"contact {k}")
+                values = z[f"contact.{k}"]
+                if k == "friction_work" and values.shape != c.friction_work.shape:
+                    values = _friction_slots(values, c.friction_work.shape[0])
+                _assign(getattr(c, k), values, f"contact {k}")
             bp.n_active = int(info["n_active"])
             bp._active_nodes_count = int(info["active_nodes_count"])
             bp.cell = float(info["cell"])

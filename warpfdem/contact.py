@@ -22,6 +22,7 @@ import numpy as np
 import warp as wp
 
 from warpfdem.kernels.contact_broad import make_broad_phase
+from warpfdem.kernels.contact_forces import FRICTION_SLOTS
 
 from .errors import ConfigError
 from .model import KIND_SPLIT
@@ -481,7 +482,8 @@ class Contact:
         self.max_normal_penalty = float(contact_table(model)[:, 0].max())
         with wp.ScopedDevice(model.device):
             self.table = wp.array(contact_table(model), dtype=model.scalar)
-            self.friction_work = wp.zeros(1, dtype=wp.float64)
+            # friction work [J/m] in FRICTION_SLOTS slots (their sum; the deterministic mode uses slot 0)
+            self.friction_work = wp.zeros(FRICTION_SLOTS, dtype=wp.float64)
             self.joint_slip = wp.zeros(max(model.n_joints, 1), dtype=model.scalar)
             self.joint_edges = wp.array(model.host["joint_edges"].reshape(-1, 4), dtype=wp.vec4i)
             self.joint_constants = wp.array(joint_face_constants(model).reshape(-1, 3),
@@ -672,4 +674,4 @@ class Contact:
 
     def friction_dissipation(self) -> float:
         """Energy dissipated by sliding friction so far [J/m]."""
-        return float(self.friction_work.numpy()[0])
+        return float(self.friction_work.numpy().sum())
