@@ -231,6 +231,43 @@ def make_contact_forces(scalar):
         return int(1), slip
 
     @wp.func
+    def screen_couple(
+        X: wp.array(dtype=V), u: wp.array(dtype=V), tri_nodes: wp.array(dtype=wp.vec3i), ij: wp.vec2i, slip: S,
+        corner_vertex: wp.array(dtype=wp.vec3i), tri_edge_joint: wp.array(dtype=wp.int32),
+        joint_state: wp.array(dtype=wp.int32),
+    ):
+        """(1, slip [m]) if a couple of the broad phase's list needs its force integrals, else
+        (0, its new slip): bonded, still unarmed, or bounding boxes apart."""
+        active, s = arm_state(ij[0], ij[1], slip, corner_vertex, tri_edge_joint, joint_state)
+        if active == 0:
+            return int(0), s
+        a = tri_nodes[ij[0]]
+        b = tri_nodes[ij[1]]
+        xa0, xa1, xa2, xb1, xb2 = relative_corners(X, u, a, b)
+        if active == 2:
+            # unarmed: only whether the corners still overlap matters (no forces either way),
+            # which the separating-axis test answers without the force integrals
+            if triangles_overlap(xa0, xa1, xa2, xb1, xb2):
+                return int(0), slip
+            return int(0), S(0.0)  # apart: armed
+        # bounding boxes apart: no overlap, no force (most listed couples, since the Verlet list
+        # holds every pair within the buffer): skip the clipping. Not for a broken joint's faces
+        # (couple_parts), whose boxes always overlap: there the test only cost time.
+        if boxes_apart(xa0, xa1, xa2, xb1, xb2):
+            return int(0), S(0.0)
+        return int(1), s
+
+    @wp.func
+    def touching_couple(
+        X: wp.array(dtype=V), u: wp.array(dtype=V), v: wp.array(dtype=V), tri_nodes: wp.array(dtype=wp.vec3i),
+        tri_material: wp.array(dtype=wp.int32), tri_rigid: wp.array(dtype=wp.int32), table: wp.array2d(dtype=S),
+        ij: wp.vec2i, slip: S, dt: S,
+    ):
+        """couple_parts of a listed couple that passed screen_couple, with its material constants."""
+        pn, pt, mu = pair_constants(table, tri_material[ij[0]], tri_material[ij[1]], tri_rigid[ij[0]], tri_rigid[ij[1]])
+        return couple_parts(X, u, v, tri_nodes[ij[0]], tri_nodes[ij[1]], pn, pt, mu, slip, dt)
+
+    @wp.func
     def listed_couple(
         X: wp.array(dtype=V), u: wp.array(dtype=V), v: wp.array(dtype=V), tri_nodes: wp.array(dtype=wp.vec3i),
         tri_material: wp.array(dtype=wp.int32), tri_rigid: wp.array(dtype=wp.int32), table: wp.array2d(dtype=S),
@@ -240,25 +277,10 @@ def make_contact_forces(scalar):
         """A couple of the broad phase's list: (apply, its 6 nodal forces [N/m], new slip [m],
         friction work [J/m]); apply = 0 (forces zero) when apart, bonded or still unarmed."""
         zero = V(S(0.0), S(0.0))
-        active, s = arm_state(ij[0], ij[1], slip, corner_vertex, tri_edge_joint, joint_state)
-        if active == 0:
+        touch, s = screen_couple(X, u, tri_nodes, ij, slip, corner_vertex, tri_edge_joint, joint_state)
+        if touch == 0:
             return int(0), zero, zero, zero, zero, zero, zero, s, wp.float64(0.0)
-        a = tri_nodes[ij[0]]
-        b = tri_nodes[ij[1]]
-        xa0, xa1, xa2, xb1, xb2 = relative_corners(X, u, a, b)
-        if active == 2:
-            # unarmed: only whether the corners still overlap matters (no forces either way),
-            # which the separating-axis test answers without the force integrals
-            if triangles_overlap(xa0, xa1, xa2, xb1, xb2):
-                return int(0), zero, zero, zero, zero, zero, zero, slip, wp.float64(0.0)
-            return int(0), zero, zero, zero, zero, zero, zero, S(0.0), wp.float64(0.0)  # apart: armed
-        # bounding boxes apart: no overlap, no force (most listed couples, since the Verlet list
-        # holds every pair within the buffer): skip the clipping. Not for a broken joint's faces
-        # (couple_parts), whose boxes always overlap: there the test only cost time.
-        if boxes_apart(xa0, xa1, xa2, xb1, xb2):
-            return int(0), zero, zero, zero, zero, zero, zero, S(0.0), wp.float64(0.0)
-        pn, pt, mu = pair_constants(table, tri_material[ij[0]], tri_material[ij[1]], tri_rigid[ij[0]], tri_rigid[ij[1]])
-        return corner_couple(xa0, xa1, xa2, xb1, xb2, v, a, b, pn, pt, mu, s, dt)
+        return touching_couple(X, u, v, tri_nodes, tri_material, tri_rigid, table, ij, s, dt)
 
     @wp.func
     def store_parts(
@@ -272,7 +294,40 @@ def make_contact_forces(scalar):
         parts[first + 5] = f5
 
     @wp.kernel(enable_backward=False, module="unique")
-    def contact_forces(
+    def screen_couples(
+        X: wp.array(dtype=V),
+        u: wp.array(dtype=V),
+        tri_nodes: wp.array(dtype=wp.vec3i),
+        couples: wp.array(dtype=wp.vec2i),
+        count: wp.array(dtype=wp.int32),
+        slip: wp.array(dtype=S),
+        corner_vertex: wp.array(dtype=wp.vec3i),
+        tri_edge_joint: wp.array(dtype=wp.int32),
+        joint_state: wp.array(dtype=wp.int32),
+        touching: wp.array(dtype=wp.int32),
+        touch_count: wp.array(dtype=wp.int32),
+        lanes: int,
+    ):
+        """First half of the fast mode's couple forces: the listed couples that need their force
+        integrals go to touching[0 .. touch_count) (touch_count zeroed before); the others get
+        their new slip here.
+
+        Split from touching_couples so a warp of the integrals has every lane busy: in a
+        compressed fragment pile about 4 in 10 listed couples overlap, mixed through the
+        list. Launched over `lanes` threads (Contact._size_launch) that stride through the
+        list; on the CPU one lane keeps the list's order.
+        """
+        for c in range(wp.tid(), wp.min(count[0], couples.shape[0]), lanes):
+            touch, s = screen_couple(X, u, tri_nodes, couples[c], slip[c], corner_vertex, tri_edge_joint, joint_state)
+            if touch != 0:
+                slot = wp.atomic_add(touch_count, 0, 1)
+                if slot < touching.shape[0]:  # always, unless replayed without the counter's reset
+                    touching[slot] = c
+            else:
+                slip[c] = s
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def touching_couples(
         X: wp.array(dtype=V),
         u: wp.array(dtype=V),
         v: wp.array(dtype=V),
@@ -281,29 +336,24 @@ def make_contact_forces(scalar):
         tri_rigid: wp.array(dtype=wp.int32),
         table: wp.array2d(dtype=S),
         couples: wp.array(dtype=wp.vec2i),
-        count: wp.array(dtype=wp.int32),
+        touching: wp.array(dtype=wp.int32),
+        touch_count: wp.array(dtype=wp.int32),
         slip: wp.array(dtype=S),
-        corner_vertex: wp.array(dtype=wp.vec3i),
-        tri_edge_joint: wp.array(dtype=wp.int32),
-        joint_state: wp.array(dtype=wp.int32),
         dt: S,
         f_contact: wp.array(dtype=V),
         friction_work: wp.array(dtype=wp.float64),
         lanes: int,
     ):
-        """Normal and friction forces of every couple of the broad phase, added into f_contact.
-
-        Launched over `lanes` threads (warpfdem.contact.Contact._size_launch: about the listed
-        count, not the list's capacity) that stride through the listed couples; each lane adds
-        its couples' friction work [J/m] into its slot of friction_work once, at the end.
-        """
+        """Second half: normal and friction forces of the couples screen_couples listed, added
+        into f_contact; each lane adds its couples' friction work [J/m] into its slot of
+        friction_work once, at the end."""
         lane = wp.tid()
         work_sum = wp.float64(0.0)
-        for c in range(lane, wp.min(count[0], couples.shape[0]), lanes):
+        for i in range(lane, wp.min(touch_count[0], touching.shape[0]), lanes):
+            c = touching[i]
             ij = couples[c]
-            apply, f0, f1, f2, f3, f4, f5, s, work = listed_couple(
-                X, u, v, tri_nodes, tri_material, tri_rigid, table, ij, slip[c], corner_vertex, tri_edge_joint,
-                joint_state, dt)
+            apply, f0, f1, f2, f3, f4, f5, s, work = touching_couple(
+                X, u, v, tri_nodes, tri_material, tri_rigid, table, ij, slip[c], dt)
             slip[c] = s
             if apply != 0:
                 add_forces(f_contact, tri_nodes[ij[0]], tri_nodes[ij[1]], f0, f1, f2, f3, f4, f5)
@@ -371,7 +421,8 @@ def make_contact_forces(scalar):
         parts: wp.array(dtype=V),
         friction_parts: wp.array(dtype=wp.float64),
     ):
-        """contact_forces with each couple's nodal forces [N/m] and friction work [J/m] in its own slots."""
+        """screen_couples + touching_couples with each couple's nodal forces [N/m] and friction work [J/m] in
+        its own slots (every listed couple, in one kernel)."""
         c = wp.tid()
         if c >= count[0]:
             friction_parts[c] = wp.float64(0.0)
@@ -546,7 +597,8 @@ def make_contact_forces(scalar):
                 s = old_slip[lo]
         slip[c] = s
 
-    return types.SimpleNamespace(contact_forces=contact_forces, joint_contact=joint_contact, couple_keys=couple_keys,
+    return types.SimpleNamespace(screen_couples=screen_couples, touching_couples=touching_couples,
+                                 joint_contact=joint_contact, couple_keys=couple_keys,
                                  gather_history=gather_history, restore_history=restore_history,
                                  contact_parts=contact_parts, joint_parts=joint_parts, contact_entries=contact_entries,
                                  contact_segments=contact_segments, gather_contact=gather_contact,

@@ -78,12 +78,13 @@ def per_launch(launch, device, unit, target, repeats):
     return measure(lambda k: [launch() for _ in range(k)], 1, device, target, repeats)
 
 
-def kernel_breakdown(record, device, unit, target, repeats, saved=(), before=None):
+def kernel_breakdown(record, device, unit, target, repeats, saved=(), before=None, prologue=None):
     """Each kernel launched by record() timed alone (per_launch), on the state it finds.
 
     saved: arrays restored after each kernel's timing (the kernels advance the state);
-    before(kernel key): called before a kernel is timed. Returns a list of dict(kernel (its
-    key), dim, us_per_launch, launches, share).
+    before(kernel key): called before a kernel is timed; prologue(kernel key): None, or a
+    function run before each of that kernel's timed launches (inside the timing). Returns
+    a list of dict(kernel (its key), dim, us_per_launch, launches, share).
     """
     calls = record_launches(record)
     saved = [(a, wp.clone(a)) for a in saved]
@@ -91,8 +92,11 @@ def kernel_breakdown(record, device, unit, target, repeats, saved=(), before=Non
     for c in calls:
         if before is not None:
             before(c["kernel"].key)
+        pre = prologue(c["kernel"].key) if prologue is not None else None
 
-        def launch(c=c):
+        def launch(c=c, pre=pre):
+            if pre is not None:
+                pre()
             wp.launch(c["kernel"], dim=c["dim"], inputs=c["inputs"], outputs=c["outputs"], device=c["device"],
                       block_dim=c["block_dim"])
         t_k, n_k, _ = per_launch(launch, device, unit, target, repeats)
@@ -106,11 +110,35 @@ def kernel_breakdown(record, device, unit, target, repeats, saved=(), before=Non
     return breakdown
 
 
+def contact_hooks(contact, state):
+    """(before, prologue) for kernel_breakdown of Contact.launch's fast-mode kernels.
+
+    screen_couples appends to a list whose counter Contact.launch zeroes first: each timed
+    launch zeroes it too (a memset, inside the timing). touching_couples works through what
+    the screen listed: before it is timed, the screen runs once for real (the recording
+    faked every launch, so the list is empty then).
+    """
+    def screen_inputs():
+        return [c for c in record_launches(lambda: contact.launch(state)) if "screen_couples" in c["kernel"].key][0]
+
+    def before(key):
+        if "touching_couples" in key:
+            c = screen_inputs()
+            contact.touch_count.zero_()
+            wp.launch(c["kernel"], dim=c["dim"], inputs=c["inputs"], device=c["device"])
+
+    def prologue(key):
+        return contact.touch_count.zero_ if "screen_couples" in key else None
+    return before, prologue
+
+
 def step_breakdown(solver, state, device, unit, target, repeats):
     """kernel_breakdown of one Solver step, with the dynamic state restored after each kernel."""
     saved = [state.u, state.v, state.joint_force, state.f_contact]
+    contact_before, prologue = None, None
     if solver.contact is not None:  # contact kernels alone advance the slip histories
         saved += [solver.contact.slip, solver.contact.joint_slip]
+        contact_before, prologue = contact_hooks(solver.contact, state)
 
     def before(key):
         if "split_step" in key:
@@ -118,7 +146,9 @@ def step_breakdown(solver, state, device, unit, target, repeats):
             # would drift apart without bound. Zero them (same code path, bounded motion).
             state.joint_force.zero_()
             state.f_contact.zero_()
-    return kernel_breakdown(lambda: solver._launch_step(state), device, unit, target, repeats, saved, before)
+        if contact_before is not None:
+            contact_before(key)
+    return kernel_breakdown(lambda: solver._launch_step(state), device, unit, target, repeats, saved, before, prologue)
 
 
 def kernel_name(key, names):

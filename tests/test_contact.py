@@ -132,3 +132,45 @@ def test_contact_launch_sizes():
     assert contact_lanes(10, 191_400, True) == 1024 and contact_lanes(10, 500, True) == 500
     assert contact_lanes(0, 0, True) == 1
     assert contact_lanes(6_483_904, 8_104_880, False) == 1
+
+
+def test_screened_couples_strided_equal_one_lane():
+    """The fast mode's two couple kernels (screen_couples lists the couples that need force
+    integrals, touching_couples computes them) give the same forces, slips and friction work
+    whether one lane walks the list in order (the CPU) or several lanes stride through it and
+    append concurrently (CUDA): a fractured, compressed, jittered pile, float64, to 1e-12."""
+    m = mesh.structured_rectangle(0.01, 0.01, 8, 8)
+    b = wf.ModelBuilder()
+    b.add_body(m, b.add_material(material()), breakable=True)
+    model = b.finalize("cpu", "float64")
+    sol = wf.Solver(model, contact=True)
+    st = model.state()
+    st.joint_state.assign(np.full(model.n_joints, 2, np.int32))  # every joint broken: a fragment pile
+    X = model.host["X"]
+    rng = np.random.default_rng(5)
+    st.set_displacement(np.stack([-2e-4 * X[:, 0], -2e-4 * X[:, 1]], 1) + rng.uniform(-2e-6, 2e-6, X.shape))
+    sol.step(st, 3)  # detection, and the vertex-only couples armed where apart
+    c = sol.contact
+    u0, slip0, work0 = st.u.numpy().copy(), c.slip.numpy().copy(), c.friction_work.numpy().copy()
+    joint_slip0 = c.joint_slip.numpy().copy()
+    runs = []
+    for lanes in (1, 7):
+        st.u.assign(u0)
+        c.slip.assign(slip0)
+        c.joint_slip.assign(joint_slip0)
+        c.friction_work.assign(work0)
+        st.f_contact.zero_()
+        c._lanes = lanes
+        c.launch(st)
+        n_touch = int(c.touch_count.numpy()[0])
+        runs.append((st.f_contact.numpy().copy(), c.slip.numpy().copy(), c.friction_dissipation(),
+                     np.sort(c.touching.numpy()[:n_touch])))
+    count = c.bp.n_couples
+    (f1, s1, w1, t1), (f7, s7, w7, t7) = runs
+    assert 0 < len(t1) < count, f"{len(t1)} of {count} couples need integrals: the screen would not be exercised"
+    assert np.array_equal(t1, t7) and len(np.unique(t7)) == len(t7), "the lanes listed other couples"
+    scale = np.abs(f1).max()
+    assert scale > 0.0 and w1 > work0.sum()
+    np.testing.assert_allclose(f7, f1, rtol=0, atol=1e-12 * scale)
+    np.testing.assert_allclose(s7[:count], s1[:count], rtol=1e-12, atol=0)
+    assert w7 == pytest.approx(w1, rel=1e-12)

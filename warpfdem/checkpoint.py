@@ -191,7 +191,7 @@ def load(path, solver, state) -> dict:
             bp._broken = np.array(z["bp.broken"]) if info["has_broken"] else None
             bp.generation = int(info["generation"])
             bp._changed()  # launch sizes and the couple array may differ: recapture
-            c._size_launch()  # the contact_forces launch, from the restored count
+            c._size_launch()  # the couple-force launches, from the restored count
         extra = json.loads(str(z["extra"][()]))
     solver.invalidate_graphs()
     return extra

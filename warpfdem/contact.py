@@ -373,13 +373,14 @@ class BroadPhase:
 
 # ------------------------------------------------------------------- contact forces
 
-#: fewest threads of the fast contact_forces launch on CUDA (see Contact._size_launch)
+#: fewest threads of the fast couple-force launches on CUDA (see Contact._size_launch)
 CONTACT_MIN_LANES = 1024
 
 
 def contact_lanes(n_couples: int, capacity: int, cuda: bool) -> int:
-    """Threads of the fast contact_forces launch: on CUDA the listed count rounded up to a
-    power of two (at least CONTACT_MIN_LANES, at most the list's capacity); 1 on the CPU."""
+    """Threads of the fast couple-force launches (screen_couples, touching_couples): on CUDA the
+    listed count rounded up to a power of two (at least CONTACT_MIN_LANES, at most the list's
+    capacity); 1 on the CPU."""
     if not cuda:
         return 1
     n = max(int(n_couples), CONTACT_MIN_LANES)
@@ -490,7 +491,7 @@ class Contact:
                                             dtype=wp.types.vector(3, model.scalar))
             self.corner_vertex = wp.array(corner_vertices(model), dtype=wp.vec3i)
             self.flags = wp.zeros(1, dtype=wp.vec4d)  # plan_chunk's packed read
-        # threads of the contact_forces launch: one per list slot until the first detection
+        # threads of the couple-force launches: one per list slot until the first detection
         # sizes it (_size_launch); correct for any count, since the kernel strides
         self._lanes = self.bp.capacity if model.device.is_cuda else 1
         self._alloc_history()
@@ -500,6 +501,9 @@ class Contact:
         n = self.bp.capacity
         with wp.ScopedDevice(self.model.device):
             self.slip = wp.zeros(n, dtype=self.model.scalar)
+            # the fast mode's couples that need force integrals this step (screen_couples)
+            self.touching = wp.zeros(n, dtype=wp.int32)
+            self.touch_count = wp.zeros(1, dtype=wp.int32)
             self.keys = wp.zeros(2 * n, dtype=wp.int64)
             self.order = wp.zeros(2 * n, dtype=wp.int32)
             self.sorted_slip = wp.zeros(n, dtype=self.model.scalar)
@@ -524,12 +528,14 @@ class Contact:
         if self.deterministic:
             self._launch_fixed_order(state)
             return
-        lanes = self._lanes
-        wp.launch(self.k.contact_forces, lanes, device=self.model.device, inputs=[
-            self.model.X, state.u, state.v, self.model.tri_nodes, self.model.tri_material, self.model.tri_rigid,
-            self.table, self.bp.couple_list, self.bp.count, self.slip, self.corner_vertex,
-            self.model.tri_edge_joint, state.joint_state, self.model.scalar(self.solver.dt),
-            state.f_contact, self.friction_work, lanes])
+        m, lanes, dt = self.model, self._lanes, self.model.scalar(self.solver.dt)
+        self.touch_count.zero_()
+        wp.launch(self.k.screen_couples, lanes, device=m.device, inputs=[
+            m.X, state.u, m.tri_nodes, self.bp.couple_list, self.bp.count, self.slip, self.corner_vertex,
+            m.tri_edge_joint, state.joint_state, self.touching, self.touch_count, lanes])
+        wp.launch(self.k.touching_couples, lanes, device=m.device, inputs=[
+            m.X, state.u, state.v, m.tri_nodes, m.tri_material, m.tri_rigid, self.table, self.bp.couple_list,
+            self.touching, self.touch_count, self.slip, dt, state.f_contact, self.friction_work, lanes])
         if self.model.n_joints:
             wp.launch(self.k.joint_contact, self.model.n_joints, device=self.model.device, inputs=[
                 self.model.X, state.u, state.v, self.model.tri_nodes, self.joint_edges, state.joint_state,
@@ -656,7 +662,7 @@ class Contact:
             self._build_node_lists()
 
     def _size_launch(self):
-        """Threads of the fast contact_forces launch, after a detection (the count changes only there).
+        """Threads of the fast couple-force launches, after a detection (the count changes only there).
 
         CUDA: the listed count rounded up to a power of two (one thread per couple, and a
         graph re-capture only when the bucket changes) rather than the list's capacity

@@ -17,7 +17,8 @@ of the repeats):
       the one counter read) and `Contact._redetect` (the Solver's re-detection: sort the
       couples' slip history by key, detect, carry the history over);
   (b) the per-step contact launch `Contact.launch` (Verlet travel check, one thread per
-      listed couple in `contact_forces`, one per broken joint in `joint_contact`), many
+      listed couple in `screen_couples`, the overlapping ones' force integrals in
+      `touching_couples`, one thread per broken joint in `joint_contact`), many
       launches per repeat (on CUDA replayed from one captured graph of GRAPH_LAUNCHES
       launches, as the Solver's step graph does), with each of its kernels also timed alone.
 Results are reported per active triangle: constant time per triangle = linear growth.
@@ -43,7 +44,7 @@ import warp as wp
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import benchtools  # noqa: E402
-from benchtools import device_description, kernel_breakdown, kernel_name, per_launch, sync, time_once  # noqa: E402
+from benchtools import contact_hooks, device_description, kernel_breakdown, kernel_name, per_launch, sync, time_once  # noqa: E402,E501
 
 wp.config.log_level = wp.LOG_WARNING
 wp.config.quiet = True
@@ -115,9 +116,8 @@ def timed(fn, device, repeats):
     return float(np.median(samples)), samples
 
 
-#: the kernels of Contact.launch; joint_contact's key also contains "contact_forces" (its
-#: factory's name), so it is matched first
-CONTACT_KERNELS = ("node_travel", "joint_contact", "contact_forces")
+#: the kernels of Contact.launch (matched by name within their keys)
+CONTACT_KERNELS = ("node_travel", "joint_contact", "screen_couples", "touching_couples")
 
 
 def bench_size(n_target, device, precision, scene, args):
@@ -151,7 +151,9 @@ def bench_size(n_target, device, precision, scene, args):
     state.f_contact.zero_()
     t_launch, n_launch, s_launch = per_launch(lambda: contact.launch(state), device, GRAPH_LAUNCHES,
                                               args.target_seconds, reps)
-    breakdown = kernel_breakdown(lambda: contact.launch(state), device, GRAPH_LAUNCHES, args.target_seconds / 2, reps)
+    before, prologue = contact_hooks(contact, state)
+    breakdown = kernel_breakdown(lambda: contact.launch(state), device, GRAPH_LAUNCHES, args.target_seconds / 2, reps,
+                                 (contact.slip, contact.joint_slip), before, prologue)
     for b in breakdown:
         b["kernel"] = kernel_name(b["kernel"], CONTACT_KERNELS)
     state.f_contact.zero_()
@@ -190,14 +192,15 @@ def markdown(doc):
              "by ~1 % of h; `soup`: separate triangles, same jitter",
              "- detect = `BroadPhase.detect` (bounds, hash-grid build, query, counter read); redetect = "
              "`Contact._redetect` (history sort + detect + history restore); launch = `Contact.launch` "
-             "(travel check + `contact_forces` over the couple list + `joint_contact` over the joints)"
+             "(travel check + `screen_couples` over the couple list + `touching_couples` over the overlapping "
+             "ones + `joint_contact` over the joints)"
              + (f", replayed from a CUDA graph of {GRAPH_LAUNCHES} launches" if doc["device_kind"] == "cuda" else ""),
              "- medians of the repeats with a device synchronize around each; ns/tri = time / active triangles "
              "(constant = linear growth); kernel columns: each of launch's kernels alone", "",
              "| precision | scene | active tri | joints | couples | couples/tri | in contact | detect [ms] | "
-             "ns/tri | redetect [ms] | ns/tri | launch [us] | ns/tri | node_travel [us] | contact_forces [us] | "
-             "joint_contact [us] |",
-             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+             "ns/tri | redetect [ms] | ns/tri | launch [us] | ns/tri | node_travel [us] | screen_couples [us] | "
+             "touching_couples [us] | joint_contact [us] |",
+             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in doc["runs"]:
         bd = {b["kernel"]: b for b in r["breakdown"]}
 
@@ -210,7 +213,7 @@ def markdown(doc):
             f"{1e3 * r['detect']['seconds']:.3g} | {r['detect']['ns_per_active']:.3g} | "
             f"{1e3 * r['redetect']['seconds']:.3g} | {r['redetect']['ns_per_active']:.3g} | "
             f"{1e6 * r['launch']['seconds']:.4g} | {r['launch']['ns_per_active']:.3g} | "
-            f"{k('node_travel')} | {k('contact_forces')} | {k('joint_contact')} |")
+            f"{k('node_travel')} | {k('screen_couples')} | {k('touching_couples')} | {k('joint_contact')} |")
     checks = [r for r in doc["runs"] if r.get("brute_force_match") is not None]
     if checks:
         lines += ["", "Couple lists checked against the O(N^2) brute force: " + ", ".join(

@@ -70,8 +70,9 @@ WIDTH = HEIGHT = 1.0  # [m]
 # ----------------------------------------------------------------------------- kernels
 
 
-STEP_KERNELS = ("joint_forces", "split_step", "advance_clock", "node_travel", "joint_contact", "contact_forces")
-CONTACT_KERNELS = ("node_travel", "joint_contact", "contact_forces")
+STEP_KERNELS = ("joint_forces", "split_step", "advance_clock", "node_travel", "joint_contact", "screen_couples",
+                "touching_couples")
+CONTACT_KERNELS = ("node_travel", "joint_contact", "screen_couples", "touching_couples")
 SCENES = ("intact", "fractured")
 SHAPES = ("square", "disc")
 
@@ -309,7 +310,7 @@ def markdown(doc):
              "(one CUDA graph of 50 launches, replayed, on CUDA)", "",
              "- scene fractured: the same mesh with every joint broken and contact on (every triangle a "
              "free fragment in the broad phase), pre-compressed and the top pushed down; the step time "
-             "includes the re-detections between chunks; contact = node_travel + contact_forces + joint_contact",
+             "includes the re-detections between chunks; contact = node_travel + screen_couples + touching_couples + joint_contact",
              "",
              "| precision | scene, shape | triangles | joints | steps timed | step [us] | spread | tri-steps/s | ns/tri-step | "
              "ref [us] | ref tri-steps/s | ratio | joint_forces [us] | split_step [us] | contact [us] | couples | broken |",

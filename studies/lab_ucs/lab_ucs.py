@@ -51,8 +51,8 @@ def overrides(args):
     return over
 
 
-KERNELS = ("joint_forces", "apply_loads", "node_travel", "joint_contact", "contact_forces", "corner_forces",
-           "split_step", "shared_node_step", "advance_clock")
+KERNELS = ("joint_forces", "apply_loads", "node_travel", "joint_contact", "screen_couples", "touching_couples",
+           "corner_forces", "split_step", "shared_node_step", "advance_clock")
 
 
 def step_breakdown(cfg, dev, steps):
