@@ -12,8 +12,8 @@
 #   cp -r studies/gpu_round.sh .gpu_meshes/* .gpu_run/                # /.gpu_run/ in .git/info/exclude
 # Then one `run` per wheel part (carry [".gpu/pN"], `bash .gpu/pN/take.sh`), the last one as
 #   bash .gpu/p2/take.sh && bash .gpu_run/gpu_round.sh 560 [PARTS]   (carry [".gpu/p2", ".gpu_run"])
-# PARTS: a comma list of bench, bench6, frac6, lab, notw, small, tests, batch, det, stab, stab2, contact, se
-# (default: all but bench6, frac6 and stab2, the short forms of bench and stab).
+# PARTS: a comma list of bench, bench6, disc6, frac6, lab, notw, small, tests, batch, det, stab, stab2, contact, se
+# (default: all but bench6, disc6, frac6 and stab2: short forms and the float32 disc rows).
 # Results come back as $OUT/results.tgz (+ log.txt); unpack into the studies' results/ folders.
 set -u
 D=${1:-560}  # seconds: every step is cut to what is left of this
@@ -33,6 +33,8 @@ if want bench; then el "== bench_core"
   timeout $(cap 60) python3 studies/bench_core/bench_core.py --device cuda --scene intact --shape square,disc --precision float64 --sizes 1e6 --repeats 3 --out $R/bench >>$L 2>&1; fi
 if want bench6; then el "== bench_core, 1e6 triangles, float32 (the targets' size)"
   timeout $(cap 60) python3 studies/bench_core/bench_core.py --device cuda --scene intact,fractured --sizes 1e6 --repeats 3 --out $R/bench >>$L 2>&1; fi
+if want disc6; then el "== bench_core, disc (BD) shape, 1e6 triangles, float32, intact and fractured"
+  timeout $(cap 80) python3 studies/bench_core/bench_core.py --device cuda --scene intact,fractured --shape disc --sizes 1e6 --repeats 3 --out $R/bench >>$L 2>&1; fi
 if want frac6; then el "== bench_core, fractured, 1e6 triangles, float32"
   timeout $(cap 60) python3 studies/bench_core/bench_core.py --device cuda --scene fractured --sizes 1e6 --repeats 3 --out $R/bench >>$L 2>&1; fi
 if want notw; then el "== bench_core without work accounting (what track_work costs)"
