@@ -32,10 +32,15 @@ UNARMED_TEST = 0.5e30  # slip above this: unarmed (a real slip is a few element 
 FRICTION_SLOTS = 1024
 
 
-def make_contact_forces(scalar):
+def make_contact_forces(scalar, fast_math=False):
+    """Contact-force kernels for one float type. fast_math: compile the fast mode's kernels
+    (contact_forces, screen_couples, touching_couples, joint_contact) with approximate
+    division and square root and denormals flushed (CUDA; float32 only is affected there).
+    The deterministic mode's kernels never are."""
     S = scalar
     V = wp.types.vector(2, S)
     geo = make_contact_geometry(S)
+    fast = {"fast_math": bool(fast_math)}
 
     @wp.func
     def pair_constants(table: wp.array2d(dtype=S), mi: int, mj: int, rigid_i: int, rigid_j: int):
@@ -293,7 +298,48 @@ def make_contact_forces(scalar):
         parts[first + 4] = f4
         parts[first + 5] = f5
 
-    @wp.kernel(enable_backward=False, module="unique")
+    @wp.kernel(enable_backward=False, module="unique", module_options=fast)
+    def contact_forces(
+        X: wp.array(dtype=V),
+        u: wp.array(dtype=V),
+        v: wp.array(dtype=V),
+        tri_nodes: wp.array(dtype=wp.vec3i),
+        tri_material: wp.array(dtype=wp.int32),
+        tri_rigid: wp.array(dtype=wp.int32),
+        table: wp.array2d(dtype=S),
+        couples: wp.array(dtype=wp.vec2i),
+        count: wp.array(dtype=wp.int32),
+        slip: wp.array(dtype=S),
+        corner_vertex: wp.array(dtype=wp.vec3i),
+        tri_edge_joint: wp.array(dtype=wp.int32),
+        joint_state: wp.array(dtype=wp.int32),
+        dt: S,
+        f_contact: wp.array(dtype=V),
+        friction_work: wp.array(dtype=wp.float64),
+        lanes: int,
+    ):
+        """Normal and friction forces of every couple of the broad phase, added into f_contact,
+        in one pass (screen_couples + touching_couples fused: fewer steps in each lane's chain of
+        dependent loads, so the better choice for short lists and on the CPU).
+
+        Launched over `lanes` threads (Contact._size_launch) that stride through the listed
+        couples; each lane adds its couples' friction work [J/m] into its slot of
+        friction_work once, at the end.
+        """
+        lane = wp.tid()
+        work_sum = wp.float64(0.0)
+        for c in range(lane, wp.min(count[0], couples.shape[0]), lanes):
+            ij = couples[c]
+            apply, f0, f1, f2, f3, f4, f5, s, work = listed_couple(
+                X, u, v, tri_nodes, tri_material, tri_rigid, table, ij, slip[c], corner_vertex, tri_edge_joint,
+                joint_state, dt)
+            slip[c] = s
+            if apply != 0:
+                add_forces(f_contact, tri_nodes[ij[0]], tri_nodes[ij[1]], f0, f1, f2, f3, f4, f5)
+                work_sum += work
+        add_work(friction_work, lane, work_sum)
+
+    @wp.kernel(enable_backward=False, module="unique", module_options=fast)
     def screen_couples(
         X: wp.array(dtype=V),
         u: wp.array(dtype=V),
@@ -314,8 +360,9 @@ def make_contact_forces(scalar):
 
         Split from touching_couples so a warp of the integrals has every lane busy: in a
         compressed fragment pile about 4 in 10 listed couples overlap, mixed through the
-        list. Launched over `lanes` threads (Contact._size_launch) that stride through the
-        list; on the CPU one lane keeps the list's order.
+        list (Contact uses the split for long lists on CUDA, contact_forces otherwise).
+        Launched over `lanes` threads (Contact._size_launch) that stride through the list;
+        one lane keeps the list's order.
         """
         for c in range(wp.tid(), wp.min(count[0], couples.shape[0]), lanes):
             touch, s = screen_couple(X, u, tri_nodes, couples[c], slip[c], corner_vertex, tri_edge_joint, joint_state)
@@ -326,7 +373,7 @@ def make_contact_forces(scalar):
             else:
                 slip[c] = s
 
-    @wp.kernel(enable_backward=False, module="unique")
+    @wp.kernel(enable_backward=False, module="unique", module_options=fast)
     def touching_couples(
         X: wp.array(dtype=V),
         u: wp.array(dtype=V),
@@ -360,7 +407,7 @@ def make_contact_forces(scalar):
                 work_sum += work
         add_work(friction_work, lane, work_sum)
 
-    @wp.kernel(enable_backward=False, module="unique")
+    @wp.kernel(enable_backward=False, module="unique", module_options=fast)
     def joint_contact(
         X: wp.array(dtype=V),
         u: wp.array(dtype=V),
@@ -421,8 +468,7 @@ def make_contact_forces(scalar):
         parts: wp.array(dtype=V),
         friction_parts: wp.array(dtype=wp.float64),
     ):
-        """screen_couples + touching_couples with each couple's nodal forces [N/m] and friction work [J/m] in
-        its own slots (every listed couple, in one kernel)."""
+        """contact_forces with each couple's nodal forces [N/m] and friction work [J/m] in its own slots."""
         c = wp.tid()
         if c >= count[0]:
             friction_parts[c] = wp.float64(0.0)
@@ -597,7 +643,8 @@ def make_contact_forces(scalar):
                 s = old_slip[lo]
         slip[c] = s
 
-    return types.SimpleNamespace(screen_couples=screen_couples, touching_couples=touching_couples,
+    return types.SimpleNamespace(contact_forces=contact_forces, screen_couples=screen_couples,
+                                 touching_couples=touching_couples,
                                  joint_contact=joint_contact, couple_keys=couple_keys,
                                  gather_history=gather_history, restore_history=restore_history,
                                  contact_parts=contact_parts, joint_parts=joint_parts, contact_entries=contact_entries,

@@ -132,13 +132,19 @@ def test_contact_launch_sizes():
     assert contact_lanes(10, 191_400, True) == 1024 and contact_lanes(10, 500, True) == 500
     assert contact_lanes(0, 0, True) == 1
     assert contact_lanes(6_483_904, 8_104_880, False) == 1
+    from warpfdem.contact import SPLIT_MIN_COUPLES, split_contact
+
+    assert split_contact(6_483_904, True) and not split_contact(3_000, True)  # the 1e6 bench, the lab UCS
+    assert split_contact(SPLIT_MIN_COUPLES, True) and not split_contact(SPLIT_MIN_COUPLES - 1, True)
+    assert not split_contact(6_483_904, False)  # the CPU: always the fused pass
 
 
 def test_screened_couples_strided_equal_one_lane():
-    """The fast mode's two couple kernels (screen_couples lists the couples that need force
-    integrals, touching_couples computes them) give the same forces, slips and friction work
-    whether one lane walks the list in order (the CPU) or several lanes stride through it and
-    append concurrently (CUDA): a fractured, compressed, jittered pile, float64, to 1e-12."""
+    """The fast mode's split couple kernels (screen_couples lists the couples that need force
+    integrals, touching_couples computes them; CUDA's choice for long lists) with several lanes
+    striding through the list and appending concurrently give the forces, slips and friction
+    work of the fused pass (contact_forces) walked in order by one lane: a fractured,
+    compressed, jittered pile, float64, to 1e-12. One lane lists the same couples."""
     m = mesh.structured_rectangle(0.01, 0.01, 8, 8)
     b = wf.ModelBuilder()
     b.add_body(m, b.add_material(material()), breakable=True)
@@ -154,19 +160,19 @@ def test_screened_couples_strided_equal_one_lane():
     u0, slip0, work0 = st.u.numpy().copy(), c.slip.numpy().copy(), c.friction_work.numpy().copy()
     joint_slip0 = c.joint_slip.numpy().copy()
     runs = []
-    for lanes in (1, 7):
+    for split, lanes in ((False, 1), (True, 7), (True, 1)):
         st.u.assign(u0)
         c.slip.assign(slip0)
         c.joint_slip.assign(joint_slip0)
         c.friction_work.assign(work0)
         st.f_contact.zero_()
-        c._lanes = lanes
+        c._split, c._lanes = split, lanes
         c.launch(st)
         n_touch = int(c.touch_count.numpy()[0])
         runs.append((st.f_contact.numpy().copy(), c.slip.numpy().copy(), c.friction_dissipation(),
                      np.sort(c.touching.numpy()[:n_touch])))
     count = c.bp.n_couples
-    (f1, s1, w1, t1), (f7, s7, w7, t7) = runs
+    (f1, s1, w1, _), (f7, s7, w7, t7), (_, _, _, t1) = runs
     assert 0 < len(t1) < count, f"{len(t1)} of {count} couples need integrals: the screen would not be exercised"
     assert np.array_equal(t1, t7) and len(np.unique(t7)) == len(t7), "the lanes listed other couples"
     scale = np.abs(f1).max()

@@ -386,11 +386,24 @@ def contact_lanes(n_couples: int, capacity: int, cuda: bool) -> int:
     n = max(int(n_couples), CONTACT_MIN_LANES)
     return min(1 << (n - 1).bit_length(), max(int(capacity), 1))
 
+#: listed couples from which the fast mode on CUDA screens the list first and integrates only
+#: the overlapping couples (screen_couples + touching_couples) instead of one fused pass
+#: (contact_forces). H100: at 6.5e6 couples 1.43 ms against 2.77 ms fused; at the lab-scale
+#: UCS's ~3 000 couples 16.7 us against 10.1 us (there one lane's chain of dependent loads and
+#: divisions is the time, and the split adds a second one).
+SPLIT_MIN_COUPLES = 1 << 16
+
+
+def split_contact(n_couples: int, cuda: bool) -> bool:
+    """Whether the fast couple forces run as screen + integrals (True) or fused (False)."""
+    return bool(cuda) and int(n_couples) >= SPLIT_MIN_COUPLES
+
+
 @functools.lru_cache(maxsize=None)
-def contact_force_kernels(scalar):
+def contact_force_kernels(scalar, fast_math=False):
     from warpfdem.kernels.contact_forces import make_contact_forces
 
-    return make_contact_forces(scalar)
+    return make_contact_forces(scalar, fast_math)
 
 
 def contact_table(model) -> np.ndarray:
@@ -479,7 +492,10 @@ class Contact:
         self.lanes = 256 if model.device.is_cuda else 1
         self._lists_stale = True
         self.bp = BroadPhase(model, buffer=buffer, capacity=capacity, solver=solver)
-        self.k = contact_force_kernels(model.scalar)
+        # CUDA: the fast mode's kernels with fast math (approximate division and square root in
+        # float32: H100, 1e6 fractured triangles, the integrals 22 % faster); the CPU keeps IEEE
+        # arithmetic, where the fast mode equals the deterministic one bit for bit
+        self.k = contact_force_kernels(model.scalar, model.device.is_cuda)
         self.max_normal_penalty = float(contact_table(model)[:, 0].max())
         with wp.ScopedDevice(model.device):
             self.table = wp.array(contact_table(model), dtype=model.scalar)
@@ -494,6 +510,7 @@ class Contact:
         # threads of the couple-force launches: one per list slot until the first detection
         # sizes it (_size_launch); correct for any count, since the kernel strides
         self._lanes = self.bp.capacity if model.device.is_cuda else 1
+        self._split = False  # screen + integrals instead of the fused pass (_size_launch)
         self._alloc_history()
         self._history_capacity = self.bp.capacity
 
@@ -529,6 +546,22 @@ class Contact:
             self._launch_fixed_order(state)
             return
         m, lanes, dt = self.model, self._lanes, self.model.scalar(self.solver.dt)
+        if not self._split:
+            wp.launch(self.k.contact_forces, lanes, device=m.device, inputs=[
+                m.X, state.u, state.v, m.tri_nodes, m.tri_material, m.tri_rigid, self.table, self.bp.couple_list,
+                self.bp.count, self.slip, self.corner_vertex, m.tri_edge_joint, state.joint_state, dt,
+                state.f_contact, self.friction_work, lanes])
+        else:
+            self._launch_split(state, lanes, dt)
+        if m.n_joints:
+            wp.launch(self.k.joint_contact, m.n_joints, device=m.device, inputs=[
+                m.X, state.u, state.v, m.tri_nodes, self.joint_edges, state.joint_state, self.joint_constants,
+                self.joint_slip, dt, state.f_contact, self.friction_work])
+
+    def _launch_split(self, state, lanes, dt):
+        """The listed couples' forces as screen_couples (which couples need integrals) then
+        touching_couples (their integrals), for long lists on CUDA (split_contact)."""
+        m = self.model
         self.touch_count.zero_()
         wp.launch(self.k.screen_couples, lanes, device=m.device, inputs=[
             m.X, state.u, m.tri_nodes, self.bp.couple_list, self.bp.count, self.slip, self.corner_vertex,
@@ -536,11 +569,6 @@ class Contact:
         wp.launch(self.k.touching_couples, lanes, device=m.device, inputs=[
             m.X, state.u, state.v, m.tri_nodes, m.tri_material, m.tri_rigid, self.table, self.bp.couple_list,
             self.touching, self.touch_count, self.slip, dt, state.f_contact, self.friction_work, lanes])
-        if self.model.n_joints:
-            wp.launch(self.k.joint_contact, self.model.n_joints, device=self.model.device, inputs=[
-                self.model.X, state.u, state.v, self.model.tri_nodes, self.joint_edges, state.joint_state,
-                self.joint_constants, self.joint_slip, self.model.scalar(self.solver.dt),
-                state.f_contact, self.friction_work])
 
     def _launch_fixed_order(self, state):
         """Deterministic mode: forces and friction work into slots, then fixed-order sums."""
@@ -670,11 +698,13 @@ class Contact:
         One thread per couple: striding fewer threads through 6.5e6 couples was 40 % slower
         on the H100. The kernel strides all the same, so fewer threads than couples stay
         correct. CPU: one thread walks the list in order (the same sums as one thread per
-        couple).
+        couple). Also chooses the split or the fused pass (split_contact).
         """
-        lanes = contact_lanes(self.bp.n_couples, self.bp.capacity, self.model.device.is_cuda)
-        if lanes != self._lanes:
-            self._lanes = lanes
+        cuda = self.model.device.is_cuda
+        lanes = contact_lanes(self.bp.n_couples, self.bp.capacity, cuda)
+        split = split_contact(self.bp.n_couples, cuda)
+        if lanes != self._lanes or split != self._split:
+            self._lanes, self._split = lanes, split
             if self.solver is not None:
                 self.solver.invalidate_graphs()
 
