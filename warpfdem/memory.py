@@ -20,6 +20,8 @@ import re
 
 import numpy as np
 
+from warpfdem.kernels.contact_forces import FRICTION_SLOTS
+
 from .errors import ConfigError, DeviceMemoryError
 
 ENV_LIMIT = "WARPFDEM_MEMORY_LIMIT"
@@ -84,11 +86,12 @@ def breakdown(scene, precision: str = "float32", contact: bool = True, capacity:
         cap = COUPLES_PER_TRIANGLE * m if capacity is None else int(capacity)
         dim = int(min(1024, max(4, math.ceil(math.sqrt(max(m, 1))))))
         cont = (m * (i4 + 3 * i4 + i4 + 3 * s + s + 3 * i4)  # tri_group, nbr_tri, active, points, radius, corner_vertex
+                + one(m) * 4 * s  # boxes (the split screen)
                 + one(n) * (i4 + v)  # active_nodes, u_ref
-                + cap * (2 * i4 + s + 2 * i8 + 2 * i4 + s)  # couples, slip, keys, order, sorted_slip
+                + cap * (2 * i4 + s + 2 * i8 + 2 * i4 + s + i4)  # couples, slip, keys, order, sorted_slip, touching
                 + 2 * dim * dim * i4 + 2 * 2 * (3 * one(m) // 2) * i4  # hash grid cells, points
                 + one(nj) * (s + 4 * i4 + 3 * s)  # joint_slip, joint_edges, joint_constants
-                + c["n_materials"] * 3 * s + 64)
+                + c["n_materials"] * 3 * s + FRICTION_SLOTS * 8 + 64)  # friction_work
         if sort_couples:  # the sorted copy of the couple list (deterministic mode on CUDA)
             cont += cap * (2 * i8 + 2 * i4 + 2 * i4)  # new_keys, new_order, sorted_couples
         if deterministic:  # fixed-order sums: per-slot parts and per-node slot lists
