@@ -317,6 +317,17 @@ def make_contact_forces(scalar, fast_math=False):
         return touching_couple(X, u, v, tri_nodes, tri_material, tri_rigid, table, ij, s, dt)
 
     @wp.func
+    def apply_couple(f_contact: wp.array(dtype=V), slip: wp.array(dtype=S), c: int, a: wp.vec3i, b: wp.vec3i,
+                     apply: int, f0: V, f1: V, f2: V, f3: V, f4: V, f5: V, s: S, work: wp.float64):
+        """Store listed couple c's new slip [m] and, where it applies, scatter its nodal forces
+        [N/m] (atomics); returns its friction work [J/m] (0 where it does not apply)."""
+        slip[c] = s
+        if apply != 0:
+            add_forces(f_contact, a, b, f0, f1, f2, f3, f4, f5)
+            return work
+        return wp.float64(0.0)
+
+    @wp.func
     def store_parts(
         parts: wp.array(dtype=V), first: int, f0: V, f1: V, f2: V, f3: V, f4: V, f5: V,
     ):
@@ -362,10 +373,8 @@ def make_contact_forces(scalar, fast_math=False):
             apply, f0, f1, f2, f3, f4, f5, s, work = listed_couple(
                 X, u, v, tri_nodes, tri_material, tri_rigid, table, ij, slip[c], corner_vertex, tri_edge_joint,
                 joint_state, dt)
-            slip[c] = s
-            if apply != 0:
-                add_forces(f_contact, tri_nodes[ij[0]], tri_nodes[ij[1]], f0, f1, f2, f3, f4, f5)
-                work_sum += work
+            work_sum += apply_couple(f_contact, slip, c, tri_nodes[ij[0]], tri_nodes[ij[1]], apply, f0, f1, f2, f3,
+                                     f4, f5, s, work)
         add_work(friction_work, lane, work_sum)
 
     @wp.kernel(enable_backward=False, module="unique", module_options=fast)
@@ -447,10 +456,8 @@ def make_contact_forces(scalar, fast_math=False):
             ij = couples[c]
             apply, f0, f1, f2, f3, f4, f5, s, work = touching_couple(
                 X, u, v, tri_nodes, tri_material, tri_rigid, table, ij, slip[c], dt)
-            slip[c] = s
-            if apply != 0:
-                add_forces(f_contact, tri_nodes[ij[0]], tri_nodes[ij[1]], f0, f1, f2, f3, f4, f5)
-                work_sum += work
+            work_sum += apply_couple(f_contact, slip, c, tri_nodes[ij[0]], tri_nodes[ij[1]], apply, f0, f1, f2, f3,
+                                     f4, f5, s, work)
         add_work(friction_work, lane, work_sum)
 
     @wp.kernel(enable_backward=False, module="unique", module_options=fast)
