@@ -41,11 +41,6 @@ def make_contact_forces(scalar, fast_math=False):
     V = wp.types.vector(2, S)
     geo = make_contact_geometry(S)
     fast = {"fast_math": bool(fast_math)}
-    V4 = wp.types.vector(4, S)
-    # a box's padding, relative to its largest coordinate: 4 ulp covers the rounding of X + u
-    # (the exact test, boxes_apart, works relative to one corner), so no overlapping couple is
-    # screened out; a couple the padding lets through costs its integrals and gets no force
-    box_pad = 4.0 * (1.1920929e-07 if S == wp.float32 else 2.220446049250313e-16)
 
     @wp.func
     def pair_constants(table: wp.array2d(dtype=S), mi: int, mj: int, rigid_i: int, rigid_j: int):
@@ -273,25 +268,6 @@ def make_contact_forces(scalar, fast_math=False):
         return int(1), s
 
     @wp.func
-    def screen_boxed(
-        X: wp.array(dtype=V), u: wp.array(dtype=V), tri_nodes: wp.array(dtype=wp.vec3i), boxes: wp.array(dtype=V4),
-        ij: wp.vec2i, slip: S, corner_vertex: wp.array(dtype=wp.vec3i), tri_edge_joint: wp.array(dtype=wp.int32),
-        joint_state: wp.array(dtype=wp.int32),
-    ):
-        """screen_couple with the bounding-box test on the triangles' padded boxes of this step
-        (triangle_boxes): 2 box reads per couple instead of 6 nodes' X and u."""
-        active, s = arm_state(ij[0], ij[1], slip, corner_vertex, tri_edge_joint, joint_state)
-        if active == 0:
-            return int(0), s
-        if active == 2:
-            return int(0), unarmed_slip(X, u, tri_nodes, ij, slip)
-        bi = boxes[ij[0]]
-        bj = boxes[ij[1]]
-        if bi[0] > bj[2] or bi[2] < bj[0] or bi[1] > bj[3] or bi[3] < bj[1]:
-            return int(0), S(0.0)
-        return int(1), s
-
-    @wp.func
     def touching_couple(
         X: wp.array(dtype=V), u: wp.array(dtype=V), v: wp.array(dtype=V), tri_nodes: wp.array(dtype=wp.vec3i),
         tri_material: wp.array(dtype=wp.int32), tri_rigid: wp.array(dtype=wp.int32), table: wp.array2d(dtype=S),
@@ -378,26 +354,10 @@ def make_contact_forces(scalar, fast_math=False):
         add_work(friction_work, lane, work_sum)
 
     @wp.kernel(enable_backward=False, module="unique", module_options=fast)
-    def triangle_boxes(X: wp.array(dtype=V), u: wp.array(dtype=V), tri_nodes: wp.array(dtype=wp.vec3i),
-                       boxes: wp.array(dtype=V4)):
-        """Padded bounding box (x_min, y_min, x_max, y_max) [m] of every triangle in this step's
-        configuration, for screen_couples."""
-        t = wp.tid()
-        nd = tri_nodes[t]
-        p0 = X[nd[0]] + u[nd[0]]
-        p1 = X[nd[1]] + u[nd[1]]
-        p2 = X[nd[2]] + u[nd[2]]
-        lo = wp.min(wp.min(p0, p1), p2)
-        hi = wp.max(wp.max(p0, p1), p2)
-        pad = S(box_pad) * wp.max(wp.max(wp.abs(lo[0]), wp.abs(lo[1])), wp.max(wp.abs(hi[0]), wp.abs(hi[1])))
-        boxes[t] = V4(lo[0] - pad, lo[1] - pad, hi[0] + pad, hi[1] + pad)
-
-    @wp.kernel(enable_backward=False, module="unique", module_options=fast)
     def screen_couples(
         X: wp.array(dtype=V),
         u: wp.array(dtype=V),
         tri_nodes: wp.array(dtype=wp.vec3i),
-        boxes: wp.array(dtype=V4),
         couples: wp.array(dtype=wp.vec2i),
         count: wp.array(dtype=wp.int32),
         slip: wp.array(dtype=S),
@@ -419,8 +379,8 @@ def make_contact_forces(scalar, fast_math=False):
         one lane keeps the list's order.
         """
         for c in range(wp.tid(), wp.min(count[0], couples.shape[0]), lanes):
-            touch, s = screen_boxed(X, u, tri_nodes, boxes, couples[c], slip[c], corner_vertex, tri_edge_joint,
-                                    joint_state)
+            touch, s = screen_couple(X, u, tri_nodes, couples[c], slip[c], corner_vertex, tri_edge_joint,
+                                     joint_state)
             if touch != 0:
                 slot = wp.atomic_add(touch_count, 0, 1)
                 if slot < touching.shape[0]:  # always, unless replayed without the counter's reset
@@ -696,8 +656,7 @@ def make_contact_forces(scalar, fast_math=False):
                 s = old_slip[lo]
         slip[c] = s
 
-    return types.SimpleNamespace(contact_forces=contact_forces, triangle_boxes=triangle_boxes,
-                                 screen_couples=screen_couples,
+    return types.SimpleNamespace(contact_forces=contact_forces, screen_couples=screen_couples,
                                  touching_couples=touching_couples,
                                  joint_contact=joint_contact, couple_keys=couple_keys,
                                  gather_history=gather_history, restore_history=restore_history,

@@ -507,8 +507,6 @@ class Contact:
                                             dtype=wp.types.vector(3, model.scalar))
             self.corner_vertex = wp.array(corner_vertices(model), dtype=wp.vec3i)
             self.flags = wp.zeros(1, dtype=wp.vec4d)  # plan_chunk's packed read
-            # padded bounding box of every triangle, per step, for the split screen
-            self.boxes = wp.zeros(max(model.n_triangles, 1), dtype=wp.types.vector(4, model.scalar))
         # threads of the couple-force launches: one per list slot until the first detection
         # sizes it (_size_launch); correct for any count, since the kernel strides
         self._lanes = self.bp.capacity if model.device.is_cuda else 1
@@ -561,13 +559,12 @@ class Contact:
                 self.joint_slip, dt, state.f_contact, self.friction_work])
 
     def _launch_split(self, state, lanes, dt):
-        """The listed couples' forces as triangle_boxes and screen_couples (which couples need
-        integrals) then touching_couples (their integrals), for long lists on CUDA (split_contact)."""
+        """The listed couples' forces as screen_couples (which couples need integrals) then
+        touching_couples (their integrals), for long lists on CUDA (split_contact)."""
         m = self.model
         self.touch_count.zero_()
-        wp.launch(self.k.triangle_boxes, m.n_triangles, device=m.device, inputs=[m.X, state.u, m.tri_nodes, self.boxes])
         wp.launch(self.k.screen_couples, lanes, device=m.device, inputs=[
-            m.X, state.u, m.tri_nodes, self.boxes, self.bp.couple_list, self.bp.count, self.slip, self.corner_vertex,
+            m.X, state.u, m.tri_nodes, self.bp.couple_list, self.bp.count, self.slip, self.corner_vertex,
             m.tri_edge_joint, state.joint_state, self.touching, self.touch_count, lanes])
         wp.launch(self.k.touching_couples, lanes, device=m.device, inputs=[
             m.X, state.u, state.v, m.tri_nodes, m.tri_material, m.tri_rigid, self.table, self.bp.couple_list,

@@ -86,7 +86,6 @@ def breakdown(scene, precision: str = "float32", contact: bool = True, capacity:
         cap = COUPLES_PER_TRIANGLE * m if capacity is None else int(capacity)
         dim = int(min(1024, max(4, math.ceil(math.sqrt(max(m, 1))))))
         cont = (m * (i4 + 3 * i4 + i4 + 3 * s + s + 3 * i4)  # tri_group, nbr_tri, active, points, radius, corner_vertex
-                + one(m) * 4 * s  # boxes (the split screen)
                 + one(n) * (i4 + v)  # active_nodes, u_ref
                 + cap * (2 * i4 + s + 2 * i8 + 2 * i4 + s + i4)  # couples, slip, keys, order, sorted_slip, touching
                 + 2 * dim * dim * i4 + 2 * 2 * (3 * one(m) // 2) * i4  # hash grid cells, points

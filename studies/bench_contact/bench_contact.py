@@ -17,8 +17,8 @@ of the repeats):
       the one counter read) and `Contact._redetect` (the Solver's re-detection: sort the
       couples' slip history by key, detect, carry the history over);
   (b) the per-step contact launch `Contact.launch` (Verlet travel check, one thread per
-      listed couple in `contact_forces`, or on CUDA for long lists `triangle_boxes` +
-      `screen_couples` and the overlapping ones' force integrals in `touching_couples`; one
+      listed couple in `contact_forces`, or on CUDA for long lists `screen_couples` and the
+      overlapping ones' force integrals in `touching_couples`; one
       thread per broken joint in `joint_contact`), many
       launches per repeat (on CUDA replayed from one captured graph of GRAPH_LAUNCHES
       launches, as the Solver's step graph does), with each of its kernels also timed alone.
@@ -119,8 +119,7 @@ def timed(fn, device, repeats):
 
 #: the kernels of Contact.launch (matched by name within their keys; every key of the contact
 #: factory contains "contact_forces", so that name comes last)
-CONTACT_KERNELS = ("node_travel", "joint_contact", "triangle_boxes", "screen_couples", "touching_couples",
-                   "contact_forces")
+CONTACT_KERNELS = ("node_travel", "joint_contact", "screen_couples", "touching_couples", "contact_forces")
 
 
 def bench_size(n_target, device, precision, scene, args):
@@ -196,15 +195,15 @@ def markdown(doc):
              "- detect = `BroadPhase.detect` (bounds, hash-grid build, query, counter read); redetect = "
              "`Contact._redetect` (history sort + detect + history restore); launch = `Contact.launch` "
              "(travel check; the couples in one pass, `contact_forces`, or on CUDA for long lists "
-             "`triangle_boxes` + `screen_couples` over the list + `touching_couples` over the overlapping ones; "
+             "`screen_couples` over the list + `touching_couples` over the overlapping ones; "
              "`joint_contact` over the joints)"
              + (f", replayed from a CUDA graph of {GRAPH_LAUNCHES} launches" if doc["device_kind"] == "cuda" else ""),
              "- medians of the repeats with a device synchronize around each; ns/tri = time / active triangles "
              "(constant = linear growth); kernel columns: each of launch's kernels alone", "",
              "| precision | scene | active tri | joints | couples | couples/tri | in contact | detect [ms] | "
              "ns/tri | redetect [ms] | ns/tri | launch [us] | ns/tri | node_travel [us] | contact_forces [us] | "
-             "triangle_boxes [us] | screen_couples [us] | touching_couples [us] | joint_contact [us] |",
-             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+             "screen_couples [us] | touching_couples [us] | joint_contact [us] |",
+             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in doc["runs"]:
         bd = {b["kernel"]: b for b in r["breakdown"]}
 
@@ -217,8 +216,8 @@ def markdown(doc):
             f"{1e3 * r['detect']['seconds']:.3g} | {r['detect']['ns_per_active']:.3g} | "
             f"{1e3 * r['redetect']['seconds']:.3g} | {r['redetect']['ns_per_active']:.3g} | "
             f"{1e6 * r['launch']['seconds']:.4g} | {r['launch']['ns_per_active']:.3g} | "
-            f"{k('node_travel')} | {k('contact_forces')} | {k('triangle_boxes')} | {k('screen_couples')} | "
-            f"{k('touching_couples')} | {k('joint_contact')} |")
+            f"{k('node_travel')} | {k('contact_forces')} | {k('screen_couples')} | {k('touching_couples')} | "
+            f"{k('joint_contact')} |")
     checks = [r for r in doc["runs"] if r.get("brute_force_match") is not None]
     if checks:
         lines += ["", "Couple lists checked against the O(N^2) brute force: " + ", ".join(

@@ -71,8 +71,7 @@ WIDTH = HEIGHT = 1.0  # [m]
 
 
 # every kernel key of the contact factory contains "contact_forces": that name comes last
-CONTACT_KERNELS = ("node_travel", "joint_contact", "triangle_boxes", "screen_couples", "touching_couples",
-                   "contact_forces")
+CONTACT_KERNELS = ("node_travel", "joint_contact", "screen_couples", "touching_couples", "contact_forces")
 STEP_KERNELS = ("joint_forces", "split_step", "advance_clock") + CONTACT_KERNELS
 SCENES = ("intact", "fractured")
 SHAPES = ("square", "disc")

@@ -52,8 +52,8 @@ def overrides(args):
 
 
 # every kernel key of the contact factory contains "contact_forces": that name comes last
-KERNELS = ("joint_forces", "apply_loads", "node_travel", "joint_contact", "triangle_boxes", "screen_couples",
-           "touching_couples", "corner_forces", "split_step", "shared_node_step", "advance_clock", "contact_forces")
+KERNELS = ("joint_forces", "apply_loads", "node_travel", "joint_contact", "screen_couples", "touching_couples",
+           "corner_forces", "split_step", "shared_node_step", "advance_clock", "contact_forces")
 
 
 def step_breakdown(cfg, dev, steps):
