@@ -388,10 +388,12 @@ def contact_lanes(n_couples: int, capacity: int, cuda: bool) -> int:
 
 #: listed couples from which the fast mode on CUDA screens the list first and integrates only
 #: the overlapping couples (screen_couples + touching_couples) instead of one fused pass
-#: (contact_forces). H100: at 6.5e6 couples 1.43 ms against 2.77 ms fused; at the lab-scale
-#: UCS's ~3 000 couples 16.7 us against 10.1 us (there one lane's chain of dependent loads and
+#: (contact_forces). H100, fractured bench scenes (studies/bench_core/split_vs_fused.py): 6.5e6
+#: couples 1.43 ms split against 2.77 ms fused, 6.5e5 couples 242 us against 260 us, 1.9e5
+#: couples 87.6 us against 88.0 us, 6.4e4 couples 44.4 us against 37.7 us; the lab-scale UCS's
+#: ~3 000 couples 16.7 us against 10.1 us (there one lane's chain of dependent loads and
 #: divisions is the time, and the split adds a second one).
-SPLIT_MIN_COUPLES = 1 << 16
+SPLIT_MIN_COUPLES = 1 << 18
 
 
 def split_contact(n_couples: int, cuda: bool) -> bool:
