@@ -378,13 +378,14 @@ CONTACT_MIN_LANES = 1024
 
 
 def contact_lanes(n_couples: int, capacity: int, cuda: bool) -> int:
-    """Threads of the fast couple-force launches (screen_couples, touching_couples): on CUDA the
-    listed count rounded up to a power of two (at least CONTACT_MIN_LANES, at most the list's
-    capacity); 1 on the CPU."""
+    """Threads of the fast couple-force launches (contact_forces, or screen_couples and
+    touching_couples): on CUDA the listed count rounded up to a power of two (at least
+    CONTACT_MIN_LANES, at most the list's capacity); 1 on the CPU."""
     if not cuda:
         return 1
     n = max(int(n_couples), CONTACT_MIN_LANES)
     return min(1 << (n - 1).bit_length(), max(int(capacity), 1))
+
 
 #: listed couples from which the fast mode on CUDA screens the list first and integrates only
 #: the overlapping couples (screen_couples + touching_couples) instead of one fused pass
