@@ -103,14 +103,6 @@ def make_contact_forces(scalar, fast_math=False):
         """Contact of triangles a and b: (touching, the 6 nodal forces [N/m] on a0 a1 a2 b0 b1 b2,
         the new slip [m], the friction work of this step [J/m])."""
         xa0, xa1, xa2, xb1, xb2 = relative_corners(X, u, a, b)
-        return corner_couple(xa0, xa1, xa2, xb1, xb2, v, a, b, pn, pt, mu, slip, dt)
-
-    @wp.func
-    def corner_couple(
-        xa0: V, xa1: V, xa2: V, xb1: V, xb2: V, v: wp.array(dtype=V), a: wp.vec3i, b: wp.vec3i,
-        pn: S, pt: S, mu: S, slip: S, dt: S,
-    ):
-        """couple_parts from the corners relative to b0 (relative_corners)."""
         zero = V(S(0.0), S(0.0))
         fa0, fa1, fa2, fb0, fb1, fb2 = geo.pair_forces(xa0, xa1, xa2, zero, xb1, xb2, pn)
         N = fa0 + fa1 + fa2
@@ -295,8 +287,9 @@ def make_contact_forces(scalar, fast_math=False):
     @wp.func
     def apply_couple(f_contact: wp.array(dtype=V), slip: wp.array(dtype=S), c: int, a: wp.vec3i, b: wp.vec3i,
                      apply: int, f0: V, f1: V, f2: V, f3: V, f4: V, f5: V, s: S, work: wp.float64):
-        """Store listed couple c's new slip [m] and, where it applies, scatter its nodal forces
-        [N/m] (atomics); returns its friction work [J/m] (0 where it does not apply)."""
+        """Store couple c's new slip [m] (a listed couple, or a broken joint's faces) and, where it
+        applies, scatter its nodal forces [N/m] (atomics); returns its friction work [J/m] (0
+        where it does not apply)."""
         slip[c] = s
         if apply != 0:
             add_forces(f_contact, a, b, f0, f1, f2, f3, f4, f5)
@@ -449,10 +442,8 @@ def make_contact_forces(scalar, fast_math=False):
         a = tri_nodes[e[0]]
         b = tri_nodes[e[2]]
         touching, f0, f1, f2, f3, f4, f5, trial, work = couple_parts(X, u, v, a, b, c[0], c[1], c[2], slip[j], dt)
-        slip[j] = trial
-        if touching != 0:
-            add_forces(f_contact, a, b, f0, f1, f2, f3, f4, f5)
-            add_work(friction_work, j, work)
+        add_work(friction_work, j, apply_couple(f_contact, slip, j, a, b, touching, f0, f1, f2, f3, f4, f5, trial,
+                                                work))
 
     # --- deterministic mode: every contribution to its own slot, then fixed-order sums ----------
     # A couple c writes its 6 nodal forces to parts[6c .. 6c+5] and its friction work to
