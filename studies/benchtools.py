@@ -78,13 +78,15 @@ def per_launch(launch, device, unit, target, repeats):
     return measure(lambda k: [launch() for _ in range(k)], 1, device, target, repeats)
 
 
-def kernel_breakdown(record, device, unit, target, repeats, saved=(), before=None, prologue=None):
+def kernel_breakdown(record, device, unit, target, repeats, saved=(), before=None, prologue=None, replace=None):
     """Each kernel launched by record() timed alone (per_launch), on the state it finds.
 
     saved: arrays restored after each kernel's timing (the kernels advance the state);
     before(kernel key): called before a kernel is timed; prologue(kernel key): None, or a
-    function run before each of that kernel's timed launches (inside the timing). Returns
-    a list of dict(kernel (its key), dim, us_per_launch, launches, share).
+    function run before each of that kernel's timed launches (inside the timing);
+    replace(kernel): the kernel to time in its place (the same arguments; e.g. compiled with
+    other options). Returns a list of dict(kernel (the recorded key), dim, us_per_launch,
+    launches, share).
     """
     calls = record_launches(record)
     saved = [(a, wp.clone(a)) for a in saved]
@@ -93,11 +95,12 @@ def kernel_breakdown(record, device, unit, target, repeats, saved=(), before=Non
         if before is not None:
             before(c["kernel"].key)
         pre = prologue(c["kernel"].key) if prologue is not None else None
+        kernel = replace(c["kernel"]) if replace is not None else c["kernel"]
 
-        def launch(c=c, pre=pre):
+        def launch(c=c, pre=pre, kernel=kernel):
             if pre is not None:
                 pre()
-            wp.launch(c["kernel"], dim=c["dim"], inputs=c["inputs"], outputs=c["outputs"], device=c["device"],
+            wp.launch(kernel, dim=c["dim"], inputs=c["inputs"], outputs=c["outputs"], device=c["device"],
                       block_dim=c["block_dim"])
         t_k, n_k, _ = per_launch(launch, device, unit, target, repeats)
         breakdown.append(dict(kernel=c["kernel"].key, dim=int(c["dim"]), us_per_launch=t_k * 1e6,

@@ -121,9 +121,9 @@ def test_block_sticks_on_incline_below_friction_angle(device):
 
 
 def test_contact_launch_sizes():
-    """contact_forces' launch on CUDA: the count rounded up to a power of two, between 1024 and the
-    capacity (the H100 cases: 6.5e6 couples in a list of 8.1e6, ~3000 in 191 400); the CPU walks
-    the list with one thread."""
+    """The couple-force launch on CUDA: the count rounded up to a power of two, between 1024 and
+    the capacity (the H100 cases: 6.5e6 couples in a list of 8.1e6, ~3000 in 191 400); the CPU
+    walks the list with one thread. The split pass from SPLIT_MIN_COUPLES on CUDA only."""
     from warpfdem.contact import contact_lanes
 
     assert contact_lanes(6_483_904, 8_104_880, True) == 8_104_880

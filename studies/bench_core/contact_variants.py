@@ -37,30 +37,20 @@ def main(size, out):
         solver.step(state)
     wp.synchronize()
     c = solver.contact
-    calls = [x for x in bt.record_launches(lambda: c.launch(state)) if "node_travel" not in x["kernel"].key]
     before, prologue = bt.contact_hooks(c, state)
-    saved = [(a, wp.clone(a)) for a in (c.slip, c.joint_slip, state.f_contact, c.friction_work, c.touching,
-                                          c.touch_count)]
+    saved = (c.slip, c.joint_slip, state.f_contact, c.friction_work, c.touching, c.touch_count)
     doc = dict(bt.provenance(dev), n_triangles=model.n_triangles, couples=c.bp.n_couples, lanes=c._lanes,
                variants=[])
     for name, opts in VARIANTS:
-        row = dict(variant=name)
-        for call in calls:
-            base = call["kernel"]
+        def replace(base, name=name, opts=opts):
             short = bt.kernel_name(base.key, NAMES)
-            k = base if name == "default" else wp.kernel(enable_backward=False, module="unique",
-                                                          name=f"{short}_{name}", **opts)(base.func)
-            before(base.key)
-            pre = prologue(base.key)
-
-            def launch(k=k, call=call, pre=pre):
-                if pre is not None:
-                    pre()
-                wp.launch(k, dim=call["dim"], inputs=call["inputs"], device=call["device"])
-            t, _, _ = bt.per_launch(launch, dev, 10, 0.3, 3)
-            row[short + "_us"] = round(t * 1e6, 1)
-            for a, b in saved:
-                wp.copy(a, b)
+            if name == "default" or short not in NAMES:
+                return base
+            return wp.kernel(enable_backward=False, module="unique", name=f"{short}_{name}", **opts)(base.func)
+        breakdown = bt.kernel_breakdown(lambda: c.launch(state), dev, 10, 0.3, 3, saved, before, prologue, replace)
+        row = dict(variant=name)
+        row.update({bt.kernel_name(b["kernel"], NAMES) + "_us": round(b["us_per_launch"], 1) for b in breakdown
+                    if bt.kernel_name(b["kernel"], NAMES) in NAMES})
         doc["variants"].append(row)
         print(row, flush=True)
     with open(out, "w") as f:
