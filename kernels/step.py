@@ -17,6 +17,7 @@ instead of per triangle; on the CPU a block is one thread, so the slot is the tr
 
 import types
 
+import numpy as np
 import warp as wp
 
 from .cst import MAT_DENSITY, MAT_LAMBDA, MAT_MU, MAT_VISCOSITY, make_cst
@@ -55,6 +56,7 @@ def make_step(scalar):
     V = wp.types.vector(2, S)
     V4 = wp.types.vector(4, S)
     cst = make_cst(S)
+    largest = float(np.finfo(np.float32 if S == wp.float32 else np.float64).max)
 
     @wp.func
     def amplitude(prog: wp.array(dtype=wp.vec2d), p: int, t: wp.float64):
@@ -141,8 +143,17 @@ def make_step(scalar):
             status[2] = where
 
     @wp.func
+    def finite(x: S):
+        """wp.isfinite by a comparison: NaN compares false, inf exceeds the largest finite value.
+
+        On the CPU wp.isfinite is a call into the C library, and the registers it clobbers
+        made the four checks per node a third of split_step's time there.
+        """
+        return wp.abs(x) <= S(largest)
+
+    @wp.func
     def check_node(status: wp.array(dtype=wp.int32), un: V, vn: V, dt: S, h: S, step: int, where: int):
-        if not (wp.isfinite(un[0]) and wp.isfinite(un[1]) and wp.isfinite(vn[0]) and wp.isfinite(vn[1])):
+        if not (finite(un[0]) and finite(un[1]) and finite(vn[0]) and finite(vn[1])):
             flag_blowup(status, STATUS_NONFINITE, step, where)
         elif wp.dot(vn, vn) * (dt * dt) > S(0.25) * (h * h):  # |v| dt > h/2, without a sqrt
             # a node crossing half its element in one step: the integration is unstable

@@ -98,6 +98,20 @@ def test_forced_unstable_step_stops_with_blowup_error(device):
     assert "step" in str(err) and "stable limit" in str(err)
 
 
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_non_finite_node_is_reported_as_such(device, bad):
+    """A NaN or infinite velocity on one node: the next step's check names a non-finite state (not a runaway)."""
+    model = build(mesh.rectangle(0.01, 0.01, 0.002, seed=5), device=device)
+    sol = wf.Solver(model)
+    st = model.state()
+    v = np.zeros((model.n_nodes, 2))
+    v[model.n_nodes // 2, 1] = bad
+    st.set_velocity(v)
+    sol.step(st, 1)
+    with pytest.raises(wf.BlowUpError, match="non-finite displacement or velocity"):
+        sol.check(st)
+
+
 def test_safety_margin(device):
     """The sliver case compressed to ~10 % strain stays stable at DEFAULT_SAFETY and at 1.0 x the bound.
 
