@@ -17,7 +17,25 @@ JP_G1 = 3  # G_I [J/m^2]
 JP_G2 = 4  # G_II [J/m^2]
 JP_PENALTY = 5  # p_f [Pa]
 JP_SOFTENING = 6  # k in o_t = G/(k f_t): 0.386307 (energy-exact) or 1/3 (Y-Geo)
-JP_COLUMNS = 7
+# Derived columns (filled by the builder in float64): the law's constants that do not depend
+# on the joint's current length h, so the kernel divides once per joint (1/h), not six times.
+JP_OP_PER_H = 7  # 2 f_t/p_f: o_p = h * this [-]
+JP_INV_OP_H = 8  # p_f/(2 f_t): 1/o_p = this / h [-]
+JP_INV_OT = 9  # k f_t/G_I = 1/o_t [1/m]
+JP_SP_PER_FS_H = 10  # 2/p_f: s_p = h f_s * this [1/Pa]
+JP_INV_G2K = 11  # k/G_II: 1/s_t = f_s * this [m/J]
+JP_COLUMNS = 12
+
+
+def derived_joint_columns(row):
+    """Fill the derived columns of one property row (a float64 array of JP_COLUMNS) in place."""
+    ft, pf, k = row[JP_TENSILE], row[JP_PENALTY], row[JP_SOFTENING]
+    row[JP_OP_PER_H] = 2.0 * ft / pf
+    row[JP_INV_OP_H] = pf / (2.0 * ft)
+    row[JP_INV_OT] = k * ft / row[JP_G1]
+    row[JP_SP_PER_FS_H] = 2.0 / pf
+    row[JP_INV_G2K] = k / row[JP_G2]
+    return row
 
 # Joint states (int32): intact, or broken by mode.
 JOINT_INTACT = 0
@@ -36,6 +54,7 @@ def make_joints(scalar):
     S = scalar
     V = wp.types.vector(2, S)
     V3 = wp.types.vector(3, S)
+    JC = wp.types.vector(JP_COLUMNS, S)  # one row of the joint-property table
     ab = EM_A + EM_B
     exp_coef = (EM_A + EM_C * EM_B) / (ab * (1.0 - ab))
     pre = (ab - 1.0) / ab
@@ -51,38 +70,43 @@ def make_joints(scalar):
         )
 
     @wp.func
-    def strengths(o: S, h: S, ft: S, coh: S, tanphi: S, pf: S):
-        """Shear strength f_s [Pa] (Mohr-Coulomb on the penalty normal stress) and limits o_p, s_p [m]."""
-        fs = coh
-        if o < S(0.0):
-            fs = coh - (pf / h) * o * tanphi
-        return fs, S(2.0) * h * ft / pf, S(2.0) * h * fs / pf
-
-    @wp.func
     def hardening_branch(x: S):
         """Pre-peak shape 2x - x^2 for 0 <= x <= 1, then 1."""
         xc = wp.min(x, S(1.0))
         return S(2.0) * xc - xc * xc
 
     @wp.func
-    def point_constants(h: S, ft: S, g1: S, g2: S, pf: S, ksoft: S):
-        """Per-joint constants shared by its three points (divisions done once per joint).
-
-        Returns (k_n = p_f/h [Pa/m], o_p [m], 1/o_p [1/m], 1/o_t [1/m], 2h/p_f [m/Pa],
-        k_soft/G_II [m/J]): o_t = G_I/(k f_t) and s_t = G_II/(k f_s), so with f_s known per
-        point, (|s| - s_p)/s_t = (|s| - s_p) f_s k/G_II needs no division.
-        """
-        kn = pf / h
-        op = S(2.0) * ft / kn
-        return kn, op, S(1.0) / op, ksoft * ft / g1, S(2.0) / kn, ksoft / g2
+    def joint_constants(props: wp.array2d(dtype=S), p: int):
+        """Property row p (columns JP_*) as one vector."""
+        c = JC()
+        for k in range(JP_COLUMNS):
+            c[k] = props[p, k]
+        return c
 
     @wp.func
-    def point_traction(o: S, s: S, Dprev: S, ft: S, coh: S, tanphi: S,
-                       kn: S, op: S, inv_op: S, inv_ot: S, sp_per_fs: S, inv_g2k: S):
-        """traction() with the per-joint constants of point_constants()."""
-        fs = coh
+    def length_constants(h: S, inv_h: S, c: JC):
+        """The law's constants that scale with the joint length h [m] (1/h given: no division).
+
+        Returns (k_n = p_f/h [Pa/m], o_p = 2 h f_t/p_f [m], 1/o_p [1/m], s_p/f_s = 2h/p_f [m/Pa]).
+        """
+        return c[JP_PENALTY] * inv_h, h * c[JP_OP_PER_H], inv_h * c[JP_INV_OP_H], h * c[JP_SP_PER_FS_H]
+
+    @wp.func
+    def point_traction(o: S, s: S, Dprev: S, c: JC, kn: S, op: S, inv_op: S, sp_per_fs: S):
+        """Normal and shear traction [Pa] at one integration point.
+
+        o: opening [m] (> 0 separates), s: slip [m], Dprev: largest damage reached so far;
+        c: the property row, (kn, op, inv_op, sp_per_fs) its length_constants. With
+        o_t = G_I/(k f_t) and s_t = G_II/(k f_s), (o - o_p)/o_t = (o - o_p) JP_INV_OT and
+        (|s| - s_p)/s_t = (|s| - s_p) f_s JP_INV_G2K. Returns (sigma, tau, Dmax, a, b) with
+        a, b the Mode I and Mode II damage components of the current state.
+        """
+        ft = c[JP_TENSILE]
+        inv_ot = c[JP_INV_OT]
+        inv_g2k = c[JP_INV_G2K]
+        fs = c[JP_COHESION]
         if o < S(0.0):
-            fs = coh - kn * o * tanphi
+            fs = fs - kn * o * c[JP_TAN_PHI]
         sp = fs * sp_per_fs
         sabs = wp.abs(s)
         a = wp.max((o - op) * inv_ot, S(0.0))
@@ -113,37 +137,37 @@ def make_joints(scalar):
         return sigma, tau, Dmax, a, b
 
     @wp.func
-    def traction(o: S, s: S, h: S, Dprev: S, ft: S, coh: S, tanphi: S, g1: S, g2: S, pf: S, ksoft: S):
-        """Normal and shear traction [Pa] at one integration point.
-
-        o: opening [m] (> 0 separates), s: slip [m], h: joint length [m],
-        Dprev: largest damage reached so far. Returns (sigma, tau, Dmax, a, b) with a, b
-        the Mode I and Mode II damage components of the current state.
-        """
-        kn, op, inv_op, inv_ot, sp_per_fs, inv_g2k = point_constants(h, ft, g1, g2, pf, ksoft)
-        return point_traction(o, s, Dprev, ft, coh, tanphi, kn, op, inv_op, inv_ot, sp_per_fs, inv_g2k)
+    def traction(o: S, s: S, h: S, Dprev: S, c: JC):
+        """point_traction() of a joint of length h [m] with property row c."""
+        kn, op, inv_op, sp_per_fs = length_constants(h, S(1.0) / h, c)
+        return point_traction(o, s, Dprev, c, kn, op, inv_op, sp_per_fs)
 
     @wp.func
-    def stored_energy(o: S, s: S, h: S, Dmax: S, ft: S, coh: S, tanphi: S, g1: S, g2: S, pf: S, ksoft: S):
+    def stored_energy(o: S, s: S, h: S, Dmax: S, c: JC):
         """Recoverable energy per joint length [J/m^2] at one point (float64).
 
         Never damaged: the integral of the reversible pre-peak curve; damaged: the
         triangle under the secant (unloading returns along it to the origin).
         Compression is the penalty spring 1/2 (p_f/h) o^2.
         """
+        kn, op, inv_op, sp_per_fs = length_constants(h, S(1.0) / h, c)
         e = wp.float64(0.0)
         if o < S(0.0):
-            e = wp.float64(0.5) * wp.float64(pf / h) * wp.float64(o) * wp.float64(o)
+            e = wp.float64(0.5) * wp.float64(kn) * wp.float64(o) * wp.float64(o)
         sabs = wp.abs(s)
         if Dmax <= S(0.0):
-            fs, op, sp = strengths(o, h, ft, coh, tanphi, pf)
+            ft = c[JP_TENSILE]
+            fs = c[JP_COHESION]
+            if o < S(0.0):
+                fs = fs - kn * o * c[JP_TAN_PHI]
+            sp = fs * sp_per_fs
             if o > S(0.0):
-                x = wp.float64(o / op)
+                x = wp.float64(o * inv_op)
                 e = wp.float64(ft) * wp.float64(op) * (x * x - x * x * x / wp.float64(3.0))
             y = wp.float64(sabs / sp)
             e = e + wp.float64(fs) * wp.float64(sp) * (y * y - y * y * y / wp.float64(3.0))
         else:
-            sigma, tau, Dm, a, b = traction(o, s, h, Dmax, ft, coh, tanphi, g1, g2, pf, ksoft)
+            sigma, tau, Dm, a, b = point_traction(o, s, Dmax, c, kn, op, inv_op, sp_per_fs)
             if o > S(0.0):
                 e = wp.float64(0.5) * wp.float64(sigma) * wp.float64(o)
             e = e + wp.float64(0.5) * wp.float64(tau) * wp.float64(s)
@@ -151,7 +175,7 @@ def make_joints(scalar):
 
     @wp.func
     def joint_frame(e_ref: V, u0: V, u1: V, u2: V, u3: V):
-        """Length h [m], tangent t, normal n (into A), and end separations d1, d2 = x_A - x_B [m].
+        """Length h [m], 1/h, tangent t, normal n (into A), and end separations d1, d2 = x_A - x_B [m].
 
         e_ref = X1 - X0: the joint's reference edge [m]. Node pairs coincide in the reference
         configuration (X3 = X0, X2 = X1, checked by the builder), so separations are
@@ -159,25 +183,30 @@ def make_joints(scalar):
         """
         e = e_ref + S(0.5) * ((u1 + u2) - (u0 + u3))
         h = wp.length(e)
-        t = e / h
+        inv_h = S(1.0) / h
+        t = e * inv_h
         n = V(-t[1], t[0])
-        return h, t, n, u0 - u3, u1 - u2
+        return h, inv_h, t, n, u0 - u3, u1 - u2
 
     @wp.func
-    def joint_kinematics(joint_edge: wp.array(dtype=V), u: wp.array(dtype=V), nd: wp.vec4i, j: int):
-        return joint_frame(joint_edge[j], u[nd[0]], u[nd[1]], u[nd[2]], u[nd[3]])
+    def next_corner(i: int):
+        """The node after split node i round its triangle (triangle t owns nodes 3t, 3t + 1, 3t + 2)."""
+        if i % 3 == 2:
+            return i - 2
+        return i + 1
 
     @wp.func
-    def joint_constants(props: wp.array2d(dtype=S), p: int):
-        """(f_t, c, tan phi_i, G_I, G_II, p_f, softening factor) of property row p."""
-        return (props[p, JP_TENSILE], props[p, JP_COHESION], props[p, JP_TAN_PHI], props[p, JP_G1],
-                props[p, JP_G2], props[p, JP_PENALTY], props[p, JP_SOFTENING])
+    def joint_kinematics(joint_edge: wp.array(dtype=V), u: wp.array(dtype=V), ends: wp.vec2i, j: int):
+        """joint_frame() of joint j from its ends (i0, i2): i1 and i3 follow them round their triangles."""
+        i0 = ends[0]
+        i2 = ends[1]
+        return joint_frame(joint_edge[j], u[i0], u[next_corner(i0)], u[i2], u[next_corner(i2)])
 
     @wp.kernel(enable_backward=False, module="unique")
     def joint_forces(
         joint_edge: wp.array(dtype=V),
         u: wp.array(dtype=V),
-        joint_nodes: wp.array(dtype=wp.vec4i),
+        joint_ends: wp.array(dtype=wp.vec2i),
         joint_prop: wp.array(dtype=wp.int32),
         props: wp.array2d(dtype=S),
         damage: wp.array(dtype=V3),
@@ -188,6 +217,9 @@ def make_joints(scalar):
     ):
         """Cohesive forces of every intact joint; breakage.
 
+        joint_ends[j] = (i0, i2): the first node of each side's edge (model.joint_ends: 8 bytes
+        per joint instead of the 16 of all four nodes, a joint's largest read).
+
         joint_force[2j], joint_force[2j + 1]: the forces [N/m] on nodes i0, i1 of side A; side
         B's nodes i3, i2 take their negatives (split_step reads them so), which halves the
         bytes written per joint.
@@ -195,17 +227,14 @@ def make_joints(scalar):
         j = wp.tid()
         if joint_state[j] != JOINT_INTACT:
             return
-        h, t, n, d1, d2 = joint_kinematics(joint_edge, u, joint_nodes[j], j)
+        h, inv_h, t, n, d1, d2 = joint_kinematics(joint_edge, u, joint_ends[j], j)
         dm = S(0.5) * (d1 + d2)
-        ft, coh, tanphi, g1, g2, pf, ks = joint_constants(props, joint_prop[j])
+        c = joint_constants(props, joint_prop[j])
         Dp = damage[j]
-        kn, op, inv_op, inv_ot, sp_fs, inv_g2k = point_constants(h, ft, g1, g2, pf, ks)
-        sg1, ta1, D1, a1, b1 = point_traction(wp.dot(d1, n), wp.dot(d1, t), Dp[0], ft, coh, tanphi,
-                                              kn, op, inv_op, inv_ot, sp_fs, inv_g2k)
-        sgm, tam, Dm, am, bm = point_traction(wp.dot(dm, n), wp.dot(dm, t), Dp[1], ft, coh, tanphi,
-                                              kn, op, inv_op, inv_ot, sp_fs, inv_g2k)
-        sg2, ta2, D2, a2, b2 = point_traction(wp.dot(d2, n), wp.dot(d2, t), Dp[2], ft, coh, tanphi,
-                                              kn, op, inv_op, inv_ot, sp_fs, inv_g2k)
+        kn, op, inv_op, sp_fs = length_constants(h, inv_h, c)
+        sg1, ta1, D1, a1, b1 = point_traction(wp.dot(d1, n), wp.dot(d1, t), Dp[0], c, kn, op, inv_op, sp_fs)
+        sgm, tam, Dm, am, bm = point_traction(wp.dot(dm, n), wp.dot(dm, t), Dp[1], c, kn, op, inv_op, sp_fs)
+        sg2, ta2, D2, a2, b2 = point_traction(wp.dot(d2, n), wp.dot(d2, t), Dp[2], c, kn, op, inv_op, sp_fs)
         if D1 != Dp[0] or Dm != Dp[1] or D2 != Dp[2]:  # most joints are undamaged: skip the store
             damage[j] = V3(D1, Dm, D2)
         nbroken = int(0)
@@ -247,7 +276,7 @@ def make_joints(scalar):
     def joint_energy(
         joint_edge: wp.array(dtype=V),
         u: wp.array(dtype=V),
-        joint_nodes: wp.array(dtype=wp.vec4i),
+        joint_ends: wp.array(dtype=wp.vec2i),
         joint_prop: wp.array(dtype=wp.int32),
         props: wp.array2d(dtype=S),
         damage: wp.array(dtype=V3),
@@ -259,13 +288,13 @@ def make_joints(scalar):
         energy[j] = wp.float64(0.0)
         if joint_state[j] != JOINT_INTACT:
             return
-        h, t, n, d1, d2 = joint_kinematics(joint_edge, u, joint_nodes[j], j)
+        h, inv_h, t, n, d1, d2 = joint_kinematics(joint_edge, u, joint_ends[j], j)
         dm = S(0.5) * (d1 + d2)
-        ft, coh, tanphi, g1, g2, pf, ks = joint_constants(props, joint_prop[j])
+        c = joint_constants(props, joint_prop[j])
         D = damage[j]
-        e1 = stored_energy(wp.dot(d1, n), wp.dot(d1, t), h, D[0], ft, coh, tanphi, g1, g2, pf, ks)
-        em = stored_energy(wp.dot(dm, n), wp.dot(dm, t), h, D[1], ft, coh, tanphi, g1, g2, pf, ks)
-        e2 = stored_energy(wp.dot(d2, n), wp.dot(d2, t), h, D[2], ft, coh, tanphi, g1, g2, pf, ks)
+        e1 = stored_energy(wp.dot(d1, n), wp.dot(d1, t), h, D[0], c)
+        em = stored_energy(wp.dot(dm, n), wp.dot(dm, t), h, D[1], c)
+        e2 = stored_energy(wp.dot(d2, n), wp.dot(d2, t), h, D[2], c)
         energy[j] = wp.float64(h) * (e1 + wp.float64(4.0) * em + e2) / wp.float64(6.0)
 
     return types.SimpleNamespace(

@@ -23,6 +23,7 @@ import warp as wp
 
 from warpfdem.kernels.contact_broad import make_broad_phase
 from warpfdem.kernels.contact_forces import FRICTION_SLOTS
+from warpfdem.kernels.joints import JP_PENALTY
 
 from .errors import ConfigError
 from .model import KIND_SPLIT
@@ -443,7 +444,7 @@ def joint_face_constants(model) -> np.ndarray:
     area = h["tri_area"]
     alt_a = 2.0 * area[je[:, 0]] / L
     alt_b = 2.0 * area[je[:, 2]] / L
-    pf = h["joint_props"][h["joint_prop"], 5]
+    pf = h["joint_props"][h["joint_prop"], JP_PENALTY]
     pn = pf / (3.0 * L * (1.0 / alt_a + 1.0 / alt_b))
     table = contact_table(model)
     ma, mb = h["tri_material"][je[:, 0]], h["tri_material"][je[:, 2]]

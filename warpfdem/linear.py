@@ -14,6 +14,8 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from warpfdem.kernels.joints import JP_PENALTY
+
 from .timestep import element_matrices
 
 
@@ -29,7 +31,7 @@ def stiffness(model) -> sp.csr_matrix:
     vals = K_e.reshape(-1)
     jn = host["joint_nodes"]
     if len(jn):
-        pf = host["joint_props"][host["joint_prop"], 5]
+        pf = host["joint_props"][host["joint_prop"], JP_PENALTY]
         # d = T u with d1 = u0 - u3, d2 = u1 - u2 (per component); K_j = T^T W T
         T = np.array([[1, 0, 0, -1], [0, 1, -1, 0]], float)
         W = np.array([[2, 1], [1, 2]], float) / 6.0

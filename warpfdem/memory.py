@@ -21,6 +21,7 @@ import re
 import numpy as np
 
 from warpfdem.kernels.contact_forces import FRICTION_SLOTS
+from warpfdem.kernels.joints import JP_COLUMNS
 
 from .errors import ConfigError, DeviceMemoryError
 
@@ -72,11 +73,11 @@ def breakdown(scene, precision: str = "float32", contact: bool = True, capacity:
     model = (n * (v + s + i4 + v + i4)  # X, mass, node_bc, node_bc_vel, node_bc_prog
              + m * (3 * i4 + i4 + i4)  # tri_nodes, tri_material, tri_rigid
              + ns * (i4 + i4 + 3 * i4)  # tri_material_split, tri_flags, tri_edge_joint
-             + nj * (4 * i4 + i4 + v)  # joint_nodes, joint_prop, joint_edge
+             + nj * (2 * i4 + i4 + v)  # joint_ends, joint_prop, joint_edge
              + nc * (3 * i4 + i4 + 3 * i4)  # cont_tri, cont_mat, corners
              + nsh * (i4 + i4 + 2 * s) + i4  # shared_nodes, corner_start, shared_mass, shared_h
              + nl * (2 * i4 + i4 + v + i4)  # load_nodes, load_kind, load_value, load_prog
-             + c["n_materials"] * 8 * s + one(c["n_joint_props"]) * 7 * s + c["n_programs"] * 16)
+             + c["n_materials"] * 8 * s + one(c["n_joint_props"]) * JP_COLUMNS * s + c["n_programs"] * 16)
     state = (5 * n * v  # u, v, f_ext, f_contact, reaction
              + one(2 * nj) * v + one(nj) * (3 * s + i4 + s)  # joint_force, damage, joint_state, mode_ratio
              + one(ns + nsh) * 32 + 64)  # work (vec4d per slot), clock, status, flags

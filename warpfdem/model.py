@@ -23,6 +23,7 @@ from .mesh import TriMesh
 from warpfdem.kernels.cst import MAT_COLUMNS, MAT_DENSITY, MAT_LAMBDA, MAT_MU, MAT_VISCOSITY
 from warpfdem.kernels.joints import (
     JP_COLUMNS, JP_COHESION, JP_G1, JP_G2, JP_PENALTY, JP_SOFTENING, JP_TAN_PHI, JP_TENSILE,
+    derived_joint_columns,
 )
 from warpfdem.kernels.step import BC_X, BC_Y, LOAD_NODAL, LOAD_PRESSURE, LOAD_TRACTION, TRI_HAS_BC, TRI_HAS_LOAD
 
@@ -278,6 +279,7 @@ def _assemble(b: ModelBuilder) -> dict:
         jp[k, JP_G2] = p.mode2_energy
         jp[k, JP_PENALTY] = p.penalty
         jp[k, JP_SOFTENING] = p.softening_factor
+        derived_joint_columns(jp[k])
     joint_nodes = jt[:, :4].astype(np.int32)
     if len(jt):
         if not (np.allclose(X[joint_nodes[:, 0]], X[joint_nodes[:, 3]], rtol=0, atol=0)
@@ -446,10 +448,11 @@ class Model:
             self.tri_flags = a(host["tri_flags"], wp.int32)
             self.tri_edge_joint = a(host["tri_edge_joint"], wp.int32)
             self.mat = a(host["mat"], S)
-            self.joint_nodes = a(host["joint_nodes"], wp.vec4i)
+            # (i0, i2) of each joint: i1, i3 are the next nodes round triangles A, B (split layout)
+            self.joint_ends = a(np.ascontiguousarray(host["joint_nodes"][:, [0, 2]]), wp.vec2i)
             self.joint_edge = a(host["joint_edge"].reshape(-1, 2), V)  # reference edge X1 - X0 [m]
             self.joint_prop = a(host["joint_prop"], wp.int32)
-            self.joint_props = a(host["joint_props"].reshape(-1, 7) if len(host["joint_props"]) else np.zeros((1, 7)), S)
+            self.joint_props = a(host["joint_props"].reshape(-1, JP_COLUMNS) if len(host["joint_props"]) else np.zeros((1, JP_COLUMNS)), S)
             self.cont_tri = a(host["cont_tri"], wp.vec3i)
             self.cont_mat = a(host["cont_mat"], wp.int32)
             self.shared_nodes = a(host["shared_nodes"], wp.int32)

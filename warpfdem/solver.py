@@ -110,7 +110,7 @@ class Solver:
         dev = m.device
         if m.n_joints:
             wp.launch(k.joints.joint_forces, m.n_joints, device=dev, inputs=[
-                m.joint_edge, st.u, m.joint_nodes, m.joint_prop, m.joint_props, st.damage, st.joint_state,
+                m.joint_edge, st.u, m.joint_ends, m.joint_prop, m.joint_props, st.damage, st.joint_state,
                 st.mode_ratio, st.joint_force, st.joint_broke])
         if m.n_loads:
             apply_loads = k.step.apply_loads_deterministic if self.deterministic else k.step.apply_loads
@@ -308,7 +308,7 @@ class Solver:
         if m.n_joints:
             ej = sc["joint_energy"]
             wp.launch(self.k.joints.joint_energy, m.n_joints, device=dev, inputs=[
-                m.joint_edge, u_mid, m.joint_nodes, m.joint_prop, m.joint_props, state.damage, state.joint_state, ej])
+                m.joint_edge, u_mid, m.joint_ends, m.joint_prop, m.joint_props, state.damage, state.joint_state, ej])
             wp.utils.array_sum(ej[: m.n_joints], out=sums[2:3])
         kinetic, elastic, joint = (float(x) for x in sums.numpy())
         return {"kinetic": kinetic, "elastic": elastic, "joint_elastic": joint}

@@ -16,6 +16,7 @@ from __future__ import annotations
 import numpy as np
 
 from warpfdem.kernels.cst import MAT_LAMBDA, MAT_MU, MAT_VISCOSITY
+from warpfdem.kernels.joints import JP_PENALTY
 
 #: Default fraction of the critical step (see tests/test_stability.py for how it was chosen).
 DEFAULT_SAFETY = 0.8
@@ -68,7 +69,7 @@ def critical_time_step(host: dict, contact_penalty: float = 0.0, chunk: int = 20
         np.add.at(rc, dofs.reshape(-1), np.abs(C).sum(2).reshape(-1))
     jn = host["joint_nodes"]
     if len(jn):
-        pf = host["joint_props"][host["joint_prop"], 5]
+        pf = host["joint_props"][host["joint_prop"], JP_PENALTY]
         for k in range(4):
             np.add.at(rk, 2 * jn[:, k], pf)
             np.add.at(rk, 2 * jn[:, k] + 1, pf)

@@ -257,9 +257,9 @@ def bench_size(n_target, device, precision, args, scene="intact", shape="square"
     # few BC triangles.
     split_bytes = n_split * (3 * (2 + 4 + 4) * sb + 3 * 4 + 8 + (64 / (SPLIT_BLOCK if cuda else 1) if args.track_work else 0)) \
         + nj * 2 * 2 * sb
-    # joint_forces: state, nodes, prop; reference edge, u of 4 nodes, damage read (written only
-    # where it grows), 2 forces written
-    joint_bytes = nj * ((2 + 8 + 3 + 4) * sb + 24)
+    # joint_forces: state, the 2 edge ends (i0, i2), prop; reference edge, u of 4 nodes, damage
+    # read (written only where it grows), 2 forces written
+    joint_bytes = nj * ((2 + 8 + 3 + 4) * sb + 16)
     model_bytes = dict(reference=ref_bytes, split_step=split_bytes, joint_forces=joint_bytes)
     for b in breakdown:
         nbytes = model_bytes.get(kernel_name(b["kernel"], STEP_KERNELS))
