@@ -28,6 +28,9 @@ BC_Y = 2
 # Bits of tri_flags.
 TRI_HAS_BC = 1  # a node of the triangle has a prescribed velocity component
 TRI_HAS_LOAD = 2  # a node of the triangle receives external loads (f_ext)
+# split_step reads a triangle's material and flags as one int32 (tri_info):
+# flags | material << TRI_MATERIAL_SHIFT.
+TRI_MATERIAL_SHIFT = 2
 
 # Load kinds.
 LOAD_NODAL = 0  # force [N/m] on node a
@@ -201,8 +204,7 @@ def make_step(scalar):
         has_contact: int,
         joint_force: wp.array(dtype=V),
         tri_edge_joint: wp.array(dtype=wp.int32),
-        tri_material: wp.array(dtype=wp.int32),
-        tri_flags: wp.array(dtype=wp.int32),
+        tri_info: wp.array(dtype=wp.int32),
         mat: wp.array2d(dtype=S),
         node_bc: wp.array(dtype=wp.int32),
         node_bc_vel: wp.array(dtype=V),
@@ -237,7 +239,8 @@ def make_step(scalar):
         v0 = v[n0]
         v1 = v[n1]
         v2 = v[n2]
-        m_id = tri_material[t]
+        info = tri_info[t]
+        m_id = info >> TRI_MATERIAL_SHIFT
         fe0, fe1, fe2, fv0, fv1, fv2, A0, h = cst.element_forces(
             X[n1] - X0, X[n2] - X0, u1 - u0, u2 - u0, v1 - v0, v2 - v0,
             mat[m_id, MAT_LAMBDA], mat[m_id, MAT_MU], mat[m_id, MAT_VISCOSITY],
@@ -254,7 +257,7 @@ def make_step(scalar):
         fx0 = V(S(0.0), S(0.0))
         fx1 = V(S(0.0), S(0.0))
         fx2 = V(S(0.0), S(0.0))
-        flags = tri_flags[t]
+        flags = info & ((1 << TRI_MATERIAL_SHIFT) - 1)
         if not own:
             flags = 0  # a padding lane: reads no loads, so clears none
         if flags & TRI_HAS_LOAD:  # read-and-clear only where loads land: most triangles carry none

@@ -72,7 +72,7 @@ def breakdown(scene, precision: str = "float32", contact: bool = True, capacity:
     one = lambda k: max(k, 1)  # noqa: E731  arrays allocated with at least one entry
     model = (n * (v + s + i4 + v + i4)  # X, mass, node_bc, node_bc_vel, node_bc_prog
              + m * (3 * i4 + i4 + i4)  # tri_nodes, tri_material, tri_rigid
-             + ns * (i4 + i4 + 3 * i4)  # tri_material_split, tri_flags, tri_edge_joint
+             + ns * (i4 + 3 * i4)  # tri_info, tri_edge_joint
              + nj * (2 * i4 + i4 + v)  # joint_ends, joint_prop, joint_edge
              + nc * (3 * i4 + i4 + 3 * i4)  # cont_tri, cont_mat, corners
              + nsh * (i4 + i4 + 2 * s) + i4  # shared_nodes, corner_start, shared_mass, shared_h

@@ -25,7 +25,9 @@ from warpfdem.kernels.joints import (
     JP_COLUMNS, JP_COHESION, JP_G1, JP_G2, JP_PENALTY, JP_SOFTENING, JP_TAN_PHI, JP_TENSILE,
     derived_joint_columns,
 )
-from warpfdem.kernels.step import BC_X, BC_Y, LOAD_NODAL, LOAD_PRESSURE, LOAD_TRACTION, TRI_HAS_BC, TRI_HAS_LOAD
+from warpfdem.kernels.step import (
+    BC_X, BC_Y, LOAD_NODAL, LOAD_PRESSURE, LOAD_TRACTION, TRI_HAS_BC, TRI_HAS_LOAD, TRI_MATERIAL_SHIFT,
+)
 
 Selector = Callable[[np.ndarray], np.ndarray]
 
@@ -444,8 +446,8 @@ class Model:
             self.tri_nodes = a(host["tri_nodes"], wp.vec3i)
             self.tri_material = a(host["tri_material"], wp.int32)
             self.tri_rigid = a((host["tri_kind"] == KIND_RIGID).astype(np.int32), wp.int32)
-            self.tri_material_split = a(host["tri_material"][: self.n_split], wp.int32)
-            self.tri_flags = a(host["tri_flags"], wp.int32)
+            # split_step's material and flags in one int32 (kernels.step.TRI_MATERIAL_SHIFT)
+            self.tri_info = a(host["tri_flags"] | (host["tri_material"][: self.n_split] << TRI_MATERIAL_SHIFT), wp.int32)
             self.tri_edge_joint = a(host["tri_edge_joint"], wp.int32)
             self.mat = a(host["mat"], S)
             # (i0, i2) of each joint: i1, i3 are the next nodes round triangles A, B (split layout)

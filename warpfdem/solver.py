@@ -126,7 +126,7 @@ class Solver:
             block = SPLIT_BLOCK if m.device.is_cuda else 1  # a CPU block is one lane
             wp.launch(k.step.split_step, -(-m.n_split // block) * block, block_dim=block, device=dev, inputs=[
                 m.X, st.u, st.v, st.f_ext, st.f_contact, has_contact, st.joint_force, m.tri_edge_joint,
-                m.tri_material_split, m.tri_flags, m.mat, m.node_bc, m.node_bc_vel, m.node_bc_prog,
+                m.tri_info, m.mat, m.node_bc, m.node_bc_vel, m.node_bc_prog,
                 m.programs, st.clock_time, st.clock_step, dt, g, alpha, tw, st.work, st.reaction, st.status, m.n_split])
         if m.n_shared_nodes:
             wp.launch(k.step.shared_node_step, m.n_shared_nodes, device=dev, inputs=[
