@@ -288,6 +288,49 @@ def test_verlet_flag(device):
     assert not bp.needs_redetection()
 
 
+def test_growing_active_set_keeps_the_travel_launch_within_a_power_of_two(device):
+    """Breaking joints in stages grows the active set; the travel check launches the active nodes'
+    count rounded up to a power of two (padding repeats an active node), so `generation` (graphs
+    must be recaptured) moves only when that count crosses one, and the largest travel is still
+    exactly the largest over the active nodes."""
+    from warpfdem.contact import bucket_lanes
+
+    assert [bucket_lanes(n, 1, 100) for n in (1, 2, 3, 4, 5, 64, 65, 100, 1000)] == [1, 2, 4, 4, 8, 64, 100, 100, 100]
+    assert bucket_lanes(0, 1, 0) == 1 and bucket_lanes(3, 64, 1000) == 64
+    rng = np.random.default_rng(4)
+    model = _model([(structured_rectangle(1.0, 1.0, 12, 12), dict(breakable=True))], device)
+    nj = model.n_joints
+    tri_nodes = model.host["tri_nodes"]
+    state = model.state()
+    bp = BroadPhase(model, buffer=0.01)
+    js = np.zeros(nj, np.int32)
+    order = rng.permutation(nj)
+    seen = []
+    for k in np.linspace(0, nj, 25).astype(int)[1:]:
+        js[order[:k]] = 2
+        state.joint_state.assign(js)
+        gen = bp.generation
+        bp.update_active(state)
+        active = active_triangles(model, js)
+        n_nodes = len(np.unique(tri_nodes[active]))
+        assert bp._active_nodes_count == n_nodes
+        lanes = bucket_lanes(n_nodes, 1, model.n_nodes)
+        changed = bp.generation != gen
+        assert changed == (not seen or lanes != seen[-1])
+        seen.append(lanes)
+        # travel: random displacements, the largest over the active nodes (none of the others)
+        u = rng.normal(scale=1e-3, size=(model.n_nodes, 2))
+        u[~np.isin(np.arange(model.n_nodes), tri_nodes[active])] = 1.0  # far off, but inactive
+        bp.detect(state)  # u_ref = 0 (state.u is still zero here)
+        state.set_displacement(u)
+        bp.check_travel(state)
+        nodes = np.unique(tri_nodes[active])
+        assert np.isin(bp.active_nodes.numpy()[:lanes], nodes).all()  # the padding lanes too
+        assert bp.max_travel.numpy()[0] == pytest.approx(np.linalg.norm(u[nodes], axis=1).max(), rel=1e-12)
+        state.set_displacement(np.zeros_like(u))
+    assert len(set(seen)) < len(seen) // 2  # most stages kept the launch (and a captured graph)
+
+
 # ------------------------------------------------------------------- (e) graph capture
 
 def test_graph_capture(device):

@@ -190,6 +190,7 @@ def load(path, solver, state) -> dict:
             bp._active_mask = np.array(z["bp.active_mask"]) if info["has_mask"] else None
             bp._broken = np.array(z["bp.broken"]) if info["has_broken"] else None
             bp.generation = int(info["generation"])
+            bp._resize_travel_check()
             bp._changed()  # launch sizes and the couple array may differ: recapture
             c._size_launch()  # the couple-force launches, from the restored count
         extra = json.loads(str(z["extra"][()]))

@@ -149,7 +149,8 @@ class BroadPhase:
     ``launch_detection``. What a capture bakes in and must be recaptured
     (``Solver.invalidate_graphs()``) after it changes: the couple array and ``capacity``
     (they change when :meth:`detect` or :meth:`grow_if_needed` grows the list), and
-    ``n_active`` (launch sizes; changes in :meth:`update_active`). ``generation`` counts
+    the travel check's launch size (the active nodes' count rounded up to a power of two:
+    :meth:`update_active` changes it only when the count crosses one). ``generation`` counts
     those changes. The overflow count is only read by :meth:`detect` /
     :meth:`grow_if_needed`: under capture, call ``grow_if_needed`` at output intervals.
     """
@@ -181,6 +182,7 @@ class BroadPhase:
         self._active_mask = None
         self._broken = None
         self._active_nodes_count = 0
+        self._travel_lanes = 0  # node_travel's launch size (_resize_travel_check)
 
         # static exclusion data: group per triangle, edge neighbours through joints
         nbr_tri = np.full((n_tri, 3), -1, np.int32)
@@ -220,9 +222,9 @@ class BroadPhase:
 
         Call at output intervals (joints break during the run). Any newly broken joint
         sets the re-detection flag (its two triangles are no longer excluded, even when
-        both were active already). A change of the active set also resizes the launches
-        (``generation`` + 1: captured graphs must be recaptured) and resets the grid cell
-        width to 2 x (r_max + buffer) of the current configuration.
+        both were active already). A change of the active set resets the grid cell width to
+        2 x (r_max + buffer) of the current configuration; where it changes the travel
+        check's launch size (``generation`` + 1), captured graphs must be recaptured.
         """
         js = state.joint_state.numpy()[: self.model.n_joints] if self.model.n_joints else None
         broken = np.zeros(0, bool) if js is None else js != 0
@@ -241,7 +243,9 @@ class BroadPhase:
         self._active_nodes_count = len(nodes)
         if len(ids):
             self.active.assign(np.concatenate([ids, np.zeros(len(self.active) - len(ids), np.int32)]))
-            an = np.zeros(len(self.active_nodes), np.int32)
+            # padded with an active node: the travel check's lanes past the count (it launches
+            # a power of two of them) repeat one, which changes no maximum
+            an = np.full(len(self.active_nodes), nodes[0], np.int32)
             an[: len(nodes)] = nodes
             self.active_nodes.assign(an)
             P = state.positions()[tri_nodes[ids]]
@@ -249,8 +253,17 @@ class BroadPhase:
             cell = 2.0 * (float(r) + self.buffer)
             self.cell = cell if cell > 0 and math.isfinite(cell) else 1.0
         self.redetect.fill_(1)
-        self._changed()
+        self._resize_travel_check()
         return True
+
+    def _resize_travel_check(self):
+        """The travel check's launch size for the current active nodes: a power of two, so a
+        growing active set (each breakage event) changes the captured step only when it
+        crosses one (the lab-scale UCS recaptured its graphs at nearly every event before)."""
+        lanes = bucket_lanes(self._active_nodes_count, 1, len(self.active_nodes)) if self._active_nodes_count else 0
+        if lanes != self._travel_lanes:
+            self._travel_lanes = lanes
+            self._changed()
 
     def active_mask(self) -> np.ndarray:
         """Boolean mask (n_triangles,) of the current active set (host copy)."""
@@ -327,8 +340,8 @@ class BroadPhase:
         Sets ``redetect[0] = 1`` once some node has moved more than buffer/2 since the
         last detection, and raises ``max_travel[0]`` to the largest travel.
         """
-        if self._active_nodes_count:
-            wp.launch(self.k.node_travel, self._active_nodes_count, device=self.device, inputs=[
+        if self._travel_lanes:
+            wp.launch(self.k.node_travel, self._travel_lanes, device=self.device, inputs=[
                 state.u, self.u_ref, state.v, self.active_nodes, self.scalar(self.buffer), self.max_travel,
                 self.max_speed, self.redetect])
 
@@ -384,8 +397,14 @@ def contact_lanes(n_couples: int, capacity: int, cuda: bool) -> int:
     CONTACT_MIN_LANES, at most the list's capacity); 1 on the CPU."""
     if not cuda:
         return 1
-    n = max(int(n_couples), CONTACT_MIN_LANES)
-    return min(1 << (n - 1).bit_length(), max(int(capacity), 1))
+    return bucket_lanes(n_couples, CONTACT_MIN_LANES, capacity)
+
+
+def bucket_lanes(n: int, smallest: int, largest: int) -> int:
+    """n rounded up to a power of two, at least `smallest`, at most `largest` (and >= 1): launch
+    sizes that change a captured graph only when n crosses a power of two."""
+    n = max(int(n), int(smallest), 1)
+    return min(1 << (n - 1).bit_length(), max(int(largest), 1))
 
 
 #: listed couples from which the fast mode on CUDA screens the list first and integrates only
