@@ -137,12 +137,6 @@ def make_joints(scalar):
         return sigma, tau, Dmax, a, b
 
     @wp.func
-    def traction(o: S, s: S, h: S, Dprev: S, c: JC):
-        """point_traction() of a joint of length h [m] with property row c."""
-        kn, op, inv_op, sp_per_fs = length_constants(h, S(1.0) / h, c)
-        return point_traction(o, s, Dprev, c, kn, op, inv_op, sp_per_fs)
-
-    @wp.func
     def stored_energy(o: S, s: S, h: S, Dmax: S, c: JC):
         """Recoverable energy per joint length [J/m^2] at one point (float64).
 
@@ -299,7 +293,7 @@ def make_joints(scalar):
 
     return types.SimpleNamespace(
         softening=softening,
-        traction=traction,
+        point_traction=point_traction,
         joint_frame=joint_frame,
         joint_forces=joint_forces,
         joint_energy=joint_energy,
