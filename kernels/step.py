@@ -286,9 +286,10 @@ def make_step(scalar):
         un0, vn0, r0, d0 = integrate_node(u0, v0, m, fe0 + fv0 + fj0 + fx0 + fc0 + g, bc0, vb0, dt, alpha)
         un1, vn1, r1, d1 = integrate_node(u1, v1, m, fe1 + fv1 + fj1 + fx1 + fc1 + g, bc1, vb1, dt, alpha)
         un2, vn2, r2, d2 = integrate_node(u2, v2, m, fe2 + fv2 + fj2 + fx2 + fc2 + g, bc2, vb2, dt, alpha)
-        # Every store comes after every load: the arrays may alias as far as the compiler
-        # knows, so a load behind a store waits for it. Clearing f_contact where it was read
-        # made split_step 3x slower in a fractured scene (H100, 1e6 triangles: 301 vs 103 us).
+        # The stores come after every input is loaded: the arrays may alias as far as the
+        # compiler knows, so a load behind a store waits for it. Clearing f_contact where it
+        # was read made split_step 3x slower in a fractured scene (H100, 1e6 triangles: 301
+        # vs 103 us). Only the work slot's read-modify-write (one lane per block) follows.
         if own:
             u[n0] = un0
             u[n1] = un1
@@ -401,7 +402,7 @@ def make_step(scalar):
         h = h_node[i]
         v0 = v[n]
         un, vn, r, d = integrate_node(u[n], v0, m, fe + fv + fx + fc + g, bc, vbc, dt, alpha)
-        # stores after every load (see split_step)
+        # the stores after every input is loaded (see split_step)
         u[n] = un
         v[n] = vn
         f_ext[n] = V(S(0.0), S(0.0))
