@@ -12,9 +12,9 @@
 #   cp -r studies/gpu_round.sh .gpu_meshes/* .gpu_run/                # /.gpu_run/ in .git/info/exclude
 # Then one `run` per wheel part (carry [".gpu/pN"], `bash .gpu/pN/take.sh`), the last one as
 #   bash .gpu/p2/take.sh && bash .gpu_run/gpu_round.sh 560 [PARTS]   (carry [".gpu/p2", ".gpu_run"])
-# PARTS: a comma list of bench, bench6, disc6, frac6, split, variants, lab, notw, small, tests, batch, det, stab,
+# PARTS: a comma list of bench, bench6, disc6, frac6, split, splitin, variants, lab, notw, small, tests, batch, det, stab,
 # stab2, contact, se
-# (default: all but bench6, disc6, frac6, split, variants and stab2: short forms, the float32 disc rows
+# (default: all but bench6, disc6, frac6, split, splitin, variants and stab2: short forms, the float32 disc rows
 # and the contact side studies).
 # Results come back as $OUT/results.tgz (+ log.txt); unpack into the studies' results/ folders.
 set -u
@@ -41,6 +41,8 @@ if want frac6; then el "== bench_core, fractured, 1e6 triangles, float32"
   timeout $(cap 60) python3 studies/bench_core/bench_core.py --device cuda --scene fractured --sizes 1e6 --repeats 3 --out $R/bench >>$L 2>&1; fi
 if want split; then el "== fused vs split couple pass (bench_core/split_vs_fused.py)"
   mkdir -p $R/bench; timeout $(cap 60) python3 studies/bench_core/split_vs_fused.py 1e4,3e4,1e5 $R/bench/split.json >>$L 2>&1; fi
+if want splitin; then el "== split_step alone with its uniform inputs varied (bench_core/split_step_inputs.py)"
+  mkdir -p $R/bench; timeout $(cap 90) python3 studies/bench_core/split_step_inputs.py 1e6 $R/bench/split_step_inputs.json >>$L 2>&1; fi
 if want variants; then el "== compile options of the contact kernels (bench_core/contact_variants.py)"
   mkdir -p $R/bench; timeout $(cap 100) python3 studies/bench_core/contact_variants.py 1e6 $R/bench/variants.json >>$L 2>&1; fi
 if want notw; then el "== bench_core without work accounting (what track_work costs)"
