@@ -1,4 +1,5 @@
 """Helpers shared by the benchmark scripts in studies/: honest timing, launch recording, provenance."""
+import json
 import math
 import os
 import platform
@@ -89,7 +90,7 @@ def kernel_breakdown(record, device, unit, target, repeats, saved=(), before=Non
     launches, share).
     """
     calls = record_launches(record)
-    saved = [(a, wp.clone(a)) for a in saved]
+    saved = snapshot(saved)
     breakdown = []
     for c in calls:
         if before is not None:
@@ -105,8 +106,7 @@ def kernel_breakdown(record, device, unit, target, repeats, saved=(), before=Non
         t_k, n_k, _ = per_launch(launch, device, unit, target, repeats)
         breakdown.append(dict(kernel=c["kernel"].key, dim=int(c["dim"]), us_per_launch=t_k * 1e6,
                               launches=n_k))
-        for a, copy in saved:
-            wp.copy(a, copy)
+        restore(saved)
     s_sum = sum(b["us_per_launch"] for b in breakdown)
     for b in breakdown:
         b["share"] = b["us_per_launch"] / s_sum if s_sum > 0 else float("nan")
@@ -193,6 +193,22 @@ def provenance(device, argv=None) -> dict:
                 git_commit=git_commit(), python=platform.python_version(), platform=platform.platform(),
                 date=datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d"),
                 command=" ".join([os.path.basename(sys.argv[0])] + args))
+
+
+def snapshot(arrays):
+    """Copies of arrays, for restore() after timing kernels that advance them."""
+    return [(a, wp.clone(a)) for a in arrays]
+
+
+def restore(saved):
+    for a, copy in saved:
+        wp.copy(a, copy)
+
+
+def dump_rows(device, rows, out):
+    """A side study's rows, with provenance(device), as JSON at out."""
+    with open(out, "w") as f:
+        json.dump(dict(provenance(device), rows=rows), f, indent=1)
 
 
 def slug(text):

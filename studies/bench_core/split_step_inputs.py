@@ -10,7 +10,6 @@ one-off call, not kept as a file). 58eba5e fixed it by moving the stores behind 
 
     python studies/bench_core/split_step_inputs.py 1e6 results/split_step_inputs.json
 """
-import json
 import os
 import sys
 
@@ -35,7 +34,7 @@ def main(size, out):
         solver.step(state, 100)
         call = [c for c in bt.record_launches(lambda: solver._launch_step(state)) if "split_step" in c["kernel"].key][0]
         names = [a.label for a in call["kernel"].adj.args]
-        saved = [(a, wp.clone(a)) for a in (state.u, state.v)]
+        saved = bt.snapshot((state.u, state.v))
         for over in VARIANTS:
             inputs = list(call["inputs"])
             for k, v in over.items():
@@ -47,14 +46,12 @@ def main(size, out):
             def launch(inputs=inputs):
                 wp.launch(call["kernel"], dim=call["dim"], inputs=inputs, device=dev, block_dim=call["block_dim"])
             t, _, _ = bt.per_launch(launch, dev, unit, 0.5, 3)
-            for a, b in saved:
-                wp.copy(a, b)
+            bt.restore(saved)
             row = dict(scene=scene, n_triangles=model.n_triangles, **{k: over.get(k, "as run") for k in
                        ("has_contact", "track_work")}, split_step_us=round(t * 1e6, 2))
             rows.append(row)
             print(row, flush=True)
-    with open(out, "w") as f:
-        json.dump(dict(bt.provenance(dev), rows=rows), f, indent=1)
+    bt.dump_rows(dev, rows, out)
 
 
 if __name__ == "__main__":

@@ -9,7 +9,6 @@ graph, on bench_core's fractured scene at each size. The crossover sets
 
 Results: `results/nvidia-h100-80gb-hbm3-2026-12-12-2b2ce40-split.json` (H100, 2b2ce40).
 """
-import json
 import os
 import sys
 
@@ -31,19 +30,17 @@ def main(sizes, out):
         for _ in range(3):  # detection, arming
             solver.step(state)
         c = solver.contact
-        saved = [(a, wp.clone(a)) for a in (c.slip, c.joint_slip, state.f_contact, c.friction_work)]
+        saved = bt.snapshot((c.slip, c.joint_slip, state.f_contact, c.friction_work))
         row = dict(n_triangles=model.n_triangles, couples=c.bp.n_couples, lanes=c._lanes, chosen_split=c._split)
         for split in (False, True):
             c._split = split
             t, _, _ = bt.per_launch(lambda: c.launch(state), dev, 20, 0.3, 3)
             row["split_us" if split else "fused_us"] = round(t * 1e6, 2)
-            for a, b in saved:
-                wp.copy(a, b)
+            bt.restore(saved)
         c._split = row["chosen_split"]
         rows.append(row)
         print(row, flush=True)
-    with open(out, "w") as f:
-        json.dump(dict(bt.provenance(dev), rows=rows), f, indent=1)
+    bt.dump_rows(dev, rows, out)
 
 
 if __name__ == "__main__":
