@@ -22,6 +22,11 @@ CT_TANGENTIAL_PENALTY = 1  # p_t [Pa]
 CT_FRICTION = 2  # tan(phi_f) [-]
 CT_COLUMNS = 3
 
+
+def contact_row(scalar):
+    """One row of the contact table (a 1-D array of these: see cst.material_row)."""
+    return wp.types.vector(CT_COLUMNS, scalar)
+
 NO_KEY = 9223372036854775807  # int64 max: sorts after every real key
 #: slip history of a couple of vertex-only neighbours not yet armed (see arm_state)
 UNARMED = 1.0e30
@@ -39,23 +44,26 @@ def make_contact_forces(scalar, fast_math=False):
     The deterministic mode's kernels never are."""
     S = scalar
     V = wp.types.vector(2, S)
+    CR = contact_row(S)
     geo = make_contact_geometry(S)
     fast = {"fast_math": bool(fast_math)}
 
     @wp.func
-    def pair_constants(table: wp.array2d(dtype=S), mi: int, mj: int, rigid_i: int, rigid_j: int):
+    def pair_constants(table: wp.array(dtype=CR), mi: int, mj: int, rigid_i: int, rigid_j: int):
         """(p_n, p_t, mu) of a couple: a rigid side (platen) sets the friction, the deformable side the penalties."""
-        pn = wp.max(table[mi, CT_NORMAL_PENALTY], table[mj, CT_NORMAL_PENALTY])
-        pt = wp.max(table[mi, CT_TANGENTIAL_PENALTY], table[mj, CT_TANGENTIAL_PENALTY])
-        mu = wp.min(table[mi, CT_FRICTION], table[mj, CT_FRICTION])
+        ci = table[mi]
+        cj = table[mj]
+        pn = wp.max(ci[CT_NORMAL_PENALTY], cj[CT_NORMAL_PENALTY])
+        pt = wp.max(ci[CT_TANGENTIAL_PENALTY], cj[CT_TANGENTIAL_PENALTY])
+        mu = wp.min(ci[CT_FRICTION], cj[CT_FRICTION])
         if rigid_i != 0:
-            pn = table[mj, CT_NORMAL_PENALTY]
-            pt = table[mj, CT_TANGENTIAL_PENALTY]
-            mu = table[mi, CT_FRICTION]
+            pn = cj[CT_NORMAL_PENALTY]
+            pt = cj[CT_TANGENTIAL_PENALTY]
+            mu = ci[CT_FRICTION]
         elif rigid_j != 0:
-            pn = table[mi, CT_NORMAL_PENALTY]
-            pt = table[mi, CT_TANGENTIAL_PENALTY]
-            mu = table[mj, CT_FRICTION]
+            pn = ci[CT_NORMAL_PENALTY]
+            pt = ci[CT_TANGENTIAL_PENALTY]
+            mu = cj[CT_FRICTION]
         return pn, pt, mu
 
     @wp.func
@@ -262,7 +270,7 @@ def make_contact_forces(scalar, fast_math=False):
     @wp.func
     def touching_couple(
         X: wp.array(dtype=V), u: wp.array(dtype=V), v: wp.array(dtype=V), tri_nodes: wp.array(dtype=wp.vec3i),
-        tri_material: wp.array(dtype=wp.int32), tri_rigid: wp.array(dtype=wp.int32), table: wp.array2d(dtype=S),
+        tri_material: wp.array(dtype=wp.int32), tri_rigid: wp.array(dtype=wp.int32), table: wp.array(dtype=CR),
         ij: wp.vec2i, slip: S, dt: S,
     ):
         """couple_parts of a listed couple that passed screen_couple, with its material constants."""
@@ -272,7 +280,7 @@ def make_contact_forces(scalar, fast_math=False):
     @wp.func
     def listed_couple(
         X: wp.array(dtype=V), u: wp.array(dtype=V), v: wp.array(dtype=V), tri_nodes: wp.array(dtype=wp.vec3i),
-        tri_material: wp.array(dtype=wp.int32), tri_rigid: wp.array(dtype=wp.int32), table: wp.array2d(dtype=S),
+        tri_material: wp.array(dtype=wp.int32), tri_rigid: wp.array(dtype=wp.int32), table: wp.array(dtype=CR),
         ij: wp.vec2i, slip: S, corner_vertex: wp.array(dtype=wp.vec3i), tri_edge_joint: wp.array(dtype=wp.int32),
         joint_state: wp.array(dtype=wp.int32), dt: S,
     ):
@@ -315,7 +323,7 @@ def make_contact_forces(scalar, fast_math=False):
         tri_nodes: wp.array(dtype=wp.vec3i),
         tri_material: wp.array(dtype=wp.int32),
         tri_rigid: wp.array(dtype=wp.int32),
-        table: wp.array2d(dtype=S),
+        table: wp.array(dtype=CR),
         couples: wp.array(dtype=wp.vec2i),
         count: wp.array(dtype=wp.int32),
         slip: wp.array(dtype=S),
@@ -389,7 +397,7 @@ def make_contact_forces(scalar, fast_math=False):
         tri_nodes: wp.array(dtype=wp.vec3i),
         tri_material: wp.array(dtype=wp.int32),
         tri_rigid: wp.array(dtype=wp.int32),
-        table: wp.array2d(dtype=S),
+        table: wp.array(dtype=CR),
         couples: wp.array(dtype=wp.vec2i),
         touching: wp.array(dtype=wp.int32),
         touch_count: wp.array(dtype=wp.int32),
@@ -461,7 +469,7 @@ def make_contact_forces(scalar, fast_math=False):
         tri_nodes: wp.array(dtype=wp.vec3i),
         tri_material: wp.array(dtype=wp.int32),
         tri_rigid: wp.array(dtype=wp.int32),
-        table: wp.array2d(dtype=S),
+        table: wp.array(dtype=CR),
         couples: wp.array(dtype=wp.vec2i),
         count: wp.array(dtype=wp.int32),
         slip: wp.array(dtype=S),

@@ -20,6 +20,16 @@ MAT_VISCOSITY = 3  # 2 beta sqrt(E rho) [Pa s/m]; times the element size gives e
 MAT_COLUMNS = 4
 
 
+def material_row(scalar):
+    """One row of the material table: the device table is a 1-D array of these.
+
+    Property tables are 1-D arrays of row vectors, not 2-D arrays: Warp's CPU backend
+    compiles a kernel whose arrays are all 1-D with constant strides and a plain task
+    index (no integer division per thread), and one row is one load.
+    """
+    return wp.types.vector(MAT_COLUMNS, scalar)
+
+
 def make_cst(scalar):
     """CST helpers for one float type (wp.float32 or wp.float64)."""
     S = scalar

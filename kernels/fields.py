@@ -4,13 +4,14 @@ import types
 
 import warp as wp
 
-from .cst import MAT_LAMBDA, MAT_MU, make_cst
+from .cst import MAT_LAMBDA, MAT_MU, make_cst, material_row
 
 
 def make_fields(scalar):
     S = scalar
     V = wp.types.vector(2, S)
     V3 = wp.types.vector(3, S)
+    MR = material_row(S)
     cst = make_cst(S)
 
     @wp.kernel(enable_backward=False, module="unique")
@@ -20,7 +21,7 @@ def make_fields(scalar):
         tri_nodes: wp.array(dtype=wp.vec3i),
         tri_material: wp.array(dtype=wp.int32),
         tri_rigid: wp.array(dtype=wp.int32),
-        mat: wp.array2d(dtype=S),
+        mat: wp.array(dtype=MR),
         stress: wp.array(dtype=V3),
         elastic_energy: wp.array(dtype=wp.float64),
     ):
@@ -35,10 +36,10 @@ def make_fields(scalar):
         X0 = X[nd[0]]
         u0 = u[nd[0]]
         H, det = cst.displacement_gradient(X[nd[1]] - X0, X[nd[2]] - X0, u[nd[1]] - u0, u[nd[2]] - u0)
-        m = tri_material[t]
-        T, J = cst.cauchy_stress(H, mat[m, MAT_LAMBDA], mat[m, MAT_MU])
+        props = mat[tri_material[t]]
+        T, J = cst.cauchy_stress(H, props[MAT_LAMBDA], props[MAT_MU])
         stress[t] = V3(T[0, 0], T[1, 1], T[0, 1])
-        elastic_energy[t] = wp.float64(0.5) * wp.float64(det) * cst.energy_density(H, mat[m, MAT_LAMBDA], mat[m, MAT_MU])
+        elastic_energy[t] = wp.float64(0.5) * wp.float64(det) * cst.energy_density(H, props[MAT_LAMBDA], props[MAT_MU])
 
     @wp.kernel(enable_backward=False, module="unique")
     def kinetic_energy(v: wp.array(dtype=V), mass: wp.array(dtype=S), energy: wp.array(dtype=wp.float64)):

@@ -27,6 +27,11 @@ JP_INV_G2K = 11  # k/G_II: 1/s_t = f_s * this [m/J]
 JP_COLUMNS = 12
 
 
+def joint_row(scalar):
+    """One row of the joint-property table (a 1-D array of these: see cst.material_row)."""
+    return wp.types.vector(JP_COLUMNS, scalar)
+
+
 def derived_joint_columns(row):
     """Fill the derived columns of one property row (a float64 array of JP_COLUMNS) in place."""
     ft, pf, k = row[JP_TENSILE], row[JP_PENALTY], row[JP_SOFTENING]
@@ -54,7 +59,7 @@ def make_joints(scalar):
     S = scalar
     V = wp.types.vector(2, S)
     V3 = wp.types.vector(3, S)
-    JC = wp.types.vector(JP_COLUMNS, S)  # one row of the joint-property table
+    JC = joint_row(S)
     ab = EM_A + EM_B
     exp_coef = (EM_A + EM_C * EM_B) / (ab * (1.0 - ab))
     pre = (ab - 1.0) / ab
@@ -74,14 +79,6 @@ def make_joints(scalar):
         """Pre-peak shape 2x - x^2 for 0 <= x <= 1, then 1."""
         xc = wp.min(x, S(1.0))
         return S(2.0) * xc - xc * xc
-
-    @wp.func
-    def joint_constants(props: wp.array2d(dtype=S), p: int):
-        """Property row p (columns JP_*) as one vector."""
-        c = JC()
-        for k in range(JP_COLUMNS):
-            c[k] = props[p, k]
-        return c
 
     @wp.func
     def length_constants(h: S, inv_h: S, c: JC):
@@ -202,7 +199,7 @@ def make_joints(scalar):
         u: wp.array(dtype=V),
         joint_ends: wp.array(dtype=wp.vec2i),
         joint_prop: wp.array(dtype=wp.int32),
-        props: wp.array2d(dtype=S),
+        props: wp.array(dtype=JC),
         damage: wp.array(dtype=V3),
         joint_state: wp.array(dtype=wp.int32),
         mode_ratio: wp.array(dtype=S),
@@ -223,7 +220,7 @@ def make_joints(scalar):
             return
         h, inv_h, t, n, d1, d2 = joint_kinematics(joint_edge, u, joint_ends[j], j)
         dm = S(0.5) * (d1 + d2)
-        c = joint_constants(props, joint_prop[j])
+        c = props[joint_prop[j]]
         Dp = damage[j]
         kn, op, inv_op, sp_fs = length_constants(h, inv_h, c)
         sg1, ta1, D1, a1, b1 = point_traction(wp.dot(d1, n), wp.dot(d1, t), Dp[0], c, kn, op, inv_op, sp_fs)
@@ -272,7 +269,7 @@ def make_joints(scalar):
         u: wp.array(dtype=V),
         joint_ends: wp.array(dtype=wp.vec2i),
         joint_prop: wp.array(dtype=wp.int32),
-        props: wp.array2d(dtype=S),
+        props: wp.array(dtype=JC),
         damage: wp.array(dtype=V3),
         joint_state: wp.array(dtype=wp.int32),
         energy: wp.array(dtype=wp.float64),
@@ -284,7 +281,7 @@ def make_joints(scalar):
             return
         h, inv_h, t, n, d1, d2 = joint_kinematics(joint_edge, u, joint_ends[j], j)
         dm = S(0.5) * (d1 + d2)
-        c = joint_constants(props, joint_prop[j])
+        c = props[joint_prop[j]]
         D = damage[j]
         e1 = stored_energy(wp.dot(d1, n), wp.dot(d1, t), h, D[0], c)
         em = stored_energy(wp.dot(dm, n), wp.dot(dm, t), h, D[1], c)

@@ -20,7 +20,7 @@ import types
 import numpy as np
 import warp as wp
 
-from .cst import MAT_DENSITY, MAT_LAMBDA, MAT_MU, MAT_VISCOSITY, make_cst
+from .cst import MAT_DENSITY, MAT_LAMBDA, MAT_MU, MAT_VISCOSITY, make_cst, material_row
 
 # Bits of node_bc: which velocity components are prescribed.
 BC_X = 1
@@ -58,6 +58,7 @@ def make_step(scalar):
     S = scalar
     V = wp.types.vector(2, S)
     V4 = wp.types.vector(4, S)
+    MR = material_row(S)
     cst = make_cst(S)
     largest = float(np.finfo(np.float32 if S == wp.float32 else np.float64).max)
 
@@ -205,7 +206,7 @@ def make_step(scalar):
         joint_force: wp.array(dtype=V),
         tri_edge_joint: wp.array(dtype=wp.int32),
         tri_info: wp.array(dtype=wp.int32),
-        mat: wp.array2d(dtype=S),
+        mat: wp.array(dtype=MR),
         node_bc: wp.array(dtype=wp.int32),
         node_bc_vel: wp.array(dtype=V),
         node_bc_prog: wp.array(dtype=wp.int32),
@@ -242,9 +243,10 @@ def make_step(scalar):
         info = tri_info[t]
         m_id = info >> TRI_MATERIAL_SHIFT
         step = clock_step[0]
+        props = mat[m_id]
         fe0, fe1, fe2, fv0, fv1, fv2, A0, h = cst.element_forces(
             X[n1] - X0, X[n2] - X0, u1 - u0, u2 - u0, v1 - v0, v2 - v0,
-            mat[m_id, MAT_LAMBDA], mat[m_id, MAT_MU], mat[m_id, MAT_VISCOSITY],
+            props[MAT_LAMBDA], props[MAT_MU], props[MAT_VISCOSITY],
         )
         # forces of the joints on this triangle's edges (edge k runs from node k to k+1)
         fj0, fj1 = edge_joint_force(joint_force, tri_edge_joint[n0])
@@ -253,7 +255,7 @@ def make_step(scalar):
         fj0 += fj0b
         fj1 += fj1b
         fj2 += fj2b
-        m = mat[m_id, MAT_DENSITY] * A0 / S(3.0)
+        m = props[MAT_DENSITY] * A0 / S(3.0)
         g = gravity * m
         fx0 = V(S(0.0), S(0.0))
         fx1 = V(S(0.0), S(0.0))
@@ -331,7 +333,7 @@ def make_step(scalar):
         v: wp.array(dtype=V),
         tri_nodes: wp.array(dtype=wp.vec3i),
         tri_material: wp.array(dtype=wp.int32),
-        mat: wp.array2d(dtype=S),
+        mat: wp.array(dtype=MR),
         corner_elastic: wp.array(dtype=V),
         corner_viscous: wp.array(dtype=V),
     ):
@@ -341,10 +343,10 @@ def make_step(scalar):
         X0 = X[nd[0]]
         u0 = u[nd[0]]
         v0 = v[nd[0]]
-        m_id = tri_material[t]
+        props = mat[tri_material[t]]
         fe0, fe1, fe2, fv0, fv1, fv2, A0, h = cst.element_forces(
             X[nd[1]] - X0, X[nd[2]] - X0, u[nd[1]] - u0, u[nd[2]] - u0, v[nd[1]] - v0, v[nd[2]] - v0,
-            mat[m_id, MAT_LAMBDA], mat[m_id, MAT_MU], mat[m_id, MAT_VISCOSITY],
+            props[MAT_LAMBDA], props[MAT_MU], props[MAT_VISCOSITY],
         )
         corner_elastic[3 * t + 0] = fe0
         corner_elastic[3 * t + 1] = fe1

@@ -20,10 +20,10 @@ from .errors import ConfigError, MeshError
 from .materials import PLANES, JointProperties, Material
 from .mesh import TriMesh
 
-from warpfdem.kernels.cst import MAT_COLUMNS, MAT_DENSITY, MAT_LAMBDA, MAT_MU, MAT_VISCOSITY
+from warpfdem.kernels.cst import MAT_COLUMNS, MAT_DENSITY, MAT_LAMBDA, MAT_MU, MAT_VISCOSITY, material_row
 from warpfdem.kernels.joints import (
     JP_COLUMNS, JP_COHESION, JP_G1, JP_G2, JP_PENALTY, JP_SOFTENING, JP_TAN_PHI, JP_TENSILE,
-    derived_joint_columns,
+    derived_joint_columns, joint_row,
 )
 from warpfdem.kernels.step import (
     BC_X, BC_Y, LOAD_NODAL, LOAD_PRESSURE, LOAD_TRACTION, TRI_HAS_BC, TRI_HAS_LOAD, TRI_MATERIAL_SHIFT,
@@ -449,12 +449,13 @@ class Model:
             # split_step's material and flags in one int32 (kernels.step.TRI_MATERIAL_SHIFT)
             self.tri_info = a(host["tri_flags"] | (host["tri_material"][: self.n_split] << TRI_MATERIAL_SHIFT), wp.int32)
             self.tri_edge_joint = a(host["tri_edge_joint"], wp.int32)
-            self.mat = a(host["mat"], S)
+            self.mat = a(host["mat"], material_row(S))
             # (i0, i2) of each joint: i1, i3 are the next nodes round triangles A, B (split layout)
             self.joint_ends = a(np.ascontiguousarray(host["joint_nodes"][:, [0, 2]]), wp.vec2i)
             self.joint_edge = a(host["joint_edge"].reshape(-1, 2), V)  # reference edge X1 - X0 [m]
             self.joint_prop = a(host["joint_prop"], wp.int32)
-            self.joint_props = a(host["joint_props"].reshape(-1, JP_COLUMNS) if len(host["joint_props"]) else np.zeros((1, JP_COLUMNS)), S)
+            self.joint_props = a(host["joint_props"].reshape(-1, JP_COLUMNS) if len(host["joint_props"]) else np.zeros((1, JP_COLUMNS)),
+                                 joint_row(S))
             self.cont_tri = a(host["cont_tri"], wp.vec3i)
             self.cont_mat = a(host["cont_mat"], wp.int32)
             self.shared_nodes = a(host["shared_nodes"], wp.int32)
