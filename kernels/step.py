@@ -86,7 +86,8 @@ def make_step(scalar):
         c = S(0.5) * alpha * dt
         vn = v
         if m > S(0.0):  # massless nodes (rigid bodies) are fully prescribed
-            vn = (v * (S(1.0) - c) + f * (dt / m)) / (S(1.0) + c)
+            inv = S(1.0) / (S(1.0) + c)  # scalar divisions only (a vector one costs two)
+            vn = v * ((S(1.0) - c) * inv) + f * (dt / m * inv)
         r = V(S(0.0), S(0.0))
         if bc & BC_X:
             vn = V(vbc[0], vn[1])
@@ -115,14 +116,25 @@ def make_step(scalar):
         return bc, vbc
 
     @wp.func
-    def work_increment(fe: V, fj: V, fv: V, fc: V, r: V, v: V, vn: V, dt: S, damp: S):
+    def work_increment(fe: V, fj: V, fv: V, fc: V, r: V, v: V, vn: V, dt: S, damp: S,
+                       has_ext: bool, has_viscous: bool, has_contact: bool):
         """(external, joint, damping, contact) work increments of one node this step [J/m].
 
-        In the scalar type: one step's increment needs no more digits than its forces have;
-        the running totals are float64 (the slots of `work`).
+        has_*: whether fe + r, fv, fc can be non-zero (the dot products of the terms that
+        cannot are skipped). In the scalar type: one step's increment needs no more digits
+        than its forces have; the running totals are float64 (the slots of `work`).
         """
         va = S(0.5) * (v + vn) * dt
-        return V4(wp.dot(fe + r, va), -wp.dot(fj, va), damp - wp.dot(fv, va), -wp.dot(fc, va))
+        w_ext = S(0.0)
+        if has_ext:
+            w_ext = wp.dot(fe + r, va)
+        w_damp = damp
+        if has_viscous:
+            w_damp = damp - wp.dot(fv, va)
+        w_contact = S(0.0)
+        if has_contact:
+            w_contact = -wp.dot(fc, va)
+        return V4(w_ext, -wp.dot(fj, va), w_damp, w_contact)
 
     @wp.func
     def edge_joint_force(joint_force: wp.array(dtype=V), c: int):
@@ -317,9 +329,14 @@ def make_step(scalar):
         if track_work != 0:  # uniform over the launch, so every lane of a block reaches the sum
             w = V4()
             if own:
-                w = work_increment(fx0 + g, fj0, fv0, fc0, r0, v0, vn0, dt, d0)
-                w += work_increment(fx1 + g, fj1, fv1, fc1, r1, v1, vn1, dt, d1)
-                w += work_increment(fx2 + g, fj2, fv2, fc2, r2, v2, vn2, dt, d2)
+                # the products of terms that are zero here are skipped (on the CPU the work
+                # accounting was about a quarter of split_step)
+                ext = flags != 0 or gravity[0] != S(0.0) or gravity[1] != S(0.0)
+                visc = props[MAT_VISCOSITY] != S(0.0)
+                cont = has_contact != 0
+                w = work_increment(fx0 + g, fj0, fv0, fc0, r0, v0, vn0, dt, d0, ext, visc, cont)
+                w += work_increment(fx1 + g, fj1, fv1, fc1, r1, v1, vn1, dt, d1, ext, visc, cont)
+                w += work_increment(fx2 + g, fj2, fv2, fc2, r2, v2, vn2, dt, d2, ext, visc, cont)
             block_sum = wp.tile_sum(wp.tile(w, preserve_type=True))[0]
             width = wp.block_dim()
             if lane % width == 0:
@@ -415,7 +432,7 @@ def make_step(scalar):
         if track_work != 0:
             zero = V(S(0.0), S(0.0))
             work[work_offset + i] = work[work_offset + i] + wp.vec4d(
-                work_increment(fx + g, zero, fv, fc, r, v0, vn, dt, d))
+                work_increment(fx + g, zero, fv, fc, r, v0, vn, dt, d, True, True, has_contact != 0))
         check_node(status, un, vn, dt, h, step, -1 - n)
 
     @wp.kernel(enable_backward=False, module="unique")
