@@ -134,6 +134,39 @@ def make_joints(scalar):
         return sigma, tau, Dmax, a, b
 
     @wp.func
+    def scaled_point_traction(on: S, sn: S, Dprev: S, c: JC, q: S, inv_q: S):
+        """point_traction() from on = o h, sn = s h [m^2] and q = h^2, inv_q = 1/h^2.
+
+        A point that was never damaged and is still below both peaks (o <= o_p and
+        |s| <= s_p: nearly every point of a specimen before failure) is evaluated without
+        h itself. With o = on/h, k_n = p_f/h, o_p = h 2f_t/p_f and s_p = h f_s 2/p_f, the
+        tests and the pre-peak law are all in h^2: o <= o_p is on <= h^2 2f_t/p_f,
+        |s| <= s_p is |sn| <= h^2 f_s 2/p_f, k_n o = p_f on/h^2, o/o_p = on p_f/(2 f_t h^2)
+        and |s|/s_p = |sn|/(h^2 f_s 2/p_f). So the common case needs no square root and no
+        division by h (on the CPU they were the longest dependency chain of joint_forces).
+        Any other point goes through point_traction with h = sqrt(q).
+        """
+        kn_o = c[JP_PENALTY] * on * inv_q  # k_n o [Pa]
+        fs = c[JP_COHESION]
+        if on < S(0.0):
+            fs = fs - kn_o * c[JP_TAN_PHI]
+        op_h = q * c[JP_OP_PER_H]  # o_p h
+        sp_h = fs * q * c[JP_SP_PER_FS_H]  # s_p h
+        sabs_h = wp.abs(sn)
+        if Dprev <= S(0.0) and on <= op_h and sabs_h <= sp_h:
+            sigma = kn_o
+            if on >= S(0.0):
+                sigma = hardening_branch(on * inv_q * c[JP_INV_OP_H]) * c[JP_TENSILE]
+            tau = hardening_branch(sabs_h / sp_h) * fs
+            if sn < S(0.0):
+                tau = -tau
+            return sigma, tau, S(0.0), S(0.0), S(0.0)
+        h = wp.sqrt(q)
+        inv_h = S(1.0) / h
+        kn, op, inv_op, sp_per_fs = length_constants(h, inv_h, c)
+        return point_traction(on * inv_h, sn * inv_h, Dprev, c, kn, op, inv_op, sp_per_fs)
+
+    @wp.func
     def stored_energy(o: S, s: S, h: S, Dmax: S, c: JC):
         """Recoverable energy per joint length [J/m^2] at one point (float64).
 
@@ -166,18 +199,16 @@ def make_joints(scalar):
 
     @wp.func
     def joint_frame(e_ref: V, u0: V, u1: V, u2: V, u3: V):
-        """Length h [m], 1/h, tangent t, normal n (into A), and end separations d1, d2 = x_A - x_B [m].
+        """Current edge e = h t [m], its normal h n (into A) and end separations d1, d2 = x_A - x_B [m].
 
-        e_ref = X1 - X0: the joint's reference edge [m]. Node pairs coincide in the reference
-        configuration (X3 = X0, X2 = X1, checked by the builder), so separations are
-        differences of displacements alone: no X is read, and nothing cancels in float32.
+        t, n: the joint's unit tangent and normal, h its current length (not normalised here:
+        see scaled_point_traction). e_ref = X1 - X0: the joint's reference edge [m]. Node
+        pairs coincide in the reference configuration (X3 = X0, X2 = X1, checked by the
+        builder), so separations are differences of displacements alone: no X is read, and
+        nothing cancels in float32.
         """
         e = e_ref + S(0.5) * ((u1 + u2) - (u0 + u3))
-        h = wp.length(e)
-        inv_h = S(1.0) / h
-        t = e * inv_h
-        n = V(-t[1], t[0])
-        return h, inv_h, t, n, u0 - u3, u1 - u2
+        return e, V(-e[1], e[0]), u0 - u3, u1 - u2
 
     @wp.func
     def next_corner(i: int):
@@ -218,14 +249,15 @@ def make_joints(scalar):
         j = wp.tid()
         if joint_state[j] != JOINT_INTACT:
             return
-        h, inv_h, t, n, d1, d2 = joint_kinematics(joint_edge, u, joint_ends[j], j)
+        e, ne, d1, d2 = joint_kinematics(joint_edge, u, joint_ends[j], j)
         dm = S(0.5) * (d1 + d2)
         c = props[joint_prop[j]]
         Dp = damage[j]
-        kn, op, inv_op, sp_fs = length_constants(h, inv_h, c)
-        sg1, ta1, D1, a1, b1 = point_traction(wp.dot(d1, n), wp.dot(d1, t), Dp[0], c, kn, op, inv_op, sp_fs)
-        sgm, tam, Dm, am, bm = point_traction(wp.dot(dm, n), wp.dot(dm, t), Dp[1], c, kn, op, inv_op, sp_fs)
-        sg2, ta2, D2, a2, b2 = point_traction(wp.dot(d2, n), wp.dot(d2, t), Dp[2], c, kn, op, inv_op, sp_fs)
+        q = wp.dot(e, e)
+        inv_q = S(1.0) / q
+        sg1, ta1, D1, a1, b1 = scaled_point_traction(wp.dot(d1, ne), wp.dot(d1, e), Dp[0], c, q, inv_q)
+        sgm, tam, Dm, am, bm = scaled_point_traction(wp.dot(dm, ne), wp.dot(dm, e), Dp[1], c, q, inv_q)
+        sg2, ta2, D2, a2, b2 = scaled_point_traction(wp.dot(d2, ne), wp.dot(d2, e), Dp[2], c, q, inv_q)
         if D1 != Dp[0] or Dm != Dp[1] or D2 != Dp[2]:  # most joints are undamaged: skip the store
             damage[j] = V3(D1, Dm, D2)
         nbroken = int(0)
@@ -255,13 +287,15 @@ def make_joints(scalar):
             joint_force[2 * j] = V(S(0.0), S(0.0))
             joint_force[2 * j + 1] = V(S(0.0), S(0.0))
             return
-        w_end = h / S(6.0)
-        w_mid = h / S(3.0)
-        tr1 = sg1 * n + ta1 * t
-        trm = sgm * n + tam * t
-        tr2 = sg2 * n + ta2 * t
-        joint_force[2 * j] = -(w_end * tr1 + w_mid * trm)
-        joint_force[2 * j + 1] = -(w_end * tr2 + w_mid * trm)
+        # Simpson's rule, the middle point's share split between the two end nodes: each
+        # takes h/6 of its end's traction sigma n + tau t and h/3 of the middle's; the h
+        # cancels against the unnormalised ne = h n, e = h t (-1/6 formed in S: a literal
+        # -1.0 / 6.0 would be a float32 constant)
+        tr1 = sg1 * ne + ta1 * e
+        trm = sgm * ne + tam * e
+        tr2 = sg2 * ne + ta2 * e
+        joint_force[2 * j] = (tr1 + S(2.0) * trm) * (S(-1.0) / S(6.0))
+        joint_force[2 * j + 1] = (tr2 + S(2.0) * trm) * (S(-1.0) / S(6.0))
 
     @wp.kernel(enable_backward=False, module="unique")
     def joint_energy(
@@ -279,7 +313,10 @@ def make_joints(scalar):
         energy[j] = wp.float64(0.0)
         if joint_state[j] != JOINT_INTACT:
             return
-        h, inv_h, t, n, d1, d2 = joint_kinematics(joint_edge, u, joint_ends[j], j)
+        edge, n_edge, d1, d2 = joint_kinematics(joint_edge, u, joint_ends[j], j)
+        h = wp.length(edge)
+        t = edge / h
+        n = n_edge / h
         dm = S(0.5) * (d1 + d2)
         c = props[joint_prop[j]]
         D = damage[j]
@@ -290,7 +327,9 @@ def make_joints(scalar):
 
     return types.SimpleNamespace(
         softening=softening,
+        length_constants=length_constants,
         point_traction=point_traction,
+        scaled_point_traction=scaled_point_traction,
         joint_frame=joint_frame,
         joint_forces=joint_forces,
         joint_energy=joint_energy,

@@ -42,7 +42,7 @@ from scipy.optimize import brentq
 
 from warpfdem import Material, ModelBuilder, Solver, TriMesh
 from warpfdem.kernels import kernels_for
-from warpfdem.kernels.joints import JOINT_INTACT, JOINT_MIXED, JOINT_MODE_I, JOINT_MODE_II
+from warpfdem.kernels.joints import JOINT_INTACT, JOINT_MIXED, JOINT_MODE_I, JOINT_MODE_II, joint_row
 from warpfdem.materials import SOFTENING_AREA
 
 L = 1e-3  # joint length h [m]
@@ -232,6 +232,63 @@ def test_softening_curve(device):
     assert np.all(np.diff(z) <= 1e-15)
     zc = warp_softening(device, np.array([-0.5, 1.5]))
     assert abs(zc[0] - 1.0) < 1e-12 and abs(zc[1]) < 1e-12
+
+
+# --------------------------------------------------------------------------- h^2 form of the law
+
+V5 = wp.types.vector(5, wp.float64)
+_direct64 = _J64.point_traction
+_scaled64 = _J64.scaled_point_traction
+_lengths64 = _J64.length_constants
+
+
+@wp.kernel
+def _eval_point_forms(o: wp.array(dtype=wp.float64), s: wp.array(dtype=wp.float64), D: wp.array(dtype=wp.float64),
+                      h: wp.array(dtype=wp.float64), props: wp.array(dtype=joint_row(wp.float64)),
+                      direct: wp.array(dtype=V5), scaled: wp.array(dtype=V5)):
+    i = wp.tid()
+    c = props[0]
+    hi = h[i]
+    kn, op, inv_op, sp_fs = _lengths64(hi, wp.float64(1.0) / hi, c)
+    sg, ta, Dm, a, b = _direct64(o[i], s[i], D[i], c, kn, op, inv_op, sp_fs)
+    direct[i] = V5(sg, ta, Dm, a, b)
+    q = hi * hi
+    sg, ta, Dm, a, b = _scaled64(o[i] * hi, s[i] * hi, D[i], c, q, wp.float64(1.0) / q)
+    scaled[i] = V5(sg, ta, Dm, a, b)
+
+
+def test_scaled_law_matches_direct_law(device):
+    """joint_forces evaluates the law from o h, s h and h^2 (no sqrt before the peak).
+
+    On 8 000 states (o from -2 o_p to 3 o_p + o_t, s from -3 s_p to 3 s_p, previous damage
+    0, 0.3 or 0.9, h 0.4 mm or 37 mm) the h^2 form gives the tractions of the direct form
+    (point_traction, which the driven tests check against the spec) within 1e-12 of f_t,
+    and the same damage; both branches of the h^2 form (pre-peak without h, the rest
+    through point_traction) are exercised.
+    """
+    mat = rock()
+    model, _ = build(device, mat)
+    rng = np.random.default_rng(7)
+    n = 8000
+    h = rng.choice([0.4e-3, 37e-3], n)
+    o_p, o_t, fs, s_p, _ = limits(mat, h=h)
+    o = rng.uniform(-2.0, 3.0, n) * o_p + rng.uniform(0.0, 1.0, n) * (rng.uniform(size=n) < 0.3) * o_t
+    s = rng.uniform(-3.0, 3.0, n) * s_p
+    D = rng.choice([0.0, 0.3, 0.9], n, p=[0.6, 0.2, 0.2])
+    with wp.ScopedDevice(device):
+        arrays = [wp.array(x, dtype=wp.float64) for x in (o, s, D, h)]
+        direct, scaled = wp.zeros(n, dtype=V5), wp.zeros(n, dtype=V5)
+        wp.launch(_eval_point_forms, n, inputs=[*arrays, model.joint_props, direct, scaled])
+    direct, scaled = direct.numpy(), scaled.numpy()
+    ft = mat.tensile_strength
+    assert np.max(np.abs(scaled[:, :2] - direct[:, :2])) < 1e-12 * ft
+    assert np.max(np.abs(scaled[:, 2:] - direct[:, 2:])) < 1e-12
+    # the pre-peak branch (never damaged, o <= o_p and |s| <= s_p with s_p from the current
+    # compression) against the rest: both occur
+    fs_now = mat.cohesion + np.maximum(-o, 0.0) * mat.joint_penalty / h * math.tan(math.radians(mat.internal_friction_deg))
+    pre_peak = (D == 0.0) & (o <= o_p) & (np.abs(s) <= 2.0 * h * fs_now / mat.joint_penalty)
+    assert 0.1 < pre_peak.mean() < 0.9, pre_peak.mean()
+    assert np.all(direct[pre_peak, 2] == 0.0) and np.all(direct[~pre_peak & (D > 0.0), 2] > 0.0)
 
 
 # --------------------------------------------------------------------------- Mode I
