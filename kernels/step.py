@@ -9,10 +9,13 @@ nodes: no atomics, no force array round trip. Nodes shared by several triangles
 buffer, then a gather per node (deterministic, no atomics).
 
 Work accounting uses the trapezoidal rule consistent with central difference:
-dW = f^n . (v^{n-1/2} + v^{n+1/2})/2 dt, accumulated in float64 per slot. split_step sums
-its triangles' increments (in the scalar type) over each thread block (a tile reduction)
-and one lane adds the sum to the block's float64 slot: on CUDA 64 B per block and step
-instead of per triangle; on the CPU a block is one thread, so the slot is the triangle's.
+dW = f^n . (v^{n-1/2} + v^{n+1/2})/2 dt, accumulated in float64 per slot. split_step has
+one slot per SPLIT_BLOCK triangles. On CUDA it sums its triangles' increments (in the
+scalar type) over each thread block (a tile reduction) and one lane adds the sum to the
+block's slot: 64 B per block and step instead of per triangle. On the CPU a block is one
+lane and the lanes run one after another, so each adds its own increment to the slot of
+its SPLIT_BLOCK: a few cache lines, where a slot per triangle streamed 64 B per triangle
+through memory (at 2e5 triangles a fifth of split_step's bytes).
 """
 
 import types
@@ -338,9 +341,8 @@ def make_step(scalar):
                 w += work_increment(fx1 + g, fj1, fv1, fc1, r1, v1, vn1, dt, d1, ext, visc, cont)
                 w += work_increment(fx2 + g, fj2, fv2, fc2, r2, v2, vn2, dt, d2, ext, visc, cont)
             block_sum = wp.tile_sum(wp.tile(w, preserve_type=True))[0]
-            width = wp.block_dim()
-            if lane % width == 0:
-                slot = lane // width
+            if lane % wp.block_dim() == 0:  # on the CPU (block_dim 1) every lane
+                slot = lane // SPLIT_BLOCK
                 work[slot] = work[slot] + wp.vec4d(block_sum)
 
     @wp.kernel(enable_backward=False, module="unique")

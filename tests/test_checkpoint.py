@@ -100,6 +100,20 @@ def test_resume_equals_uninterrupted_with_contact_and_broken_joints(device, prec
     checkpoint.load(tmp_path / "one_slot.npz", sol4, st4)
     assert sol4.contact.friction_dissipation() == total
 
+    # one with a work slot per split triangle (before the slots of SPLIT_BLOCK triangles)
+    # loads with the same four totals
+    m = scene.model
+    w = z["state.work"]
+    assert w.shape == (m.n_work_slots, 4) and np.any(w[: m.n_split_work_slots]) and np.any(w[m.n_split_work_slots:])
+    old = np.zeros((m.n_split + m.n_shared_nodes, 4))
+    old[: m.n_split_work_slots] = w[: m.n_split_work_slots]
+    old[m.n_split:] = w[m.n_split_work_slots:]
+    z["state.work"] = old
+    np.savez(tmp_path / "slot_per_triangle.npz", **z)
+    _, sol5, st5 = _scene(cfg)
+    checkpoint.load(tmp_path / "slot_per_triangle.npz", sol5, st5)
+    np.testing.assert_allclose(st5.work.numpy().sum(axis=0), w.sum(axis=0), rtol=1e-14)
+
     # control: the same without the friction history gives another result
     _, sol3, st3 = _scene(cfg)
     checkpoint.load(path, sol3, st3)

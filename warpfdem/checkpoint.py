@@ -127,11 +127,12 @@ def _assign(dst, values, what):
     dst.assign(values)
 
 
-def _friction_slots(values, slots):
-    """A friction-work accumulator of another slot count (an older checkpoint: one slot) as
-    `slots` slots with the same total [J/m]."""
-    out = np.zeros(slots, np.float64)
-    out[0] = float(np.asarray(values, np.float64).sum())
+def _same_total(values, slots):
+    """An accumulator of another slot count (an older checkpoint's: one friction-work slot,
+    or a work slot per split triangle) as `slots` slots with the same total [J/m]."""
+    values = np.asarray(values, np.float64)
+    out = np.zeros((slots,) + values.shape[1:], np.float64)
+    out[0] = values.sum(axis=0)
     return out
 
 
@@ -162,7 +163,10 @@ def load(path, solver, state) -> dict:
             raise ConfigError(f"checkpoint {path}: written {'with' if meta['contact'] else 'without'} contact, "
                               f"the solver runs {'with' if solver.contact is not None else 'without'}")
         for k in STATE_ARRAYS:
-            _assign(getattr(state, k), z[f"state.{k}"], f"state.{k}")
+            values = z[f"state.{k}"]
+            if k == "work" and len(values) != len(state.work):  # an older slot layout
+                values = _same_total(values, state.work.shape[0])
+            _assign(getattr(state, k), values, f"state.{k}")
         state.initial_energy = meta["initial_energy"]
         state.initial_joint_energy = meta["initial_joint_energy"]
         solver.dt = float(meta["dt"])
@@ -182,7 +186,7 @@ def load(path, solver, state) -> dict:
             for k in CONTACT_ARRAYS:
                 values = z[f"contact.{k}"]
                 if k == "friction_work" and values.shape != c.friction_work.shape:
-                    values = _friction_slots(values, c.friction_work.shape[0])
+                    values = _same_total(values, c.friction_work.shape[0])
                 _assign(getattr(c, k), values, f"contact {k}")
             bp.n_active = int(info["n_active"])
             bp._active_nodes_count = int(info["active_nodes_count"])

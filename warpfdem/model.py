@@ -26,7 +26,7 @@ from warpfdem.kernels.joints import (
     derived_joint_columns, joint_row,
 )
 from warpfdem.kernels.step import (
-    BC_X, BC_Y, LOAD_NODAL, LOAD_PRESSURE, LOAD_TRACTION, TRI_HAS_BC, TRI_HAS_LOAD, TRI_MATERIAL_SHIFT,
+    BC_X, BC_Y, LOAD_NODAL, LOAD_PRESSURE, LOAD_TRACTION, SPLIT_BLOCK, TRI_HAS_BC, TRI_HAS_LOAD, TRI_MATERIAL_SHIFT,
 )
 
 Selector = Callable[[np.ndarray], np.ndarray]
@@ -437,7 +437,9 @@ class Model:
         self.n_shared_nodes = len(host["shared_nodes"])
         self.n_joints = len(host["joint_nodes"])
         self.n_loads = len(host["load_kind"])
-        self.n_work_slots = self.n_split + self.n_shared_nodes
+        # work slots: one per SPLIT_BLOCK split triangles, then one per shared node
+        self.n_split_work_slots = -(-self.n_split // SPLIT_BLOCK)
+        self.n_work_slots = self.n_split_work_slots + self.n_shared_nodes
         V, S = self.vec, scalar
         a = lambda x, dt: wp.array(np.ascontiguousarray(x), dtype=dt, device=device)  # noqa: E731
         with wp.ScopedDevice(device):

@@ -133,7 +133,7 @@ class Solver:
                 m.shared_nodes, m.corner_start, m.corners, st.corner_elastic, st.corner_viscous,
                 m.shared_mass, m.shared_h, st.u, st.v, st.f_ext, st.f_contact, has_contact,
                 m.node_bc, m.node_bc_vel, m.node_bc_prog, m.programs, st.clock_time, st.clock_step,
-                dt, g, alpha, tw, st.work, m.n_split, st.reaction, st.status])
+                dt, g, alpha, tw, st.work, m.n_split_work_slots, st.reaction, st.status])
         wp.launch(k.step.advance_clock, 1, device=dev, inputs=[st.clock_time, st.clock_step, dt])
 
     def invalidate_graphs(self):
