@@ -21,11 +21,10 @@ CT_NORMAL_PENALTY = 0  # p_n [Pa]
 CT_TANGENTIAL_PENALTY = 1  # p_t [Pa]
 CT_FRICTION = 2  # tan(phi_f) [-]
 CT_COLUMNS = 3
-
-
-def contact_row(scalar):
-    """One row of the contact table (a 1-D array of these: see cst.material_row)."""
-    return wp.types.vector(CT_COLUMNS, scalar)
+# The contact table stays a 2-D array (unlike the material and joint rows, cst.material_row):
+# with every argument 1-D, Warp's CPU backend compiles a kernel twice (constant-stride and
+# generic), and contact_forces' couple function, called from both copies, was then no
+# longer inlined: CPU contact_forces 15.2 -> 19.0 ms at 2e4 triangles, fractured.
 
 NO_KEY = 9223372036854775807  # int64 max: sorts after every real key
 #: slip history of a couple of vertex-only neighbours not yet armed (see arm_state)
@@ -44,26 +43,23 @@ def make_contact_forces(scalar, fast_math=False):
     The deterministic mode's kernels never are."""
     S = scalar
     V = wp.types.vector(2, S)
-    CR = contact_row(S)
     geo = make_contact_geometry(S)
     fast = {"fast_math": bool(fast_math)}
 
     @wp.func
-    def pair_constants(table: wp.array(dtype=CR), mi: int, mj: int, rigid_i: int, rigid_j: int):
+    def pair_constants(table: wp.array2d(dtype=S), mi: int, mj: int, rigid_i: int, rigid_j: int):
         """(p_n, p_t, mu) of a couple: a rigid side (platen) sets the friction, the deformable side the penalties."""
-        ci = table[mi]
-        cj = table[mj]
-        pn = wp.max(ci[CT_NORMAL_PENALTY], cj[CT_NORMAL_PENALTY])
-        pt = wp.max(ci[CT_TANGENTIAL_PENALTY], cj[CT_TANGENTIAL_PENALTY])
-        mu = wp.min(ci[CT_FRICTION], cj[CT_FRICTION])
+        pn = wp.max(table[mi, CT_NORMAL_PENALTY], table[mj, CT_NORMAL_PENALTY])
+        pt = wp.max(table[mi, CT_TANGENTIAL_PENALTY], table[mj, CT_TANGENTIAL_PENALTY])
+        mu = wp.min(table[mi, CT_FRICTION], table[mj, CT_FRICTION])
         if rigid_i != 0:
-            pn = cj[CT_NORMAL_PENALTY]
-            pt = cj[CT_TANGENTIAL_PENALTY]
-            mu = ci[CT_FRICTION]
+            pn = table[mj, CT_NORMAL_PENALTY]
+            pt = table[mj, CT_TANGENTIAL_PENALTY]
+            mu = table[mi, CT_FRICTION]
         elif rigid_j != 0:
-            pn = ci[CT_NORMAL_PENALTY]
-            pt = ci[CT_TANGENTIAL_PENALTY]
-            mu = cj[CT_FRICTION]
+            pn = table[mi, CT_NORMAL_PENALTY]
+            pt = table[mi, CT_TANGENTIAL_PENALTY]
+            mu = table[mj, CT_FRICTION]
         return pn, pt, mu
 
     @wp.func
@@ -270,7 +266,7 @@ def make_contact_forces(scalar, fast_math=False):
     @wp.func
     def touching_couple(
         X: wp.array(dtype=V), u: wp.array(dtype=V), v: wp.array(dtype=V), tri_nodes: wp.array(dtype=wp.vec3i),
-        tri_material: wp.array(dtype=wp.int32), tri_rigid: wp.array(dtype=wp.int32), table: wp.array(dtype=CR),
+        tri_material: wp.array(dtype=wp.int32), tri_rigid: wp.array(dtype=wp.int32), table: wp.array2d(dtype=S),
         ij: wp.vec2i, slip: S, dt: S,
     ):
         """couple_parts of a listed couple that passed screen_couple, with its material constants."""
@@ -280,7 +276,7 @@ def make_contact_forces(scalar, fast_math=False):
     @wp.func
     def listed_couple(
         X: wp.array(dtype=V), u: wp.array(dtype=V), v: wp.array(dtype=V), tri_nodes: wp.array(dtype=wp.vec3i),
-        tri_material: wp.array(dtype=wp.int32), tri_rigid: wp.array(dtype=wp.int32), table: wp.array(dtype=CR),
+        tri_material: wp.array(dtype=wp.int32), tri_rigid: wp.array(dtype=wp.int32), table: wp.array2d(dtype=S),
         ij: wp.vec2i, slip: S, corner_vertex: wp.array(dtype=wp.vec3i), tri_edge_joint: wp.array(dtype=wp.int32),
         joint_state: wp.array(dtype=wp.int32), dt: S,
     ):
@@ -323,7 +319,7 @@ def make_contact_forces(scalar, fast_math=False):
         tri_nodes: wp.array(dtype=wp.vec3i),
         tri_material: wp.array(dtype=wp.int32),
         tri_rigid: wp.array(dtype=wp.int32),
-        table: wp.array(dtype=CR),
+        table: wp.array2d(dtype=S),
         couples: wp.array(dtype=wp.vec2i),
         count: wp.array(dtype=wp.int32),
         slip: wp.array(dtype=S),
@@ -397,7 +393,7 @@ def make_contact_forces(scalar, fast_math=False):
         tri_nodes: wp.array(dtype=wp.vec3i),
         tri_material: wp.array(dtype=wp.int32),
         tri_rigid: wp.array(dtype=wp.int32),
-        table: wp.array(dtype=CR),
+        table: wp.array2d(dtype=S),
         couples: wp.array(dtype=wp.vec2i),
         touching: wp.array(dtype=wp.int32),
         touch_count: wp.array(dtype=wp.int32),
@@ -469,7 +465,7 @@ def make_contact_forces(scalar, fast_math=False):
         tri_nodes: wp.array(dtype=wp.vec3i),
         tri_material: wp.array(dtype=wp.int32),
         tri_rigid: wp.array(dtype=wp.int32),
-        table: wp.array(dtype=CR),
+        table: wp.array2d(dtype=S),
         couples: wp.array(dtype=wp.vec2i),
         count: wp.array(dtype=wp.int32),
         slip: wp.array(dtype=S),

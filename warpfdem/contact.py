@@ -22,7 +22,7 @@ import numpy as np
 import warp as wp
 
 from warpfdem.kernels.contact_broad import make_broad_phase
-from warpfdem.kernels.contact_forces import FRICTION_SLOTS, contact_row
+from warpfdem.kernels.contact_forces import FRICTION_SLOTS
 from warpfdem.kernels.joints import JP_PENALTY
 
 from .errors import ConfigError
@@ -521,7 +521,7 @@ class Contact:
         self.k = contact_force_kernels(model.scalar, model.device.is_cuda)
         self.max_normal_penalty = float(contact_table(model)[:, 0].max())
         with wp.ScopedDevice(model.device):
-            self.table = wp.array(contact_table(model), dtype=contact_row(model.scalar))
+            self.table = wp.array(contact_table(model), dtype=model.scalar)
             # friction work [J/m] in FRICTION_SLOTS slots (their sum; the deterministic mode uses slot 0)
             self.friction_work = wp.zeros(FRICTION_SLOTS, dtype=wp.float64)
             self.joint_slip = wp.zeros(max(model.n_joints, 1), dtype=model.scalar)
