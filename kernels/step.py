@@ -92,23 +92,19 @@ def make_step(scalar):
             inv = S(1.0) / (S(1.0) + c)  # scalar divisions only (a vector one costs two)
             vn = v * ((S(1.0) - c) * inv) + f * (dt / m * inv)
         r = V(S(0.0), S(0.0))
-        damp = S(0.0)
-        if bc == 0:  # a free node, the common case: no component tests
-            if alpha > S(0.0):
-                vavg = S(0.5) * (v + vn)
-                damp = alpha * m * wp.dot(vavg, vavg) * dt
-        else:
-            free = V(S(1.0), S(1.0))  # the components the damping acts on
-            if bc & BC_X:
-                vn = V(vbc[0], vn[1])
-                r = V(m * (vn[0] - v[0]) / dt - f[0], r[1])
-                free = V(S(0.0), free[1])
-            if bc & BC_Y:
-                vn = V(vn[0], vbc[1])
-                r = V(r[0], m * (vn[1] - v[1]) / dt - f[1])
-                free = V(free[0], S(0.0))
-            vavg = S(0.5) * (v + vn)
-            damp = alpha * m * (vavg[0] * vavg[0] * free[0] + vavg[1] * vavg[1] * free[1]) * dt
+        if bc & BC_X:
+            vn = V(vbc[0], vn[1])
+            r = V(m * (vn[0] - v[0]) / dt - f[0], r[1])
+        if bc & BC_Y:
+            vn = V(vn[0], vbc[1])
+            r = V(r[0], m * (vn[1] - v[1]) / dt - f[1])
+        vavg = S(0.5) * (v + vn)
+        free = V(S(1.0), S(1.0))
+        if bc & BC_X:
+            free = V(S(0.0), free[1])
+        if bc & BC_Y:
+            free = V(free[0], S(0.0))
+        damp = alpha * m * (vavg[0] * vavg[0] * free[0] + vavg[1] * vavg[1] * free[1]) * dt
         return u + vn * dt, vn, r, damp
 
     @wp.func
