@@ -14,8 +14,8 @@ one slot per SPLIT_BLOCK triangles. On CUDA it sums its triangles' increments (i
 scalar type) over each thread block (a tile reduction) and one lane adds the sum to the
 block's slot: 64 B per block and step instead of per triangle. On the CPU a block is one
 lane and the lanes run one after another, so each adds its own increment to the slot of
-its SPLIT_BLOCK: a few cache lines, where a slot per triangle streamed 64 B per triangle
-through memory (at 2e5 triangles a fifth of split_step's bytes).
+its SPLIT_BLOCK (one layout for both devices, and 32 B per 256 triangles of memory
+instead of per triangle).
 """
 
 import types
