@@ -241,6 +241,12 @@ def make_step(scalar):
 
         Launched over n_split rounded up to whole blocks: the lanes past the end redo the
         last triangle and store nothing (every lane must reach the block's work sum).
+
+        Registers: 126 per thread on sm_90 in float32 (40 B spilled), just under the 128
+        at which two blocks of 256 threads fit on an SM. Small edits have crossed it (137
+        registers: one block per SM, split_step 101 -> 172 us on an H100 at 1e6 triangles);
+        launch_bounds=(SPLIT_BLOCK, 2) caps it at 128, for 3 % (H200, same call). bench_core
+        reports each kernel's registers on CUDA: check them after editing this kernel.
         """
         lane = wp.tid()
         own = lane < n_split

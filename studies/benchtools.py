@@ -1,4 +1,5 @@
 """Helpers shared by the benchmark scripts in studies/: honest timing, launch recording, provenance."""
+import ctypes
 import json
 import math
 import os
@@ -79,6 +80,28 @@ def per_launch(launch, device, unit, target, repeats):
     return measure(lambda k: [launch() for _ in range(k)], 1, device, target, repeats)
 
 
+def cuda_resources(kernel, device, block_dim):
+    """Registers per thread and local (spill) bytes of a kernel's loaded CUDA function; {} on the CPU.
+
+    split_step sits near a cliff here: above 128 registers only one block of 256 threads
+    fits on an SM and the kernel ran 1.7x slower (H100, session 6), so bench_core reports
+    these numbers with each kernel's time.
+    """
+    if not device.is_cuda:
+        return {}
+    try:
+        hooks = kernel.module.load(device, block_dim).get_kernel_hooks(kernel)
+        driver = ctypes.CDLL("libcuda.so.1")
+        out = {}
+        for name, attribute in (("registers", 4), ("local_bytes", 3)):  # CU_FUNC_ATTRIBUTE_NUM_REGS, _LOCAL_SIZE_BYTES
+            value = ctypes.c_int()
+            if driver.cuFuncGetAttribute(ctypes.byref(value), attribute, ctypes.c_void_p(hooks.forward)) == 0:
+                out[name] = value.value
+        return out
+    except (OSError, AttributeError, TypeError):  # no driver library, or another Warp's hooks
+        return {}
+
+
 def kernel_breakdown(record, device, unit, target, repeats, saved=(), before=None, prologue=None, replace=None):
     """Each kernel launched by record() timed alone (per_launch), on the state it finds.
 
@@ -87,7 +110,7 @@ def kernel_breakdown(record, device, unit, target, repeats, saved=(), before=Non
     function run before each of that kernel's timed launches (inside the timing);
     replace(kernel): the kernel to time in its place (the same arguments; e.g. compiled with
     other options). Returns a list of dict(kernel (the recorded key), dim, us_per_launch,
-    launches, share).
+    launches, share, and on CUDA registers and local_bytes: see cuda_resources).
     """
     calls = record_launches(record)
     saved = snapshot(saved)
@@ -105,7 +128,7 @@ def kernel_breakdown(record, device, unit, target, repeats, saved=(), before=Non
                       block_dim=c["block_dim"])
         t_k, n_k, _ = per_launch(launch, device, unit, target, repeats)
         breakdown.append(dict(kernel=c["kernel"].key, dim=int(c["dim"]), us_per_launch=t_k * 1e6,
-                              launches=n_k))
+                              launches=n_k, **cuda_resources(kernel, device, c["block_dim"])))
         restore(saved)
     s_sum = sum(b["us_per_launch"] for b in breakdown)
     for b in breakdown:

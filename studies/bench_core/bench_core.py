@@ -341,6 +341,13 @@ def markdown(doc):
         lines.append(f"| {r['precision']} | {r.get('scene', 'intact')}, {r.get('shape', 'square')} | "
                      f"{r['n_triangles']} | {r['reference']['modelled_GB_per_s']:.3g} | "
                      f"{g('split_step')} | {g('joint_forces')} | {r['track_work']} |")
+    regs = [f"{r['precision']} {r.get('scene', 'intact')} {r['n_triangles']}: " + ", ".join(
+                f"{kernel_name(b['kernel'], STEP_KERNELS)} {b['registers']} ({b.get('local_bytes', 0)} B local)"
+                for b in r["breakdown"] if "registers" in b)
+            for r in doc["runs"] if any("registers" in b for b in r["breakdown"])]
+    if regs:
+        lines += ["", "Registers per thread (local = spill bytes per thread; split_step above 128 leaves one "
+                      "256-thread block per SM):", ""] + [f"- {x}" for x in regs]
     if doc.get("errors"):
         lines += ["", "Errors:", ""] + [f"- {e['precision']}, {e.get('scene', 'intact')}, {e.get('shape', 'square')}, "
                                         f"{e['size']} triangles: `{e['error']}`"
