@@ -81,6 +81,17 @@ def make_joints(scalar):
         return S(2.0) * xc - xc * xc
 
     @wp.func
+    def shear_strength(kn_o: S, c: JC):
+        """Mohr-Coulomb shear strength f_s [Pa] from the penalty normal stress k_n o [Pa].
+
+        f_s = c, raised by -k_n o tan(phi_i) where the joint is compressed (k_n o < 0).
+        """
+        fs = c[JP_COHESION]
+        if kn_o < S(0.0):
+            fs = fs - kn_o * c[JP_TAN_PHI]
+        return fs
+
+    @wp.func
     def length_constants(h: S, inv_h: S, c: JC):
         """The law's constants that scale with the joint length h [m] (1/h given: no division).
 
@@ -101,9 +112,7 @@ def make_joints(scalar):
         ft = c[JP_TENSILE]
         inv_ot = c[JP_INV_OT]
         inv_g2k = c[JP_INV_G2K]
-        fs = c[JP_COHESION]
-        if o < S(0.0):
-            fs = fs - kn * o * c[JP_TAN_PHI]
+        fs = shear_strength(kn * o, c)
         sp = fs * sp_per_fs
         sabs = wp.abs(s)
         a = wp.max((o - op) * inv_ot, S(0.0))
@@ -147,9 +156,7 @@ def make_joints(scalar):
         Any other point goes through point_traction with h = sqrt(q).
         """
         kn_o = c[JP_PENALTY] * on * inv_q  # k_n o [Pa]
-        fs = c[JP_COHESION]
-        if on < S(0.0):
-            fs = fs - kn_o * c[JP_TAN_PHI]
+        fs = shear_strength(kn_o, c)
         op_h = q * c[JP_OP_PER_H]  # o_p h
         sp_h = fs * q * c[JP_SP_PER_FS_H]  # s_p h
         sabs_h = wp.abs(sn)
@@ -181,9 +188,7 @@ def make_joints(scalar):
         sabs = wp.abs(s)
         if Dmax <= S(0.0):
             ft = c[JP_TENSILE]
-            fs = c[JP_COHESION]
-            if o < S(0.0):
-                fs = fs - kn * o * c[JP_TAN_PHI]
+            fs = shear_strength(kn * o, c)
             sp = fs * sp_per_fs
             if o > S(0.0):
                 x = wp.float64(o * inv_op)
