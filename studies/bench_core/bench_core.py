@@ -114,6 +114,15 @@ def reference_kernel(scalar):
     return cst_reference
 
 
+def reference_inputs(model, solver, state, scalar):
+    """The reference kernel's inputs for the bench scene: copies of X, u, v (it advances them)
+    and the default material's lambda, mu, density, with the solver's dt."""
+    S = scalar
+    mat = wf.Material()
+    lam, mu = mat.lame("strain")
+    return [wp.clone(model.X), wp.clone(state.u), wp.clone(state.v), S(lam), S(mu), S(mat.density), S(solver.dt)]
+
+
 # ------------------------------------------------------------------------------- scene
 
 
@@ -230,11 +239,9 @@ def bench_size(n_target, device, precision, args, scene="intact", shape="square"
 
     # CST-only reference on a copy of the current (non-zero) state
     ref = reference_kernel(S)
-    mat = wf.Material()
-    lam, mu = mat.lame("strain")
-    X_r, u_r, v_r = wp.clone(model.X), wp.clone(state.u), wp.clone(state.v)
     n_split = model.n_split
-    ref_inputs = [X_r, u_r, v_r, S(lam), S(mu), S(mat.density), S(solver.dt)]
+    ref_inputs = reference_inputs(model, solver, state, S)
+    u_r, v_r = ref_inputs[1], ref_inputs[2]
 
     def ref_launch():
         wp.launch(ref, dim=n_split, inputs=ref_inputs, device=device)

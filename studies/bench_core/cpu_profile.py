@@ -43,18 +43,13 @@ def run_kernel(name, size, seconds, dump_dir):
     wp.config.log_level = wp.LOG_WARNING
     import bench_core
     import benchtools
-    import warpfdem as wf
 
     device = wp.get_device("cpu")
     model, solver, state, _ = bench_core.build(size, device, "float32", True)
     solver.step(state, 5)
     if name == "reference":
-        S = wp.float32
-        mat = wf.Material()
-        lam, mu = mat.lame("strain")
-        call = dict(kernel=bench_core.reference_kernel(S), dim=model.n_split, block_dim=1, outputs=[],
-                    inputs=[wp.clone(model.X), wp.clone(state.u), wp.clone(state.v), S(lam), S(mu),
-                            S(mat.density), S(solver.dt)])
+        call = dict(kernel=bench_core.reference_kernel(wp.float32), dim=model.n_split, block_dim=1, outputs=[],
+                    inputs=bench_core.reference_inputs(model, solver, state, wp.float32))
     else:
         calls = [c for c in benchtools.record_launches(lambda: solver._launch_step(state)) if name in c["kernel"].key]
         if not calls:
