@@ -42,6 +42,9 @@ def derived_joint_columns(row):
     row[JP_INV_G2K] = k / row[JP_G2]
     return row
 
+#: joints per thread of joint_forces_chunked (the CPU form); 128 vectorized better than 64 (2-core Xeon)
+JOINT_CHUNK = 128
+
 # Joint states (int32): intact, or broken by mode.
 JOINT_INTACT = 0
 JOINT_MODE_I = 1
@@ -60,6 +63,8 @@ def make_joints(scalar):
     V = wp.types.vector(2, S)
     V3 = wp.types.vector(3, S)
     JC = joint_row(S)
+    ChunkS = wp.types.vector(JOINT_CHUNK, S)  # per-joint values of one chunk, in local memory
+    ChunkI = wp.types.vector(JOINT_CHUNK, wp.int32)
     ab = EM_A + EM_B
     exp_coef = (EM_A + EM_C * EM_B) / (ab * (1.0 - ab))
     pre = (ab - 1.0) / ab
@@ -81,14 +86,14 @@ def make_joints(scalar):
         return S(2.0) * xc - xc * xc
 
     @wp.func
-    def shear_strength(kn_o: S, c: JC):
+    def shear_strength(kn_o: S, cohesion: S, tan_phi: S):
         """Mohr-Coulomb shear strength f_s [Pa] from the penalty normal stress k_n o [Pa].
 
         f_s = c, raised by -k_n o tan(phi_i) where the joint is compressed (k_n o < 0).
         """
-        fs = c[JP_COHESION]
+        fs = cohesion
         if kn_o < S(0.0):
-            fs = fs - kn_o * c[JP_TAN_PHI]
+            fs = fs - kn_o * tan_phi
         return fs
 
     @wp.func
@@ -112,7 +117,7 @@ def make_joints(scalar):
         ft = c[JP_TENSILE]
         inv_ot = c[JP_INV_OT]
         inv_g2k = c[JP_INV_G2K]
-        fs = shear_strength(kn * o, c)
+        fs = shear_strength(kn * o, c[JP_COHESION], c[JP_TAN_PHI])
         sp = fs * sp_per_fs
         sabs = wp.abs(s)
         a = wp.max((o - op) * inv_ot, S(0.0))
@@ -143,30 +148,47 @@ def make_joints(scalar):
         return sigma, tau, Dmax, a, b
 
     @wp.func
+    def prepeak_traction(on: S, sn: S, q: S, inv_q: S, ft: S, cohesion: S, tan_phi: S, pf: S,
+                         op_per_h: S, inv_op_h: S, sp_per_fs_h: S):
+        """The never-damaged law from on = o h, sn = s h [m^2], q = h^2, inv_q = 1/h^2.
+
+        Returns (sigma, tau [Pa], below): below = the point is below both peaks (o <= o_p
+        and |s| <= s_p), where (sigma, tau) is its traction if it was never damaged. The
+        property columns come as scalars (JP_TENSILE, JP_COHESION, JP_TAN_PHI, JP_PENALTY,
+        JP_OP_PER_H, JP_INV_OP_H, JP_SP_PER_FS_H), so that the CPU's chunked joint kernel
+        can evaluate it in vector registers (see joint_forces_chunked).
+
+        With o = on/h, k_n = p_f/h, o_p = h 2f_t/p_f and s_p = h f_s 2/p_f, the tests and
+        the pre-peak law are all in h^2: o <= o_p is on <= h^2 2f_t/p_f, |s| <= s_p is
+        |sn| <= h^2 f_s 2/p_f, k_n o = p_f on/h^2, o/o_p = on p_f/(2 f_t h^2) and
+        |s|/s_p = |sn|/(h^2 f_s 2/p_f): no square root and no division by h (on the CPU
+        they were the longest dependency chain of joint_forces).
+        """
+        kn_o = pf * on * inv_q  # k_n o [Pa]
+        fs = shear_strength(kn_o, cohesion, tan_phi)
+        op_h = q * op_per_h  # o_p h
+        sp_h = fs * q * sp_per_fs_h  # s_p h
+        sabs_h = wp.abs(sn)
+        sigma = kn_o
+        if on >= S(0.0):
+            sigma = hardening_branch(on * inv_q * inv_op_h) * ft
+        tau = hardening_branch(sabs_h / sp_h) * fs
+        if sn < S(0.0):
+            tau = -tau
+        return sigma, tau, on <= op_h and sabs_h <= sp_h
+
+    @wp.func
     def scaled_point_traction(on: S, sn: S, Dprev: S, c: JC, q: S, inv_q: S):
         """point_traction() from on = o h, sn = s h [m^2] and q = h^2, inv_q = 1/h^2.
 
-        A point that was never damaged and is still below both peaks (o <= o_p and
-        |s| <= s_p: nearly every point of a specimen before failure) is evaluated without
-        h itself. With o = on/h, k_n = p_f/h, o_p = h 2f_t/p_f and s_p = h f_s 2/p_f, the
-        tests and the pre-peak law are all in h^2: o <= o_p is on <= h^2 2f_t/p_f,
-        |s| <= s_p is |sn| <= h^2 f_s 2/p_f, k_n o = p_f on/h^2, o/o_p = on p_f/(2 f_t h^2)
-        and |s|/s_p = |sn|/(h^2 f_s 2/p_f). So the common case needs no square root and no
-        division by h (on the CPU they were the longest dependency chain of joint_forces).
-        Any other point goes through point_traction with h = sqrt(q).
+        A point that was never damaged and is still below both peaks (nearly every point
+        of a specimen before failure) takes prepeak_traction, without h itself; any other
+        point goes through point_traction with h = sqrt(q).
         """
-        kn_o = c[JP_PENALTY] * on * inv_q  # k_n o [Pa]
-        fs = shear_strength(kn_o, c)
-        op_h = q * c[JP_OP_PER_H]  # o_p h
-        sp_h = fs * q * c[JP_SP_PER_FS_H]  # s_p h
-        sabs_h = wp.abs(sn)
-        if Dprev <= S(0.0) and on <= op_h and sabs_h <= sp_h:
-            sigma = kn_o
-            if on >= S(0.0):
-                sigma = hardening_branch(on * inv_q * c[JP_INV_OP_H]) * c[JP_TENSILE]
-            tau = hardening_branch(sabs_h / sp_h) * fs
-            if sn < S(0.0):
-                tau = -tau
+        sigma, tau, below = prepeak_traction(
+            on, sn, q, inv_q, c[JP_TENSILE], c[JP_COHESION], c[JP_TAN_PHI], c[JP_PENALTY],
+            c[JP_OP_PER_H], c[JP_INV_OP_H], c[JP_SP_PER_FS_H])
+        if Dprev <= S(0.0) and below:
             return sigma, tau, S(0.0), S(0.0), S(0.0)
         h = wp.sqrt(q)
         inv_h = S(1.0) / h
@@ -188,7 +210,7 @@ def make_joints(scalar):
         sabs = wp.abs(s)
         if Dmax <= S(0.0):
             ft = c[JP_TENSILE]
-            fs = shear_strength(kn * o, c)
+            fs = shear_strength(kn * o, c[JP_COHESION], c[JP_TAN_PHI])
             sp = fs * sp_per_fs
             if o > S(0.0):
                 x = wp.float64(o * inv_op)
@@ -203,6 +225,13 @@ def make_joints(scalar):
         return e
 
     @wp.func
+    def frame_components(erx: S, ery: S, u0x: S, u0y: S, u1x: S, u1y: S, u2x: S, u2y: S, u3x: S, u3y: S):
+        """joint_frame() in components: (e_x, e_y, d1_x, d1_y, d2_x, d2_y) [m]; h n = (-e_y, e_x)."""
+        ex = erx + S(0.5) * ((u1x + u2x) - (u0x + u3x))
+        ey = ery + S(0.5) * ((u1y + u2y) - (u0y + u3y))
+        return ex, ey, u0x - u3x, u0y - u3y, u1x - u2x, u1y - u2y
+
+    @wp.func
     def joint_frame(e_ref: V, u0: V, u1: V, u2: V, u3: V):
         """Current edge e = h t [m], its normal h n (into A) and end separations d1, d2 = x_A - x_B [m].
 
@@ -212,8 +241,28 @@ def make_joints(scalar):
         builder), so separations are differences of displacements alone: no X is read, and
         nothing cancels in float32.
         """
-        e = e_ref + S(0.5) * ((u1 + u2) - (u0 + u3))
-        return e, V(-e[1], e[0]), u0 - u3, u1 - u2
+        ex, ey, d1x, d1y, d2x, d2y = frame_components(
+            e_ref[0], e_ref[1], u0[0], u0[1], u1[0], u1[1], u2[0], u2[1], u3[0], u3[1])
+        return V(ex, ey), V(-ey, ex), V(d1x, d1y), V(d2x, d2y)
+
+    @wp.func
+    def point_measures(dx: S, dy: S, ex: S, ey: S):
+        """(o h, s h) [m^2] of a point with separation d [m] on the edge e = h t [m]: d . h n, d . h t."""
+        return dx * (-ey) + dy * ex, dx * ex + dy * ey
+
+    @wp.func
+    def end_force(sg_end: S, ta_end: S, sg_mid: S, ta_mid: S, ex: S, ey: S):
+        """Cohesive force [N/m] on a side-A end node from the tractions [Pa] at its end and the middle.
+
+        Simpson's rule, the middle point's share split between the two end nodes: each node
+        takes h/6 of its end's traction sigma n + tau t and h/3 of the middle's; the h
+        cancels against the unnormalised h n = (-e_y, e_x), e = h t (-1/6 formed in S: a
+        literal -1.0 / 6.0 would be a float32 constant).
+        """
+        sixth = S(-1.0) / S(6.0)
+        fx = ((sg_end * (-ey) + ta_end * ex) + S(2.0) * (sg_mid * (-ey) + ta_mid * ex)) * sixth
+        fy = ((sg_end * ex + ta_end * ey) + S(2.0) * (sg_mid * ex + ta_mid * ey)) * sixth
+        return fx, fy
 
     @wp.func
     def next_corner(i: int):
@@ -229,8 +278,9 @@ def make_joints(scalar):
         i2 = ends[1]
         return joint_frame(joint_edge[j], u[i0], u[next_corner(i0)], u[i2], u[next_corner(i2)])
 
-    @wp.kernel(enable_backward=False, module="unique")
-    def joint_forces(
+    @wp.func
+    def update_joint(
+        j: int,
         joint_edge: wp.array(dtype=V),
         u: wp.array(dtype=V),
         joint_ends: wp.array(dtype=wp.vec2i),
@@ -242,27 +292,19 @@ def make_joints(scalar):
         joint_force: wp.array(dtype=V),
         broke: wp.array(dtype=wp.int32),
     ):
-        """Cohesive forces of every intact joint; breakage.
-
-        joint_ends[j] = (i0, i2): the first node of each side's edge (model.joint_ends: 8 bytes
-        per joint instead of the 16 of all four nodes, a joint's largest read).
-
-        joint_force[2j], joint_force[2j + 1]: the forces [N/m] on nodes i0, i1 of side A; side
-        B's nodes i3, i2 take their negatives (split_step reads them so), which halves the
-        bytes written per joint.
-        """
-        j = wp.tid()
-        if joint_state[j] != JOINT_INTACT:
-            return
+        """Cohesive forces, damage and breakage of intact joint j (see joint_forces)."""
         e, ne, d1, d2 = joint_kinematics(joint_edge, u, joint_ends[j], j)
         dm = S(0.5) * (d1 + d2)
         c = props[joint_prop[j]]
         Dp = damage[j]
-        q = wp.dot(e, e)
+        q = e[0] * e[0] + e[1] * e[1]  # as joint_forces_chunked writes it (no contraction to FMA either way)
         inv_q = S(1.0) / q
-        sg1, ta1, D1, a1, b1 = scaled_point_traction(wp.dot(d1, ne), wp.dot(d1, e), Dp[0], c, q, inv_q)
-        sgm, tam, Dm, am, bm = scaled_point_traction(wp.dot(dm, ne), wp.dot(dm, e), Dp[1], c, q, inv_q)
-        sg2, ta2, D2, a2, b2 = scaled_point_traction(wp.dot(d2, ne), wp.dot(d2, e), Dp[2], c, q, inv_q)
+        on1, sn1 = point_measures(d1[0], d1[1], e[0], e[1])
+        onm, snm = point_measures(dm[0], dm[1], e[0], e[1])
+        on2, sn2 = point_measures(d2[0], d2[1], e[0], e[1])
+        sg1, ta1, D1, a1, b1 = scaled_point_traction(on1, sn1, Dp[0], c, q, inv_q)
+        sgm, tam, Dm, am, bm = scaled_point_traction(onm, snm, Dp[1], c, q, inv_q)
+        sg2, ta2, D2, a2, b2 = scaled_point_traction(on2, sn2, Dp[2], c, q, inv_q)
         if D1 != Dp[0] or Dm != Dp[1] or D2 != Dp[2]:  # most joints are undamaged: skip the store
             damage[j] = V3(D1, Dm, D2)
         nbroken = int(0)
@@ -292,15 +334,121 @@ def make_joints(scalar):
             joint_force[2 * j] = V(S(0.0), S(0.0))
             joint_force[2 * j + 1] = V(S(0.0), S(0.0))
             return
-        # Simpson's rule, the middle point's share split between the two end nodes: each
-        # takes h/6 of its end's traction sigma n + tau t and h/3 of the middle's; the h
-        # cancels against the unnormalised ne = h n, e = h t (-1/6 formed in S: a literal
-        # -1.0 / 6.0 would be a float32 constant)
-        tr1 = sg1 * ne + ta1 * e
-        trm = sgm * ne + tam * e
-        tr2 = sg2 * ne + ta2 * e
-        joint_force[2 * j] = (tr1 + S(2.0) * trm) * (S(-1.0) / S(6.0))
-        joint_force[2 * j + 1] = (tr2 + S(2.0) * trm) * (S(-1.0) / S(6.0))
+        f1x, f1y = end_force(sg1, ta1, sgm, tam, e[0], e[1])
+        f2x, f2y = end_force(sg2, ta2, sgm, tam, e[0], e[1])
+        joint_force[2 * j] = V(f1x, f1y)
+        joint_force[2 * j + 1] = V(f2x, f2y)
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def joint_forces(
+        joint_edge: wp.array(dtype=V),
+        u: wp.array(dtype=V),
+        joint_ends: wp.array(dtype=wp.vec2i),
+        joint_prop: wp.array(dtype=wp.int32),
+        props: wp.array(dtype=JC),
+        damage: wp.array(dtype=V3),
+        joint_state: wp.array(dtype=wp.int32),
+        mode_ratio: wp.array(dtype=S),
+        joint_force: wp.array(dtype=V),
+        broke: wp.array(dtype=wp.int32),
+    ):
+        """Cohesive forces of every intact joint; breakage (one thread per joint: the CUDA form).
+
+        joint_ends[j] = (i0, i2): the first node of each side's edge (model.joint_ends: 8 bytes
+        per joint instead of the 16 of all four nodes, a joint's largest read).
+
+        joint_force[2j], joint_force[2j + 1]: the forces [N/m] on nodes i0, i1 of side A; side
+        B's nodes i3, i2 take their negatives (split_step reads them so), which halves the
+        bytes written per joint.
+        """
+        j = wp.tid()
+        if joint_state[j] != JOINT_INTACT:
+            return
+        update_joint(j, joint_edge, u, joint_ends, joint_prop, props, damage, joint_state, mode_ratio,
+                     joint_force, broke)
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def joint_forces_chunked(
+        joint_edge: wp.array(dtype=V),
+        u: wp.array(dtype=V),
+        joint_ends: wp.array(dtype=wp.vec2i),
+        joint_prop: wp.array(dtype=wp.int32),
+        props: wp.array(dtype=JC),
+        damage: wp.array(dtype=V3),
+        joint_state: wp.array(dtype=wp.int32),
+        mode_ratio: wp.array(dtype=S),
+        joint_force: wp.array(dtype=V),
+        broke: wp.array(dtype=wp.int32),
+        joint_edge_s: wp.array(dtype=S),
+        u_s: wp.array(dtype=S),
+        joint_ends_s: wp.array(dtype=wp.int32),
+        props_s: wp.array(dtype=S),
+        damage_s: wp.array(dtype=S),
+        n_joints: int,
+    ):
+        """joint_forces for the CPU: one thread per JOINT_CHUNK joints, the common case in SIMD.
+
+        The same results as joint_forces, bit for bit (tests/test_joints.py). Warp's CPU
+        backend runs threads one after another and LLVM does not vectorize across them,
+        but it does vectorize a loop inside a thread when the loop stores only to local
+        memory and holds no vector or matrix value (loads of wp.vec2 and its operators
+        are struct-typed, which stops the vectorizer). So the first loop reads scalar views
+        (`*_s`: the same memory as the vector arrays, one component per element) and puts
+        each joint's forces in local vectors, with the flag "intact, never damaged and
+        below both peaks at its three points" (prepeak_traction). The second loop, scalar,
+        stores those forces and sends every other intact joint through update_joint.
+        """
+        base = wp.tid() * JOINT_CHUNK
+        fx1 = ChunkS()
+        fy1 = ChunkS()
+        fx2 = ChunkS()
+        fy2 = ChunkS()
+        simple = ChunkI()
+        for k in range(JOINT_CHUNK):
+            j = wp.min(base + k, n_joints - 1)  # the last chunk's tail repeats the last joint
+            i0 = joint_ends_s[2 * j]
+            i2 = joint_ends_s[2 * j + 1]
+            i1 = next_corner(i0)
+            i3 = next_corner(i2)
+            ex, ey, d1x, d1y, d2x, d2y = frame_components(
+                joint_edge_s[2 * j], joint_edge_s[2 * j + 1], u_s[2 * i0], u_s[2 * i0 + 1],
+                u_s[2 * i1], u_s[2 * i1 + 1], u_s[2 * i2], u_s[2 * i2 + 1], u_s[2 * i3], u_s[2 * i3 + 1])
+            dmx = S(0.5) * (d1x + d2x)
+            dmy = S(0.5) * (d1y + d2y)
+            r = JP_COLUMNS * joint_prop[j]
+            ft = props_s[r + JP_TENSILE]
+            coh = props_s[r + JP_COHESION]
+            tphi = props_s[r + JP_TAN_PHI]
+            pf = props_s[r + JP_PENALTY]
+            oph = props_s[r + JP_OP_PER_H]
+            iop = props_s[r + JP_INV_OP_H]
+            sph = props_s[r + JP_SP_PER_FS_H]
+            q = ex * ex + ey * ey
+            inv_q = S(1.0) / q
+            on1, sn1 = point_measures(d1x, d1y, ex, ey)
+            onm, snm = point_measures(dmx, dmy, ex, ey)
+            on2, sn2 = point_measures(d2x, d2y, ex, ey)
+            sg1, ta1, below1 = prepeak_traction(on1, sn1, q, inv_q, ft, coh, tphi, pf, oph, iop, sph)
+            sgm, tam, belowm = prepeak_traction(onm, snm, q, inv_q, ft, coh, tphi, pf, oph, iop, sph)
+            sg2, ta2, below2 = prepeak_traction(on2, sn2, q, inv_q, ft, coh, tphi, pf, oph, iop, sph)
+            undamaged = damage_s[3 * j] <= S(0.0) and damage_s[3 * j + 1] <= S(0.0) and damage_s[3 * j + 2] <= S(0.0)
+            f1x, f1y = end_force(sg1, ta1, sgm, tam, ex, ey)
+            f2x, f2y = end_force(sg2, ta2, sgm, tam, ex, ey)
+            fx1[k] = f1x
+            fy1[k] = f1y
+            fx2[k] = f2x
+            fy2[k] = f2y
+            simple[k] = wp.where(undamaged and below1 and belowm and below2, 1, 0)
+        for k in range(JOINT_CHUNK):
+            j = base + k
+            if j < n_joints:
+                if joint_state[j] == JOINT_INTACT:
+                    if simple[k] != 0:
+                        joint_force[2 * j] = V(fx1[k], fy1[k])
+                        joint_force[2 * j + 1] = V(fx2[k], fy2[k])
+                    else:
+                        update_joint(j, joint_edge, u, joint_ends, joint_prop, props, damage, joint_state,
+                                     mode_ratio, joint_force, broke)
 
     @wp.kernel(enable_backward=False, module="unique")
     def joint_energy(
@@ -335,7 +483,9 @@ def make_joints(scalar):
         length_constants=length_constants,
         point_traction=point_traction,
         scaled_point_traction=scaled_point_traction,
+        prepeak_traction=prepeak_traction,
         joint_frame=joint_frame,
         joint_forces=joint_forces,
+        joint_forces_chunked=joint_forces_chunked,
         joint_energy=joint_energy,
     )

@@ -291,6 +291,69 @@ def test_scaled_law_matches_direct_law(device):
     assert np.all(direct[pre_peak, 2] == 0.0) and np.all(direct[~pre_peak & (D > 0.0), 2] > 0.0)
 
 
+# --------------------------------------------------------------------------- the CPU's chunked kernel
+
+
+@pytest.mark.parametrize("precision", ["float32", "float64"])
+def test_chunked_joint_kernel_matches_per_joint_kernel(device, precision):
+    """joint_forces_chunked (the CPU form: SIMD over chunks of 128 joints) gives the results
+    of joint_forces (one thread per joint, the CUDA form) bit for bit.
+
+    A 30 x 20 breakable block (1 750 joints: 13 full chunks and a partial one) with random
+    nodal displacements of up to 0.5 o_p, 4 o_p or 1.5 o_t, so that its joints are opened, closed,
+    slid, compressed, past the peak and broken by the step; 30 % carry earlier damage and
+    10 % are already broken (their forces must stay as they were). Forces, damage, joint
+    states, mode ratios and the broke flag must be identical, and each kind of joint must
+    occur (pre-peak at all three points, the general path, newly broken), so that both
+    branches of the chunked kernel are compared.
+    """
+    from warpfdem.mesh import structured_rectangle
+
+    mat = rock()
+    w = 30 * L
+    b = ModelBuilder(plane="strain")
+    b.add_body(structured_rectangle(w, 20 * L, 30, 20), b.add_material(mat), breakable=True)
+    model = b.finalize(device, precision)
+    k = kernels_for(model.scalar).joints
+    solver = Solver(model)
+    o_p, o_t, *_ = limits(mat)
+    rng = np.random.default_rng(11)
+    nj = model.n_joints
+    dtype = np.float32 if precision == "float32" else np.float64
+    u = rng.uniform(-1.0, 1.0, (model.n_nodes, 2)) * rng.choice([0.5 * o_p, 4.0 * o_p, 1.5 * o_t], (model.n_nodes, 1),
+                                                                  p=[0.5, 0.35, 0.15])
+    damage = rng.uniform(0.0, 0.95, (nj, 3)) * (rng.uniform(size=(nj, 1)) < 0.3)
+    state0 = np.where(rng.uniform(size=nj) < 0.1, JOINT_MODE_I, JOINT_INTACT).astype(np.int32)
+    force0 = rng.normal(size=(2 * nj, 2)).astype(dtype)
+
+    results = []
+    for kernel in ("joint_forces", "joint_forces_chunked"):
+        st = model.state()
+        st.set_displacement(u)
+        st.damage.assign(damage.astype(dtype))
+        st.joint_state.assign(state0)
+        st.joint_force.assign(force0)
+        inputs = [model.joint_edge, st.u, model.joint_ends, model.joint_prop, model.joint_props, st.damage,
+                  st.joint_state, st.mode_ratio, st.joint_force, st.joint_broke]
+        if kernel == "joint_forces":
+            wp.launch(k.joint_forces, nj, inputs=inputs, device=model.device)
+        else:
+            wp.launch(k.joint_forces_chunked, -(-nj // 128), device=model.device,
+                      inputs=inputs + solver._scalar_views(st) + [nj])
+        results.append({name: getattr(st, name).numpy().copy()
+                        for name in ("joint_force", "damage", "joint_state", "mode_ratio", "joint_broke")})
+    per_joint, chunked = results
+    for name in per_joint:
+        np.testing.assert_array_equal(chunked[name], per_joint[name], err_msg=name)
+    intact0 = state0 == JOINT_INTACT
+    new_broken = intact0 & (per_joint["joint_state"] != JOINT_INTACT)
+    newly_damaged = intact0 & (per_joint["damage"].max(1) > damage.max(1))
+    untouched = intact0 & (per_joint["damage"].max(1) == 0.0)
+    assert new_broken.sum() >= 10 and newly_damaged.sum() >= 10 and untouched.sum() >= 100, (
+        new_broken.sum(), newly_damaged.sum(), untouched.sum())
+    np.testing.assert_array_equal(per_joint["joint_force"].reshape(nj, 2, 2)[~intact0], force0.reshape(nj, 2, 2)[~intact0])
+
+
 # --------------------------------------------------------------------------- Mode I
 
 

@@ -9,6 +9,7 @@ import numpy as np
 import warp as wp
 
 from warpfdem.kernels import kernels_for
+from warpfdem.kernels.joints import JOINT_CHUNK
 from warpfdem.kernels.step import SPLIT_BLOCK, STATUS_NONFINITE, STATUS_NO_STEP, W_CONTACT, W_DAMP, W_EXT, W_JOINT
 
 from .errors import BlowUpError, ConfigError, TimeStepError
@@ -83,6 +84,7 @@ class Solver:
         self.graph_steps = int(graph_steps)
         self.use_graphs = model.device.is_cuda if use_graphs is None else bool(use_graphs)
         self._graphs = {}
+        self._views = {}  # id(state) -> (state, scalar views): see _scalar_views
         self.profile = bool(profile)
         self.phase_seconds = defaultdict(float)  # [s] host wall time per phase (see profile)
         # chunks, short_chunks (< graph_steps), graph_captures, graph_replays (chunks run by
@@ -109,9 +111,13 @@ class Solver:
         has_contact = int(bool(self.force_hooks))
         dev = m.device
         if m.n_joints:
-            wp.launch(k.joints.joint_forces, m.n_joints, device=dev, inputs=[
-                m.joint_edge, st.u, m.joint_ends, m.joint_prop, m.joint_props, st.damage, st.joint_state,
-                st.mode_ratio, st.joint_force, st.joint_broke])
+            inputs = [m.joint_edge, st.u, m.joint_ends, m.joint_prop, m.joint_props, st.damage, st.joint_state,
+                      st.mode_ratio, st.joint_force, st.joint_broke]
+            if dev.is_cuda:
+                wp.launch(k.joints.joint_forces, m.n_joints, device=dev, inputs=inputs)
+            else:  # SIMD over chunks of joints (the same results)
+                wp.launch(k.joints.joint_forces_chunked, -(-m.n_joints // JOINT_CHUNK), device=dev,
+                          inputs=inputs + self._scalar_views(st) + [m.n_joints])
         if m.n_loads:
             apply_loads = k.step.apply_loads_deterministic if self.deterministic else k.step.apply_loads
             wp.launch(apply_loads, m.n_loads, device=dev, inputs=[
@@ -136,9 +142,22 @@ class Solver:
                 dt, g, alpha, tw, st.work, m.n_split_work_slots, st.reaction, st.status])
         wp.launch(k.step.advance_clock, 1, device=dev, inputs=[st.clock_time, st.clock_step, dt])
 
+    def _scalar_views(self, st):
+        """One-component views of the arrays joint_forces_chunked reads in its SIMD loop
+        (joint_edge, u, joint_ends, joint_props, damage), made once per State."""
+        views = self._views.get(id(st))
+        if views is None or views[0] is not st:
+            m = self.model
+            flat = lambda a, t: a.view(t).flatten()  # noqa: E731 (same memory, 1-D)
+            views = self._views[id(st)] = (st, [
+                flat(m.joint_edge, m.scalar), flat(st.u, m.scalar), flat(m.joint_ends, wp.int32),
+                flat(m.joint_props, m.scalar), flat(st.damage, m.scalar)])
+        return views[1]
+
     def invalidate_graphs(self):
         """Forget captured graphs (after re-allocating arrays a graph refers to)."""
         self._graphs.clear()
+        self._views.clear()
         self._interval_energies = None
         if self.contact is not None:
             self.contact.invalidate()  # its fixed-order gather lists refer to the same arrays
