@@ -49,31 +49,90 @@ def make_cst(scalar):
         return M(dX2[1] * inv, -dX2[0] * inv, -dX1[1] * inv, dX1[0] * inv), det
 
     @wp.func
-    def min_altitude(dX1: V, dX2: V, det: S):
-        """Smallest altitude 2 A0 / longest edge [m]."""
-        l2 = wp.max(wp.max(wp.dot(dX1, dX1), wp.dot(dX2, dX2)), wp.length_sq(dX2 - dX1))
-        return det / wp.sqrt(l2)
+    def cauchy_components(h00: S, h01: S, h10: S, h11: S, lam: S, mu: S):
+        """Elastic Cauchy stress (T_xx, T_xy, T_yy) [Pa] and J for the displacement gradient H = F - I."""
+        jm1 = (h00 + h11) + (h00 * h11 - h01 * h10)  # J - 1, without cancellation
+        J = S(1.0) + jm1
+        vol = S(0.5) * lam * jm1 * (J + S(1.0)) / J  # lambda/2 (J - 1/J)
+        mu_J = mu / J
+        # B - I = H + H^T + H H^T
+        t00 = ((h00 + h00) + (h00 * h00 + h01 * h01)) * mu_J + vol
+        t01 = ((h01 + h10) + (h00 * h10 + h01 * h11)) * mu_J
+        t11 = ((h11 + h11) + (h10 * h10 + h11 * h11)) * mu_J + vol
+        return t00, t01, t11, J
 
     @wp.func
     def cauchy_stress(H: M, lam: S, mu: S):
         """Elastic Cauchy stress [Pa] and J for the displacement gradient H = F - I."""
-        trH = H[0, 0] + H[1, 1]
-        detH = H[0, 0] * H[1, 1] - H[0, 1] * H[1, 0]
-        jm1 = trH + detH  # J - 1, without cancellation
-        J = S(1.0) + jm1
-        # B - I = H + H^T + H H^T
-        bm = H + wp.transpose(H) + H * wp.transpose(H)
-        vol = S(0.5) * lam * jm1 * (J + S(1.0)) / J  # lambda/2 (J - 1/J)
-        T = bm * (mu / J)
-        T = T + M(vol, S(0.0), S(0.0), vol)
-        return T, J
+        t00, t01, t11, J = cauchy_components(H[0, 0], H[0, 1], H[1, 0], H[1, 1], lam, mu)
+        return M(t00, t01, t01, t11), J
 
     @wp.func
-    def rate_of_deformation(dv1: V, dv2: V, Dm_inv: M, H: M, J: S):
-        """D = sym(L), L = Dv Dm^-1 F^-1 [1/s]."""
-        Fi = M(S(1.0) + H[1, 1], -H[0, 1], -H[1, 0], S(1.0) + H[0, 0]) * (S(1.0) / J)
-        L = M(dv1[0], dv2[0], dv1[1], dv2[1]) * Dm_inv * Fi
-        return S(0.5) * (L + wp.transpose(L))
+    def element_forces_components(dX1x: S, dX1y: S, dX2x: S, dX2y: S, du1x: S, du1y: S, du2x: S, du2y: S,
+                                  dv1x: S, dv1y: S, dv2x: S, dv2y: S, lam: S, mu: S, visc: S):
+        """element_forces() in components, without vector or matrix values.
+
+        The CPU's chunked split step (kernels.step) evaluates it in SIMD, which a wp.vec or
+        wp.mat value would prevent; element_forces wraps it. Returns (fe0x, fe0y, fe1x, fe1y,
+        fe2x, fe2y, fv0x, ..., fv2y [N/m], det = 2 A0 [m^2], l2 = longest reference edge^2 [m^2]).
+        """
+        det = dX1x * dX2y - dX1y * dX2x
+        inv = S(1.0) / det
+        # Dm^-1 = [[dX2y, -dX2x], [-dX1y, dX1x]] / det; H = Du Dm^-1, Du = [[du1x, du2x], [du1y, du2y]]
+        i00 = dX2y * inv
+        i01 = -dX2x * inv
+        i10 = -dX1y * inv
+        i11 = dX1x * inv
+        h00 = du1x * i00 + du2x * i10
+        h01 = du1x * i01 + du2x * i11
+        h10 = du1y * i00 + du2y * i10
+        h11 = du1y * i01 + du2y * i11
+        t00, t01, t11, J = cauchy_components(h00, h01, h10, h11, lam, mu)
+        l2 = wp.max(wp.max(dX1x * dX1x + dX1y * dX1y, dX2x * dX2x + dX2y * dX2y),
+                    (dX2x - dX1x) * (dX2x - dX1x) + (dX2y - dX1y) * (dX2y - dX1y))
+        # current edges; outward normals (length = edge) of the edges opposite nodes 0, 1, 2
+        e01x = dX1x + du1x
+        e01y = dX1y + du1y
+        e02x = dX2x + du2x
+        e02y = dX2y + du2y
+        n0x = e02y - e01y
+        n0y = e01x - e02x
+        n1x = -e02y
+        n1y = e02x
+        n2x = e01y
+        n2y = -e01x
+        half = S(0.5)
+        fv0x = S(0.0)
+        fv0y = S(0.0)
+        fv1x = S(0.0)
+        fv1y = S(0.0)
+        fv2x = S(0.0)
+        fv2y = S(0.0)
+        if visc > S(0.0):
+            # D = sym(L) [1/s], L = Dv Dm^-1 F^-1 (Dv = [[dv1x, dv2x], [dv1y, dv2y]]), times eta = visc h
+            inv_J = S(1.0) / J
+            f00 = (S(1.0) + h11) * inv_J
+            f01 = -h01 * inv_J
+            f10 = -h10 * inv_J
+            f11 = (S(1.0) + h00) * inv_J
+            a00 = dv1x * i00 + dv2x * i10
+            a01 = dv1x * i01 + dv2x * i11
+            a10 = dv1y * i00 + dv2y * i10
+            a11 = dv1y * i01 + dv2y * i11
+            eta = visc * (det / wp.sqrt(l2))
+            d00 = (a00 * f00 + a01 * f10) * eta
+            d01 = S(0.5) * ((a00 * f01 + a01 * f11) + (a10 * f00 + a11 * f10)) * eta
+            d11 = (a10 * f01 + a11 * f11) * eta
+            fv0x = (d00 * n0x + d01 * n0y) * half
+            fv0y = (d01 * n0x + d11 * n0y) * half
+            fv1x = (d00 * n1x + d01 * n1y) * half
+            fv1y = (d01 * n1x + d11 * n1y) * half
+            fv2x = (d00 * n2x + d01 * n2y) * half
+            fv2y = (d01 * n2x + d11 * n2y) * half
+        return ((t00 * n0x + t01 * n0y) * half, (t01 * n0x + t11 * n0y) * half,
+                (t00 * n1x + t01 * n1y) * half, (t01 * n1x + t11 * n1y) * half,
+                (t00 * n2x + t01 * n2y) * half, (t01 * n2x + t11 * n2y) * half,
+                fv0x, fv0y, fv1x, fv1y, fv2x, fv2y, det, l2)
 
     @wp.func
     def element_forces(dX1: V, dX2: V, du1: V, du2: V, dv1: V, dv2: V, lam: S, mu: S, visc: S):
@@ -82,28 +141,11 @@ def make_cst(scalar):
         Inputs are edge differences from node 0: reference dX, displacement du,
         velocity dv. Returns (fe0, fe1, fe2, fv0, fv1, fv2, A0, h_min).
         """
-        Dm_inv, det = reference_inverse(dX1, dX2)
-        H = M(du1[0], du2[0], du1[1], du2[1]) * Dm_inv
-        T, J = cauchy_stress(H, lam, mu)
-        h = min_altitude(dX1, dX2, det)
-        e01 = dX1 + du1
-        e02 = dX2 + du2
-        n0 = perp_out(e02 - e01)  # edge 1 -> 2, opposite node 0
-        n1 = perp_out(-e02)  # edge 2 -> 0
-        n2 = perp_out(e01)  # edge 0 -> 1
-        half = S(0.5)
-        fe0 = T * n0 * half
-        fe1 = T * n1 * half
-        fe2 = T * n2 * half
-        fv0 = V(S(0.0), S(0.0))
-        fv1 = V(S(0.0), S(0.0))
-        fv2 = V(S(0.0), S(0.0))
-        if visc > S(0.0):
-            Tv = rate_of_deformation(dv1, dv2, Dm_inv, H, J) * (visc * h)
-            fv0 = Tv * n0 * half
-            fv1 = Tv * n1 * half
-            fv2 = Tv * n2 * half
-        return fe0, fe1, fe2, fv0, fv1, fv2, half * det, h
+        (fe0x, fe0y, fe1x, fe1y, fe2x, fe2y, fv0x, fv0y, fv1x, fv1y, fv2x, fv2y, det, l2) = \
+            element_forces_components(dX1[0], dX1[1], dX2[0], dX2[1], du1[0], du1[1], du2[0], du2[1],
+                                      dv1[0], dv1[1], dv2[0], dv2[1], lam, mu, visc)
+        return (V(fe0x, fe0y), V(fe1x, fe1y), V(fe2x, fe2y), V(fv0x, fv0y), V(fv1x, fv1y), V(fv2x, fv2y),
+                S(0.5) * det, det / wp.sqrt(l2))
 
     @wp.func
     def energy_density(H: M, lam: S, mu: S):
@@ -132,9 +174,9 @@ def make_cst(scalar):
     return types.SimpleNamespace(
         perp_out=perp_out,
         reference_inverse=reference_inverse,
-        min_altitude=min_altitude,
+        cauchy_components=cauchy_components,
         cauchy_stress=cauchy_stress,
-        rate_of_deformation=rate_of_deformation,
+        element_forces_components=element_forces_components,
         element_forces=element_forces,
         energy_density=energy_density,
         displacement_gradient=displacement_gradient,

@@ -23,7 +23,7 @@ import types
 import numpy as np
 import warp as wp
 
-from .cst import MAT_DENSITY, MAT_LAMBDA, MAT_MU, MAT_VISCOSITY, make_cst, material_row
+from .cst import MAT_COLUMNS, MAT_DENSITY, MAT_LAMBDA, MAT_MU, MAT_VISCOSITY, make_cst, material_row
 
 # Bits of node_bc: which velocity components are prescribed.
 BC_X = 1
@@ -54,6 +54,8 @@ W_CONTACT = 3
 
 #: threads per block of split_step on CUDA (its launch is rounded up to whole blocks)
 SPLIT_BLOCK = 256
+#: triangles per thread of split_step_chunked (the CPU form)
+SPLIT_CHUNK = 64
 
 
 def make_step(scalar):
@@ -64,6 +66,8 @@ def make_step(scalar):
     MR = material_row(S)
     cst = make_cst(S)
     largest = float(np.finfo(np.float32 if S == wp.float32 else np.float64).max)
+    ChunkS = wp.types.vector(SPLIT_CHUNK, S)  # per-triangle values of one chunk, in local memory
+    ChunkI = wp.types.vector(SPLIT_CHUNK, wp.int32)
 
     @wp.func
     def amplitude(prog: wp.array(dtype=wp.vec2d), p: int, t: wp.float64):
@@ -78,6 +82,39 @@ def make_step(scalar):
         return a
 
     @wp.func
+    def integrate_components(ux: S, uy: S, vx: S, vy: S, m: S, fx: S, fy: S, bc: int, vbx: S, vby: S,
+                             dt: S, alpha: S):
+        """Advance one node, in components (see integrate_node); returns (u_new, v_new, reaction, damping).
+
+        Components, not wp.vec values: the CPU's chunked split step evaluates it in SIMD.
+        """
+        c = S(0.5) * alpha * dt
+        vnx = vx
+        vny = vy
+        if m > S(0.0):  # massless nodes (rigid bodies) are fully prescribed
+            inv = S(1.0) / (S(1.0) + c)  # scalar divisions only (a vector one costs two)
+            keep = (S(1.0) - c) * inv
+            push = dt / m * inv
+            vnx = vx * keep + fx * push
+            vny = vy * keep + fy * push
+        rx = S(0.0)
+        ry = S(0.0)
+        free_x = S(1.0)
+        free_y = S(1.0)
+        if bc & BC_X:
+            vnx = vbx
+            rx = m * (vnx - vx) / dt - fx
+            free_x = S(0.0)
+        if bc & BC_Y:
+            vny = vby
+            ry = m * (vny - vy) / dt - fy
+            free_y = S(0.0)
+        vax = S(0.5) * (vx + vnx)
+        vay = S(0.5) * (vy + vny)
+        damp = alpha * m * (vax * vax * free_x + vay * vay * free_y) * dt
+        return ux + vnx * dt, uy + vny * dt, vnx, vny, rx, ry, damp
+
+    @wp.func
     def integrate_node(u: V, v: V, m: S, f: V, bc: int, vbc: V, dt: S, alpha: S):
         """Advance one node; returns (u_new, v_new, reaction, damping dissipation [J/m]).
 
@@ -86,26 +123,9 @@ def make_step(scalar):
         Prescribed components take vbc; their reaction is m dv/dt - f. Massless nodes
         (rigid bodies, always fully prescribed) have reaction -f.
         """
-        c = S(0.5) * alpha * dt
-        vn = v
-        if m > S(0.0):  # massless nodes (rigid bodies) are fully prescribed
-            inv = S(1.0) / (S(1.0) + c)  # scalar divisions only (a vector one costs two)
-            vn = v * ((S(1.0) - c) * inv) + f * (dt / m * inv)
-        r = V(S(0.0), S(0.0))
-        if bc & BC_X:
-            vn = V(vbc[0], vn[1])
-            r = V(m * (vn[0] - v[0]) / dt - f[0], r[1])
-        if bc & BC_Y:
-            vn = V(vn[0], vbc[1])
-            r = V(r[0], m * (vn[1] - v[1]) / dt - f[1])
-        vavg = S(0.5) * (v + vn)
-        free = V(S(1.0), S(1.0))
-        if bc & BC_X:
-            free = V(S(0.0), free[1])
-        if bc & BC_Y:
-            free = V(free[0], S(0.0))
-        damp = alpha * m * (vavg[0] * vavg[0] * free[0] + vavg[1] * vavg[1] * free[1]) * dt
-        return u + vn * dt, vn, r, damp
+        unx, uny, vnx, vny, rx, ry, damp = integrate_components(
+            u[0], u[1], v[0], v[1], m, f[0], f[1], bc, vbc[0], vbc[1], dt, alpha)
+        return V(unx, uny), V(vnx, vny), V(rx, ry), damp
 
     @wp.func
     def prescribed_velocity(
@@ -119,25 +139,37 @@ def make_step(scalar):
         return bc, vbc
 
     @wp.func
-    def work_increment(fe: V, fj: V, fv: V, fc: V, r: V, v: V, vn: V, dt: S, damp: S,
-                       has_ext: bool, has_viscous: bool, has_contact: bool):
+    def work_components(fex: S, fey: S, fjx: S, fjy: S, fvx: S, fvy: S, fcx: S, fcy: S, rx: S, ry: S,
+                        vx: S, vy: S, vnx: S, vny: S, dt: S, damp: S,
+                        has_ext: bool, has_viscous: bool, has_contact: bool):
         """(external, joint, damping, contact) work increments of one node this step [J/m].
 
-        has_*: whether fe + r, fv, fc can be non-zero (the dot products of the terms that
-        cannot are skipped). In the scalar type: one step's increment needs no more digits
-        than its forces have; the running totals are float64 (the slots of `work`).
+        fe: external force (loads and gravity), fj: joints, fv: viscous, fc: contact [N/m],
+        r: reaction; v, vn: velocity before and after. has_*: whether fe + r, fv, fc can be
+        non-zero (the products of the terms that cannot are skipped). In the scalar type: one
+        step's increment needs no more digits than its forces have; the running totals are
+        float64 (the slots of `work`).
         """
-        va = S(0.5) * (v + vn) * dt
+        vax = S(0.5) * (vx + vnx) * dt
+        vay = S(0.5) * (vy + vny) * dt
         w_ext = S(0.0)
         if has_ext:
-            w_ext = wp.dot(fe + r, va)
+            w_ext = (fex + rx) * vax + (fey + ry) * vay
         w_damp = damp
         if has_viscous:
-            w_damp = damp - wp.dot(fv, va)
+            w_damp = damp - (fvx * vax + fvy * vay)
         w_contact = S(0.0)
         if has_contact:
-            w_contact = -wp.dot(fc, va)
-        return V4(w_ext, -wp.dot(fj, va), w_damp, w_contact)
+            w_contact = -(fcx * vax + fcy * vay)
+        return w_ext, -(fjx * vax + fjy * vay), w_damp, w_contact
+
+    @wp.func
+    def work_increment(fe: V, fj: V, fv: V, fc: V, r: V, v: V, vn: V, dt: S, damp: S,
+                       has_ext: bool, has_viscous: bool, has_contact: bool):
+        """work_components() of vectors, as a V4."""
+        we, wj, wd, wc = work_components(fe[0], fe[1], fj[0], fj[1], fv[0], fv[1], fc[0], fc[1], r[0], r[1],
+                                         v[0], v[1], vn[0], vn[1], dt, damp, has_ext, has_viscous, has_contact)
+        return V4(we, wj, wd, wc)
 
     @wp.func
     def edge_joint_force(joint_force: wp.array(dtype=V), c: int):
@@ -153,6 +185,21 @@ def make_step(scalar):
             fa = joint_force[c] * S(sign)
             fb = joint_force[c + sign] * S(sign)
         return fa, fb
+
+    @wp.func
+    def edge_joint_components(joint_force_s: wp.array(dtype=S), c: int):
+        """edge_joint_force() from the one-component view of joint_force: (fa_x, fa_y, fb_x, fb_y)."""
+        fax = S(0.0)
+        fay = S(0.0)
+        fbx = S(0.0)
+        fby = S(0.0)
+        if c >= 0:
+            sign = 1 - 2 * (c & 1)
+            fax = joint_force_s[2 * c] * S(sign)
+            fay = joint_force_s[2 * c + 1] * S(sign)
+            fbx = joint_force_s[2 * (c + sign)] * S(sign)
+            fby = joint_force_s[2 * (c + sign) + 1] * S(sign)
+        return fax, fay, fbx, fby
 
     @wp.func
     def flag_blowup(status: wp.array(dtype=wp.int32), kind: int, step: int, where: int):
@@ -171,12 +218,19 @@ def make_step(scalar):
         return wp.abs(x) <= S(largest)
 
     @wp.func
-    def check_node(status: wp.array(dtype=wp.int32), un: V, vn: V, dt: S, h: S, step: int, where: int):
-        if not (finite(un[0]) and finite(un[1]) and finite(vn[0]) and finite(vn[1])):
-            flag_blowup(status, STATUS_NONFINITE, step, where)
-        elif wp.dot(vn, vn) * (dt * dt) > S(0.25) * (h * h):  # |v| dt > h/2, without a sqrt
-            # a node crossing half its element in one step: the integration is unstable
-            flag_blowup(status, STATUS_RUNAWAY, step, where)
+    def node_status(unx: S, uny: S, vnx: S, vny: S, dt: S, h2_num: S, h2_den: S):
+        """STATUS_OK, or what went wrong at a node after its step.
+
+        STATUS_NONFINITE: u or v is not finite; STATUS_RUNAWAY: |v| dt > h/2, a node crossing
+        half its element in one step (the integration is unstable), with h^2 = h2_num/h2_den
+        (split triangles pass (2 A0)^2 and their longest edge^2: no square root, no division).
+        """
+        kind = STATUS_OK
+        if not (finite(unx) and finite(uny) and finite(vnx) and finite(vny)):
+            kind = STATUS_NONFINITE
+        elif (vnx * vnx + vny * vny) * (dt * dt) * h2_den > S(0.25) * h2_num:
+            kind = STATUS_RUNAWAY
+        return kind
 
     @wp.kernel(enable_backward=False, module="unique")
     def apply_loads(
@@ -210,6 +264,189 @@ def make_step(scalar):
         wp.atomic_add(f_ext, a, f)
         wp.atomic_add(f_ext, b, f)
 
+    @wp.func
+    def triangle_update(
+        X0x: S, X0y: S, X1x: S, X1y: S, X2x: S, X2y: S,
+        u0x: S, u0y: S, u1x: S, u1y: S, u2x: S, u2y: S,
+        v0x: S, v0y: S, v1x: S, v1y: S, v2x: S, v2y: S,
+        density: S, lam: S, mu: S, visc: S,
+        fj0x: S, fj0y: S, fj1x: S, fj1y: S, fj2x: S, fj2y: S,
+        fx0x: S, fx0y: S, fx1x: S, fx1y: S, fx2x: S, fx2y: S,
+        fc0x: S, fc0y: S, fc1x: S, fc1y: S, fc2x: S, fc2y: S,
+        bc0: int, bc1: int, bc2: int, vb0x: S, vb0y: S, vb1x: S, vb1y: S, vb2x: S, vb2y: S,
+        gx: S, gy: S, dt: S, alpha: S, has_ext: bool, has_contact: bool, track_work: bool,
+    ):
+        """The step of one split triangle's three nodes, in components: the physics of split_step.
+
+        Inputs per node k: reference position X, displacement u [m], velocity v [m/s], and
+        the forces [N/m] of its joints fj, loads fx and contact fc; bc, vb its prescribed
+        components and velocity. gravity g [m/s^2]. Returns (u_new (6), v_new (6),
+        reaction (6), status, work increments (external, joint, damping, contact) [J/m],
+        0 unless track_work). A pure function of scalars: split_step and the CPU's
+        split_step_chunked (which evaluates it in SIMD) read and store around it.
+        """
+        (fe0x, fe0y, fe1x, fe1y, fe2x, fe2y, fv0x, fv0y, fv1x, fv1y, fv2x, fv2y, det, l2) = \
+            cst.element_forces_components(X1x - X0x, X1y - X0y, X2x - X0x, X2y - X0y,
+                                          u1x - u0x, u1y - u0y, u2x - u0x, u2y - u0y,
+                                          v1x - v0x, v1y - v0y, v2x - v0x, v2y - v0y, lam, mu, visc)
+        m = density * (S(0.5) * det) / S(3.0)
+        mgx = gx * m
+        mgy = gy * m
+        un0x, un0y, vn0x, vn0y, r0x, r0y, d0 = integrate_components(
+            u0x, u0y, v0x, v0y, m, fe0x + fv0x + fj0x + fx0x + fc0x + mgx, fe0y + fv0y + fj0y + fx0y + fc0y + mgy,
+            bc0, vb0x, vb0y, dt, alpha)
+        un1x, un1y, vn1x, vn1y, r1x, r1y, d1 = integrate_components(
+            u1x, u1y, v1x, v1y, m, fe1x + fv1x + fj1x + fx1x + fc1x + mgx, fe1y + fv1y + fj1y + fx1y + fc1y + mgy,
+            bc1, vb1x, vb1y, dt, alpha)
+        un2x, un2y, vn2x, vn2y, r2x, r2y, d2 = integrate_components(
+            u2x, u2y, v2x, v2y, m, fe2x + fv2x + fj2x + fx2x + fc2x + mgx, fe2y + fv2y + fj2y + fx2y + fc2y + mgy,
+            bc2, vb2x, vb2y, dt, alpha)
+        # the first node that went wrong (h^2 = det^2 / l2: the triangle's smallest altitude)
+        kind = node_status(un0x, un0y, vn0x, vn0y, dt, det * det, l2)
+        if kind == STATUS_OK:
+            kind = node_status(un1x, un1y, vn1x, vn1y, dt, det * det, l2)
+        if kind == STATUS_OK:
+            kind = node_status(un2x, un2y, vn2x, vn2y, dt, det * det, l2)
+        we = S(0.0)
+        wj = S(0.0)
+        wd = S(0.0)
+        wc = S(0.0)
+        if track_work:
+            # the products of terms that are zero here are skipped (on the CPU the work
+            # accounting was about a quarter of split_step)
+            visc_on = visc != S(0.0)
+            we, wj, wd, wc = work_components(fx0x + mgx, fx0y + mgy, fj0x, fj0y, fv0x, fv0y, fc0x, fc0y, r0x, r0y,
+                                             v0x, v0y, vn0x, vn0y, dt, d0, has_ext, visc_on, has_contact)
+            we1, wj1, wd1, wc1 = work_components(fx1x + mgx, fx1y + mgy, fj1x, fj1y, fv1x, fv1y, fc1x, fc1y, r1x, r1y,
+                                                 v1x, v1y, vn1x, vn1y, dt, d1, has_ext, visc_on, has_contact)
+            we2, wj2, wd2, wc2 = work_components(fx2x + mgx, fx2y + mgy, fj2x, fj2y, fv2x, fv2y, fc2x, fc2y, r2x, r2y,
+                                                 v2x, v2y, vn2x, vn2y, dt, d2, has_ext, visc_on, has_contact)
+            we = (we + we1) + we2
+            wj = (wj + wj1) + wj2
+            wd = (wd + wd1) + wd2
+            wc = (wc + wc1) + wc2
+        return (un0x, un0y, un1x, un1y, un2x, un2y, vn0x, vn0y, vn1x, vn1y, vn2x, vn2y,
+                r0x, r0y, r1x, r1y, r2x, r2y, kind, we, wj, wd, wc)
+
+    @wp.func
+    def split_triangle(
+        t: int, own: bool,
+        X: wp.array(dtype=V),
+        u: wp.array(dtype=V),
+        v: wp.array(dtype=V),
+        f_ext: wp.array(dtype=V),
+        f_contact: wp.array(dtype=V),
+        has_contact: int,
+        joint_force: wp.array(dtype=V),
+        tri_edge_joint: wp.array(dtype=wp.int32),
+        tri_info: wp.array(dtype=wp.int32),
+        mat: wp.array(dtype=MR),
+        node_bc: wp.array(dtype=wp.int32),
+        node_bc_vel: wp.array(dtype=V),
+        node_bc_prog: wp.array(dtype=wp.int32),
+        prog: wp.array(dtype=wp.vec2d),
+        clock_time: wp.array(dtype=wp.float64),
+        clock_step: wp.array(dtype=wp.int32),
+        dt: S,
+        gravity: V,
+        alpha: S,
+        track_work: int,
+        reaction: wp.array(dtype=V),
+        status: wp.array(dtype=wp.int32),
+    ):
+        """Step split triangle t (own: store its results; False for split_step's padding lanes).
+
+        Reads its nodes, material, joint forces, loads, contact forces and prescribed
+        velocities, runs triangle_update, stores u, v (reactions where prescribed), clears
+        the forces it read and flags a blow-up. Returns the work increment (a V4; 0 unless
+        own and track_work).
+        """
+        n0 = 3 * t
+        n1 = n0 + 1
+        n2 = n0 + 2
+        X0 = X[n0]
+        X1 = X[n1]
+        X2 = X[n2]
+        u0 = u[n0]
+        u1 = u[n1]
+        u2 = u[n2]
+        v0 = v[n0]
+        v1 = v[n1]
+        v2 = v[n2]
+        info = tri_info[t]
+        props = mat[info >> TRI_MATERIAL_SHIFT]
+        # forces of the joints on this triangle's edges (edge k runs from node k to k+1)
+        fj0, fj1 = edge_joint_force(joint_force, tri_edge_joint[n0])
+        fj1b, fj2 = edge_joint_force(joint_force, tri_edge_joint[n1])
+        fj2b, fj0b = edge_joint_force(joint_force, tri_edge_joint[n2])
+        fj0 += fj0b
+        fj1 += fj1b
+        fj2 += fj2b
+        fx0 = V(S(0.0), S(0.0))
+        fx1 = V(S(0.0), S(0.0))
+        fx2 = V(S(0.0), S(0.0))
+        flags = info & ((1 << TRI_MATERIAL_SHIFT) - 1)
+        if not own:
+            flags = 0  # a padding lane: reads no loads, so clears none
+        if flags & TRI_HAS_LOAD:  # read (and below clear) only where loads land: most triangles carry none
+            fx0 = f_ext[n0]
+            fx1 = f_ext[n1]
+            fx2 = f_ext[n2]
+        fc0 = V(S(0.0), S(0.0))
+        fc1 = V(S(0.0), S(0.0))
+        fc2 = V(S(0.0), S(0.0))
+        if has_contact != 0 and own:
+            fc0 = f_contact[n0]
+            fc1 = f_contact[n1]
+            fc2 = f_contact[n2]
+        bc0 = int(0)
+        bc1 = int(0)
+        bc2 = int(0)
+        vb0 = V(S(0.0), S(0.0))
+        vb1 = V(S(0.0), S(0.0))
+        vb2 = V(S(0.0), S(0.0))
+        if flags & TRI_HAS_BC:
+            t_half = clock_time[0] + wp.float64(0.5) * wp.float64(dt)
+            bc0, vb0 = prescribed_velocity(n0, node_bc, node_bc_vel, node_bc_prog, prog, t_half)
+            bc1, vb1 = prescribed_velocity(n1, node_bc, node_bc_vel, node_bc_prog, prog, t_half)
+            bc2, vb2 = prescribed_velocity(n2, node_bc, node_bc_vel, node_bc_prog, prog, t_half)
+        ext = flags != 0 or gravity[0] != S(0.0) or gravity[1] != S(0.0)
+        (un0x, un0y, un1x, un1y, un2x, un2y, vn0x, vn0y, vn1x, vn1y, vn2x, vn2y,
+         r0x, r0y, r1x, r1y, r2x, r2y, kind, we, wj, wd, wc) = triangle_update(
+            X0[0], X0[1], X1[0], X1[1], X2[0], X2[1], u0[0], u0[1], u1[0], u1[1], u2[0], u2[1],
+            v0[0], v0[1], v1[0], v1[1], v2[0], v2[1],
+            props[MAT_DENSITY], props[MAT_LAMBDA], props[MAT_MU], props[MAT_VISCOSITY],
+            fj0[0], fj0[1], fj1[0], fj1[1], fj2[0], fj2[1], fx0[0], fx0[1], fx1[0], fx1[1], fx2[0], fx2[1],
+            fc0[0], fc0[1], fc1[0], fc1[1], fc2[0], fc2[1],
+            bc0, bc1, bc2, vb0[0], vb0[1], vb1[0], vb1[1], vb2[0], vb2[1],
+            gravity[0], gravity[1], dt, alpha, ext, has_contact != 0, track_work != 0 and own)
+        # The stores come after every input is loaded: the arrays may alias as far as the
+        # compiler knows, so a load behind a store waits for it. Clearing f_contact where it
+        # was read made split_step 3x slower in a fractured scene (H100, 1e6 triangles: 301
+        # vs 103 us). Only the work slot's read-modify-write (one lane per block) follows.
+        if own:
+            u[n0] = V(un0x, un0y)
+            u[n1] = V(un1x, un1y)
+            u[n2] = V(un2x, un2y)
+            v[n0] = V(vn0x, vn0y)
+            v[n1] = V(vn1x, vn1y)
+            v[n2] = V(vn2x, vn2y)
+            if flags & TRI_HAS_BC:
+                reaction[n0] = V(r0x, r0y)
+                reaction[n1] = V(r1x, r1y)
+                reaction[n2] = V(r2x, r2y)
+            if flags & TRI_HAS_LOAD:
+                f_ext[n0] = V(S(0.0), S(0.0))
+                f_ext[n1] = V(S(0.0), S(0.0))
+                f_ext[n2] = V(S(0.0), S(0.0))
+            if has_contact != 0:
+                f_contact[n0] = V(S(0.0), S(0.0))
+                f_contact[n1] = V(S(0.0), S(0.0))
+                f_contact[n2] = V(S(0.0), S(0.0))
+            if kind != STATUS_OK:
+                flag_blowup(status, kind, clock_step[0], t)
+        return V4(we, wj, wd, wc)
+
     @wp.kernel(enable_backward=False, module="unique")
     def split_step(
         X: wp.array(dtype=V),
@@ -239,8 +476,9 @@ def make_step(scalar):
     ):
         """One step of a split triangle: CST + its joints' forces + integration of its nodes.
 
-        Launched over n_split rounded up to whole blocks: the lanes past the end redo the
-        last triangle and store nothing (every lane must reach the block's work sum).
+        One thread per triangle (the CUDA form; the CPU runs split_step_chunked). Launched
+        over n_split rounded up to whole blocks: the lanes past the end redo the last
+        triangle and store nothing (every lane must reach the block's work sum).
 
         Registers: 126 per thread on sm_90 in float32 (40 B spilled), just under the 128
         at which two blocks of 256 threads fit on an SM. Small edits have crossed it (137
@@ -249,107 +487,155 @@ def make_step(scalar):
         reports each kernel's registers on CUDA: check them after editing this kernel.
         """
         lane = wp.tid()
-        own = lane < n_split
         t = wp.min(lane, n_split - 1)
-        n0 = 3 * t
-        n1 = n0 + 1
-        n2 = n0 + 2
-        X0 = X[n0]
-        u0 = u[n0]
-        u1 = u[n1]
-        u2 = u[n2]
-        v0 = v[n0]
-        v1 = v[n1]
-        v2 = v[n2]
-        info = tri_info[t]
-        m_id = info >> TRI_MATERIAL_SHIFT
-        step = clock_step[0]
-        props = mat[m_id]
-        fe0, fe1, fe2, fv0, fv1, fv2, A0, h = cst.element_forces(
-            X[n1] - X0, X[n2] - X0, u1 - u0, u2 - u0, v1 - v0, v2 - v0,
-            props[MAT_LAMBDA], props[MAT_MU], props[MAT_VISCOSITY],
-        )
-        # forces of the joints on this triangle's edges (edge k runs from node k to k+1)
-        fj0, fj1 = edge_joint_force(joint_force, tri_edge_joint[n0])
-        fj1b, fj2 = edge_joint_force(joint_force, tri_edge_joint[n1])
-        fj2b, fj0b = edge_joint_force(joint_force, tri_edge_joint[n2])
-        fj0 += fj0b
-        fj1 += fj1b
-        fj2 += fj2b
-        m = props[MAT_DENSITY] * A0 / S(3.0)
-        g = gravity * m
-        fx0 = V(S(0.0), S(0.0))
-        fx1 = V(S(0.0), S(0.0))
-        fx2 = V(S(0.0), S(0.0))
-        flags = info & ((1 << TRI_MATERIAL_SHIFT) - 1)
-        if not own:
-            flags = 0  # a padding lane: reads no loads, so clears none
-        if flags & TRI_HAS_LOAD:  # read (and below clear) only where loads land: most triangles carry none
-            fx0 = f_ext[n0]
-            fx1 = f_ext[n1]
-            fx2 = f_ext[n2]
-        fc0 = V(S(0.0), S(0.0))
-        fc1 = V(S(0.0), S(0.0))
-        fc2 = V(S(0.0), S(0.0))
-        if has_contact != 0 and own:
-            fc0 = f_contact[n0]
-            fc1 = f_contact[n1]
-            fc2 = f_contact[n2]
-        bc0 = int(0)
-        bc1 = int(0)
-        bc2 = int(0)
-        vb0 = V(S(0.0), S(0.0))
-        vb1 = V(S(0.0), S(0.0))
-        vb2 = V(S(0.0), S(0.0))
-        if flags & TRI_HAS_BC:
-            t_half = clock_time[0] + wp.float64(0.5) * wp.float64(dt)
-            bc0, vb0 = prescribed_velocity(n0, node_bc, node_bc_vel, node_bc_prog, prog, t_half)
-            bc1, vb1 = prescribed_velocity(n1, node_bc, node_bc_vel, node_bc_prog, prog, t_half)
-            bc2, vb2 = prescribed_velocity(n2, node_bc, node_bc_vel, node_bc_prog, prog, t_half)
-        un0, vn0, r0, d0 = integrate_node(u0, v0, m, fe0 + fv0 + fj0 + fx0 + fc0 + g, bc0, vb0, dt, alpha)
-        un1, vn1, r1, d1 = integrate_node(u1, v1, m, fe1 + fv1 + fj1 + fx1 + fc1 + g, bc1, vb1, dt, alpha)
-        un2, vn2, r2, d2 = integrate_node(u2, v2, m, fe2 + fv2 + fj2 + fx2 + fc2 + g, bc2, vb2, dt, alpha)
-        # The stores come after every input is loaded: the arrays may alias as far as the
-        # compiler knows, so a load behind a store waits for it. Clearing f_contact where it
-        # was read made split_step 3x slower in a fractured scene (H100, 1e6 triangles: 301
-        # vs 103 us). Only the work slot's read-modify-write (one lane per block) follows.
-        if own:
-            u[n0] = un0
-            u[n1] = un1
-            u[n2] = un2
-            v[n0] = vn0
-            v[n1] = vn1
-            v[n2] = vn2
-            if flags & TRI_HAS_BC:
-                reaction[n0] = r0
-                reaction[n1] = r1
-                reaction[n2] = r2
-            if flags & TRI_HAS_LOAD:
-                f_ext[n0] = V(S(0.0), S(0.0))
-                f_ext[n1] = V(S(0.0), S(0.0))
-                f_ext[n2] = V(S(0.0), S(0.0))
-            if has_contact != 0:
-                f_contact[n0] = V(S(0.0), S(0.0))
-                f_contact[n1] = V(S(0.0), S(0.0))
-                f_contact[n2] = V(S(0.0), S(0.0))
-            check_node(status, un0, vn0, dt, h, step, t)
-            check_node(status, un1, vn1, dt, h, step, t)
-            check_node(status, un2, vn2, dt, h, step, t)
+        w = split_triangle(t, lane < n_split, X, u, v, f_ext, f_contact, has_contact, joint_force, tri_edge_joint,
+                           tri_info, mat, node_bc, node_bc_vel, node_bc_prog, prog, clock_time, clock_step, dt,
+                           gravity, alpha, track_work, reaction, status)
         if track_work != 0:  # uniform over the launch, so every lane of a block reaches the sum
-            w = V4()
-            if own:
-                # the products of terms that are zero here are skipped (on the CPU the work
-                # accounting was about a quarter of split_step)
-                ext = flags != 0 or gravity[0] != S(0.0) or gravity[1] != S(0.0)
-                visc = props[MAT_VISCOSITY] != S(0.0)
-                cont = has_contact != 0
-                w = work_increment(fx0 + g, fj0, fv0, fc0, r0, v0, vn0, dt, d0, ext, visc, cont)
-                w += work_increment(fx1 + g, fj1, fv1, fc1, r1, v1, vn1, dt, d1, ext, visc, cont)
-                w += work_increment(fx2 + g, fj2, fv2, fc2, r2, v2, vn2, dt, d2, ext, visc, cont)
             block_sum = wp.tile_sum(wp.tile(w, preserve_type=True))[0]
-            if lane % wp.block_dim() == 0:  # on the CPU (block_dim 1) every lane
+            if lane % wp.block_dim() == 0:
                 slot = lane // SPLIT_BLOCK
                 work[slot] = work[slot] + wp.vec4d(block_sum)
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def split_step_chunked(
+        X: wp.array(dtype=V),
+        u: wp.array(dtype=V),
+        v: wp.array(dtype=V),
+        f_ext: wp.array(dtype=V),
+        f_contact: wp.array(dtype=V),
+        has_contact: int,
+        joint_force: wp.array(dtype=V),
+        tri_edge_joint: wp.array(dtype=wp.int32),
+        tri_info: wp.array(dtype=wp.int32),
+        mat: wp.array(dtype=MR),
+        node_bc: wp.array(dtype=wp.int32),
+        node_bc_vel: wp.array(dtype=V),
+        node_bc_prog: wp.array(dtype=wp.int32),
+        prog: wp.array(dtype=wp.vec2d),
+        clock_time: wp.array(dtype=wp.float64),
+        clock_step: wp.array(dtype=wp.int32),
+        dt: S,
+        gravity: V,
+        alpha: S,
+        track_work: int,
+        work: wp.array(dtype=wp.vec4d),
+        reaction: wp.array(dtype=V),
+        status: wp.array(dtype=wp.int32),
+        n_split: int,
+        X_s: wp.array(dtype=S),
+        u_s: wp.array(dtype=S),
+        v_s: wp.array(dtype=S),
+        f_contact_s: wp.array(dtype=S),
+        joint_force_s: wp.array(dtype=S),
+        mat_s: wp.array(dtype=S),
+    ):
+        """split_step for the CPU: one thread per SPLIT_CHUNK triangles, the common case in SIMD.
+
+        The same results as split_step, bit for bit (tests/test_step_chunked.py). As in
+        joints.joint_forces_chunked: the first loop reads one-component views (`*_s`) and
+        runs triangle_update for every triangle of the chunk as if it had no prescribed
+        node and no load (no wp.vec value, stores to local memory only: LLVM vectorizes it);
+        the second, scalar, stores the results of those that have neither and sends the
+        others through split_triangle. Work increments go to the slot of the triangle's
+        SPLIT_BLOCK in triangle order, as split_step adds them on the CPU.
+        """
+        base = wp.tid() * SPLIT_CHUNK
+        c_un0x = ChunkS()
+        c_un0y = ChunkS()
+        c_un1x = ChunkS()
+        c_un1y = ChunkS()
+        c_un2x = ChunkS()
+        c_un2y = ChunkS()
+        c_vn0x = ChunkS()
+        c_vn0y = ChunkS()
+        c_vn1x = ChunkS()
+        c_vn1y = ChunkS()
+        c_vn2x = ChunkS()
+        c_vn2y = ChunkS()
+        c_we = ChunkS()
+        c_wj = ChunkS()
+        c_wd = ChunkS()
+        c_wc = ChunkS()
+        c_kind = ChunkI()
+        gx = gravity[0]
+        gy = gravity[1]
+        ext = gx != S(0.0) or gy != S(0.0)
+        contact_on = has_contact != 0
+        tracking = track_work != 0
+        zero = S(0.0)
+        for k in range(SPLIT_CHUNK):
+            t = wp.min(base + k, n_split - 1)  # the last chunk's tail repeats the last triangle
+            b = 6 * t  # first component of node 3t in the views
+            r = MAT_COLUMNS * (tri_info[t] >> TRI_MATERIAL_SHIFT)
+            fj0x, fj0y, fj1x, fj1y = edge_joint_components(joint_force_s, tri_edge_joint[3 * t])
+            fj1bx, fj1by, fj2x, fj2y = edge_joint_components(joint_force_s, tri_edge_joint[3 * t + 1])
+            fj2bx, fj2by, fj0bx, fj0by = edge_joint_components(joint_force_s, tri_edge_joint[3 * t + 2])
+            fc0x = zero
+            fc0y = zero
+            fc1x = zero
+            fc1y = zero
+            fc2x = zero
+            fc2y = zero
+            if contact_on:
+                fc0x = f_contact_s[b]
+                fc0y = f_contact_s[b + 1]
+                fc1x = f_contact_s[b + 2]
+                fc1y = f_contact_s[b + 3]
+                fc2x = f_contact_s[b + 4]
+                fc2y = f_contact_s[b + 5]
+            (un0x, un0y, un1x, un1y, un2x, un2y, vn0x, vn0y, vn1x, vn1y, vn2x, vn2y,
+             r0x, r0y, r1x, r1y, r2x, r2y, kind, we, wj, wd, wc) = triangle_update(
+                X_s[b], X_s[b + 1], X_s[b + 2], X_s[b + 3], X_s[b + 4], X_s[b + 5],
+                u_s[b], u_s[b + 1], u_s[b + 2], u_s[b + 3], u_s[b + 4], u_s[b + 5],
+                v_s[b], v_s[b + 1], v_s[b + 2], v_s[b + 3], v_s[b + 4], v_s[b + 5],
+                mat_s[r + MAT_DENSITY], mat_s[r + MAT_LAMBDA], mat_s[r + MAT_MU], mat_s[r + MAT_VISCOSITY],
+                fj0x + fj0bx, fj0y + fj0by, fj1x + fj1bx, fj1y + fj1by, fj2x + fj2bx, fj2y + fj2by,
+                zero, zero, zero, zero, zero, zero, fc0x, fc0y, fc1x, fc1y, fc2x, fc2y,
+                0, 0, 0, zero, zero, zero, zero, zero, zero, gx, gy, dt, alpha, ext, contact_on, tracking)
+            c_un0x[k] = un0x
+            c_un0y[k] = un0y
+            c_un1x[k] = un1x
+            c_un1y[k] = un1y
+            c_un2x[k] = un2x
+            c_un2y[k] = un2y
+            c_vn0x[k] = vn0x
+            c_vn0y[k] = vn0y
+            c_vn1x[k] = vn1x
+            c_vn1y[k] = vn1y
+            c_vn2x[k] = vn2x
+            c_vn2y[k] = vn2y
+            c_we[k] = we
+            c_wj[k] = wj
+            c_wd[k] = wd
+            c_wc[k] = wc
+            c_kind[k] = kind
+        for k in range(SPLIT_CHUNK):
+            t = base + k
+            if t < n_split:
+                w = V4()
+                if (tri_info[t] & ((1 << TRI_MATERIAL_SHIFT) - 1)) == 0:
+                    n0 = 3 * t
+                    u[n0] = V(c_un0x[k], c_un0y[k])
+                    u[n0 + 1] = V(c_un1x[k], c_un1y[k])
+                    u[n0 + 2] = V(c_un2x[k], c_un2y[k])
+                    v[n0] = V(c_vn0x[k], c_vn0y[k])
+                    v[n0 + 1] = V(c_vn1x[k], c_vn1y[k])
+                    v[n0 + 2] = V(c_vn2x[k], c_vn2y[k])
+                    if contact_on:
+                        f_contact[n0] = V(zero, zero)
+                        f_contact[n0 + 1] = V(zero, zero)
+                        f_contact[n0 + 2] = V(zero, zero)
+                    if c_kind[k] != STATUS_OK:
+                        flag_blowup(status, c_kind[k], clock_step[0], t)
+                    w = V4(c_we[k], c_wj[k], c_wd[k], c_wc[k])
+                else:  # a prescribed node or a load: the scalar path
+                    w = split_triangle(t, True, X, u, v, f_ext, f_contact, has_contact, joint_force,
+                                       tri_edge_joint, tri_info, mat, node_bc, node_bc_vel, node_bc_prog, prog,
+                                       clock_time, clock_step, dt, gravity, alpha, track_work, reaction, status)
+                if tracking:
+                    slot = t // SPLIT_BLOCK
+                    work[slot] = work[slot] + wp.vec4d(w)
 
     @wp.kernel(enable_backward=False, module="unique")
     def corner_forces(
@@ -441,7 +727,9 @@ def make_step(scalar):
             zero = V(S(0.0), S(0.0))
             work[work_offset + i] = work[work_offset + i] + wp.vec4d(
                 work_increment(fx + g, zero, fv, fc, r, v0, vn, dt, d, True, True, has_contact != 0))
-        check_node(status, un, vn, dt, h, step, -1 - n)
+        kind = node_status(un[0], un[1], vn[0], vn[1], dt, h * h, S(1.0))
+        if kind != STATUS_OK:
+            flag_blowup(status, kind, step, -1 - n)
 
     @wp.kernel(enable_backward=False, module="unique")
     def advance_clock(clock_time: wp.array(dtype=wp.float64), clock_step: wp.array(dtype=wp.int32), dt: S):
@@ -460,6 +748,7 @@ def make_step(scalar):
         apply_loads=apply_loads,
         apply_loads_deterministic=apply_loads_deterministic,
         split_step=split_step,
+        split_step_chunked=split_step_chunked,
         corner_forces=corner_forces,
         shared_node_step=shared_node_step,
         advance_clock=advance_clock,

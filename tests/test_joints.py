@@ -314,7 +314,6 @@ def test_chunked_joint_kernel_matches_per_joint_kernel(device, precision):
     b = ModelBuilder(plane="strain")
     b.add_body(structured_rectangle(w, 20 * L, 30, 20), b.add_material(mat), breakable=True)
     model = b.finalize(device, precision)
-    k = kernels_for(model.scalar).joints
     solver = Solver(model)
     o_p, o_t, *_ = limits(mat)
     rng = np.random.default_rng(11)
@@ -333,13 +332,7 @@ def test_chunked_joint_kernel_matches_per_joint_kernel(device, precision):
         st.damage.assign(damage.astype(dtype))
         st.joint_state.assign(state0)
         st.joint_force.assign(force0)
-        inputs = [model.joint_edge, st.u, model.joint_ends, model.joint_prop, model.joint_props, st.damage,
-                  st.joint_state, st.mode_ratio, st.joint_force, st.joint_broke]
-        if kernel == "joint_forces":
-            wp.launch(k.joint_forces, nj, inputs=inputs, device=model.device)
-        else:
-            wp.launch(k.joint_forces_chunked, -(-nj // 128), device=model.device,
-                      inputs=inputs + solver._scalar_views(st) + [nj])
+        solver._launch_joint_forces(st, chunked=(kernel == "joint_forces_chunked"))
         results.append({name: getattr(st, name).numpy().copy()
                         for name in ("joint_force", "damage", "joint_state", "mode_ratio", "joint_broke")})
     per_joint, chunked = results

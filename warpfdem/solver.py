@@ -10,7 +10,7 @@ import warp as wp
 
 from warpfdem.kernels import kernels_for
 from warpfdem.kernels.joints import JOINT_CHUNK
-from warpfdem.kernels.step import SPLIT_BLOCK, STATUS_NONFINITE, STATUS_NO_STEP, W_CONTACT, W_DAMP, W_EXT, W_JOINT
+from warpfdem.kernels.step import SPLIT_BLOCK, SPLIT_CHUNK, STATUS_NONFINITE, STATUS_NO_STEP, W_CONTACT, W_DAMP, W_EXT, W_JOINT
 
 from .errors import BlowUpError, ConfigError, TimeStepError
 from .timestep import DEFAULT_SAFETY, critical_time_step
@@ -103,21 +103,11 @@ class Solver:
 
     # --- the step -------------------------------------------------------------------------
     def _launch_step(self, st):
-        m, k, S = self.model, self.k, self.model.scalar
-        dt = S(self.dt)
-        g = m.vec(*m.gravity)
-        alpha = S(self.nodal_damping)
-        tw = int(self.track_work)
-        has_contact = int(bool(self.force_hooks))
+        m, k = self.model, self.k
         dev = m.device
+        chunked = not dev.is_cuda  # the CPU runs the chunked (SIMD) forms of the two big kernels
         if m.n_joints:
-            inputs = [m.joint_edge, st.u, m.joint_ends, m.joint_prop, m.joint_props, st.damage, st.joint_state,
-                      st.mode_ratio, st.joint_force, st.joint_broke]
-            if dev.is_cuda:
-                wp.launch(k.joints.joint_forces, m.n_joints, device=dev, inputs=inputs)
-            else:  # SIMD over chunks of joints (the same results)
-                wp.launch(k.joints.joint_forces_chunked, -(-m.n_joints // JOINT_CHUNK), device=dev,
-                          inputs=inputs + self._scalar_views(st) + [m.n_joints])
+            self._launch_joint_forces(st, chunked)
         if m.n_loads:
             apply_loads = k.step.apply_loads_deterministic if self.deterministic else k.step.apply_loads
             wp.launch(apply_loads, m.n_loads, device=dev, inputs=[
@@ -129,29 +119,57 @@ class Solver:
             wp.launch(k.step.corner_forces, m.n_continuous, device=dev, inputs=[
                 m.X, st.u, st.v, m.cont_tri, m.cont_mat, m.mat, st.corner_elastic, st.corner_viscous])
         if m.n_split:
-            block = SPLIT_BLOCK if m.device.is_cuda else 1  # a CPU block is one lane
-            wp.launch(k.step.split_step, -(-m.n_split // block) * block, block_dim=block, device=dev, inputs=[
-                m.X, st.u, st.v, st.f_ext, st.f_contact, has_contact, st.joint_force, m.tri_edge_joint,
-                m.tri_info, m.mat, m.node_bc, m.node_bc_vel, m.node_bc_prog,
-                m.programs, st.clock_time, st.clock_step, dt, g, alpha, tw, st.work, st.reaction, st.status, m.n_split])
+            self._launch_split_step(st, chunked)
         if m.n_shared_nodes:
+            S = m.scalar
             wp.launch(k.step.shared_node_step, m.n_shared_nodes, device=dev, inputs=[
                 m.shared_nodes, m.corner_start, m.corners, st.corner_elastic, st.corner_viscous,
-                m.shared_mass, m.shared_h, st.u, st.v, st.f_ext, st.f_contact, has_contact,
+                m.shared_mass, m.shared_h, st.u, st.v, st.f_ext, st.f_contact, int(bool(self.force_hooks)),
                 m.node_bc, m.node_bc_vel, m.node_bc_prog, m.programs, st.clock_time, st.clock_step,
-                dt, g, alpha, tw, st.work, m.n_split_work_slots, st.reaction, st.status])
-        wp.launch(k.step.advance_clock, 1, device=dev, inputs=[st.clock_time, st.clock_step, dt])
+                S(self.dt), m.vec(*m.gravity), S(self.nodal_damping), int(self.track_work), st.work,
+                m.n_split_work_slots, st.reaction, st.status])
+        wp.launch(k.step.advance_clock, 1, device=dev, inputs=[st.clock_time, st.clock_step, m.scalar(self.dt)])
+
+    def _launch_joint_forces(self, st, chunked):
+        """joint_forces (one thread per joint), or its chunked SIMD form (the same results)."""
+        m = self.model
+        inputs = [m.joint_edge, st.u, m.joint_ends, m.joint_prop, m.joint_props, st.damage, st.joint_state,
+                  st.mode_ratio, st.joint_force, st.joint_broke]
+        if chunked:
+            sv = self._scalar_views(st)
+            wp.launch(self.k.joints.joint_forces_chunked, -(-m.n_joints // JOINT_CHUNK), device=m.device,
+                      inputs=inputs + [sv["joint_edge"], sv["u"], sv["joint_ends"], sv["joint_props"], sv["damage"],
+                                       m.n_joints])
+        else:
+            wp.launch(self.k.joints.joint_forces, m.n_joints, device=m.device, inputs=inputs)
+
+    def _launch_split_step(self, st, chunked):
+        """split_step (one thread per triangle), or its chunked SIMD form (the same results)."""
+        m, S = self.model, self.model.scalar
+        inputs = [m.X, st.u, st.v, st.f_ext, st.f_contact, int(bool(self.force_hooks)), st.joint_force,
+                  m.tri_edge_joint, m.tri_info, m.mat, m.node_bc, m.node_bc_vel, m.node_bc_prog, m.programs,
+                  st.clock_time, st.clock_step, S(self.dt), m.vec(*m.gravity), S(self.nodal_damping),
+                  int(self.track_work), st.work, st.reaction, st.status, m.n_split]
+        if chunked:
+            sv = self._scalar_views(st)
+            wp.launch(self.k.step.split_step_chunked, -(-m.n_split // SPLIT_CHUNK), device=m.device,
+                      inputs=inputs + [sv["X"], sv["u"], sv["v"], sv["f_contact"], sv["joint_force"], sv["mat"]])
+        else:
+            block = SPLIT_BLOCK if m.device.is_cuda else 1  # a CPU block is one lane
+            wp.launch(self.k.step.split_step, -(-m.n_split // block) * block, block_dim=block, device=m.device,
+                      inputs=inputs)
 
     def _scalar_views(self, st):
-        """One-component views of the arrays joint_forces_chunked reads in its SIMD loop
-        (joint_edge, u, joint_ends, joint_props, damage), made once per State."""
+        """One-component views (1-D, the same memory) of the arrays that the CPU's chunked
+        kernels read in their SIMD loops, by name; made once per State."""
         views = self._views.get(id(st))
         if views is None or views[0] is not st:
             m = self.model
-            flat = lambda a, t: a.view(t).flatten()  # noqa: E731 (same memory, 1-D)
-            views = self._views[id(st)] = (st, [
-                flat(m.joint_edge, m.scalar), flat(st.u, m.scalar), flat(m.joint_ends, wp.int32),
-                flat(m.joint_props, m.scalar), flat(st.damage, m.scalar)])
+            flat = lambda a, t=m.scalar: a.view(t).flatten()  # noqa: E731
+            views = self._views[id(st)] = (st, dict(
+                X=flat(m.X), u=flat(st.u), v=flat(st.v), f_contact=flat(st.f_contact),
+                joint_force=flat(st.joint_force), mat=flat(m.mat), joint_edge=flat(m.joint_edge),
+                joint_ends=flat(m.joint_ends, wp.int32), joint_props=flat(m.joint_props), damage=flat(st.damage)))
         return views[1]
 
     def invalidate_graphs(self):
