@@ -399,6 +399,11 @@ def make_joints(scalar):
         stores those forces and sends every other intact joint through update_joint.
         """
         base = wp.tid() * JOINT_CHUNK
+        n_intact = int(0)  # a chunk of broken joints (a fragmented region) is skipped
+        for k in range(JOINT_CHUNK):
+            n_intact += wp.where(joint_state[wp.min(base + k, n_joints - 1)] == JOINT_INTACT, 1, 0)
+        if n_intact == 0:
+            return
         fx1 = ChunkS()
         fy1 = ChunkS()
         fx2 = ChunkS()

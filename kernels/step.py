@@ -66,6 +66,8 @@ def make_step(scalar):
     MR = material_row(S)
     cst = make_cst(S)
     largest = float(np.finfo(np.float32 if S == wp.float32 else np.float64).max)
+    # split_step's launch bounds: at most 128 registers in float32, so two 256-thread blocks fit on an SM
+    SPLIT_BOUNDS = (SPLIT_BLOCK, 2) if S == wp.float32 else None
     ChunkS = wp.types.vector(SPLIT_CHUNK, S)  # per-triangle values of one chunk, in local memory
     ChunkI = wp.types.vector(SPLIT_CHUNK, wp.int32)
 
@@ -82,36 +84,45 @@ def make_step(scalar):
         return a
 
     @wp.func
-    def integrate_components(ux: S, uy: S, vx: S, vy: S, m: S, fx: S, fy: S, bc: int, vbx: S, vby: S,
-                             dt: S, alpha: S):
-        """Advance one node, in components (see integrate_node); returns (u_new, v_new, reaction, damping).
-
-        Components, not wp.vec values: the CPU's chunked split step evaluates it in SIMD.
-        """
+    def damped_update(m: S, dt: S, alpha: S):
+        """(keep, push): v_new = keep v + push f for a free node of mass m [kg/m] (semi-implicit nodal damping)."""
         c = S(0.5) * alpha * dt
-        vnx = vx
-        vny = vy
+        keep = S(1.0)
+        push = S(0.0)
         if m > S(0.0):  # massless nodes (rigid bodies) are fully prescribed
             inv = S(1.0) / (S(1.0) + c)  # scalar divisions only (a vector one costs two)
             keep = (S(1.0) - c) * inv
             push = dt / m * inv
-            vnx = vx * keep + fx * push
-            vny = vy * keep + fy * push
+        return keep, push
+
+    @wp.func
+    def integrate_components(ux: S, uy: S, vx: S, vy: S, m: S, fx: S, fy: S, bc: int, vbx: S, vby: S,
+                             dt: S, alpha: S, keep: S, push: S):
+        """Advance one node, in components (see integrate_node); returns (u_new, v_new, reaction, damping).
+
+        (keep, push) = damped_update(m, dt, alpha), shared by a triangle's three nodes.
+        Components, not wp.vec values: the CPU's chunked split step evaluates it in SIMD.
+        """
+        vnx = vx * keep + fx * push
+        vny = vy * keep + fy * push
         rx = S(0.0)
         ry = S(0.0)
-        free_x = S(1.0)
-        free_y = S(1.0)
         if bc & BC_X:
             vnx = vbx
             rx = m * (vnx - vx) / dt - fx
-            free_x = S(0.0)
         if bc & BC_Y:
             vny = vby
             ry = m * (vny - vy) / dt - fy
-            free_y = S(0.0)
         vax = S(0.5) * (vx + vnx)
         vay = S(0.5) * (vy + vny)
-        damp = alpha * m * (vax * vax * free_x + vay * vay * free_y) * dt
+        # damping acts on the free components only
+        dx = vax * vax
+        dy = vay * vay
+        if bc & BC_X:
+            dx = S(0.0)
+        if bc & BC_Y:
+            dy = S(0.0)
+        damp = alpha * m * (dx + dy) * dt
         return ux + vnx * dt, uy + vny * dt, vnx, vny, rx, ry, damp
 
     @wp.func
@@ -123,8 +134,9 @@ def make_step(scalar):
         Prescribed components take vbc; their reaction is m dv/dt - f. Massless nodes
         (rigid bodies, always fully prescribed) have reaction -f.
         """
+        keep, push = damped_update(m, dt, alpha)
         unx, uny, vnx, vny, rx, ry, damp = integrate_components(
-            u[0], u[1], v[0], v[1], m, f[0], f[1], bc, vbc[0], vbc[1], dt, alpha)
+            u[0], u[1], v[0], v[1], m, f[0], f[1], bc, vbc[0], vbc[1], dt, alpha, keep, push)
         return V(unx, uny), V(vnx, vny), V(rx, ry), damp
 
     @wp.func
@@ -266,10 +278,10 @@ def make_step(scalar):
 
     @wp.func
     def triangle_update(
-        X0x: S, X0y: S, X1x: S, X1y: S, X2x: S, X2y: S,
         u0x: S, u0y: S, u1x: S, u1y: S, u2x: S, u2y: S,
         v0x: S, v0y: S, v1x: S, v1y: S, v2x: S, v2y: S,
-        density: S, lam: S, mu: S, visc: S,
+        fe0x: S, fe0y: S, fe1x: S, fe1y: S, fe2x: S, fe2y: S,
+        fv0x: S, fv0y: S, fv1x: S, fv1y: S, fv2x: S, fv2y: S, det: S, l2: S, density: S, visc: S,
         fj0x: S, fj0y: S, fj1x: S, fj1y: S, fj2x: S, fj2y: S,
         fx0x: S, fx0y: S, fx1x: S, fx1y: S, fx2x: S, fx2y: S,
         fc0x: S, fc0y: S, fc1x: S, fc1y: S, fc2x: S, fc2y: S,
@@ -278,29 +290,28 @@ def make_step(scalar):
     ):
         """The step of one split triangle's three nodes, in components: the physics of split_step.
 
-        Inputs per node k: reference position X, displacement u [m], velocity v [m/s], and
-        the forces [N/m] of its joints fj, loads fx and contact fc; bc, vb its prescribed
-        components and velocity. gravity g [m/s^2]. Returns (u_new (6), v_new (6),
-        reaction (6), status, work increments (external, joint, damping, contact) [J/m],
-        0 unless track_work). A pure function of scalars: split_step and the CPU's
-        split_step_chunked (which evaluates it in SIMD) read and store around it.
+        Inputs per node k: displacement u [m], velocity v [m/s], the triangle's elastic and
+        viscous forces fe, fv (cst.element_forces_components, with its det = 2 A0 and l2),
+        and the forces [N/m] of its joints fj, loads fx and contact fc; bc, vb its prescribed
+        components and velocity; density, visc: the material's. gravity g [m/s^2]. Returns
+        (u_new (6), v_new (6), reaction (6), status, work increments (external, joint,
+        damping, contact) [J/m], 0 unless track_work). A pure function of scalars:
+        split_step and the CPU's split_step_chunked (which evaluates it in SIMD) read and
+        store around it.
         """
-        (fe0x, fe0y, fe1x, fe1y, fe2x, fe2y, fv0x, fv0y, fv1x, fv1y, fv2x, fv2y, det, l2) = \
-            cst.element_forces_components(X1x - X0x, X1y - X0y, X2x - X0x, X2y - X0y,
-                                          u1x - u0x, u1y - u0y, u2x - u0x, u2y - u0y,
-                                          v1x - v0x, v1y - v0y, v2x - v0x, v2y - v0y, lam, mu, visc)
         m = density * (S(0.5) * det) / S(3.0)
         mgx = gx * m
         mgy = gy * m
+        keep, push = damped_update(m, dt, alpha)
         un0x, un0y, vn0x, vn0y, r0x, r0y, d0 = integrate_components(
             u0x, u0y, v0x, v0y, m, fe0x + fv0x + fj0x + fx0x + fc0x + mgx, fe0y + fv0y + fj0y + fx0y + fc0y + mgy,
-            bc0, vb0x, vb0y, dt, alpha)
+            bc0, vb0x, vb0y, dt, alpha, keep, push)
         un1x, un1y, vn1x, vn1y, r1x, r1y, d1 = integrate_components(
             u1x, u1y, v1x, v1y, m, fe1x + fv1x + fj1x + fx1x + fc1x + mgx, fe1y + fv1y + fj1y + fx1y + fc1y + mgy,
-            bc1, vb1x, vb1y, dt, alpha)
+            bc1, vb1x, vb1y, dt, alpha, keep, push)
         un2x, un2y, vn2x, vn2y, r2x, r2y, d2 = integrate_components(
             u2x, u2y, v2x, v2y, m, fe2x + fv2x + fj2x + fx2x + fc2x + mgx, fe2y + fv2y + fj2y + fx2y + fc2y + mgy,
-            bc2, vb2x, vb2y, dt, alpha)
+            bc2, vb2x, vb2y, dt, alpha, keep, push)
         # the first node that went wrong (h^2 = det^2 / l2: the triangle's smallest altitude)
         kind = node_status(un0x, un0y, vn0x, vn0y, dt, det * det, l2)
         if kind == STATUS_OK:
@@ -410,12 +421,17 @@ def make_step(scalar):
             bc0, vb0 = prescribed_velocity(n0, node_bc, node_bc_vel, node_bc_prog, prog, t_half)
             bc1, vb1 = prescribed_velocity(n1, node_bc, node_bc_vel, node_bc_prog, prog, t_half)
             bc2, vb2 = prescribed_velocity(n2, node_bc, node_bc_vel, node_bc_prog, prog, t_half)
+        (fe0x, fe0y, fe1x, fe1y, fe2x, fe2y, fv0x, fv0y, fv1x, fv1y, fv2x, fv2y, det, l2) = \
+            cst.element_forces_components(X1[0] - X0[0], X1[1] - X0[1], X2[0] - X0[0], X2[1] - X0[1],
+                                          u1[0] - u0[0], u1[1] - u0[1], u2[0] - u0[0], u2[1] - u0[1],
+                                          v1[0] - v0[0], v1[1] - v0[1], v2[0] - v0[0], v2[1] - v0[1],
+                                          props[MAT_LAMBDA], props[MAT_MU], props[MAT_VISCOSITY])
         ext = flags != 0 or gravity[0] != S(0.0) or gravity[1] != S(0.0)
         (un0x, un0y, un1x, un1y, un2x, un2y, vn0x, vn0y, vn1x, vn1y, vn2x, vn2y,
          r0x, r0y, r1x, r1y, r2x, r2y, kind, we, wj, wd, wc) = triangle_update(
-            X0[0], X0[1], X1[0], X1[1], X2[0], X2[1], u0[0], u0[1], u1[0], u1[1], u2[0], u2[1],
-            v0[0], v0[1], v1[0], v1[1], v2[0], v2[1],
-            props[MAT_DENSITY], props[MAT_LAMBDA], props[MAT_MU], props[MAT_VISCOSITY],
+            u0[0], u0[1], u1[0], u1[1], u2[0], u2[1], v0[0], v0[1], v1[0], v1[1], v2[0], v2[1],
+            fe0x, fe0y, fe1x, fe1y, fe2x, fe2y, fv0x, fv0y, fv1x, fv1y, fv2x, fv2y, det, l2,
+            props[MAT_DENSITY], props[MAT_VISCOSITY],
             fj0[0], fj0[1], fj1[0], fj1[1], fj2[0], fj2[1], fx0[0], fx0[1], fx1[0], fx1[1], fx2[0], fx2[1],
             fc0[0], fc0[1], fc1[0], fc1[1], fc2[0], fc2[1],
             bc0, bc1, bc2, vb0[0], vb0[1], vb1[0], vb1[1], vb2[0], vb2[1],
@@ -447,7 +463,7 @@ def make_step(scalar):
                 flag_blowup(status, kind, clock_step[0], t)
         return V4(we, wj, wd, wc)
 
-    @wp.kernel(enable_backward=False, module="unique")
+    @wp.kernel(enable_backward=False, module="unique", launch_bounds=SPLIT_BOUNDS)
     def split_step(
         X: wp.array(dtype=V),
         u: wp.array(dtype=V),
@@ -480,11 +496,14 @@ def make_step(scalar):
         over n_split rounded up to whole blocks: the lanes past the end redo the last
         triangle and store nothing (every lane must reach the block's work sum).
 
-        Registers: 126 per thread on sm_90 in float32 (40 B spilled), just under the 128
-        at which two blocks of 256 threads fit on an SM. Small edits have crossed it (137
-        registers: one block per SM, split_step 101 -> 172 us on an H100 at 1e6 triangles);
-        launch_bounds=(SPLIT_BLOCK, 2) caps it at 128, for 3 % (H200, same call). bench_core
-        reports each kernel's registers on CUDA: check them after editing this kernel.
+        Registers (sm_90, float32): above 128 per thread only one block of 256 threads fits
+        on an SM, and split_step takes ~1.6x as long (137 registers: 101 -> 172 us on an
+        H100 at 1e6 triangles). Small edits move the count by 10-20 either way, so the
+        float32 kernel is compiled with launch_bounds=(SPLIT_BLOCK, 2), which caps it at 128:
+        this source needs 138 and spills 72 B under the cap, and runs 92.8 us against 94.7
+        for the 126-register code before triangle_update (H200, 1e6 triangles, same call).
+        float64 needs 231 registers with or without it (one block per SM either way) and is
+        left unbounded. `studies/bench_core/cuda_registers.py` prints the counts without a GPU.
         """
         lane = wp.tid()
         t = wp.min(lane, n_split - 1)
@@ -568,6 +587,17 @@ def make_step(scalar):
             t = wp.min(base + k, n_split - 1)  # the last chunk's tail repeats the last triangle
             b = 6 * t  # first component of node 3t in the views
             r = MAT_COLUMNS * (tri_info[t] >> TRI_MATERIAL_SHIFT)
+            X0x = X_s[b]
+            X0y = X_s[b + 1]
+            u0x = u_s[b]
+            u0y = u_s[b + 1]
+            v0x = v_s[b]
+            v0y = v_s[b + 1]
+            (fe0x, fe0y, fe1x, fe1y, fe2x, fe2y, fv0x, fv0y, fv1x, fv1y, fv2x, fv2y, det, l2) = \
+                cst.element_forces_components(X_s[b + 2] - X0x, X_s[b + 3] - X0y, X_s[b + 4] - X0x, X_s[b + 5] - X0y,
+                                              u_s[b + 2] - u0x, u_s[b + 3] - u0y, u_s[b + 4] - u0x, u_s[b + 5] - u0y,
+                                              v_s[b + 2] - v0x, v_s[b + 3] - v0y, v_s[b + 4] - v0x, v_s[b + 5] - v0y,
+                                              mat_s[r + MAT_LAMBDA], mat_s[r + MAT_MU], mat_s[r + MAT_VISCOSITY])
             fj0x, fj0y, fj1x, fj1y = edge_joint_components(joint_force_s, tri_edge_joint[3 * t])
             fj1bx, fj1by, fj2x, fj2y = edge_joint_components(joint_force_s, tri_edge_joint[3 * t + 1])
             fj2bx, fj2by, fj0bx, fj0by = edge_joint_components(joint_force_s, tri_edge_joint[3 * t + 2])
@@ -586,10 +616,10 @@ def make_step(scalar):
                 fc2y = f_contact_s[b + 5]
             (un0x, un0y, un1x, un1y, un2x, un2y, vn0x, vn0y, vn1x, vn1y, vn2x, vn2y,
              r0x, r0y, r1x, r1y, r2x, r2y, kind, we, wj, wd, wc) = triangle_update(
-                X_s[b], X_s[b + 1], X_s[b + 2], X_s[b + 3], X_s[b + 4], X_s[b + 5],
-                u_s[b], u_s[b + 1], u_s[b + 2], u_s[b + 3], u_s[b + 4], u_s[b + 5],
-                v_s[b], v_s[b + 1], v_s[b + 2], v_s[b + 3], v_s[b + 4], v_s[b + 5],
-                mat_s[r + MAT_DENSITY], mat_s[r + MAT_LAMBDA], mat_s[r + MAT_MU], mat_s[r + MAT_VISCOSITY],
+                u0x, u0y, u_s[b + 2], u_s[b + 3], u_s[b + 4], u_s[b + 5],
+                v0x, v0y, v_s[b + 2], v_s[b + 3], v_s[b + 4], v_s[b + 5],
+                fe0x, fe0y, fe1x, fe1y, fe2x, fe2y, fv0x, fv0y, fv1x, fv1y, fv2x, fv2y, det, l2,
+                mat_s[r + MAT_DENSITY], mat_s[r + MAT_VISCOSITY],
                 fj0x + fj0bx, fj0y + fj0by, fj1x + fj1bx, fj1y + fj1by, fj2x + fj2bx, fj2y + fj2by,
                 zero, zero, zero, zero, zero, zero, fc0x, fc0y, fc1x, fc1y, fc2x, fc2y,
                 0, 0, 0, zero, zero, zero, zero, zero, zero, gx, gy, dt, alpha, ext, contact_on, tracking)

@@ -295,9 +295,10 @@ def test_scaled_law_matches_direct_law(device):
 
 
 @pytest.mark.parametrize("precision", ["float32", "float64"])
-def test_chunked_joint_kernel_matches_per_joint_kernel(device, precision):
+def test_chunked_joint_kernel_matches_per_joint_kernel(precision):
     """joint_forces_chunked (the CPU form: SIMD over chunks of 128 joints) gives the results
-    of joint_forces (one thread per joint, the CUDA form) bit for bit.
+    of joint_forces (one thread per joint, the CUDA form) bit for bit on the CPU (on CUDA
+    the compiler contracts the two kernels' multiply-adds differently; it runs joint_forces).
 
     A 30 x 20 breakable block (1 750 joints: 13 full chunks and a partial one) with random
     nodal displacements of up to 0.5 o_p, 4 o_p or 1.5 o_t, so that its joints are opened, closed,
@@ -313,7 +314,7 @@ def test_chunked_joint_kernel_matches_per_joint_kernel(device, precision):
     w = 30 * L
     b = ModelBuilder(plane="strain")
     b.add_body(structured_rectangle(w, 20 * L, 30, 20), b.add_material(mat), breakable=True)
-    model = b.finalize(device, precision)
+    model = b.finalize("cpu", precision)
     solver = Solver(model)
     o_p, o_t, *_ = limits(mat)
     rng = np.random.default_rng(11)
