@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import math
 import time
+import weakref
 from collections import defaultdict
 
 import numpy as np
@@ -84,7 +85,7 @@ class Solver:
         self.graph_steps = int(graph_steps)
         self.use_graphs = model.device.is_cuda if use_graphs is None else bool(use_graphs)
         self._graphs = {}
-        self._views = {}  # id(state) -> (state, scalar views): see _scalar_views
+        self._views = weakref.WeakKeyDictionary()  # state -> its scalar views (see _scalar_views)
         self.profile = bool(profile)
         self.phase_seconds = defaultdict(float)  # [s] host wall time per phase (see profile)
         # chunks, short_chunks (< graph_steps), graph_captures, graph_replays (chunks run by
@@ -162,15 +163,15 @@ class Solver:
     def _scalar_views(self, st):
         """One-component views (1-D, the same memory) of the arrays that the CPU's chunked
         kernels read in their SIMD loops, by name; made once per State."""
-        views = self._views.get(id(st))
-        if views is None or views[0] is not st:
+        views = self._views.get(st)
+        if views is None:
             m = self.model
             flat = lambda a, t=m.scalar: a.view(t).flatten()  # noqa: E731
-            views = self._views[id(st)] = (st, dict(
+            views = self._views[st] = dict(
                 X=flat(m.X), u=flat(st.u), v=flat(st.v), f_contact=flat(st.f_contact),
                 joint_force=flat(st.joint_force), mat=flat(m.mat), joint_edge=flat(m.joint_edge),
-                joint_ends=flat(m.joint_ends, wp.int32), joint_props=flat(m.joint_props), damage=flat(st.damage)))
-        return views[1]
+                joint_ends=flat(m.joint_ends, wp.int32), joint_props=flat(m.joint_props), damage=flat(st.damage))
+        return views
 
     def invalidate_graphs(self):
         """Forget captured graphs (after re-allocating arrays a graph refers to)."""
