@@ -42,11 +42,20 @@ def make_cst(scalar):
         return V(e[1], -e[0])
 
     @wp.func
-    def reference_inverse(dX1: V, dX2: V):
-        """Dm^-1 and 2*A0 for reference edges dX1 = X1 - X0, dX2 = X2 - X0."""
-        det = dX1[0] * dX2[1] - dX1[1] * dX2[0]
+    def gradient_components(dX1x: S, dX1y: S, dX2x: S, dX2y: S, du1x: S, du1y: S, du2x: S, du2y: S):
+        """H = Du Dm^-1 from the edges dX = X_k - X0 [m] and du = u_k - u0 [m], in components.
+
+        Dm^-1 = [[dX2y, -dX2x], [-dX1y, dX1x]] / det, Du = [[du1x, du2x], [du1y, du2y]].
+        Returns (h00, h01, h10, h11, Dm^-1 as i00, i01, i10, i11 [1/m], det = 2 A0 [m^2]).
+        """
+        det = dX1x * dX2y - dX1y * dX2x
         inv = S(1.0) / det
-        return M(dX2[1] * inv, -dX2[0] * inv, -dX1[1] * inv, dX1[0] * inv), det
+        i00 = dX2y * inv
+        i01 = -dX2x * inv
+        i10 = -dX1y * inv
+        i11 = dX1x * inv
+        return (du1x * i00 + du2x * i10, du1x * i01 + du2x * i11, du1y * i00 + du2y * i10, du1y * i01 + du2y * i11,
+                i00, i01, i10, i11, det)
 
     @wp.func
     def cauchy_components(h00: S, h01: S, h10: S, h11: S, lam: S, mu: S):
@@ -76,17 +85,7 @@ def make_cst(scalar):
         wp.mat value would prevent; element_forces wraps it. Returns (fe0x, fe0y, fe1x, fe1y,
         fe2x, fe2y, fv0x, ..., fv2y [N/m], det = 2 A0 [m^2], l2 = longest reference edge^2 [m^2]).
         """
-        det = dX1x * dX2y - dX1y * dX2x
-        inv = S(1.0) / det
-        # Dm^-1 = [[dX2y, -dX2x], [-dX1y, dX1x]] / det; H = Du Dm^-1, Du = [[du1x, du2x], [du1y, du2y]]
-        i00 = dX2y * inv
-        i01 = -dX2x * inv
-        i10 = -dX1y * inv
-        i11 = dX1x * inv
-        h00 = du1x * i00 + du2x * i10
-        h01 = du1x * i01 + du2x * i11
-        h10 = du1y * i00 + du2y * i10
-        h11 = du1y * i01 + du2y * i11
+        h00, h01, h10, h11, i00, i01, i10, i11, det = gradient_components(dX1x, dX1y, dX2x, dX2y, du1x, du1y, du2x, du2y)
         t00, t01, t11, J = cauchy_components(h00, h01, h10, h11, lam, mu)
         l2 = wp.max(wp.max(dX1x * dX1x + dX1y * dX1y, dX2x * dX2x + dX2y * dX2y),
                     (dX2x - dX1x) * (dX2x - dX1x) + (dX2y - dX1y) * (dX2y - dX1y))
@@ -115,10 +114,9 @@ def make_cst(scalar):
             f01 = -h01 * inv_J
             f10 = -h10 * inv_J
             f11 = (S(1.0) + h00) * inv_J
-            a00 = dv1x * i00 + dv2x * i10
-            a01 = dv1x * i01 + dv2x * i11
-            a10 = dv1y * i00 + dv2y * i10
-            a11 = dv1y * i01 + dv2y * i11
+            # the velocity gradient Dv Dm^-1 (the same Dm^-1: the compiler shares it)
+            a00, a01, a10, a11, j00, j01, j10, j11, det_v = gradient_components(
+                dX1x, dX1y, dX2x, dX2y, dv1x, dv1y, dv2x, dv2y)
             eta = visc * (det / wp.sqrt(l2))
             d00 = (a00 * f00 + a01 * f10) * eta
             d01 = S(0.5) * ((a00 * f01 + a01 * f11) + (a10 * f00 + a11 * f10)) * eta
@@ -168,12 +166,14 @@ def make_cst(scalar):
 
     @wp.func
     def displacement_gradient(dX1: V, dX2: V, du1: V, du2: V):
-        Dm_inv, det = reference_inverse(dX1, dX2)
-        return M(du1[0], du2[0], du1[1], du2[1]) * Dm_inv, det
+        """H = F - I and det = 2 A0 [m^2] of a triangle (the one computation element_forces uses too)."""
+        h00, h01, h10, h11, i00, i01, i10, i11, det = gradient_components(
+            dX1[0], dX1[1], dX2[0], dX2[1], du1[0], du1[1], du2[0], du2[1])
+        return M(h00, h01, h10, h11), det
 
     return types.SimpleNamespace(
         perp_out=perp_out,
-        reference_inverse=reference_inverse,
+        gradient_components=gradient_components,
         cauchy_components=cauchy_components,
         cauchy_stress=cauchy_stress,
         element_forces_components=element_forces_components,

@@ -272,11 +272,32 @@ def make_joints(scalar):
         return i + 1
 
     @wp.func
-    def joint_kinematics(joint_edge: wp.array(dtype=V), u: wp.array(dtype=V), ends: wp.vec2i, j: int):
-        """joint_frame() of joint j from its ends (i0, i2): i1 and i3 follow them round their triangles."""
+    def joint_measures(erx: S, ery: S, u0x: S, u0y: S, u1x: S, u1y: S, u2x: S, u2y: S, u3x: S, u3y: S):
+        """What the law needs of a joint, from its reference edge and its nodes' displacements [m].
+
+        Returns (e_x, e_y [m], q = h^2 [m^2], 1/h^2, then o h, s h [m^2] at end 1, the middle
+        and end 2): the frame_components, with the middle separation (d1 + d2)/2.
+        """
+        ex, ey, d1x, d1y, d2x, d2y = frame_components(erx, ery, u0x, u0y, u1x, u1y, u2x, u2y, u3x, u3y)
+        q = ex * ex + ey * ey
+        on1, sn1 = point_measures(d1x, d1y, ex, ey)
+        onm, snm = point_measures(S(0.5) * (d1x + d2x), S(0.5) * (d1y + d2y), ex, ey)
+        on2, sn2 = point_measures(d2x, d2y, ex, ey)
+        return ex, ey, q, S(1.0) / q, on1, sn1, onm, snm, on2, sn2
+
+    @wp.func
+    def joint_nodes(joint_edge: wp.array(dtype=V), u: wp.array(dtype=V), ends: wp.vec2i, j: int):
+        """Reference edge of joint j and the displacements of its nodes i0, i1, i2, i3 [m], from its
+        ends (i0, i2): i1 and i3 follow them round their triangles."""
         i0 = ends[0]
         i2 = ends[1]
-        return joint_frame(joint_edge[j], u[i0], u[next_corner(i0)], u[i2], u[next_corner(i2)])
+        return joint_edge[j], u[i0], u[next_corner(i0)], u[i2], u[next_corner(i2)]
+
+    @wp.func
+    def joint_kinematics(joint_edge: wp.array(dtype=V), u: wp.array(dtype=V), ends: wp.vec2i, j: int):
+        """joint_frame() of joint j."""
+        e_ref, u0, u1, u2, u3 = joint_nodes(joint_edge, u, ends, j)
+        return joint_frame(e_ref, u0, u1, u2, u3)
 
     @wp.func
     def update_joint(
@@ -293,15 +314,11 @@ def make_joints(scalar):
         broke: wp.array(dtype=wp.int32),
     ):
         """Cohesive forces, damage and breakage of intact joint j (see joint_forces)."""
-        e, ne, d1, d2 = joint_kinematics(joint_edge, u, joint_ends[j], j)
-        dm = S(0.5) * (d1 + d2)
+        e_ref, u0, u1, u2, u3 = joint_nodes(joint_edge, u, joint_ends[j], j)
+        ex, ey, q, inv_q, on1, sn1, onm, snm, on2, sn2 = joint_measures(
+            e_ref[0], e_ref[1], u0[0], u0[1], u1[0], u1[1], u2[0], u2[1], u3[0], u3[1])
         c = props[joint_prop[j]]
         Dp = damage[j]
-        q = e[0] * e[0] + e[1] * e[1]  # as joint_forces_chunked writes it (no contraction to FMA either way)
-        inv_q = S(1.0) / q
-        on1, sn1 = point_measures(d1[0], d1[1], e[0], e[1])
-        onm, snm = point_measures(dm[0], dm[1], e[0], e[1])
-        on2, sn2 = point_measures(d2[0], d2[1], e[0], e[1])
         sg1, ta1, D1, a1, b1 = scaled_point_traction(on1, sn1, Dp[0], c, q, inv_q)
         sgm, tam, Dm, am, bm = scaled_point_traction(onm, snm, Dp[1], c, q, inv_q)
         sg2, ta2, D2, a2, b2 = scaled_point_traction(on2, sn2, Dp[2], c, q, inv_q)
@@ -334,8 +351,8 @@ def make_joints(scalar):
             joint_force[2 * j] = V(S(0.0), S(0.0))
             joint_force[2 * j + 1] = V(S(0.0), S(0.0))
             return
-        f1x, f1y = end_force(sg1, ta1, sgm, tam, e[0], e[1])
-        f2x, f2y = end_force(sg2, ta2, sgm, tam, e[0], e[1])
+        f1x, f1y = end_force(sg1, ta1, sgm, tam, ex, ey)
+        f2x, f2y = end_force(sg2, ta2, sgm, tam, ex, ey)
         joint_force[2 * j] = V(f1x, f1y)
         joint_force[2 * j + 1] = V(f2x, f2y)
 
@@ -415,11 +432,9 @@ def make_joints(scalar):
             i2 = joint_ends_s[2 * j + 1]
             i1 = next_corner(i0)
             i3 = next_corner(i2)
-            ex, ey, d1x, d1y, d2x, d2y = frame_components(
+            ex, ey, q, inv_q, on1, sn1, onm, snm, on2, sn2 = joint_measures(
                 joint_edge_s[2 * j], joint_edge_s[2 * j + 1], u_s[2 * i0], u_s[2 * i0 + 1],
                 u_s[2 * i1], u_s[2 * i1 + 1], u_s[2 * i2], u_s[2 * i2 + 1], u_s[2 * i3], u_s[2 * i3 + 1])
-            dmx = S(0.5) * (d1x + d2x)
-            dmy = S(0.5) * (d1y + d2y)
             r = JP_COLUMNS * joint_prop[j]
             ft = props_s[r + JP_TENSILE]
             coh = props_s[r + JP_COHESION]
@@ -428,11 +443,6 @@ def make_joints(scalar):
             oph = props_s[r + JP_OP_PER_H]
             iop = props_s[r + JP_INV_OP_H]
             sph = props_s[r + JP_SP_PER_FS_H]
-            q = ex * ex + ey * ey
-            inv_q = S(1.0) / q
-            on1, sn1 = point_measures(d1x, d1y, ex, ey)
-            onm, snm = point_measures(dmx, dmy, ex, ey)
-            on2, sn2 = point_measures(d2x, d2y, ex, ey)
             sg1, ta1, below1 = prepeak_traction(on1, sn1, q, inv_q, ft, coh, tphi, pf, oph, iop, sph)
             sgm, tam, belowm = prepeak_traction(onm, snm, q, inv_q, ft, coh, tphi, pf, oph, iop, sph)
             sg2, ta2, below2 = prepeak_traction(on2, sn2, q, inv_q, ft, coh, tphi, pf, oph, iop, sph)

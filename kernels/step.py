@@ -34,6 +34,7 @@ TRI_HAS_LOAD = 2  # a node of the triangle receives external loads (f_ext)
 # split_step reads a triangle's material and flags as one int32 (tri_info):
 # flags | material << TRI_MATERIAL_SHIFT.
 TRI_MATERIAL_SHIFT = 2
+TRI_FLAGS = (1 << TRI_MATERIAL_SHIFT) - 1  # the flag bits of tri_info
 
 # Load kinds.
 LOAD_NODAL = 0  # force [N/m] on node a
@@ -184,18 +185,24 @@ def make_step(scalar):
         return V4(we, wj, wd, wc)
 
     @wp.func
-    def edge_joint_force(joint_force: wp.array(dtype=V), c: int):
-        """Joint forces [N/m] on the start and end node of a triangle edge.
+    def edge_joint_slots(c: int):
+        """(slot of the edge's start node, slot of its end node, sign) in joint_force.
 
-        c = tri_edge_joint of the edge: -1 (no joint), 2j (side A: nodes i0, i1 take
-        joint_force[2j], [2j + 1]) or 2j + 1 (side B: nodes i2, i3 take -[2j + 1], -[2j]).
+        c = tri_edge_joint of the edge, >= 0: 2j (side A: nodes i0, i1 take joint_force[2j],
+        [2j + 1]) or 2j + 1 (side B: nodes i2, i3 take -[2j + 1], -[2j]).
         """
+        sign = 1 - 2 * (c & 1)
+        return c, c + sign, sign
+
+    @wp.func
+    def edge_joint_force(joint_force: wp.array(dtype=V), c: int):
+        """Joint forces [N/m] on the start and end node of a triangle edge (c = -1: no joint; see edge_joint_slots)."""
         fa = V(S(0.0), S(0.0))
         fb = V(S(0.0), S(0.0))
         if c >= 0:
-            sign = 1 - 2 * (c & 1)
-            fa = joint_force[c] * S(sign)
-            fb = joint_force[c + sign] * S(sign)
+            a, b, sign = edge_joint_slots(c)
+            fa = joint_force[a] * S(sign)
+            fb = joint_force[b] * S(sign)
         return fa, fb
 
     @wp.func
@@ -206,11 +213,11 @@ def make_step(scalar):
         fbx = S(0.0)
         fby = S(0.0)
         if c >= 0:
-            sign = 1 - 2 * (c & 1)
-            fax = joint_force_s[2 * c] * S(sign)
-            fay = joint_force_s[2 * c + 1] * S(sign)
-            fbx = joint_force_s[2 * (c + sign)] * S(sign)
-            fby = joint_force_s[2 * (c + sign) + 1] * S(sign)
+            a, b, sign = edge_joint_slots(c)
+            fax = joint_force_s[2 * a] * S(sign)
+            fay = joint_force_s[2 * a + 1] * S(sign)
+            fbx = joint_force_s[2 * b] * S(sign)
+            fby = joint_force_s[2 * b + 1] * S(sign)
         return fax, fay, fbx, fby
 
     @wp.func
@@ -396,7 +403,7 @@ def make_step(scalar):
         fx0 = V(S(0.0), S(0.0))
         fx1 = V(S(0.0), S(0.0))
         fx2 = V(S(0.0), S(0.0))
-        flags = info & ((1 << TRI_MATERIAL_SHIFT) - 1)
+        flags = info & TRI_FLAGS
         if not own:
             flags = 0  # a padding lane: reads no loads, so clears none
         if flags & TRI_HAS_LOAD:  # read (and below clear) only where loads land: most triangles carry none
@@ -644,7 +651,7 @@ def make_step(scalar):
             t = base + k
             if t < n_split:
                 w = V4()
-                if (tri_info[t] & ((1 << TRI_MATERIAL_SHIFT) - 1)) == 0:
+                if (tri_info[t] & TRI_FLAGS) == 0:
                     n0 = 3 * t
                     u[n0] = V(c_un0x[k], c_un0y[k])
                     u[n0 + 1] = V(c_un1x[k], c_un1y[k])

@@ -22,9 +22,9 @@ import numpy as np
 
 from warpfdem.kernels.contact_forces import FRICTION_SLOTS
 from warpfdem.kernels.joints import JP_COLUMNS
-from warpfdem.kernels.step import SPLIT_BLOCK
 
 from .errors import ConfigError, DeviceMemoryError
+from .model import split_work_slots
 
 ENV_LIMIT = "WARPFDEM_MEMORY_LIMIT"
 #: contact couples per triangle of the broad phase's initial list (BroadPhase's default capacity)
@@ -81,7 +81,7 @@ def breakdown(scene, precision: str = "float32", contact: bool = True, capacity:
              + c["n_materials"] * 8 * s + one(c["n_joint_props"]) * JP_COLUMNS * s + c["n_programs"] * 16)
     state = (5 * n * v  # u, v, f_ext, f_contact, reaction
              + one(2 * nj) * v + one(nj) * (3 * s + i4 + s)  # joint_force, damage, joint_state, mode_ratio
-             + one(-(-ns // SPLIT_BLOCK) + nsh) * 32 + 64)  # work (vec4d per slot), clock, status, flags
+             + one(split_work_slots(ns) + nsh) * 32 + 64)  # work (vec4d per slot), clock, status, flags
     solver = 2 * one(3 * nc) * v  # corner_elastic, corner_viscous
     cont = 0
     if contact:

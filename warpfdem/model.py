@@ -31,6 +31,11 @@ from warpfdem.kernels.step import (
 
 Selector = Callable[[np.ndarray], np.ndarray]
 
+
+def split_work_slots(n_split: int) -> int:
+    """Work slots of the split triangles: one per SPLIT_BLOCK of them (kernels.step)."""
+    return -(-n_split // SPLIT_BLOCK)
+
 KIND_SPLIT = 0
 KIND_CONTINUOUS = 1
 KIND_RIGID = 2
@@ -438,7 +443,7 @@ class Model:
         self.n_joints = len(host["joint_nodes"])
         self.n_loads = len(host["load_kind"])
         # work slots: one per SPLIT_BLOCK split triangles, then one per shared node
-        self.n_split_work_slots = -(-self.n_split // SPLIT_BLOCK)
+        self.n_split_work_slots = split_work_slots(self.n_split)
         self.n_work_slots = self.n_split_work_slots + self.n_shared_nodes
         V, S = self.vec, scalar
         a = lambda x, dt: wp.array(np.ascontiguousarray(x), dtype=dt, device=device)  # noqa: E731
