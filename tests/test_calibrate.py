@@ -150,15 +150,15 @@ def test_cli_conflicting_targets_exit_2(tmp_path, capsys):
 def test_full_procedure_tiny_converges_and_writes_outputs(tmp_path):
     """Elastic -> tensile -> compressive -> verification on the tiny scene (no biaxial targets): every target
     within its tolerance, calibrated.toml loads as a run config, report.md links the final runs' pictures."""
-    from warpfdem import config
+    from warpfdem import lab
 
     d = tiny(targets=dict(ucs=60e6), calibration=dict(verify_pictures=True, max_rounds=2))
     res = cal.calibrate(None, str(tmp_path), data=d)
     assert res["status"] == "converged", res["message"]
     assert all(row["ok"] for row in res["verification"]["table"])
     assert res["simulations"] <= 16
-    cfg = config.load(str(tmp_path / "calibrated.toml"))
-    assert abs(cfg["material"]["tensile_strength"] - res["material"]["tensile_strength"]) < 1e-6
+    cfg = lab.load_config(str(tmp_path / "calibrated.toml"))
+    assert abs(cfg.material.tensile_strength - res["material"]["tensile_strength"]) < 1e-6
     report = (tmp_path / "report.md").read_text()
     assert "| UCS [MPa] | 60.000 |" in report and "wall time" in report
     for s in res["verification"]["sims"]:

@@ -19,7 +19,8 @@ import numpy as np
 import pytest
 
 import warpfdem as wf
-from warpfdem import checkpoint, config, labtests
+from warpfdem import checkpoint, lab
+from warpfdem.lab import files
 from warpfdem.errors import ConfigError
 from warpfdem.io import RunFileError, RunWriter, read_run, read_history_csv
 
@@ -59,7 +60,7 @@ def assert_same(a, b, exact):
 
 
 def _scene(cfg, contact=True):
-    scene = labtests.build_scene(cfg)
+    scene = lab.build_specimen(cfg)
     solver = wf.Solver(scene.model, contact=contact)
     return scene, solver, scene.model.state()
 
@@ -67,7 +68,7 @@ def _scene(cfg, contact=True):
 @pytest.mark.parametrize("precision", ["float32", "float64"])
 def test_resume_equals_uninterrupted_with_contact_and_broken_joints(device, precision, tmp_path):
     # platens at 0.4 m/s: joints break by step ~5000 (24 broken, broken faces sliding)
-    cfg = config.validate(ucs_data(device, precision, velocity=0.4))
+    cfg = lab.validate_config(ucs_data(device, precision, velocity=0.4))
     N, M = 5500, 1500
     _, sol, st = _scene(cfg)
     sol.run(st, N, interval=500)
@@ -125,7 +126,7 @@ def test_resume_equals_uninterrupted_with_contact_and_broken_joints(device, prec
 
 
 def test_resume_without_contact_and_wrong_scene(tmp_path):
-    cfg = config.validate(ucs_data(velocity=0.4))
+    cfg = lab.validate_config(ucs_data(velocity=0.4))
     _, sol, st = _scene(cfg, contact=False)
     sol.run(st, 300, interval=100)
     path = checkpoint.save(tmp_path / "ck.npz", sol, st)
@@ -138,7 +139,7 @@ def test_resume_without_contact_and_wrong_scene(tmp_path):
     _, sol3, st3 = _scene(cfg, contact=True)
     with pytest.raises(ConfigError, match="without contact"):
         checkpoint.load(path, sol3, st3)
-    other = config.validate(dict(ucs_data(velocity=0.4), mesh=dict(element_size=0.005, seed=2)))
+    other = lab.validate_config(dict(ucs_data(velocity=0.4), mesh=dict(element_size=0.005, seed=2)))
     _, sol4, st4 = _scene(other, contact=False)
     with pytest.raises(ConfigError, match="another scene"):
         checkpoint.load(path, sol4, st4)
@@ -191,15 +192,15 @@ def test_run_writer_append_cuts_back_and_continues(tmp_path):
 def reference(tmp_path_factory):
     """An uninterrupted run of the small UCS (CPU, float32, checkpoint every 5 rows)."""
     out = tmp_path_factory.mktemp("reference")
-    summary = labtests.run_test(config.validate(ucs_data()), out_dir=str(out))
-    assert summary["status"] == "complete"
-    return out, summary
+    result = lab.run_lab(ucs_data(), out_dir=str(out))
+    assert result.status == "complete"
+    return out, result.to_json()
 
 
 def _strip(summary):
     """The summary less what depends on the host and the run loop (timings, chunk counters)."""
     loop = ("wall_seconds", "phase_seconds", "loop_counters")
-    return json.dumps(labtests._json_safe({k: v for k, v in summary.items() if k not in loop}))
+    return json.dumps({k: v for k, v in summary.items() if k not in loop})
 
 
 def _toml(data):
@@ -221,7 +222,7 @@ def test_killed_run_resumes_to_the_uninterrupted_result(reference, tmp_path):
                          stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env)
     try:
         t_end = time.time() + 120
-        while not (run_dir / labtests.CHECKPOINT_FILE).exists():
+        while not (run_dir / files.CHECKPOINT_FILE).exists():
             assert p.poll() is None, f"the run ended before its first checkpoint: {p.stderr.read()}"
             assert time.time() < t_end, "no checkpoint after 120 s"
             time.sleep(0.02)
@@ -233,10 +234,21 @@ def test_killed_run_resumes_to_the_uninterrupted_result(reference, tmp_path):
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["status"] == "incomplete"
     killed = read_run(run_dir / "run.h5")  # readable, every flushed row
-    ck = checkpoint.read_extra(run_dir / labtests.CHECKPOINT_FILE)
-    assert len(killed.history["step"]) >= ck["n_history"] == len(ck["rows"]) > 0
+    ck = checkpoint.read_extra(run_dir / files.CHECKPOINT_FILE)
+    assert len(killed.history["step"]) >= ck["n_history"] == len(ck["track"]["rows"]) > 0
     assert killed.n_snapshots >= ck["n_snapshots"]
     assert not killed.complete
+
+    # an edited config.json (a result-affecting key) is refused, naming the key: the checkpoint holds the
+    # config the run was started with (issue 17: it once resumed to a hybrid result labelled complete)
+    saved = (run_dir / files.CONFIG_FILE).read_text()
+    edited = json.loads(saved)
+    edited["material"]["tensile_strength"] *= 2
+    (run_dir / files.CONFIG_FILE).write_text(json.dumps(edited))
+    r = subprocess.run([sys.executable, "-m", "warpfdem.cli", "run", "--resume", str(run_dir)],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "material.tensile_strength" in r.stderr and "Traceback" not in r.stderr, r.stderr
+    (run_dir / files.CONFIG_FILE).write_text(saved)
 
     r = subprocess.run([sys.executable, "-m", "warpfdem.cli", "run", "--resume", str(run_dir)],
                        capture_output=True, text=True, timeout=300)
@@ -258,16 +270,35 @@ def test_killed_run_resumes_to_the_uninterrupted_result(reference, tmp_path):
     for i in range(a.n_snapshots):
         for k in ("displacement", "stress", "damage", "joint_state"):
             assert np.array_equal(a.snapshot(i)[k], b.snapshot(i)[k]), (i, k)
-    # a changed config is refused
-    r = subprocess.run([sys.executable, "-m", "warpfdem.cli", "run", "--resume", str(run_dir),
-                        "--set", "test.platen_velocity=0.2"], capture_output=True, text=True, timeout=120)
-    assert r.returncode == 2 and "test.platen_velocity" in r.stderr
+    # the finished run's checkpoint is gone, and resuming it again says so instead of re-running
+    assert not (run_dir / files.CHECKPOINT_FILE).exists()
+    r = subprocess.run([sys.executable, "-m", "warpfdem.cli", "run", "--resume", str(run_dir)],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and "already complete" in r.stderr, r.stderr
+    assert json.loads((run_dir / "summary.json").read_text()) == got
+
+
+def test_resume_refuses_a_changed_setting_naming_it(tmp_path):
+    """--set on resume: a result-affecting key is refused by name; a neutral one (solver.max_steps, which
+    only bounds the run) is accepted."""
+    out = tmp_path / "run"
+    data = ucs_data()
+    data["solver"]["max_steps"] = 4000
+    r = lab.run_lab(data, out_dir=str(out))
+    assert r.status.startswith("incomplete: step limit")
+    assert (out / files.CHECKPOINT_FILE).exists()  # stopped early: kept, to continue with more steps
+    from warpfdem import cli
+
+    assert cli.main(["run", "--resume", str(out), "--set", "test.platen_velocity=0.2"]) == 2
+    more = lab.run_lab(lab.validate_config(dict(data, solver=dict(data["solver"], max_steps=5_000_000))),
+                       out_dir=str(out), resume=True)
+    assert more.complete and more.resumed_at_steps
 
 
 def test_resume_needs_a_checkpoint(tmp_path):
-    cfg = config.validate(ucs_data())
+    cfg = lab.validate_config(ucs_data())
     with pytest.raises(ConfigError, match="no checkpoint.npz"):
-        labtests.run_test(cfg, out_dir=str(tmp_path), resume=True)
+        lab.run_lab(cfg, out_dir=str(tmp_path), resume=True)
     from warpfdem import cli
 
     assert cli.main(["run", "--resume", str(tmp_path / "nothing")]) == 2
@@ -275,12 +306,12 @@ def test_resume_needs_a_checkpoint(tmp_path):
 
 def test_two_runs_are_identical_and_checkpoints_do_not_perturb(reference, tmp_path):
     ref_dir, ref = reference
-    again = labtests.run_test(config.validate(ucs_data()), out_dir=str(tmp_path / "again"))
+    again = lab.run_lab(ucs_data(), out_dir=str(tmp_path / "again")).to_json()
     assert _strip(again) == _strip(ref)
     assert (tmp_path / "again" / "history.csv").read_text() == (ref_dir / "history.csv").read_text()
-    off = labtests.run_test(config.validate(ucs_data(checkpoint_every=0)), out_dir=str(tmp_path / "off"))
-    assert not (tmp_path / "off" / labtests.CHECKPOINT_FILE).exists()
-    assert (ref_dir / labtests.CHECKPOINT_FILE).exists()
+    off = lab.run_lab(ucs_data(checkpoint_every=0), out_dir=str(tmp_path / "off")).to_json()
+    assert not (tmp_path / "off" / files.CHECKPOINT_FILE).exists()
+    assert (ref_dir / files.CHECKPOINT_FILE).exists()
     h_ref, h_off = read_history_csv(ref_dir / "history.csv"), read_history_csv(tmp_path / "off" / "history.csv")
     for k in h_ref:
         assert np.array_equal(h_ref[k], h_off[k]), k
@@ -293,7 +324,7 @@ def test_profiled_run_times_its_phases_and_changes_nothing(reference, tmp_path):
     ref_dir, ref = reference
     data = ucs_data()
     data["solver"]["profile"] = True
-    prof = labtests.run_test(config.validate(data), out_dir=str(tmp_path / "prof"))
+    prof = lab.run_lab(data, out_dir=str(tmp_path / "prof")).to_json()
     assert (tmp_path / "prof" / "history.csv").read_text() == (ref_dir / "history.csv").read_text()
     ph, n = prof["phase_seconds"], prof["loop_counters"]
     assert ph["profiled"] and not ref["phase_seconds"]["profiled"]

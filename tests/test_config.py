@@ -4,7 +4,7 @@ import sys
 
 import pytest
 
-from warpfdem import config
+from warpfdem.lab import config
 from warpfdem.errors import ConfigError
 
 BASE = """
@@ -30,6 +30,10 @@ def write(tmp_path, text, name="c.toml"):
     ("[material]\nbogus = 1\n", "unknown key material.bogus"),
     ("[solver]\nprecision = 'float16'\n", "solver.precision"),
     ("[weird]\nx = 1\n", "unknown section [weird]"),
+    ("[material]\ndensity = true\n", "material.density = True: must be a finite number"),
+    ("[material]\npoisson_ratio = false\n", "material.poisson_ratio = False: must be a finite number"),
+    ("[material]\ndamping = true\n", "material.damping = True: must be a finite number"),
+    ("[solver]\ntime_step = true\n", "solver.time_step = True: must be a finite number"),
 ])
 def test_bad_values_are_named(tmp_path, extra, words):
     with pytest.raises(ConfigError) as info:
@@ -50,8 +54,8 @@ def test_missing_required_and_files(tmp_path):
 
 def test_set_overrides_are_validated(tmp_path):
     cfg = config.load(write(tmp_path, BASE), ["material.damping=0.3", 'solver.precision="float64"'])
-    assert cfg["material"]["damping"] == 0.3 and cfg["solver"]["precision"] == "float64"
-    assert cfg["material_obj"].damping == 0.3
+    assert cfg.material.damping == 0.3 and cfg.solver.precision == "float64"
+    assert config.load(write(tmp_path, BASE)).material.damping == config.LAB_DAMPING  # the lab default
     with pytest.raises(ConfigError, match="material.damping"):
         config.load(write(tmp_path, BASE), ["material.damping=3"])
     with pytest.raises(ConfigError, match="section.key=value"):
@@ -74,3 +78,37 @@ def test_cli_bad_config_exits_nonzero_with_one_line(tmp_path, extra, words):
     lines = [l for l in r.stderr.splitlines() if l.startswith("warpfdem:")]
     assert len(lines) == 1 and words in lines[0], r.stderr
     assert "Traceback" not in r.stderr
+
+
+def test_non_utf8_config_is_a_named_error(tmp_path):
+    p = tmp_path / "latin1.toml"
+    p.write_bytes(BASE.encode() + "# d\xe9formation\n".encode("latin-1"))
+    with pytest.raises(ConfigError, match="not UTF-8"):
+        config.load(str(p))
+
+
+def test_config_round_trips_and_names_its_result_keys(tmp_path):
+    cfg = config.load(write(tmp_path, BASE))
+    assert config.validate(cfg.to_dict()) == cfg
+    keys = cfg.result_keys()
+    assert "material.tensile_strength" in keys and "test.platen_velocity" in keys
+    assert "solver.device" not in keys and "output.dir" not in keys
+    assert cfg.replace(**{"test.platen_velocity": 0.05}).test.platen_velocity == 0.05
+    with pytest.raises(ConfigError, match="test.platen_velocity"):
+        cfg.replace(**{"test.platen_velocity": -1.0})
+
+
+def test_automatic_platen_velocity_is_quasi_static_and_capped(tmp_path):
+    """test.platen_velocity = 0: the estimated peak is reached after QUASI_STATIC_TRANSITS P-wave transits
+    (eps H / (2 v) = N H / c_p), never faster than MAX_AUTO_VELOCITY."""
+    import math
+
+    soft = config.load(write(tmp_path, BASE), ["material.youngs_modulus=5e9", "material.cohesion=5e6"])
+    v = config.platen_velocity(soft)
+    c_p = math.sqrt(soft.material.p_wave_modulus("strain") / soft.material.density)
+    eps = config.estimated_peak_strain(soft)
+    assert v < config.MAX_AUTO_VELOCITY
+    assert eps * soft.test.height / (2 * v) == pytest.approx(config.QUASI_STATIC_TRANSITS * soft.test.height / c_p)
+    stiff = config.load(write(tmp_path, BASE), ["material.youngs_modulus=80e9", "material.cohesion=80e6"])
+    assert config.platen_velocity(stiff) == config.MAX_AUTO_VELOCITY
+    assert config.platen_velocity(stiff.replace(**{"test.platen_velocity": 0.3})) == 0.3

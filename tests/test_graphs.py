@@ -2,7 +2,7 @@
 import numpy as np
 
 import warpfdem as wf
-from warpfdem import config, labtests
+from warpfdem import lab
 
 
 def test_captured_steps_equal_direct_launches(device):
@@ -12,7 +12,7 @@ def test_captured_steps_equal_direct_launches(device):
     Capture records no host reads or allocations, so this is what CUDA replays; Warp 1.19
     also replays graphs on the CPU, which lets CI check it.
     """
-    cfg = config.load(None, data={
+    cfg = lab.load_config(None, data={
         "test": dict(kind="ucs", width=0.02, height=0.04, platen_velocity=0.5),
         "mesh": dict(element_size=0.004, seed=1),
         "material": dict(youngs_modulus=26e9, poisson_ratio=0.2, tensile_strength=6e6, cohesion=22e6,
@@ -21,7 +21,7 @@ def test_captured_steps_equal_direct_launches(device):
     })
     out = []
     for graphs in (False, True):
-        scene = labtests.build_scene(cfg)
+        scene = lab.build_specimen(cfg)
         sol = wf.Solver(scene.model, contact=True, use_graphs=graphs)
         st = scene.model.state()
         sol.run(st, 9000, interval=1000)

@@ -6,7 +6,7 @@ import pytest
 import warp as wp
 
 import warpfdem as wf
-from warpfdem import cli, config, labtests, memory, mesh
+from warpfdem import cli, lab, memory, mesh
 from warpfdem.errors import ConfigError, DeviceMemoryError
 
 MORTAR = dict(density=2200.0, youngs_modulus=26e9, poisson_ratio=0.2, tensile_strength=6e6, cohesion=22e6,
@@ -48,7 +48,7 @@ def _mixed_builder():
 @pytest.mark.parametrize("contact", [True, False, "deterministic"])
 def test_estimate_within_2x_of_allocated(device, precision, contact):
     deterministic = contact == "deterministic"
-    for model in (labtests.build_scene(config.validate(ucs_data(device, precision))).model,
+    for model in (lab.build_specimen(lab.validate_config(ucs_data(device, precision))).model,
                   _mixed_builder().finalize(device, precision)):
         sol = wf.Solver(model, contact=bool(contact), deterministic=deterministic)
         st = model.state()
@@ -101,7 +101,7 @@ def test_environment_limit_stops_the_cli_before_any_work(tmp_path, monkeypatch, 
     assert not os.path.exists(tmp_path / "run" / "run.h5")
     monkeypatch.setenv(memory.ENV_LIMIT, "lots")
     with pytest.raises(ConfigError, match=memory.ENV_LIMIT):
-        labtests.build_scene(config.load(str(path)))
+        lab.build_specimen(lab.load_config(str(path)))
 
 
 def test_parse_bytes():

@@ -42,7 +42,7 @@ status "conflict" and a message naming the target and the parameter bound that s
 
 Candidate evaluation: the independent runs of a step (the UCS and biaxial confinements of
 one phi_i candidate, the verification runs) go side by side into one model
-(warpfdem.batch: one GPU run for all of them) with calibration.batch = true, the default
+(warpfdem.lab.LabRun: one GPU run for all of them) with calibration.batch = true, the default
 ("auto") on CUDA; otherwise to separate processes with calibration.workers > 1
 (ProcessPoolExecutor, spawn), else one after the other. Runs with pictures (the final
 verification) are single runs: a batch writes no per-specimen run.h5.
@@ -59,14 +59,15 @@ from dataclasses import dataclass, field, fields
 import numpy as np
 
 from . import config as configmod
+from .lab.config import SCHEMA as LAB_SCHEMA
 from .errors import ConfigError, WarpFDEMError
 from .materials import Material
 
 REQUIRED = configmod.REQUIRED
-_num = configmod._num
-_int = configmod._int
-_bool = configmod._bool
-_str = configmod._str
+_num = configmod.number
+_int = configmod.integer
+_bool = configmod.bool_check
+_str = configmod.string
 
 MATERIAL_KEYS = tuple(f.name for f in fields(Material))
 
@@ -111,7 +112,7 @@ TARGETS_SCHEMA = {
         "element_size": (0.0, _num(0)),  # [m] 0 = min(W, D) / 20
         "seed": (1, _int(0)),
     },
-    "solver": {k: v for k, v in configmod.SCHEMA["solver"].items()},
+    "solver": dict(LAB_SCHEMA["solver"]),
     "start": {k: (None, None) for k in MATERIAL_KEYS},  # optional starting material values
     "bounds": {k: (None, None) for k in ("youngs_modulus", "poisson_ratio", "tensile_strength", "cohesion",
                                          "internal_friction_deg")},  # [lo, hi]
@@ -122,7 +123,7 @@ TARGETS_SCHEMA = {
         "max_evaluations": (8, _int(2)),  # per 1-D search
         "max_rounds": (3, _int(1)),  # re-check loops
         "workers": (1, _int(1)),  # processes for independent runs
-        "batch": ("auto", _batch_option),  # independent runs side by side in one model (warpfdem.batch)
+        "batch": ("auto", _batch_option),  # independent runs side by side in one model (warpfdem.lab.LabRun)
         "quasi_static_check": (False, _bool),
         "history_points": (200, _int(10)),
         "verify_pictures": (True, _bool),
@@ -336,7 +337,7 @@ def find_root(f, target: float, x0: float, bounds: tuple[float, float], rtol: fl
 
 # ------------------------------------------------------------------ evaluations
 def _drop_bulk(run_dir):
-    """A search run keeps summary.json and history.csv; the field output is dropped (disk)."""
+    """A search run keeps summary.json, history.csv and crack_events.csv; the field output is dropped (disk)."""
     import shutil
 
     for name in ("run.h5", "run.xdmf"):
@@ -346,34 +347,14 @@ def _drop_bulk(run_dir):
     shutil.rmtree(os.path.join(run_dir, "run_xdmf"), ignore_errors=True)
 
 
-def fracture_patterns(run_h5: str, kind: str, diameter: float | None = None, bins_deg: float = 15.0) -> dict:
-    """labtests.fracture_patterns of a finished lab-test run's last state (its run.h5).
+def _run_one(data: dict, out_dir: str, keep: bool):
+    """One lab test from a raw config table (picklable: runs in a worker process too); its LabResult."""
+    from .lab import run_lab
 
-    The disc of a single BD run is centred at the origin (labtests.build_scene).
-    """
-    from .io import read_run
-    from .labtests import fracture_patterns as patterns
-
-    run = read_run(run_h5)
-    js = np.asarray(run.snapshot(-1)["joint_state"])
-    return patterns(run.mesh["points"], run.mesh["joint_nodes"], js, kind, diameter, 0.0, bins_deg)
-
-
-def _run_one(data: dict, out_dir: str, keep: bool) -> dict:
-    """One lab test from a raw config table (picklable: runs in a worker process too)."""
-    from . import labtests
-
-    cfg = configmod.validate(data)
-    s = labtests.run_test(cfg, out_dir=out_dir)
-    s = {k: v for k, v in s.items() if k != "config"}
-    try:
-        s["patterns"] = fracture_patterns(os.path.join(out_dir, "run.h5"), cfg["test"]["kind"],
-                                          cfg["test"]["diameter"])
-    except Exception as exc:  # a run without its state: report, do not stop the calibration
-        s["patterns"] = dict(error=str(exc))
+    r = run_lab(data, out_dir=out_dir)
     if not keep:
         _drop_bulk(out_dir)
-    return s
+    return r
 
 
 def linear_elastic_constants(material: dict, width: float, height: float, h: float, seed: int = 1,
@@ -382,10 +363,12 @@ def linear_elastic_constants(material: dict, width: float, height: float, h: flo
 
     Specimen between frictionless rigid platens: the bottom nodes held in y (one pinned in
     x), the top nodes displaced uniformly in y; E' = (reaction / W) / (delta / H), nu' from
-    the mid-height sides (|y - H/2| <= 0.1 H, as labtests measures); E, nu the 3-D
-    equivalents in plane strain (nu = nu'/(1+nu'), E = E'(1-nu^2)).
+    the lateral gauge the lab tests read (lab.specimen.node_band); E, nu the 3-D
+    equivalents (lab.measure.to_3d).
     """
     from . import linear, mesh
+    from .lab.measure import to_3d
+    from .lab.specimen import node_band
     from .model import ModelBuilder
 
     b = ModelBuilder(plane=plane)
@@ -411,13 +394,10 @@ def linear_elastic_constants(material: dict, width: float, height: float, h: flo
     f = (K @ u.reshape(-1)).reshape(-1, 2)
     sigma = -f[top, 1].sum() / W
     strain = -delta / H
-    band = np.abs(X[:, 1] - (ymin + 0.5 * H)) <= 0.1 * H
-    lat = (u[band & (X[:, 0] > xmax - eps), 0].mean() - u[band & (X[:, 0] < xmin + eps), 0].mean()) / W
-    E_app, nu_app = sigma / strain, lat / strain
-    if plane == "strain":
-        nu3 = nu_app / (1.0 + nu_app)
-        return E_app * (1.0 - nu3 ** 2), nu3, E_app, nu_app
-    return E_app, nu_app, E_app, nu_app
+    left, right = node_band(X, model.host["origin"][:, 0], 0, ymin, H, xmin, xmax, eps)
+    widening = (u[right, 0].mean() - u[left, 0].mean()) / W
+    E_app, nu_app = sigma / strain, widening / strain
+    return (*to_3d(E_app, nu_app, plane), E_app, nu_app)
 
 
 def _rel(sim, target):
@@ -520,9 +500,9 @@ class Calibrator:
         workers = min(self.tg["calibration"]["workers"], len(items))
         t0 = time.perf_counter()
         if len(items) > 1 and not pictures and self.batched():
-            from .batch import run_batch
+            from .lab import run_batch
 
-            results = run_batch([configmod.validate(it[4]) for it in items], out_dirs=[it[3] for it in items])
+            results = run_batch([it[4] for it in items], out_dirs=[it[3] for it in items])
         elif workers > 1:
             import multiprocessing as mp
             from concurrent.futures import ProcessPoolExecutor
@@ -535,12 +515,12 @@ class Calibrator:
         wall = time.perf_counter() - t0
         for (kind, mat, conf, d, _), r in zip(items, results):
             self.sims.append(dict(step=step, kind=kind, confinement=conf, dir=os.path.relpath(d, self.out),
-                                  material=mat, result=r, wall=r.get("wall_seconds", wall)))
+                                  material=mat, result=r, wall=r.wall_seconds))
             self.log(f"  [{len(self.sims):3d}] {step:<11s} {kind:<7s}"
                      + (f" p={conf / 1e6:g} MPa" if kind == "biaxial" else "")
-                     + f"  -> peak {r['peak_stress'] / 1e6:.3f} MPa"
-                     + (f", BD {r['tensile_strength'] / 1e6:.3f} MPa" if kind == "bd" else "")
-                     + f"  ({r.get('wall_seconds', 0):.0f} s)")
+                     + f"  -> peak {r.peak_stress / 1e6:.3f} MPa"
+                     + (f", BD {r.bts / 1e6:.3f} MPa" if kind == "bd" else "")
+                     + f"  ({r.wall_seconds:.0f} s)")
         return results
 
     def batched(self) -> bool:
@@ -599,9 +579,9 @@ class Calibrator:
         def bd(ft):
             r = self.simulate("tensile", [("bd", self.material(tensile_strength=ft), 0.0)])[0]
             self._record("tensile", dict(tensile_strength=ft, mode1_energy=self.material(tensile_strength=ft)[
-                "mode1_energy"], bd_sim=r["tensile_strength"]))
-            self.last["bd_tensile_strength"] = r["tensile_strength"]
-            return r["tensile_strength"]
+                "mode1_energy"], bd_sim=r.bts))
+            self.last["bd_tensile_strength"] = r.bts
+            return r.bts
 
         r = find_root(bd, t["bd_tensile_strength"], self.p["tensile_strength"], self.bounds["tensile_strength"],
                       rtol=tol["bd_tensile_strength"] / 2, max_evals=cal["max_evaluations"])
@@ -618,11 +598,11 @@ class Calibrator:
         def ucs(c):
             r = self.simulate("compressive", [("ucs", self.material(cohesion=c), 0.0)])[0]
             self._record("compressive", dict(cohesion=c, internal_friction_deg=self.p["internal_friction_deg"],
-                                             ucs_sim=r["peak_stress"], E_sim=r["youngs_modulus"],
-                                             nu_sim=r["poisson_ratio"]))
-            self.last.update(ucs=r["peak_stress"], youngs_modulus=r["youngs_modulus"],
-                             poisson_ratio=r["poisson_ratio"])
-            return r["peak_stress"]
+                                             ucs_sim=r.peak_stress, E_sim=r.youngs_modulus,
+                                             nu_sim=r.poisson_ratio))
+            self.last.update(ucs=r.peak_stress, youngs_modulus=r.youngs_modulus,
+                             poisson_ratio=r.poisson_ratio)
+            return r.peak_stress
 
         r = find_root(ucs, t["ucs"], self.p["cohesion"], self.bounds["cohesion"], rtol=tol["ucs"] / 2,
                       max_evals=cal["max_evaluations"])
@@ -652,11 +632,11 @@ class Calibrator:
             mat = self.material(internal_friction_deg=phi, cohesion=c_for(phi))
             jobs = [("ucs", mat, 0.0)] + [("biaxial", mat, b["confining_pressure"]) for b in t["biaxial"]]
             res = self.simulate("compressive", jobs)
-            peaks = [dict(confining_pressure=b["confining_pressure"], peak=r["peak_stress"])
+            peaks = [dict(confining_pressure=b["confining_pressure"], peak=r.peak_stress)
                      for b, r in zip(t["biaxial"], res[1:])]
-            k = envelope_slope(res[0]["peak_stress"], peaks)
+            k = envelope_slope(res[0].peak_stress, peaks)
             self._record("compressive", dict(cohesion=c_for(phi), internal_friction_deg=phi,
-                                             ucs_sim=res[0]["peak_stress"], biaxial_sim=[p["peak"] for p in peaks],
+                                             ucs_sim=res[0].peak_stress, biaxial_sim=[p["peak"] for p in peaks],
                                              slope_sim=k, slope_target=target_slope))
             return k
 
@@ -687,21 +667,21 @@ class Calibrator:
         res = self.simulate("verify", jobs, keep=True, pictures=final_pictures, tag=f"_r{round_no}")
         sims = self.sims[-len(jobs):]
         u, bdr = res[0], res[1]
-        rows = [("youngs_modulus", "E [GPa]", t["youngs_modulus"], u["youngs_modulus"], 1e9),
-                ("poisson_ratio", "nu [-]", t["poisson_ratio"], u["poisson_ratio"], 1.0),
-                ("ucs", "UCS [MPa]", t["ucs"], u["peak_stress"], 1e6),
+        rows = [("youngs_modulus", "E [GPa]", t["youngs_modulus"], u.youngs_modulus, 1e9),
+                ("poisson_ratio", "nu [-]", t["poisson_ratio"], u.poisson_ratio, 1.0),
+                ("ucs", "UCS [MPa]", t["ucs"], u.peak_stress, 1e6),
                 ("bd_tensile_strength", "BD tensile strength [MPa]", t["bd_tensile_strength"],
-                 bdr["tensile_strength"], 1e6)]
+                 bdr.bts, 1e6)]
         for b, r in zip(t["biaxial"], res[2:]):
             rows.append(("biaxial", f"biaxial peak at {b['confining_pressure'] / 1e6:g} MPa [MPa]", b["peak"],
-                         r["peak_stress"], 1e6))
+                         r.peak_stress, 1e6))
         tol = self.tg["tolerances"]
         table = []
         for key, label, target, sim, unit in rows:
             err = _rel(sim, target)
             table.append(dict(key=key, label=label, target=target, simulated=sim, error=err, unit=unit,
                               tolerance=tol[key], ok=bool(math.isfinite(err) and abs(err) <= tol[key])))
-        share = bdr.get("patterns", {}).get("central_share", float("nan"))
+        share = bdr.patterns.get("central_share", float("nan"))
         pattern_ok = bool(math.isfinite(share) and share >= t["bd_central_share"])
         return dict(table=table, ucs=u, bd=bdr, biaxial=res[2:], sims=sims, pattern_ok=pattern_ok,
                     central_share=share)
@@ -733,8 +713,8 @@ class Calibrator:
                     # the dynamic E, nu (40-60 % of the peak) differ slightly from the linear ones:
                     # correct the linear targets by the measured ratio and solve again
                     E3, nu3 = self.last_linear
-                    self.elastic_targets[0] *= self.tg["targets"]["youngs_modulus"] / ver["ucs"]["youngs_modulus"]
-                    self.elastic_targets[1] *= self.tg["targets"]["poisson_ratio"] / ver["ucs"]["poisson_ratio"]
+                    self.elastic_targets[0] *= self.tg["targets"]["youngs_modulus"] / ver["ucs"].youngs_modulus
+                    self.elastic_targets[1] *= self.tg["targets"]["poisson_ratio"] / ver["ucs"].poisson_ratio
                     self.elastic_step()
                 if "bd_tensile_strength" in bad or bad & {"youngs_modulus", "poisson_ratio"}:
                     self.tensile_step()
@@ -744,7 +724,7 @@ class Calibrator:
             status, message = "conflict", str(exc)
         if cal["quasi_static_check"] and ver is not None:
             half = self.simulate("verify", [("ucs", self.material(), 0.0)], tag="_halfrate", velocity_factor=0.5)[0]
-            qs = _rel(half["peak_stress"], ver["ucs"]["peak_stress"])
+            qs = _rel(half.peak_stress, ver["ucs"].peak_stress)
             ver["quasi_static_change"] = qs
         wall = time.perf_counter() - self.t0
         result = dict(status=status, message=message, material=self.material(), verification=ver,
@@ -758,13 +738,9 @@ class Calibrator:
 
 
 def _json_safe(x):
-    from .labtests import _json_safe as js
+    from .lab.result import json_safe
 
-    if isinstance(x, (list, tuple)):
-        return [_json_safe(v) for v in x]
-    if isinstance(x, dict):
-        return {k: _json_safe(v) for k, v in x.items()}
-    return js(x)
+    return json_safe(x)
 
 
 # ------------------------------------------------------------------ outputs
@@ -790,7 +766,9 @@ def write_calibrated_toml(path: str, cal: Calibrator):
             lines.append(f"{k} = {_toml_value(v)}")
     with open(path, "w") as f:
         f.write("\n".join(lines) + "\n")
-    configmod.load(path)  # what we wrote must load
+    from .lab import load_config
+
+    load_config(path)  # what we wrote must load
 
 
 def write_report(path: str, cal: Calibrator, res: dict):
@@ -819,7 +797,7 @@ def write_report(path: str, cal: Calibrator, res: dict):
         for name, r in [("UCS", ver["ucs"]), ("BD", ver["bd"])] + [
                 (f"biaxial {b['confining_pressure'] / 1e6:g} MPa", r)
                 for b, r in zip(cal.tg["targets"]["biaxial"], ver["biaxial"])]:
-            p = r.get("patterns", {})
+            p = r.patterns
             if "broken" not in p:
                 continue
             bins = p["orientation_bins_deg"]
@@ -852,7 +830,7 @@ def write_report(path: str, cal: Calibrator, res: dict):
     L += ["## Simulations", "", "| # | step | test | wall [s] | peak [MPa] | dir |", "|---|---|---|---|---|---|"]
     for i, s in enumerate(cal.sims):
         L.append(f"| {i} | {s['step']} | {s['kind']}" + (f" {s['confinement'] / 1e6:g} MPa" if s['kind'] == 'biaxial' else "")
-                 + f" | {s['wall']:.1f} | {s['result']['peak_stress'] / 1e6:.3f} | `{s['dir']}` |")
+                 + f" | {s['wall']:.1f} | {s['result'].peak_stress / 1e6:.3f} | `{s['dir']}` |")
     with open(path, "w") as f:
         f.write("\n".join(L) + "\n")
 

@@ -11,7 +11,7 @@ What a checkpoint holds (everything a step reads that is not rebuilt from the co
   points, radius, the active set (device ids, host mask, broken-joint mask, grid cell
   width), the slip history of every couple and of every broken joint's faces
   (Contact.joint_slip), and friction_work;
-- `extra`: a JSON-able dict of the caller's (labtests stores the history rows so far,
+- `extra`: a JSON-able dict of the caller's (warpfdem.lab stores the history rows so far,
   the run.h5 row and snapshot counts, the elapsed wall time and the config).
 
 The loading programme and every other static input live in the Model, rebuilt from the

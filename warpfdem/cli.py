@@ -9,30 +9,35 @@ import argparse
 import json
 import sys
 
-from .errors import WarpFDEMError
+from .errors import ConfigError, WarpFDEMError
 
 
 def _run(args):
-    from . import config, labtests
+    from .lab import LabRun, files, load_config
+    from .lab.result import json_safe
 
     overrides = list(args.set or [])
     if args.device:
         overrides.append(f'solver.device="{args.device}"')
     if args.resume:
         if args.out:
-            raise config.ConfigError("--resume DIR continues the run in DIR: leave out --out")
+            raise ConfigError("--resume DIR continues the run in DIR: leave out --out")
+        done = files.finished_status(args.resume)
+        if done:
+            print(f"warpfdem: {args.resume} is already complete ({done}): nothing to resume", file=sys.stderr)
+            return 0
         # the run directory's saved config, unless one is given (it must match the saved one)
-        data = None if args.config else labtests.saved_config(args.resume)
-        cfg = config.load(args.config, overrides, data=data)
-        summary = labtests.run_test(cfg, out_dir=args.resume, resume=True)
+        data = None if args.config else files.saved_config(args.resume)
+        cfg = load_config(args.config, overrides, data=data)
+        result = LabRun([cfg], out_dirs=[args.resume], resume=True).run()[0]
     else:
         if not args.config:
-            raise config.ConfigError("give a CONFIG file to run (or --resume DIR to continue a run)")
-        cfg = config.load(args.config, overrides)
-        summary = labtests.run_test(cfg, out_dir=args.out)
-    shown = {k: v for k, v in summary.items() if k != "config"}
-    print(json.dumps(labtests._json_safe(shown), indent=2))
-    return 0 if summary["status"].startswith("complete") else 1
+            raise ConfigError("give a CONFIG file to run (or --resume DIR to continue a run)")
+        cfg = load_config(args.config, overrides)
+        result = LabRun([cfg], out_dirs=[args.out or cfg.output.dir]).run()[0]
+    shown = {k: v for k, v in result.to_json().items() if k != "config"}
+    print(json.dumps(json_safe(shown), indent=2))
+    return 0 if result.complete else 1
 
 
 def _render(args):

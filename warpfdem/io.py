@@ -611,8 +611,9 @@ class RunWriter:
         if self._closed:
             raise RunFileError(f"{self.path} is closed")
 
-    def close(self, attrs: dict | None = None, complete: bool = True):
-        """Close the file; then store `attrs` (e.g. the run's summary) and complete = 1."""
+    def close(self, attrs: dict | None = None, complete: bool = True, tables: dict | None = None):
+        """Close the file; then store `attrs` (e.g. the run's summary), `tables` ({group: {column:
+        1-D array}}, e.g. the crack events; a group of that name is replaced) and complete = 1."""
         if self._closed:
             return
         try:
@@ -623,6 +624,12 @@ class RunWriter:
             self.f.close()
             with h5py.File(self.path, "r+") as f:
                 _set_attrs(f.attrs, attrs or {})
+                for name, cols in (tables or {}).items():
+                    if name in f:
+                        del f[name]
+                    g = f.create_group(name)
+                    for col, values in cols.items():
+                        g.create_dataset(col, data=np.asarray(values))
                 f.attrs["complete"] = int(bool(complete))
         finally:
             self._release_lock()
@@ -884,8 +891,9 @@ def read_run(path, recover: bool = True) -> Run:
 
 
 # ------------------------------------------------------------------------------- CSV
-def write_history_csv(path, rows) -> str:
-    """Write history.csv from a list of row dicts, a dict of columns, a Run or a run.h5 path."""
+def write_history_csv(path, rows, columns=None) -> str:
+    """Write history.csv from a list of row dicts, a dict of columns, a Run or a run.h5 path
+    (columns: the header when there may be no rows)."""
     if isinstance(rows, (str, os.PathLike)):
         rows = read_run(rows).history
     elif isinstance(rows, Run):
@@ -896,7 +904,7 @@ def write_history_csv(path, rows) -> str:
         rows = [{c: rows[c][i].item() if hasattr(rows[c][i], "item") else rows[c][i] for c in cols}
                 for i in range(n)]
     rows = list(rows)
-    cols = list(rows[0]) if rows else []
+    cols = list(columns) if columns is not None else (list(rows[0]) if rows else [])
     tmp = os.fspath(path) + ".tmp"
     with open(tmp, "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=cols)

@@ -63,7 +63,8 @@ class Material:
         for f in fields(self):
             if f.name != "softening":
                 val = getattr(self, f.name)
-                need(f.name, isinstance(val, (int, float)) and math.isfinite(val), "must be a finite number")
+                need(f.name, isinstance(val, (int, float)) and not isinstance(val, bool) and math.isfinite(val),
+                     "must be a finite number")
         need("density", self.density > 0, "must be > 0 [kg/m^3]")
         need("youngs_modulus", self.youngs_modulus > 0, "must be > 0 [Pa]")
         need("poisson_ratio", -1.0 < self.poisson_ratio < 0.5, "must satisfy -1 < nu < 0.5")

@@ -257,7 +257,11 @@ class Solver:
             step=step, time=t, triangle=where, position=None)
 
     def run(self, state, steps: int, interval: int = 1000, callback=None):
-        """Advance `steps` steps, checking for blow-up and calling callback(state) every `interval` steps."""
+        """Advance `steps` steps, checking for blow-up and calling callback(state) every `interval` steps.
+
+        The callback returns False to stop, an int (not a bool) to set the next interval
+        [steps], or anything else to go on as before.
+        """
         done = 0
         while done < steps:
             n = min(interval, steps - done)
@@ -273,6 +277,8 @@ class Solver:
                 self._phase_end("callback", t)
                 if go_on is False:
                     break
+                if type(go_on) is int and go_on > 0:
+                    interval = go_on
         return state
 
     def reaction(self, state, nodes) -> np.ndarray:

@@ -1,11 +1,9 @@
-"""Batched lab tests (warpfdem.batch): K specimens side by side in one model give, per specimen, what
-the single runs of the same candidates give; spacing and shared-solver checks."""
-import dataclasses
-
+"""Batched lab tests (warpfdem.lab.LabRun with K > 1): K specimens side by side in one model give, per
+specimen, what the single runs of the same candidates give; spacing and shared-solver checks."""
 import numpy as np
 import pytest
 
-from warpfdem import batch, config, labtests
+from warpfdem import lab
 from warpfdem.errors import ConfigError
 
 MAT = dict(density=2200.0, youngs_modulus=23e9, poisson_ratio=0.21, tensile_strength=6e6, cohesion=20e6,
@@ -18,7 +16,7 @@ def cfg_for(kind, device, precision="float64", time_step=0.0, **material):
         mesh=dict(element_size=0.004, seed=1), material=dict(MAT, **material),
         solver=dict(device=device, precision=precision, time_step=time_step),
         output=dict(pictures=False, progress=False, snapshots=0, history_points=60, checkpoint_every=0))
-    return config.validate(data)
+    return lab.validate_config(data)
 
 
 def test_batch_matches_single_runs(device, tmp_path):
@@ -28,33 +26,35 @@ def test_batch_matches_single_runs(device, tmp_path):
     In float64 on the CPU the kernels are per triangle and per joint, so the only difference is the
     order of the contact sums: the peaks agree to 1e-9 there (on CUDA, float32 atomics: 1e-4 of the
     peak). The batch's step is the minimum over its candidates (the stiffest one's), which the single
-    runs are given explicitly.
+    runs are given explicitly. Both use one fixed history interval.
     """
     cands = [("ucs", dict(cohesion=14e6)), ("ucs", dict(cohesion=20e6, youngs_modulus=30e9)),
              ("bd", dict(tensile_strength=5e6))]
     cfgs = [cfg_for(kind, device, **m) for kind, m in cands]
-    res = batch.run_batch(cfgs, out_dirs=[str(tmp_path / f"b{i}") for i in range(3)])
-    dt, interval = res[0]["time_step"], res[0]["batch"]["interval"]
-    assert all(r["batch"]["size"] == 3 and r["time_step"] == dt for r in res)
+    interval = 100
+    res = lab.run_batch(cfgs, interval=interval, out_dirs=[str(tmp_path / f"b{i}") for i in range(3)])
+    dt = res[0].time_step
+    assert all(r.batch["size"] == 3 and r.time_step == dt and r.batch["interval"] == interval for r in res)
     rtol = 1e-9 if device == "cpu" else 1e-4
     for (kind, m), r in zip(cands, res):
-        single = labtests.run_test(cfg_for(kind, device, time_step=dt, **m), out_dir=str(tmp_path / kind),
-                                   interval=interval)
-        assert r["status"] == single["status"] == "complete"
-        assert r["steps"] == single["steps"] and r["triangles"] == single["triangles"] and r["joints"] == single["joints"]
+        single = lab.run_lab(cfg_for(kind, device, time_step=dt, **m), out_dir=str(tmp_path / kind),
+                             interval=interval)
+        assert r.status == single.status == "complete"
+        assert r.steps == single.steps and r.triangles == single.triangles and r.joints == single.joints
         for key in ("peak_stress", "peak_strain", "youngs_modulus"):
-            if np.isfinite(single[key]):
-                assert r[key] == pytest.approx(single[key], rel=rtol), key
-        assert r["broken_joints"]["total"] == single["broken_joints"]["total"]
+            if np.isfinite(getattr(single, key)):
+                assert getattr(r, key) == pytest.approx(getattr(single, key), rel=rtol), key
+        assert r.broken_joints["total"] == single.broken_joints["total"] == r.crack_events
     # the candidates differ: each specimen answered for its own material
-    assert res[0]["peak_stress"] < 0.9 * res[1]["peak_stress"]
-    assert (tmp_path / "b2" / "summary.json").exists() and (tmp_path / "b2" / "history.csv").exists()
+    assert res[0].peak_stress < 0.9 * res[1].peak_stress
+    for name in ("summary.json", "history.csv", "crack_events.csv"):
+        assert (tmp_path / "b2" / name).exists()
 
 
 def test_batch_refuses_touching_specimens_and_mixed_solvers():
     cfgs = [cfg_for("ucs", "cpu"), cfg_for("ucs", "cpu")]
-    with pytest.raises(batch.BatchError, match="increase the gap"):
-        batch.run_batch(cfgs, gap=0.0)
+    with pytest.raises(lab.BatchError, match="increase the gap"):
+        lab.run_batch(cfgs, gap=0.0)
     mixed = [cfg_for("ucs", "cpu"), cfg_for("ucs", "cpu", precision="float32")]
     with pytest.raises(ConfigError, match="solver.precision"):
-        batch.build_batch(mixed)
+        lab.LabRun(mixed)

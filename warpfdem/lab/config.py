@@ -1,0 +1,218 @@
+"""The lab-test configuration: a typed, validated `LabConfig` read from TOML.
+
+The TOML schema is the one the CLI has always read ([test], [mesh], [material],
+[solver], [output]); each section is a frozen dataclass whose fields carry their default,
+their unit and their check, so the schema below is derived from the dataclasses and an
+editor can follow `cfg.test.platen_velocity`. An unknown key, a missing required key or a
+value out of range is a ConfigError naming `section.key`.
+"""
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+import os
+from dataclasses import dataclass, field, fields
+
+from ..config import REQUIRED, bool_check, choice, integer, number, read_toml, apply_overrides, string, validate_sections
+from ..errors import ConfigError
+from ..materials import Material
+
+TEST_KINDS = ("ucs", "bd", "biaxial")
+
+#: material.damping of a lab test unless given: the element viscous stress (beta) that keeps
+#: the tests quasi-static over E 10-80 GPa, 20-100 mm, h 0.5-4 mm (studies/quasi_static);
+#: with the engine's default 0 a specimen rings and its peak depends on the platen speed
+LAB_DAMPING = 0.1
+
+#: an automatic platen speed (test.platen_velocity = 0) gives the estimated time to the
+#: peak at least this many P-wave transit times of the specimen (spec section 6)
+QUASI_STATIC_TRANSITS = 60.0
+#: and is never faster than this [m/s] (each platen), the examples' speed
+MAX_AUTO_VELOCITY = 0.1
+
+
+def _f(default, check=None, unit="", doc=""):
+    return field(default=default, metadata=dict(check=check, unit=unit, doc=doc))
+
+
+def _req(check, unit="", doc=""):
+    return field(default=REQUIRED, metadata=dict(check=check, unit=unit, doc=doc))
+
+
+@dataclass(frozen=True)
+class TestSpec:
+    """[test]: the laboratory test and its loading."""
+
+    kind: str = _req(choice(*TEST_KINDS), doc="ucs | bd | biaxial")
+    width: float = _f(0.05, number(0, lo_open=True), "m", "UCS / biaxial specimen width W")
+    height: float = _f(0.1, number(0, lo_open=True), "m", "UCS / biaxial specimen height H")
+    diameter: float = _f(0.05, number(0, lo_open=True), "m", "BD disc diameter D")
+    platen_velocity: float = _f(0.0, number(0), "m/s", "speed of each platen; 0 = automatic (quasi-static)")
+    platen_friction_deg: float = _f(0.0, number(0, 90, hi_open=True), "deg", "platen-specimen friction")
+    confining_pressure: float = _f(0.0, number(0), "Pa", "biaxial sigma_3")
+    stop_after_peak: float = _f(0.7, number(0, 1, hi_open=True), "", "stop when stress < this x peak, after the peak")
+    max_axial_strain: float = _f(0.02, number(0, 1, lo_open=True), "", "stop at this axial strain")
+    ramp_time: float = _f(0.0, number(0), "s", "platen velocity ramp; 0 = 5 P-wave transit times")
+    confining_time: float = _f(0.0, number(0), "s", "confinement ramp (and as long a hold); 0 = automatic")
+
+
+@dataclass(frozen=True)
+class MeshSpec:
+    """[mesh]: the specimen mesh."""
+
+    element_size: float = _req(number(0, lo_open=True), "m", "target element size h")
+    seed: int = _f(0, integer(0), "", "gmsh's random seed (mesh realisation)")
+    file: str = _f("", string, "", "a user mesh (any format meshio reads); physical groups -> materials")
+
+
+@dataclass(frozen=True)
+class SolverSpec:
+    """[solver]: device, precision and the step loop."""
+
+    device: str = _f("auto", string, "", "auto | cpu | cuda[:N]")
+    precision: str = _f("float32", choice("float32", "float64"))
+    plane: str = _f("strain", choice("strain", "stress"))
+    time_step: float = _f(0.0, number(0), "s", "0 = automatic")
+    time_step_safety: float = _f(0.8, number(0, 1, lo_open=True))
+    nodal_damping: float = _f(0.0, number(0), "1/s", "mass-proportional damping alpha")
+    graph_steps: int = _f(50, integer(1), "", "steps per captured CUDA graph")
+    max_steps: int = _f(5_000_000, integer(1), "", "the run stops (incomplete) after this many steps")
+    deterministic: bool = _f(False, bool_check, "", "bit-identical reruns on CUDA (fixed-order sums; slower)")
+    profile: bool = _f(False, bool_check, "", "wait for the device after each phase (phase_seconds)")
+
+
+@dataclass(frozen=True)
+class OutputSpec:
+    """[output]: what a run writes."""
+
+    dir: str = _f("", string, "", "run directory; '' = runs/<kind>")
+    snapshots: int = _f(20, integer(0), "", "periodic field snapshots over the run")
+    event_snapshots: int = _f(100, integer(0), "", "extra snapshots taken as joints break (at most)")
+    history_points: int = _f(400, integer(10), "", "history rows up to the peak (about); refined near it")
+    pictures: bool = _f(True, bool_check)
+    progress: bool = _f(True, bool_check)
+    checkpoint_every: int = _f(50, integer(0), "", "history rows between checkpoints; 0 = none")
+
+
+SECTIONS = dict(test=TestSpec, mesh=MeshSpec, solver=SolverSpec, output=OutputSpec)
+
+
+def _material_defaults() -> dict:
+    out = {f.name: f.default for f in fields(Material)}
+    out["damping"] = LAB_DAMPING
+    return out
+
+
+def _schema_of(cls) -> dict:
+    return {f.name: (f.default, f.metadata["check"]) for f in fields(cls)}
+
+
+#: section -> key -> (default, check), derived from the dataclasses; [material] is checked by Material
+SCHEMA = {
+    "test": _schema_of(TestSpec),
+    "mesh": _schema_of(MeshSpec),
+    "material": {k: (v, None) for k, v in _material_defaults().items()},
+    "solver": _schema_of(SolverSpec),
+    "output": _schema_of(OutputSpec),
+}
+
+#: keys that do not change a run's result: a resumed run may change them
+RESULT_NEUTRAL_KEYS = {("solver", "device"), ("solver", "profile"), ("solver", "max_steps"), ("output", "dir"),
+                       ("output", "pictures"), ("output", "progress"), ("output", "checkpoint_every")}
+
+
+@dataclass(frozen=True)
+class LabConfig:
+    """A validated lab-test configuration. Units SI (see each field's metadata["unit"])."""
+
+    test: TestSpec
+    mesh: MeshSpec
+    material: Material
+    solver: SolverSpec
+    output: OutputSpec
+
+    @property
+    def kind(self) -> str:
+        return self.test.kind
+
+    def to_dict(self) -> dict:
+        """The TOML tables of this config ({section: {key: value}}), every default filled."""
+        return {name: dataclasses.asdict(getattr(self, name)) for name in SCHEMA}
+
+    def replace(self, **changes) -> "LabConfig":
+        """A validated copy with "section.key" changes, e.g. replace(**{"test.platen_velocity": 0.05})."""
+        data = self.to_dict()
+        for dotted, value in changes.items():
+            section, key = dotted.split(".", 1)
+            data[section][key] = value
+        return validate(data)
+
+    def result_keys(self) -> dict:
+        """The {"section.key": value} that determine the result (what a resume must not change)."""
+        return {f"{s}.{k}": v for s, sec in self.to_dict().items() for k, v in sec.items()
+                if (s, k) not in RESULT_NEUTRAL_KEYS}
+
+
+def load(path: str | None = None, overrides=(), data: dict | None = None) -> LabConfig:
+    """Read, override ("section.key=value" strings, the CLI's --set) and validate a configuration."""
+    if data is None:
+        if path is None:
+            raise ConfigError("no configuration given")
+        data = read_toml(path, "config file")
+    return validate(apply_overrides(copy.deepcopy(data), overrides))
+
+
+def validate(data: dict | LabConfig) -> LabConfig:
+    """A LabConfig from raw TOML tables (defaults filled, every value checked)."""
+    if isinstance(data, LabConfig):
+        return data
+    out = validate_sections(data, SCHEMA)
+    try:
+        material = Material(**out["material"])
+    except TypeError as exc:
+        raise ConfigError(f"[material]: {exc}") from None
+    t = out["test"]
+    if t["kind"] == "biaxial" and t["confining_pressure"] <= 0:
+        raise ConfigError("test.confining_pressure must be > 0 [Pa] for a biaxial test")
+    if out["mesh"]["file"] and not os.path.isfile(out["mesh"]["file"]):
+        raise ConfigError(f"mesh.file = {out['mesh']['file']!r}: file not found")
+    if not out["output"]["dir"]:
+        out["output"]["dir"] = os.path.join("runs", t["kind"])
+    return LabConfig(test=TestSpec(**t), mesh=MeshSpec(**out["mesh"]), material=material,
+                     solver=SolverSpec(**out["solver"]), output=OutputSpec(**out["output"]))
+
+
+def units(cls) -> dict:
+    """{field: unit} of a section dataclass (for docs and the summary's units block)."""
+    return {f.name: f.metadata.get("unit", "") for f in fields(cls)}
+
+
+def estimated_peak_strain(cfg: LabConfig) -> float:
+    """A rough axial strain at the peak from the strengths [-] (sizes the history and the speed).
+
+    UCS/biaxial: (4 c + sigma_3) / E x 1.5; BD: f_t / E x 3 (the platen gap closes more
+    than the centre strains).
+    """
+    mat, t = cfg.material, cfg.test
+    if t.kind == "bd":
+        return mat.tensile_strength / mat.youngs_modulus * 3.0
+    return (4.0 * mat.cohesion + t.confining_pressure) / mat.youngs_modulus * 1.5
+
+
+def loaded_height(cfg: LabConfig) -> float:
+    """[m] the specimen's extent along the loading axis (H, or D for a disc)."""
+    return cfg.test.diameter if cfg.test.kind == "bd" else cfg.test.height
+
+
+def platen_velocity(cfg: LabConfig) -> float:
+    """[m/s] the speed of each platen: test.platen_velocity, or (0) the automatic quasi-static one.
+
+    Automatic: the gap closes at 2 v, so the estimated peak strain is reached after
+    eps H / (2 v); v is chosen so that this is QUASI_STATIC_TRANSITS P-wave transit times
+    H / c_p (H cancels), and at most MAX_AUTO_VELOCITY.
+    """
+    if cfg.test.platen_velocity > 0:
+        return cfg.test.platen_velocity
+    c_p = math.sqrt(cfg.material.p_wave_modulus(cfg.solver.plane) / cfg.material.density)
+    return min(MAX_AUTO_VELOCITY, estimated_peak_strain(cfg) * c_p / (2.0 * QUASI_STATIC_TRANSITS))

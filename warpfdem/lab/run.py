@@ -1,0 +1,507 @@
+"""LabRun: the one lab-test run loop, over K >= 1 specimens in one model.
+
+A single run is K = 1 (with its run directory: run.h5 + XDMF, checkpoints, resume); a batch
+is K > 1 specimens side by side (candidate evaluation in calibration, spec section 7), each
+measured on its own, and each with its own stop. Every history row of every specimen is
+taken by the one interval callback: measure (warpfdem.lab.measure), record crack events,
+decide the next interval, stop.
+
+History spacing (per specimen, `_Track`): the coarse interval spaces about
+output.history_points rows up to the earlier of the estimated peak and the strain limit;
+as joints break it is capped at a quarter of that, and from then on a controller keeps the
+stress change per row near (1 - stop_after_peak) x peak / POST_PEAK_ROWS, halving or
+doubling the interval (never below a fraction of a P-wave transit), so the post-peak drop
+is resolved row by row and the stop lands within a row of stop_after_peak x peak. A batch
+advances by the smallest interval its running specimens ask for.
+
+A batch's slots are separated by a gap the specimens do not cross before their tests end
+(checked at every row: BatchError, not assumed). A specimen that has stopped keeps its
+results of that moment and its platens halt, so it does not go on crushing next to the
+others; the run ends when every specimen has stopped.
+"""
+from __future__ import annotations
+
+import math
+import os
+import sys
+import time
+
+import numpy as np
+
+from .. import checkpoint
+from ..errors import BlowUpError, ConfigError, WarpFDEMError
+from ..io import RunWriter
+from ..solver import Solver
+from . import files, measure
+from .config import LabConfig, estimated_peak_strain, validate
+from .result import LabResult
+from .specimen import Specimen, build_model
+
+#: history rows reach run.h5 in batches at least this often [s] (and before every checkpoint)
+HISTORY_FLUSH_SECONDS = 2.0
+#: the controller aims at this many rows from the peak to the stop
+POST_PEAK_ROWS = 80
+#: the finest history interval: this fraction of a P-wave transit of the specimen (a brittle
+#: specimen drops from its peak to 0.7 of it in a fraction of a transit)
+MIN_INTERVAL_TRANSITS = 1.0 / 1000.0
+#: near the peak (stress above NEAR_PEAK of the running peak, or joints softening or breaking)
+#: rows come at least every COARSE_FRACTION of the coarse interval
+NEAR_PEAK = 0.8
+COARSE_FRACTION = 1.0 / 8.0
+#: an event snapshot when the broken joints grew by this share since the last snapshot (or
+#: EVENT_SNAPSHOT_JOINTS of the specimen's joints, whichever is more)
+EVENT_SNAPSHOT_GROWTH = 0.1
+EVENT_SNAPSHOT_JOINTS = 0.002
+
+#: solver keys every specimen of a batch must share (one model, one solver)
+SHARED_SOLVER_KEYS = ("device", "precision", "plane", "time_step", "time_step_safety", "nodal_damping",
+                      "graph_steps", "max_steps", "deterministic")
+
+
+class BatchError(WarpFDEMError):
+    """Specimens of a batch came within contact range of each other (the spacing was too small)."""
+
+
+def make_solver(sc, model) -> Solver:
+    """The Solver of a lab model from a [solver] section (contact on: platens, fragments)."""
+    return Solver(model, time_step=sc.time_step, safety=sc.time_step_safety, nodal_damping=sc.nodal_damping,
+                  graph_steps=sc.graph_steps, contact=True, deterministic=sc.deterministic, profile=sc.profile)
+
+
+def _check_shared_solver(cfgs):
+    first = cfgs[0].solver
+    for i, cfg in enumerate(cfgs[1:], 1):
+        for key in SHARED_SOLVER_KEYS:
+            if getattr(cfg.solver, key) != getattr(first, key):
+                raise ConfigError(f"solver.{key} = {getattr(cfg.solver, key)!r} of batch specimen {i} differs from "
+                                  f"specimen 0's {getattr(first, key)!r}: the specimens of a batch share one solver")
+
+
+class _Track:
+    """One specimen's measurement state: rows, events, running peak, next interval, stop."""
+
+    def __init__(self, spec: Specimen, dt: float, graph_steps: int, fixed_interval: int | None):
+        cfg = spec.config
+        t = cfg.test
+        self.spec = spec
+        strain_end = min(estimated_peak_strain(cfg), t.max_axial_strain)
+        time_est = spec.load_start + spec.ramp + strain_end * spec.height / (2.0 * spec.velocity)
+        self.steps_est = time_est / dt
+        per_row = int(round(self.steps_est / cfg.output.history_points / graph_steps))
+        self.coarse = max(graph_steps, per_row * graph_steps)
+        self.finest = max(1, min(self.coarse, int(MIN_INTERVAL_TRANSITS * spec.transit_time() / dt)))
+        self.fixed = fixed_interval
+        self.interval = fixed_interval or self.coarse
+        self.rows: list[dict] = []
+        self.events: list[dict] = []
+        self.peak = 0.0
+        self.status: str | None = None  # set when the specimen's test ends
+        self.final_js = None  # its joint states then
+        self.final_step = self.final_time = None
+        self.prev_js = None
+
+    # -- checkpoint
+    def state_dict(self) -> dict:
+        return dict(rows=self.rows, events=self.events, interval=self.interval, peak=self.peak)
+
+    def load_state_dict(self, d: dict, joint_state):
+        self.rows, self.events = list(d["rows"]), list(d["events"])
+        self.interval, self.peak = int(d["interval"]), float(d["peak"])
+        self.prev_js = np.asarray(joint_state).copy()
+
+    # -- one row
+    def observe(self, row: dict, host: dict, layout) -> str | None:
+        """Record a row (and the crack events since the last one); returns why the test ends, or None."""
+        spec, t = self.spec, self.spec.config.test
+        js = host["joint_state"]
+        if self.prev_js is None:
+            self.prev_js = np.zeros_like(js)
+        self.events += measure.new_events(spec.joints, self.prev_js, js, host["mode_ratio"], layout["X"],
+                                          layout["joint_nodes"], layout["joint_props_of_joint"], row["step"],
+                                          row["time"], row)
+        self.prev_js = js.copy()
+        self.rows.append(row)
+        self.peak = max(self.peak, row["axial_stress"])
+        loading = row["time"] > spec.load_start + spec.ramp
+        if loading and self.peak > 0 and row["broken"] > 0 and row["axial_stress"] < t.stop_after_peak * self.peak:
+            return "complete"
+        if row["axial_strain"] > t.max_axial_strain:
+            return (f"strain limit: test.max_axial_strain = {t.max_axial_strain:g} reached "
+                    + ("before a post-peak drop" if row["broken"] else "with no joint broken"))
+        self.interval = self._next_interval()
+        return None
+
+    def _next_interval(self) -> int:
+        """The steps to the next row: coarse in the elastic stage; once joints soften or break, at most
+        COARSE_FRACTION of coarse near the peak and cut (by up to 16x per row) so that the stress changes by
+        about (1 - stop_after_peak) x peak / POST_PEAK_ROWS per row; never below `finest`."""
+        if self.fixed:
+            return self.fixed
+        rows = self.rows
+        if len(rows) < 2:
+            return self.interval
+        r, prev = rows[-1], rows[-2]
+        if not (r["broken"] or r["softening"]):
+            return min(self.coarse, 2 * self.interval)
+        grew = r["broken"] > prev["broken"] or r["softening"] > prev["softening"]
+        near = r["axial_stress"] >= NEAR_PEAK * self.peak
+        cap = max(self.finest, int(self.coarse * COARSE_FRACTION)) if (grew or near) else self.coarse
+        target = (1.0 - self.spec.config.test.stop_after_peak) * self.peak / POST_PEAK_ROWS
+        change = abs(r["axial_stress"] - prev["axial_stress"])
+        factor = 2.0 if change <= 0 else min(2.0, max(1.0 / 16.0, target / change))
+        return int(min(cap, max(self.finest, round(self.interval * factor))))
+
+    def end(self, status, step, time_, js):
+        self.status, self.final_step, self.final_time = status, step, time_
+        self.final_js = np.asarray(js)[self.spec.joints].copy()
+
+
+class _Snapshots:
+    """When a single run writes a field snapshot: periodically in steps, and as joints break."""
+
+    def __init__(self, out, steps_est: float, n_joints: int):
+        self.period = 2.0 * steps_est / out.snapshots if out.snapshots else 0.0
+        self.next_step = self.period
+        self.budget = out.event_snapshots
+        self.min_growth = max(1, int(math.ceil(EVENT_SNAPSHOT_JOINTS * n_joints)))
+        self.last_broken = 0
+
+    def due(self, step: int, broken: int) -> bool:
+        if self.period and step >= self.next_step:
+            while self.next_step <= step:
+                self.next_step += self.period
+            self.last_broken = broken
+            return True
+        grown = broken - self.last_broken
+        if self.budget > 0 and grown >= max(self.min_growth, EVENT_SNAPSHOT_GROWTH * self.last_broken):
+            self.budget -= 1
+            self.last_broken = broken
+            return True
+        return False
+
+    def state_dict(self):
+        return dict(next_step=self.next_step, budget=self.budget, last_broken=self.last_broken)
+
+    def load_state_dict(self, d):
+        self.next_step, self.budget, self.last_broken = float(d["next_step"]), int(d["budget"]), int(d["last_broken"])
+
+
+class LabRun:
+    """The lab tests of K >= 1 validated configurations in one model, advanced by one Solver.
+
+    out_dirs: one run directory per specimen. A single run (K = 1) writes run.h5 (+ XDMF),
+    checkpoints and pictures there (default: its output.dir); a batch writes each specimen's
+    summary.json, history.csv and crack_events.csv (the field output of a batch is not split).
+    interval: a fixed history interval [steps] instead of the adaptive one (a batch and the
+    single runs it is checked against share one). resume: continue the single run in
+    out_dirs[0] from its checkpoint, to the result of a run never interrupted (bit-identical
+    on the CPU). specimens: Specimens made by hand instead of from the configs (one each).
+    """
+
+    def __init__(self, configs, *, device=None, gap: float | None = None, interval: int | None = None,
+                 out_dirs: list | None = None, resume: bool = False, log=None, specimens: list | None = None):
+        self.t0 = time.perf_counter()
+        cfgs = [validate(c) for c in (configs if isinstance(configs, (list, tuple)) else [configs])]
+        if not cfgs:
+            raise ConfigError("a lab run needs at least one configuration")
+        _check_shared_solver(cfgs)
+        self.configs = cfgs
+        self.K = len(cfgs)
+        if out_dirs is None and self.K == 1:
+            out_dirs = [cfgs[0].output.dir]
+        self.out_dirs = [os.fspath(d) for d in out_dirs] if out_dirs else None
+        if resume and (self.K != 1 or not self.out_dirs):
+            raise ConfigError("resume continues a single run in its directory")
+        self.resume = resume
+        self.log = log
+        # specimens: made by hand (e.g. with a weak zone, Specimen.materials), one per config
+        self.specimens = list(specimens) if specimens else [Specimen.from_config(c) for c in cfgs]
+        self.model, self.slots = build_model(self.specimens, device, gap)
+        self.solver = make_solver(cfgs[0].solver, self.model)
+        self.state = self.model.state()
+        self.tracks = [_Track(s, self.solver.dt, self.solver.graph_steps, interval) for s in self.specimens]
+        h = self.model.host
+        self.layout = dict(X=h["X"], joint_nodes=h["joint_nodes"], joint_props_of_joint=h["joint_props"][h["joint_prop"]])
+        self.mass = np.asarray(h["mass"], np.float64)  # [kg/m] per node
+        self.writer = None
+        self.resumed_at = []
+
+    # ------------------------------------------------------------------ the loop
+    def run(self) -> list[LabResult]:
+        """Run every specimen's test to its end; one LabResult per configuration."""
+        solver, state = self.solver, self.state
+        single = self.K == 1 and self.out_dirs is not None
+        if single:
+            self._open_files()
+        elif self.out_dirs:
+            for d in self.out_dirs:
+                os.makedirs(d, exist_ok=True)
+        try:
+            return self._run(single)
+        except BaseException:
+            if self.writer is not None:  # a file every HDF5 reader opens, labelled incomplete
+                self.writer.close(complete=False)
+            raise
+
+    def _run(self, single) -> list[LabResult]:
+        solver, state = self.solver, self.state
+        apart = self._separation_check()
+        failure = None
+        try:
+            apart(state.u.numpy())
+            first = min(tr.interval for tr in self.tracks if tr.status is None)
+            solver.run(state, self.configs[0].solver.max_steps - state.step, interval=first,
+                       callback=lambda st: self._on_interval(st, single, apart))
+        except BlowUpError as err:
+            failure = f"stopped: {err}"
+        finally:
+            if single and self.configs[0].output.progress:
+                sys.stderr.write("\n")
+        js_end = state.joint_state.numpy()[: self.model.n_joints]
+        limit = self.configs[0].solver.max_steps
+        for tr in self.tracks:
+            if tr.status is None:
+                tr.end(failure or f"incomplete: step limit (solver.max_steps = {limit}) before the test ended",
+                       state.step, state.time, js_end)
+        balance = solver.energies(state)["balance_error"]
+        results = [self._result(i, tr, balance) for i, tr in enumerate(self.tracks)]
+        if single:
+            self._close_files(results[0])
+        elif self.out_dirs:
+            for d, r, tr in zip(self.out_dirs, results, self.tracks):
+                files.write_json(os.path.join(d, files.SUMMARY_FILE), r.to_json())
+                files.write_tables(d, tr.rows, tr.events)
+        return results
+
+    def _on_interval(self, st, single, apart):
+        host = measure.read_host(st)
+        apart(host["u"])
+        step, t = st.step, st.time
+        energies = self.solver.latest_energies(st) if single else None
+        for i, (tr, spec) in enumerate(zip(self.tracks, self.specimens)):
+            if tr.status is not None:
+                continue
+            row = dict(step=step, time=t)
+            row.update(measure.specimen_row(spec, host, self.mass))
+            if energies is not None:
+                row.update({k: energies[k] for k in ENERGY_COLUMNS})
+            reason = tr.observe(row, host, self.layout)
+            if reason:
+                tr.end(reason, step, t, host["joint_state"])
+                if self.K > 1:
+                    self._halt(i)
+        if single:
+            return self._single_row(st, host)
+        if self.log:
+            self.log(f"batch: step {step}, {sum(tr.status is not None for tr in self.tracks)}/{self.K} specimens done")
+        running = [tr.interval for tr in self.tracks if tr.status is None]
+        return min(running) if running else False
+
+    def _single_row(self, st, host):
+        tr, out = self.tracks[0], self.configs[0].output
+        row = tr.rows[-1]
+        self.writer.append_history(row)
+        if self._snaps.due(st.step, row["broken"]):
+            self.writer.write_state(st, self.solver)
+        if out.progress:
+            self._progress(st, tr, row)
+        if tr.status is not None:
+            return False
+        if out.checkpoint_every and len(tr.rows) % out.checkpoint_every == 0:
+            self.writer.flush_history()  # the checkpoint's n_history rows must be in the file
+            checkpoint.save(self._ckpt_path, self.solver, st, dict(
+                track=tr.state_dict(), snapshots=self._snaps.state_dict(), n_history=self.writer.n_history,
+                n_snapshots=self.writer.n_snapshots, step=st.step, wall_seconds=time.perf_counter() - self.t0,
+                resumed_at_steps=self.resumed_at, config=self.configs[0].result_keys()))
+        return tr.interval
+
+    def _progress(self, st, tr, row):
+        tty = sys.stderr.isatty()
+        if not tty and len(tr.rows) % max(1, self.configs[0].output.history_points // 20):
+            return
+        kind = tr.spec.kind
+        shown = row["tensile_stress"] if kind == "bd" else row["axial_stress"]
+        el = time.perf_counter() - self.t0
+        k = int(np.argmax([r["axial_stress"] for r in tr.rows]))
+        if row["axial_stress"] < 0.98 * tr.peak and k < len(tr.rows) - 1:
+            tail = f"post-peak {row['axial_stress'] / tr.peak:6.1%} of the peak (stops at " \
+                   f"{tr.spec.config.test.stop_after_peak:.0%})"
+        else:
+            frac = min(0.99, st.step / max(tr.steps_est, 1.0))
+            tail = f"~{frac:4.0%} of the way to the estimated peak, {el:5.0f} s"
+        line = (f"{kind}: step {st.step:>9d}  t {st.time:.3e} s  stress {shown / 1e6:8.3f} MPa  broken "
+                f"{row['broken']:>6d}  {tail}")
+        sys.stderr.write(("\r" + line + " ") if tty else (line + "\n"))
+        sys.stderr.flush()
+
+    # ------------------------------------------------------------------ batch helpers
+    def _separation_check(self):
+        if self.K == 1:
+            return lambda u: None
+        h = self.model.host
+        body = h["origin"][:, 0]
+        slot_nodes = [np.nonzero(np.isin(body, s.bodies))[0] for s in self.specimens]
+        # a couple needs centroids within r_a + r_b + buffer (r: centroid-vertex radius), so node
+        # extents farther apart than 2 r_max + buffer cannot touch
+        P = h["X"][h["tri_nodes"]]
+        r_max = float(np.linalg.norm(P - P.mean(1, keepdims=True), axis=2).max())
+        reach = 2.0 * r_max + (self.solver.contact.bp.buffer if self.solver.contact else 0.0)
+        X, slots = h["X"], self.slots
+
+        def check(u):
+            x = X[:, 0] + u[:, 0]
+            ext = [(float(x[n].min()), float(x[n].max())) for n in slot_nodes]
+            for i in range(self.K - 1):
+                if ext[i][1] + reach >= ext[i + 1][0]:
+                    raise BatchError(
+                        f"batch specimens {i} and {i + 1} came within contact range of each other (slot {i} reaches "
+                        f"x = {ext[i][1]:.4g} m, slot {i + 1} starts at x = {ext[i + 1][0]:.4g} m): increase the "
+                        f"gap ({slots[i + 1][0] - slots[i][1]:.4g} m)")
+        return check
+
+    def _halt(self, i):
+        spec = self.specimens[i]
+        vel = self.model.node_bc_vel.numpy()
+        vel[np.concatenate([spec.bottom_nodes, spec.top_nodes])] = 0.0
+        self.model.node_bc_vel.assign(vel)  # in place: captured graphs keep reading the same array
+
+    # ------------------------------------------------------------------ files of a single run
+    def _open_files(self):
+        out_dir, cfg, tr = self.out_dirs[0], self.configs[0], self.tracks[0]
+        os.makedirs(out_dir, exist_ok=True)
+        self._ckpt_path = os.path.join(out_dir, files.CHECKPOINT_FILE)
+        self._snaps = _Snapshots(cfg.output, tr.steps_est, len(self.specimens[0].joints))
+        base = self._summary_base()
+        run_h5 = os.path.join(out_dir, files.RUN_FILE)
+        if self.resume:
+            if not os.path.isfile(self._ckpt_path):
+                raise ConfigError(f"--resume {out_dir}: no {files.CHECKPOINT_FILE} there (killed before its first "
+                                  "checkpoint, or output.checkpoint_every = 0): run it again from the start")
+            self._check_resumed_config(out_dir, cfg)
+            extra = checkpoint.load(self._ckpt_path, self.solver, self.state)
+            tr.load_state_dict(extra["track"], self.state.joint_state.numpy()[: self.model.n_joints])
+            self._snaps.load_state_dict(extra["snapshots"])
+            self.t0 -= extra["wall_seconds"]
+            self.resumed_at = list(extra["resumed_at_steps"]) + [extra["step"]]
+            self.writer = RunWriter(run_h5, self.model, base, append=True, keep_history=extra["n_history"],
+                                    keep_snapshots=extra["n_snapshots"], flush_seconds=HISTORY_FLUSH_SECONDS)
+        else:
+            self.writer = RunWriter(run_h5, self.model, base, flush_seconds=HISTORY_FLUSH_SECONDS)
+            files.save_config(out_dir, cfg)
+            if os.path.exists(self._ckpt_path):  # an earlier run's: it does not belong to this run.h5
+                os.unlink(self._ckpt_path)
+        # until the run ends, summary.json says it is incomplete (a killed run leaves it so)
+        files.write_json(os.path.join(out_dir, files.SUMMARY_FILE),
+                         dict(self._result(0, tr, float("nan"), partial=True).to_json(), status="incomplete"))
+
+    def _check_resumed_config(self, out_dir, cfg: LabConfig):
+        """Refuse a resume whose result-affecting config differs from the checkpoint's (naming the keys)."""
+        extra = checkpoint.read_extra(self._ckpt_path)
+        saved = extra.get("config")
+        if saved is None:
+            saved = validate(files.saved_config(out_dir)).result_keys()
+        now = cfg.result_keys()
+        changed = sorted(k for k in set(saved) | set(now) if saved.get(k) != now.get(k))
+        if changed:
+            k = changed[0]
+            more = f" (and {', '.join(changed[1:])})" if len(changed) > 1 else ""
+            raise ConfigError(f"--resume {out_dir}: {k} = {now.get(k)!r} differs from the run's {saved.get(k)!r}"
+                              f"{more}: a resumed run must have the config it was started with")
+
+    def _summary_base(self) -> dict:
+        cfg = self.configs[0]
+        return dict(test=cfg.kind, triangles=self.model.n_triangles, joints=self.model.n_joints,
+                    device=str(self.model.device), precision=self.model.precision, config=cfg.to_dict())
+
+    def _close_files(self, result: LabResult):
+        out_dir, tr = self.out_dirs[0], self.tracks[0]
+        self.writer.write_state(self.state, self.solver)
+        summary = result.to_json()
+        files.write_tables(out_dir, tr.rows, tr.events)
+        self.writer.close(attrs=dict(summary=summary), complete=result.complete,
+                          tables={files.EVENTS_GROUP: files.event_columns(tr.events)})
+        files.write_json(os.path.join(out_dir, files.SUMMARY_FILE), summary)
+        if result.test_ended and os.path.exists(self._ckpt_path):  # nothing left to resume
+            os.unlink(self._ckpt_path)
+        if self.configs[0].output.pictures:
+            from .figures import lab_pictures
+
+            lab_pictures(out_dir, tr.rows, tr.events, tr.spec.kind, diameter=tr.spec.width)
+
+    # ------------------------------------------------------------------ results
+    def _result(self, i: int, tr: _Track, balance: float, partial: bool = False) -> LabResult:
+        spec, cfg = tr.spec, tr.spec.config
+        r = LabResult(test=spec.kind, status=tr.status or "incomplete", confining_pressure=cfg.test.confining_pressure,
+                      platen_velocity=spec.velocity, time_step=self.solver.dt,
+                      triangles=self.model.n_triangles if self.K == 1 else spec.triangles,
+                      joints=self.model.n_joints if self.K == 1 else len(spec.joints),
+                      device=str(self.model.device), precision=self.model.precision, config=cfg.to_dict(),
+                      resumed_at_steps=list(self.resumed_at))
+        if partial:
+            return r
+        measure_rows(r, tr.rows, spec, cfg.solver.plane)
+        js = tr.final_js
+        jn = self.model.host["joint_nodes"][spec.joints]
+        X = self.model.host["X"]
+        r.broken_joints = measure.fracture_counts(js)
+        r.crack_length = measure.crack_length(X, jn, js)
+        r.patterns = measure.fracture_patterns(X, jn, js, spec.kind, diameter=spec.width, center_x=spec.center[0])
+        r.crack_events = len(tr.events)
+        r.crack_energy = float(sum(e["energy"] for e in tr.events))
+        r.crack_events_cumulative = measure.cumulative_events(tr.events)
+        if spec.kind == "bd":
+            r.bd_crack_origin = measure.bd_crack_origin(tr.events, spec.center, spec.width)
+            o = r.bd_crack_origin
+            if o["found"] and not o["valid"]:
+                r.warnings.append(
+                    f"bd_crack_origin: the first Mode I break lies {o['distance']:.2f} D from the centre (> "
+                    f"{o['max_distance']:.2f} D): the crack started near a platen, an invalid Brazilian test (ISRM); "
+                    f"a finer mesh (mesh.element_size) or a curved-jaw/cushioned loading moves it to the centre")
+        r.steps, r.simulated_time = int(tr.final_step), float(tr.final_time)
+        r.energy_balance_error = balance
+        r.wall_seconds = time.perf_counter() - self.t0
+        r.phase_seconds = dict(self.solver.phase_seconds, profiled=self.solver.profile)
+        bp = self.solver.contact.bp if self.solver.contact else None
+        r.loop_counters = dict(self.solver.counters, detections=getattr(bp, "detections", 0))
+        if self.K > 1:
+            r.batch = dict(size=self.K, index=i, gap=self.slots[1][0] - self.slots[0][1], interval=tr.fixed)
+        return r
+
+
+ENERGY_COLUMNS = ("kinetic", "elastic", "joint_elastic", "fracture", "damping", "friction", "contact_elastic",
+                  "external_work", "balance_error")
+
+
+def measure_rows(r: LabResult, rows: list[dict], spec, plane: str):
+    """Fill r's strengths, moduli, thresholds and quasi-static indicators from a specimen's history rows."""
+    if not rows:
+        return
+    col = {k: np.array([row[k] for row in rows]) for k in rows[0]}
+    s, e = col["axial_stress"], col["axial_strain"]
+    k = int(np.argmax(s))
+    r.peak_stress, r.peak_strain = float(s[k]), float(e[k])
+    r.history_rows, r.post_peak_rows = len(rows), len(rows) - 1 - k
+    if spec.kind == "bd":
+        P = float(col["platen_force"].max())
+        r.peak_load_per_thickness = P
+        r.bts = 2.0 * P / (math.pi * spec.width)
+    else:
+        if spec.kind == "ucs":
+            r.ucs = r.peak_stress
+        if len(rows) > 3:
+            moduli = measure.elastic_moduli(e, s, col.get("lateral_strain"), k, plane)
+            for key, v in moduli.items():
+                setattr(r, key, v)
+            warning = measure.elastic_fit_warning(moduli)
+            if warning:
+                r.warnings.append(warning)
+        for key, v in measure.crack_thresholds(s, col["broken"], col.get("volumetric_strain"), k).items():
+            setattr(r, key, v)
+    work = measure.platen_work(col["platen_force"], col["platen_displacement"])
+    r.quasi_static = q = measure.quasi_static(col, work, k)
+    if q["rows"] and not q["ok"]:
+        r.warnings.append(
+            f"quasi_static: before the peak the platen forces differ by up to {q['force_mismatch']:.1%} (limit "
+            f"{q['max_force_mismatch']:.0%}) and the specimen's kinetic energy reaches {q['kinetic_ratio']:.2%} of "
+            f"the platen work (limit {q['max_kinetic_ratio']:.0%}): the test is dynamic; lower "
+            f"test.platen_velocity (0 = automatic) or raise material.damping")
