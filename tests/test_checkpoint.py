@@ -331,3 +331,57 @@ def test_profiled_run_times_its_phases_and_changes_nothing(reference, tmp_path):
     assert ph["steps"] > 0 and ph["contact"] > 0 and ph["callback"] > 0
     assert sum(v for k, v in ph.items() if k != "profiled") <= prof["wall_seconds"]
     assert n["chunks"] * 50 >= prof["steps"] and n["detections"] >= 1
+
+
+def test_damaged_checkpoint_and_leftovers_are_named_not_tracebacks(tmp_path, capsys):
+    """A truncated checkpoint.npz or a config.json that is not JSON: one line naming the file, exit 2.
+    A killed checkpoint write's temporary file is removed by the next write; a finished run leaves none."""
+    from warpfdem import cli
+
+    out = tmp_path / "run"
+    data = ucs_data()
+    data["solver"]["max_steps"] = 4000
+    lab.run_lab(data, out_dir=str(out))
+    ck = out / files.CHECKPOINT_FILE
+    good = ck.read_bytes()
+    ck.write_bytes(good[: len(good) // 2])
+    assert cli.main(["run", "--resume", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "checkpoint" in err and "damaged" in err, err
+    ck.write_bytes(good)
+    (out / files.CONFIG_FILE).write_text("{not json")
+    assert cli.main(["run", "--resume", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "config.json is not valid JSON" in err, err
+    stale = out / f".{files.CHECKPOINT_FILE}.999999.tmp"
+    stale.write_bytes(b"half a checkpoint")
+    lab.run_lab(ucs_data(), out_dir=str(tmp_path / "again"))
+    stale2 = tmp_path / "again" / f".{files.CHECKPOINT_FILE}.999999.tmp"
+    assert not stale2.exists()
+    _, sol, st = _scene(lab.validate_config(ucs_data()), contact=False)
+    checkpoint.save(ck, sol, st)
+    assert not stale.exists()
+    assert [p.name for p in (tmp_path / "again").iterdir() if p.name.startswith(".")] == []
+
+
+def test_a_finished_run_is_not_overwritten_without_asking(reference, tmp_path, capsys):
+    """`warpfdem run` into a directory that holds a run is refused (exit 2, naming --overwrite);
+    with --overwrite the old run's files go first (no stale picture beside the new data)."""
+    import shutil
+
+    from warpfdem import cli
+
+    ref_dir, _ = reference
+    out = tmp_path / "run"
+    shutil.copytree(ref_dir, out)
+    (out / "stress_strain.png").write_bytes(b"an old picture")
+    cfg_path = tmp_path / "ucs.toml"
+    cfg_path.write_text(_toml(ucs_data()))
+    before = (out / "summary.json").read_text()
+    assert cli.main(["run", str(cfg_path), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "already holds a finished run (complete)" in err and "--overwrite" in err
+    assert (out / "summary.json").read_text() == before
+    assert cli.main(["run", str(cfg_path), "--out", str(out), "--overwrite"]) == 0
+    assert not (out / "stress_strain.png").exists()  # pictures = false in this config: the old one is gone
+    assert json.loads((out / "summary.json").read_text())["status"] == "complete"

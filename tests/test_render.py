@@ -146,15 +146,41 @@ def test_animation_and_cli_from_run_h5(tmp_path, scene):
     im.seek(3)
     last = np.asarray(im.convert("RGB")).astype(int)
     assert count(last, RED) > 30
-    import argparse
+    from warpfdem import cli
 
-    args = render.add_arguments(argparse.ArgumentParser()).parse_args(
-        [str(path), "--size", "400x300", "--backend", "matplotlib", "--no-animation"])
-    files = render.run_from_args(args)
-    names = sorted(p.split("/")[-1] for p in files)
-    assert names == ["fracture.png", "stress_strain.png"]
+    out = tmp_path / "pictures"
+    out.mkdir()
+    assert cli.main(["render", str(path), "--size", "400x300", "--backend", "matplotlib"]) == 0
     assert load(tmp_path / "fracture.png").shape == (300, 400, 3)
-    args = render.add_arguments(argparse.ArgumentParser()).parse_args(
-        [str(path), "--field", "stress_yy", "--frame", "1", "--backend", "matplotlib", "--no-animation",
-         "--size", "400x300"])
-    assert any(p.endswith("fracture_stress_yy_0001.png") for p in render.run_from_args(args))
+    assert cli.main(["render", str(path), "--field", "stress_yy", "--frame", "1", "--backend", "matplotlib",
+                     "--size", "400x300", "--out", str(out)]) == 0
+    assert (out / "fracture_stress_yy_0001.png").exists()
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["--field", "stres_yy"], "did you mean 'stress_yy'"),
+    (["--frame", "7"], "--frame 7: frame 7 out of range"),
+    (["--animation", "crack.mp4"], "GIF"),
+    (["--out", "picture.jpg"], "a PNG path"),
+])
+def test_render_bad_arguments_are_one_line_errors(tmp_path, scene, capsys, argv, words):
+    from warpfdem import cli
+
+    model = scene["model"]
+    path = tmp_path / "run.h5"
+    with RunWriter(path, model, dict(case="render")) as w:
+        w.write_snapshot(0, 0.0, scene["u"], scene["stress"], scene["damage"][:model.n_joints], scene["js"],
+                         np.zeros(model.n_joints))
+    assert cli.main(["render", str(path), "--backend", "matplotlib", *argv]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and err.startswith("warpfdem: error:") and words in err, err
+
+
+def test_render_of_a_run_without_snapshots_is_an_error(tmp_path, scene, capsys):
+    from warpfdem import cli
+
+    path = tmp_path / "run.h5"
+    with RunWriter(path, scene["model"], dict(case="render")) as w:
+        w.append_history(dict(step=0, axial_strain=0.0, axial_stress=0.0))
+    assert cli.main(["render", str(path)]) == 2
+    assert "no snapshots" in capsys.readouterr().err

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import json
 import os
+import zipfile
 import zlib
 
 import numpy as np
@@ -91,6 +92,7 @@ def save(path, solver, state, extra: dict | None = None) -> str:
     arrays["meta"] = np.array(json.dumps(meta))
     arrays["extra"] = np.array(json.dumps(extra or {}))
     folder = os.path.dirname(os.path.abspath(path))
+    remove_stale_temporaries(path)
     tmp = os.path.join(folder, f".{os.path.basename(path)}.{os.getpid()}.tmp")
     try:
         with open(tmp, "wb") as f:
@@ -112,10 +114,28 @@ def save(path, solver, state, extra: dict | None = None) -> str:
     return path
 
 
+def remove_stale_temporaries(path):
+    """Remove the temporary files that killed writers of checkpoint `path` left (not this process's)."""
+    import glob
+
+    folder, name = os.path.split(os.path.abspath(os.fspath(path)))
+    mine = os.path.join(folder, f".{name}.{os.getpid()}.tmp")
+    for tmp in glob.glob(os.path.join(glob.escape(folder), f".{glob.escape(name)}.*.tmp")):
+        if tmp != mine:
+            try:
+                os.unlink(tmp)
+            except FileNotFoundError:
+                pass
+
+
 def read_extra(path) -> dict:
     """The `extra` dict of a checkpoint, without loading its arrays."""
-    with np.load(os.fspath(path), allow_pickle=False) as z:
-        return json.loads(str(z["extra"][()]))
+    try:
+        with np.load(os.fspath(path), allow_pickle=False) as z:
+            return json.loads(str(z["extra"][()]))
+    except (zipfile.BadZipFile, EOFError, KeyError, ValueError, zlib.error) as exc:
+        raise ConfigError(f"checkpoint {os.fspath(path)} is damaged ({type(exc).__name__}: {exc}): run again from "
+                          "the start (warpfdem run CONFIG --overwrite)") from None
 
 
 def _assign(dst, values, what):
@@ -148,6 +168,14 @@ def load(path, solver, state) -> dict:
         raise ConfigError(f"checkpoint {path!r} does not exist")
     if state.model is not solver.model:
         raise ConfigError("checkpoint.load: the State belongs to another Model than the Solver")
+    try:
+        return _load(path, solver, state)
+    except (zipfile.BadZipFile, EOFError, KeyError, ValueError, zlib.error) as exc:
+        raise ConfigError(f"checkpoint {path} is damaged ({type(exc).__name__}: {exc}): run again from the "
+                          "start (warpfdem run CONFIG --overwrite)") from None
+
+
+def _load(path, solver, state) -> dict:
     model = solver.model
     with np.load(path, allow_pickle=False) as z:
         meta = json.loads(str(z["meta"][()]))

@@ -1,15 +1,24 @@
-"""Command line: `warpfdem run CONFIG.toml`, `warpfdem run --resume DIR` and `warpfdem render run.h5`.
+"""Command line: `warpfdem run CONFIG.toml`, `warpfdem run --resume DIR`, `warpfdem render run.h5` and
+`warpfdem calibrate TARGETS.toml`.
 
-Every error warpfdem raises on purpose (bad config, bad mesh, unstable step) ends the
-process with exit code 2 and one line on stderr naming the problem.
+Every error warpfdem raises on purpose (bad config, bad mesh, unstable step, a file it
+cannot write) ends the process with exit code 2 and one line on stderr naming it. Exit
+codes of `run`: 0 the test is complete (past its post-peak drop); 1 the run ended without
+a complete test (its strain limit before a post-peak drop, the step limit, a blow-up: the
+summary's status says which); 2 an error; 130 interrupted (Ctrl-C; `--resume DIR`
+continues it).
 """
 from __future__ import annotations
 
 import argparse
+import difflib
 import json
+import os
 import sys
 
 from .errors import ConfigError, WarpFDEMError
+
+EXIT_INTERRUPTED = 130
 
 
 def _run(args):
@@ -34,7 +43,9 @@ def _run(args):
         if not args.config:
             raise ConfigError("give a CONFIG file to run (or --resume DIR to continue a run)")
         cfg = load_config(args.config, overrides)
-        result = LabRun([cfg], out_dirs=[args.out or cfg.output.dir]).run()[0]
+        out = args.run_dir = args.out or cfg.output.dir
+        files.claim_run_dir(out, overwrite=args.overwrite)
+        result = LabRun([cfg], out_dirs=[out]).run()[0]
     shown = {k: v for k, v in result.to_json().items() if k != "config"}
     print(json.dumps(json_safe(shown), indent=2))
     return 0 if result.complete else 1
@@ -44,13 +55,37 @@ def _render(args):
     from . import render
     from .io import read_run
 
+    try:
+        field = render.field_name(args.field)
+    except ValueError:
+        raise ConfigError(f"--field {args.field!r}: {_choices_hint(args.field, render.FIELD_CHOICES)}") from None
+    if args.animation and os.path.splitext(args.animation)[1].lower() != ".gif":
+        raise ConfigError(f"--animation {args.animation!r}: the animation is a GIF (name it *.gif)")
     run = read_run(args.run)
-    out = args.out or args.run.rsplit(".", 1)[0] + f"_{args.field}.png"
+    if not run.n_snapshots:
+        raise ConfigError(f"{args.run} has no snapshots to draw (output.snapshots = 0, or killed before the first)")
+    try:
+        i = run.frame_index(args.frame)
+    except IndexError as exc:
+        raise ConfigError(f"--frame {args.frame}: {exc}") from None
+    out = args.out or os.path.join(os.path.dirname(os.path.abspath(args.run)),
+                                   "fracture.png" if field == "von_mises" and i == run.n_snapshots - 1
+                                   else f"fracture_{field}_{i:04d}.png")
+    if os.path.isdir(out):
+        out = os.path.join(out, f"fracture_{field}_{i:04d}.png")
+    if not out.lower().endswith(".png"):
+        raise ConfigError(f"--out {out!r}: a PNG path (*.png) or a directory")
+    try:
+        w, h = (int(v) for v in args.size.lower().split("x"))
+        scale = "auto" if args.scale == "auto" else float(args.scale)
+    except ValueError:
+        raise ConfigError(f"--size {args.size!r} / --scale {args.scale!r}: WxH in pixels, and a number or auto") from None
+    backend = None if args.backend == "auto" else args.backend
+    written = [render.fracture_png(run, out, frame=i, field=field, deform_scale=scale, size=(w, h), backend=backend)]
     if args.animation:
-        render.animation(run, args.animation, field=args.field)
-        print(args.animation)
-    render.fracture_png(run, out, frame=args.frame, field=args.field)
-    print(out)
+        written.append(render.animation(run, args.animation, field=field, deform_scale=scale, backend=backend))
+    for path in written:
+        print(path)
     return 0
 
 
@@ -66,25 +101,52 @@ def _calibrate(args):
     return 0 if res["status"] == "converged" else 1
 
 
-def main(argv=None):
-    parser = argparse.ArgumentParser(prog="warpfdem", description="2-D FDEM simulation of fracturing rock on Warp")
-    sub = parser.add_subparsers(dest="command", required=True)
+def _choices_hint(value, choices) -> str:
+    close = difflib.get_close_matches(str(value), list(choices), n=1)
+    hint = f"did you mean {close[0]!r}? " if close else ""
+    return f"{hint}(choose from {', '.join(choices)})"
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with a did-you-mean for misspelt subcommands and choices, and exit code 2 on one line."""
+
+    def error(self, message):
+        import re
+
+        m = re.search(r"invalid choice: '([^']*)' \(choose from (.*)\)", message)
+        if m:
+            choices = [c.strip().strip("'") for c in m.group(2).split(",")]
+            message = f"invalid choice {m.group(1)!r}: {_choices_hint(m.group(1), choices)}"
+        self.exit(2, f"warpfdem: error: {self.prog}: {message}\n")
+
+
+def parser() -> argparse.ArgumentParser:
+    from . import __version__
+    from .render import FIELD_CHOICES
+
+    p = _Parser(prog="warpfdem", description="2-D FDEM simulation of fracturing rock on Warp")
+    p.add_argument("--version", action="version", version=f"warpfdem {__version__}")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     run = sub.add_parser("run", help="run a laboratory test (UCS, BD, biaxial) from a TOML config")
     run.add_argument("config", nargs="?", help="TOML configuration ([test], [mesh], [material], [solver], [output])")
     run.add_argument("--resume", metavar="DIR", default=None,
                      help="continue the killed run in DIR from its last checkpoint (its saved config unless CONFIG)")
     run.add_argument("--out", default=None, help="run directory (default: output.dir)")
-    run.add_argument("--device", default=None, help="cpu | cuda (default: solver.device, auto = CUDA if present)")
+    run.add_argument("--overwrite", action="store_true", help="replace a run already in the run directory")
+    run.add_argument("--device", default=None, help="cpu | cuda[:N] (default: solver.device; auto = CUDA if present)")
     run.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE", help="override a config value")
     run.set_defaults(func=_run)
 
-    ren = sub.add_parser("render", help="pictures and an animation of a finished run")
+    ren = sub.add_parser("render", help="a picture (and an animation) of a finished or killed run")
     ren.add_argument("run", help="run.h5 of a finished (or killed) run")
-    ren.add_argument("--field", default="von_mises", help="von_mises | stress_xx | stress_yy | stress_xy | damage")
-    ren.add_argument("--frame", type=int, default=-1, help="snapshot index (default: the last)")
-    ren.add_argument("--out", default=None, help="PNG path")
-    ren.add_argument("--animation", default=None, help="also write a GIF of every snapshot here")
+    ren.add_argument("--field", default="von_mises", help=f"one of {', '.join(FIELD_CHOICES)} (default von_mises)")
+    ren.add_argument("--frame", type=int, default=-1, help="snapshot index, negative from the end (default -1)")
+    ren.add_argument("--out", default=None, help="PNG path or directory (default: beside run.h5)")
+    ren.add_argument("--animation", default=None, metavar="GIF", help="also write a GIF of every snapshot here")
+    ren.add_argument("--scale", default="auto", help="deformation magnification (default auto)")
+    ren.add_argument("--size", default="1200x900", help="picture size WxH in pixels")
+    ren.add_argument("--backend", choices=["auto", "pyvista", "matplotlib"], default="auto")
     ren.set_defaults(func=_render)
 
     cal = sub.add_parser("calibrate", help="calibrate the material against laboratory targets (report.md, calibrated.toml)")
@@ -92,16 +154,23 @@ def main(argv=None):
     cal.add_argument("--out", required=True, help="output directory")
     cal.add_argument("--device", default=None, help="cpu | cuda (default: solver.device of the targets file)")
     cal.set_defaults(func=_calibrate)
+    return p
 
-    args = parser.parse_args(argv)
+
+def main(argv=None):
+    args = parser().parse_args(argv)
     try:
         return args.func(args)
-    except WarpFDEMError as err:
-        print(f"warpfdem: error: {err}", file=sys.stderr)
+    except (WarpFDEMError, OSError) as err:  # RunFileError is an OSError: a file that cannot be written
+        for line in str(err).splitlines() or [type(err).__name__]:
+            print(f"warpfdem: error: {line}", file=sys.stderr)
         return 2
-    except OSError as err:
-        print(f"warpfdem: error: {err}", file=sys.stderr)
-        return 2
+    except KeyboardInterrupt:
+        where = getattr(args, "resume", None) or getattr(args, "run_dir", None)
+        more = f"; `warpfdem run --resume {where}` continues it from its last checkpoint" if where and \
+            args.command == "run" else ""
+        print(f"warpfdem: interrupted{more}", file=sys.stderr)
+        return EXIT_INTERRUPTED
 
 
 if __name__ == "__main__":

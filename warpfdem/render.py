@@ -16,12 +16,10 @@ choice (default auto). On the project's machines (Debian, no display, no GPU) th
 window works through the system's libegl1 + libegl-mesa0 (Mesa llvmpipe); these are OS
 packages, not pip ones, so a machine without them gets the matplotlib pictures.
 
-Command line: `add_arguments(parser)` + `run_from_args(args)` are `warpfdem render
-run.h5 [--field F] [--frame N] [--out DIR] ...`; `python -m warpfdem.render` runs them.
+The command line (`warpfdem render run.h5 ...`) is in warpfdem.cli.
 """
 from __future__ import annotations
 
-import argparse
 import logging
 import math
 import os
@@ -56,6 +54,8 @@ FIELDS = {
 }
 ALIASES = {"max_damage": "damage", "vm": "von_mises", "mises": "von_mises", "sxx": "stress_xx",
            "syy": "stress_yy", "sxy": "stress_xy", "u": "displacement"}
+
+FIELD_CHOICES = tuple(FIELDS)
 
 DEFAULT_SIZE = (1200, 900)
 
@@ -189,7 +189,7 @@ def _as_run(run):
     return run
 
 
-def _field_name(field):
+def field_name(field):
     name = ALIASES.get(field, field)
     if name not in FIELDS:
         raise ValueError(f"unknown field {field!r}: choose from {sorted(FIELDS)}")
@@ -285,7 +285,7 @@ def _clim(field, values):
 
 
 def _picture(run, frame, field, deform_scale, clim=None, bounds=None) -> _Picture:
-    field = _field_name(field)
+    field = field_name(field)
     snap = run.snapshot(frame)
     mesh = run.mesh
     u = np.asarray(snap["displacement"], dtype=np.float64)
@@ -545,7 +545,7 @@ def animation(run, path_gif, field="von_mises", frames=None, size=(800, 600), fp
     from PIL import Image
 
     run = _as_run(run)
-    field = _field_name(field)
+    field = field_name(field)
     k = run.n_snapshots
     if frames is None:
         frames = np.unique(np.linspace(0, k - 1, min(k, max_frames)).round().astype(int)).tolist()
@@ -655,54 +655,3 @@ def stress_strain_png(history, path, x="axial_strain", y="axial_stress", extra=N
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     fig.savefig(path, dpi=dpi, facecolor="white")
     return os.fspath(path)
-
-
-# ------------------------------------------------------------------------------ CLI
-def add_arguments(p: argparse.ArgumentParser):
-    """The options of `warpfdem render` (for cli.py's subcommand)."""
-    p.add_argument("run", help="run.h5 of a finished (or killed) run")
-    p.add_argument("--field", default="von_mises", help=f"one of {', '.join(FIELDS)} (default von_mises)")
-    p.add_argument("--frame", type=int, default=-1, help="snapshot index, negative from the end (default -1)")
-    p.add_argument("--out", default=None, help="output directory (default: the run's directory)")
-    p.add_argument("--scale", default="auto", help="deformation magnification (default auto)")
-    p.add_argument("--size", default="1200x900", help="picture size WxH in pixels")
-    p.add_argument("--no-animation", action="store_true", help="skip the GIF of the fracture evolution")
-    p.add_argument("--backend", choices=["auto", "pyvista", "matplotlib"], default="auto")
-    return p
-
-
-def run_from_args(args) -> list:
-    """Do what `warpfdem render` asks; returns the files written."""
-    run = runio.read_run(args.run)
-    out = args.out or os.path.dirname(os.path.abspath(args.run))
-    field = _field_name(args.field)
-    backend = None if args.backend == "auto" else args.backend
-    w, h = (int(v) for v in args.size.lower().split("x"))
-    scale = "auto" if args.scale == "auto" else float(args.scale)
-    written = []
-    if run.n_snapshots:
-        i = run.frame_index(args.frame)
-        name = "fracture.png" if (field == "von_mises" and i == run.n_snapshots - 1) else f"fracture_{field}_{i:04d}.png"
-        written.append(fracture_png(run, os.path.join(out, name), i, field, scale, (w, h), backend))
-        if not args.no_animation and run.n_snapshots > 1:
-            written.append(animation(run, os.path.join(out, f"fracture_{field}.gif"), field, backend=backend,
-                                     deform_scale=scale))
-    else:
-        log.warning("%s has no snapshots: no fracture picture", args.run)
-    if "axial_strain" in run.history and "axial_stress" in run.history:
-        written.append(stress_strain_png(run.history, os.path.join(out, "stress_strain.png")))
-    return written
-
-
-def main(argv=None) -> int:
-    logging.basicConfig(level=logging.INFO, format="%(message)s")
-    p = add_arguments(argparse.ArgumentParser(prog="warpfdem render",
-                                              description="pictures and an animation of a run's fracture"))
-    args = p.parse_args(argv)
-    for f in run_from_args(args):
-        print(f)
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -68,3 +68,31 @@ def finished_status(out_dir) -> str | None:
     if not isinstance(status, str):
         return None
     return status if LabResult(test="", status=status).test_ended else None
+
+
+#: what makes a directory a run directory
+RUN_MARKERS = (SUMMARY_FILE, RUN_FILE, CHECKPOINT_FILE, CONFIG_FILE)
+#: what a run writes into its directory (removed by claim_run_dir(overwrite=True))
+RUN_OUTPUTS = RUN_MARKERS + (HISTORY_FILE, EVENTS_FILE, "run.xdmf", "run.h5.lock", "stress_strain.png",
+                             "stress_strain.svg", "fracture.png")
+
+
+def claim_run_dir(out_dir, overwrite: bool = False):
+    """Make out_dir ready for a new run: refuse one that holds a run (naming its status and what to do)
+    unless overwrite, which first removes that run's files (so no old picture stays beside new data)."""
+    import shutil
+
+    held = [n for n in RUN_MARKERS if os.path.exists(os.path.join(out_dir, n))]
+    if not held:
+        return
+    if not overwrite:
+        status = finished_status(out_dir)
+        what = f"a finished run ({status})" if status else "an unfinished run"
+        hint = "" if status else f", `warpfdem run --resume {out_dir}` to continue it"
+        raise ConfigError(f"{out_dir} already holds {what}: pass --overwrite to replace it{hint}, or --out "
+                          "another directory")
+    for name in RUN_OUTPUTS:
+        p = os.path.join(out_dir, name)
+        if os.path.isfile(p):
+            os.unlink(p)
+    shutil.rmtree(os.path.join(out_dir, "run_xdmf"), ignore_errors=True)

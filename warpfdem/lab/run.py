@@ -302,7 +302,7 @@ class LabRun:
         row = tr.rows[-1]
         self.writer.append_history(row)
         if self._snaps.due(st.step, row["broken"]):
-            self.writer.write_state(st, self.solver)
+            self._snapshot(st)
         if out.progress:
             self._progress(st, tr, row)
         if tr.status is not None:
@@ -371,6 +371,7 @@ class LabRun:
         os.makedirs(out_dir, exist_ok=True)
         self._ckpt_path = os.path.join(out_dir, files.CHECKPOINT_FILE)
         self._snaps = _Snapshots(cfg.output, tr.steps_est, len(self.specimens[0].joints))
+        self._last_snapshot_step = None
         base = self._summary_base()
         run_h5 = os.path.join(out_dir, files.RUN_FILE)
         if self.resume:
@@ -413,16 +414,23 @@ class LabRun:
         return dict(test=cfg.kind, triangles=self.model.n_triangles, joints=self.model.n_joints,
                     device=str(self.model.device), precision=self.model.precision, config=cfg.to_dict())
 
+    def _snapshot(self, st):
+        self.writer.write_state(st, self.solver)
+        self._last_snapshot_step = st.step
+
     def _close_files(self, result: LabResult):
         out_dir, tr = self.out_dirs[0], self.tracks[0]
-        self.writer.write_state(self.state, self.solver)
+        if self._last_snapshot_step != self.state.step:  # the final state, once (a repeated frame blanks ParaView's)
+            self._snapshot(self.state)
         summary = result.to_json()
         files.write_tables(out_dir, tr.rows, tr.events)
         self.writer.close(attrs=dict(summary=summary), complete=result.complete,
                           tables={files.EVENTS_GROUP: files.event_columns(tr.events)})
         files.write_json(os.path.join(out_dir, files.SUMMARY_FILE), summary)
-        if result.test_ended and os.path.exists(self._ckpt_path):  # nothing left to resume
-            os.unlink(self._ckpt_path)
+        if result.test_ended:  # nothing left to resume
+            if os.path.exists(self._ckpt_path):
+                os.unlink(self._ckpt_path)
+            checkpoint.remove_stale_temporaries(self._ckpt_path)
         if self.configs[0].output.pictures:
             from .figures import lab_pictures
 
