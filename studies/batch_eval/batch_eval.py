@@ -1,10 +1,13 @@
 """Batched candidate evaluation (issue 6): K UCS candidates side by side in one model
-(warpfdem.batch.run_batch) against the same K candidates run one after the other
-(warpfdem.labtests.run_test), for K = 1, 2, 4, 8.
+(warpfdem.lab.run_batch) against the same K candidates run one after the other
+(warpfdem.lab.run_lab), for K = 1, 2, 4, 8.
 
-Candidates differ in cohesion (0.8 ... 1.2 x 20 MPa). The single runs get the batch's time
-step and history interval, so both sides do the same work per candidate; the table gives
-the wall time of each side, the speed-up and the largest relative peak difference.
+Candidates differ in cohesion (0.8 ... 1.2 x 20 MPa). Both sides take history rows at one
+fixed interval, the smallest of the candidates' coarse intervals (about
+output.history_points rows to the estimated peak; what the batch used by default before
+warpfdem.lab made the interval adaptive), and the single runs get the batch's time step,
+so both sides do the same work per candidate; the table gives the wall time of each side,
+the speed-up and the largest relative peak difference.
 
     python studies/batch_eval/batch_eval.py --write-meshes          # here (needs gmsh)
     python studies/batch_eval/batch_eval.py --device cuda           # GPU host (meshes from files)
@@ -45,12 +48,12 @@ def write_meshes(width, height, sizes):
 
 
 def configs(k, args, time_step=0.0):
-    from warpfdem import config
+    from warpfdem import lab
 
     out = []
     for i in range(k):
         f = 0.8 + 0.4 * i / max(k - 1, 1)
-        out.append(config.validate(dict(
+        out.append(lab.validate_config(dict(
             test=dict(kind="ucs", width=args.width, height=args.height, platen_velocity=args.velocity,
                       platen_friction_deg=5.0),
             mesh=dict(element_size=args.element_size, file=mesh_path(args.width, args.height, args.element_size)),
@@ -58,6 +61,16 @@ def configs(k, args, time_step=0.0):
             solver=dict(device=args.device, precision=args.precision, time_step=time_step),
             output=dict(pictures=False, progress=False, snapshots=0, history_points=100, checkpoint_every=0))))
     return out
+
+
+def fixed_interval(cfgs):
+    """The history interval [steps] both sides use: the smallest of the candidates' coarse intervals
+    in the batch's model (an adaptive interval would differ between the batch, which advances by the
+    smallest its running specimens ask for, and each single run, so their peaks would not compare)."""
+    from warpfdem import lab
+
+    probe = lab.LabRun(cfgs)  # builds the model and its solver only (not timed)
+    return min(tr.coarse for tr in probe.tracks)
 
 
 def main():
@@ -76,7 +89,7 @@ def main():
         return
     import benchtools
     import warp as wp
-    from warpfdem import batch, labtests
+    from warpfdem import lab
     from warpfdem.device import resolve_device
 
     dev = resolve_device(args.device)
@@ -84,22 +97,23 @@ def main():
     runs = []
     tmp = tempfile.mkdtemp(prefix="batch_eval_")
     for k in [int(x) for x in args.ks.split(",")]:
+        interval = fixed_interval(configs(k, args))
         t = time.perf_counter()
-        res = batch.run_batch(configs(k, args))
+        res = lab.run_batch(configs(k, args), interval=interval)
         wp.synchronize_device(dev)
         t_batch = time.perf_counter() - t
-        dt, interval = res[0]["time_step"], res[0]["batch"]["interval"]
+        dt = res[0].time_step
         t = time.perf_counter()
-        singles = [labtests.run_test(c, out_dir=os.path.join(tmp, f"k{k}_{i}"), interval=interval)
+        singles = [lab.run_lab(c, out_dir=os.path.join(tmp, f"k{k}_{i}"), interval=interval)
                    for i, c in enumerate(configs(k, args, time_step=dt))]
         wp.synchronize_device(dev)
         t_single = time.perf_counter() - t
-        diff = max(abs(r["peak_stress"] / s["peak_stress"] - 1) for r, s in zip(res, singles))
+        diff = max(abs(r.peak_stress / s.peak_stress - 1) for r, s in zip(res, singles))
         runs.append(dict(k=k, batch_wall_s=t_batch, singles_wall_s=t_single, speedup=t_single / t_batch,
-                         max_peak_rel_diff=diff, steps_batch=max(r["steps"] for r in res),
-                         steps_singles=sum(s["steps"] for s in singles), time_step=dt,
-                         triangles_per_specimen=res[0]["triangles"],
-                         peaks_mpa=[r["peak_stress"] / 1e6 for r in res], status=[r["status"] for r in res]))
+                         max_peak_rel_diff=diff, steps_batch=max(r.steps for r in res),
+                         steps_singles=sum(s.steps for s in singles), time_step=dt, interval=interval,
+                         triangles_per_specimen=res[0].triangles,
+                         peaks_mpa=[r.peak_stress / 1e6 for r in res], status=[r.status for r in res]))
         print(f"K={k}: batch {t_batch:.1f} s, {k} single runs {t_single:.1f} s, speed-up {t_single / t_batch:.2f}, "
               f"max peak difference {diff:.2e}", flush=True)
     doc = dict(study="batch_eval", device=name, device_kind="cpu" if dev.is_cpu else "cuda", details=details,

@@ -7,7 +7,7 @@ Two scenes, each run twice per mode from the same initial state through the whol
 - "shattered": studies/bench_contact `build` (structured breakable rectangle, h = 1 mm,
   every joint broken, pieces jittered by 1 % of h so they overlap): couple contact of
   every triangle, broken-joint face contact and friction, the pieces pushing apart;
-- "ucs": labtests' UCS scene (platens, platen velocity 0.5 m/s) on a structured specimen
+- "ucs": warpfdem.lab's UCS specimen (platens, platen velocity 0.5 m/s) on a structured specimen
   mesh written here (no gmsh needed), run through the stress peak into the post-peak drop
   (the first run stops once the stress falls below 0.9 x peak; every other run takes the
   same number of steps).
@@ -41,8 +41,10 @@ wp.config.log_level = wp.LOG_WARNING
 wp.config.quiet = True
 
 import warpfdem as wf  # noqa: E402
-from warpfdem import config, labtests, mesh  # noqa: E402
+from warpfdem import lab, mesh  # noqa: E402
 from warpfdem.device import resolve_device  # noqa: E402
+from warpfdem.lab import measure  # noqa: E402
+from warpfdem.lab.run import make_solver  # noqa: E402
 
 import bench_contact  # noqa: E402
 
@@ -84,7 +86,7 @@ def run_shattered(device, precision, n_target, steps, deterministic):
 
 
 def ucs_config(device, precision, h, mesh_file):
-    return config.validate({
+    return lab.validate_config({
         "test": dict(kind="ucs", width=UCS_W, height=UCS_H, platen_velocity=0.5, platen_friction_deg=5.0),
         "mesh": dict(element_size=h, file=mesh_file),
         "material": dict(density=2200.0, youngs_modulus=26e9, poisson_ratio=0.2, tensile_strength=6e6,
@@ -97,9 +99,10 @@ def ucs_config(device, precision, h, mesh_file):
 
 def run_ucs(device, precision, cfg, deterministic, steps=None):
     """UCS to 0.9 x peak after the peak (steps None) or exactly `steps` steps (after one warm-up chunk)."""
-    scene = labtests.build_scene(cfg, device)
-    sol = labtests.make_solver(dict(cfg, solver=dict(cfg["solver"], deterministic=deterministic)), scene.model)
-    state = scene.model.state()
+    spec = lab.build_specimen(cfg, device)
+    sol = make_solver(cfg.replace(**{"solver.deterministic": deterministic}).solver, spec.model)
+    mass = spec.model.host["mass"]
+    state = spec.model.state()
     sol.step(state, sol.graph_steps)
     sync(device)
     done, peak, stress = sol.graph_steps, 0.0, 0.0
@@ -108,7 +111,7 @@ def run_ucs(device, precision, cfg, deterministic, steps=None):
         n = UCS_CHUNK if steps is None else min(UCS_CHUNK, steps - done)
         sol.step(state, n)
         done += n
-        stress = abs(labtests.measure(scene, sol, state)["axial_stress"])
+        stress = abs(measure.specimen_row(spec, measure.read_host(state), mass)["axial_stress"])
         peak = max(peak, stress)
         if steps is None and peak > 0 and stress < 0.9 * peak:
             break
@@ -116,7 +119,7 @@ def run_ucs(device, precision, cfg, deterministic, steps=None):
     t = time.perf_counter() - t0
     sol.check(state)
     js = state.joint_state.numpy()
-    info = dict(n_triangles=scene.model.n_triangles, n_joints=scene.model.n_joints, steps=done,
+    info = dict(n_triangles=spec.model.n_triangles, n_joints=spec.model.n_joints, steps=done,
                 peak_stress_mpa=round(peak / 1e6, 3), final_over_peak=round(stress / peak, 3) if peak else None,
                 broken=int((js != 0).sum()), couples=sol.contact.bp.n_couples,
                 seconds_per_step=t / (done - sol.graph_steps))

@@ -2,7 +2,7 @@
 """End-to-end timing: the lab-scale UCS (50 mm x 100 mm, element size 0.5 mm) to the post-peak.
 
 The scene is examples/ucs.toml with mesh.element_size = 0.5 mm (about 47 000 triangles,
-71 000 joints): `warpfdem.labtests.run_test` exactly as `warpfdem run` runs it, with
+71 000 joints): `warpfdem.lab.run_lab` exactly as `warpfdem run` runs it, with
 history, snapshots and the energy balance, pictures off. Reported: the wall time of the
 whole run (model build, kernel compilation, the run to the post-peak drop, output), the
 steps, the step rate, the peak, E, nu, broken joints.
@@ -30,8 +30,9 @@ ROOT = os.path.dirname(os.path.dirname(HERE))
 sys.path.insert(0, os.path.dirname(HERE))
 import benchtools  # noqa: E402
 
-from warpfdem import config, labtests  # noqa: E402
+from warpfdem import lab  # noqa: E402
 from warpfdem import mesh as meshmod  # noqa: E402
+from warpfdem.lab.run import make_solver  # noqa: E402
 
 CONFIG = os.path.join(ROOT, "examples", "ucs.toml")
 ELEMENT_SIZE = 0.0005  # [m]
@@ -58,11 +59,9 @@ KERNELS = ("joint_forces", "apply_loads", "node_travel", "joint_contact", "scree
 
 def step_breakdown(cfg, dev, steps):
     """Time of one step and of each of its kernels alone, on a fresh copy of the scene after `steps` steps."""
-    from warpfdem import labtests
-
-    scene = labtests.build_scene(cfg)
-    solver = labtests.make_solver(cfg, scene.model)
-    state = scene.model.state()
+    spec = lab.build_specimen(cfg)
+    solver = make_solver(cfg.solver, spec.model)
+    state = spec.model.state()
     solver.step(state, steps)
     unit = solver.graph_steps if solver.use_graphs else 1
     n = 20 * unit
@@ -90,30 +89,29 @@ def main(argv=None):
     args = ap.parse_args(argv)
 
     if args.write_mesh:
-        base = config.load(CONFIG)
-        m = meshmod.rectangle(base["test"]["width"], base["test"]["height"], args.element_size,
-                              seed=base["mesh"]["seed"])
+        base = lab.load_config(CONFIG)
+        m = meshmod.rectangle(base.test.width, base.test.height, args.element_size, seed=base.mesh.seed)
         meshmod.to_meshio(m).write(args.write_mesh)
         print(f"wrote {args.write_mesh}: {len(m.triangles)} triangles")
         return
 
     t0 = time.perf_counter()
-    cfg = config.load(CONFIG, overrides(args))
+    cfg = lab.load_config(CONFIG, overrides(args))
     with tempfile.TemporaryDirectory() as d:
-        s = labtests.run_test(cfg, out_dir=d)
+        s = lab.run_lab(cfg, out_dir=d)
         run_h5_mb = os.path.getsize(os.path.join(d, "run.h5")) / 2 ** 20
     wall = time.perf_counter() - t0
     import warp as wp
 
-    dev = wp.get_device(s["device"])
-    row = dict(benchtools.provenance(dev, argv), precision=s["precision"], element_size=args.element_size,
-               mesh=os.path.basename(args.mesh) if args.mesh else "gmsh", triangles=s["triangles"],
-               joints=s["joints"], time_step=s["time_step"], steps=s["steps"], status=s["status"],
-               wall_seconds=wall, run_seconds=s["wall_seconds"], steps_per_second=s["steps"] / s["wall_seconds"],
-               peak_stress=s.get("peak_stress"), youngs_modulus=s.get("youngs_modulus"),
-               poisson_ratio=s.get("poisson_ratio"), broken_joints=s["broken_joints"],
-               energy_balance_error=s.get("energy_balance_error"), run_h5_MiB=round(run_h5_mb, 1),
-               phase_seconds=s.get("phase_seconds"), loop_counters=s.get("loop_counters"))
+    dev = wp.get_device(s.device)
+    row = dict(benchtools.provenance(dev, argv), precision=s.precision, element_size=args.element_size,
+               mesh=os.path.basename(args.mesh) if args.mesh else "gmsh", triangles=s.triangles,
+               joints=s.joints, time_step=s.time_step, steps=s.steps, status=s.status,
+               wall_seconds=wall, run_seconds=s.wall_seconds, steps_per_second=s.steps / s.wall_seconds,
+               peak_stress=s.peak_stress, youngs_modulus=s.youngs_modulus,
+               poisson_ratio=s.poisson_ratio, broken_joints=s.broken_joints,
+               energy_balance_error=s.energy_balance_error, run_h5_MiB=round(run_h5_mb, 1),
+               phase_seconds=s.phase_seconds, loop_counters=s.loop_counters)
     if args.breakdown_steps:
         row["breakdown"] = step_breakdown(cfg, dev, args.breakdown_steps)
     name = row["device"]

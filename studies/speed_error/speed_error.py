@@ -78,9 +78,9 @@ def grid(test, quick):
     penalty factor and role (the factor varied, or default / reference / reference-coarser)."""
     t = TESTS[test]
     sizes = t["quick_sizes"] if quick else t["sizes"]
-    from warpfdem import config
+    from warpfdem import lab
 
-    h0 = sizes[0] if quick else config.load(t["config"])["mesh"]["element_size"]
+    h0 = sizes[0] if quick else lab.load_config(t["config"]).mesh.element_size
     safeties = QUICK_SAFETIES if quick else SAFETIES
     precisions = PRECISIONS
     penalties = QUICK_PENALTY_FACTORS if quick else PENALTY_FACTORS
@@ -104,8 +104,8 @@ def grid(test, quick):
 # ------------------------------------------------------------------------- meshes
 
 def mesh_path(cache, test, cfg):
-    t, h, seed = cfg["test"], cfg["mesh"]["element_size"], cfg["mesh"]["seed"]
-    shape = f"d{t['diameter'] * 1e3:g}mm" if test == "bd" else f"{t['width'] * 1e3:g}x{t['height'] * 1e3:g}mm"
+    t, h, seed = cfg.test, cfg.mesh.element_size, cfg.mesh.seed
+    shape = f"d{t.diameter * 1e3:g}mm" if test == "bd" else f"{t.width * 1e3:g}x{t.height * 1e3:g}mm"
     return os.path.join(cache, f"{test}-{shape}-h{h * 1e3:g}mm-seed{seed}.vtu")
 
 
@@ -122,9 +122,9 @@ def cached_mesh(cache, test, cfg):
     except ImportError:
         raise SystemExit(f"speed_error: no cached mesh {path} and no gmsh here: fill the cache with "
                          f"`python3 studies/speed_error/speed_error.py --mesh-only` where gmsh is installed") from None
-    t, h, seed = cfg["test"], cfg["mesh"]["element_size"], cfg["mesh"]["seed"]
-    m = (meshmod.disc(t["diameter"], h, seed=seed, center=(0.0, 0.0)) if test == "bd"
-         else meshmod.rectangle(t["width"], t["height"], h, seed=seed))
+    t, h, seed = cfg.test, cfg.mesh.element_size, cfg.mesh.seed
+    m = (meshmod.disc(t.diameter, h, seed=seed, center=(0.0, 0.0)) if test == "bd"
+         else meshmod.rectangle(t.width, t.height, h, seed=seed))
     os.makedirs(cache, exist_ok=True)
     tmp = path + ".tmp.vtu"
     meshmod.to_meshio(m).write(tmp)
@@ -136,55 +136,60 @@ def cached_mesh(cache, test, cfg):
 
 def run_config(r, device, cache):
     """The validated config of run r (example + overrides, specimen mesh from the cache)."""
-    from warpfdem import config
+    from warpfdem import lab
 
     path = TESTS[r["test"]]["config"]
     over = QUIET + [f"mesh.element_size={r['h']!r}", f"solver.time_step_safety={r['safety']!r}",
                     f'solver.precision="{r["precision"]}"', f'solver.device="{device}"']
-    base = config.load(path, over)
-    mat = base["material_obj"]
+    base = lab.load_config(path, over)
+    mat = base.material
     if r["penalty"] != 1.0:  # the joint and contact penalties scale together (p_t follows p_n)
         over += [f"material.fracture_penalty={r['penalty'] * mat.joint_penalty!r}",
                  f"material.contact_penalty={r['penalty'] * mat.normal_contact_penalty!r}"]
         if mat.tangential_penalty > 0:
             over.append(f"material.tangential_penalty={r['penalty'] * mat.tangential_penalty!r}")
     over.append(f'mesh.file="{cached_mesh(cache, r["test"], base)}"')
-    return config.load(path, over)
+    return lab.load_config(path, over)
 
 
 def planned_time_step(cfg):
-    """(dt [s], model triangles) of a config, from the scene the driver builds (no run)."""
-    from warpfdem import labtests
+    """(dt [s], model triangles) of a config, from the specimen the driver builds (no run)."""
+    from warpfdem import lab
+    from warpfdem.lab.run import make_solver
 
-    scene = labtests.build_scene(cfg)
-    return labtests.make_solver(cfg, scene.model).dt, scene.model.n_triangles
+    spec = lab.build_specimen(cfg)
+    return make_solver(cfg.solver, spec.model).dt, spec.model.n_triangles
 
 
 def execute(r, cfg):
-    """Run the lab test; the row of the results table (measured values, no errors yet)."""
-    from warpfdem import labtests
+    """Run the lab test; the row of the results table (measured values, no errors yet).
+
+    test_ended: the test reached its end (past the post-peak drop, or its strain limit), so its
+    measurements are those of a finished test; a step limit or a blow-up is not.
+    """
+    from warpfdem import lab
 
     with tempfile.TemporaryDirectory() as d:
-        s = labtests.run_test(cfg, out_dir=d)
-    row = dict(r, h_mm=r["h"] * 1e3, status=s["status"], triangles=s["triangles"], joints=s["joints"],
-               steps=s["steps"], time_step=s["time_step"], wall_seconds=s["wall_seconds"], device=s["device"],
-               youngs_modulus=s["youngs_modulus"], poisson_ratio=s["poisson_ratio"], peak_stress=s["peak_stress"],
-               tensile_strength=s.get("tensile_strength"), broken_joints=s["broken_joints"]["total"])
-    row["us_per_step"] = 1e6 * s["wall_seconds"] / max(s["steps"], 1)
+        s = lab.run_lab(cfg, out_dir=d)
+    row = dict(r, h_mm=r["h"] * 1e3, status=s.status, test_ended=s.test_ended, triangles=s.triangles,
+               joints=s.joints, steps=s.steps, time_step=s.time_step, wall_seconds=s.wall_seconds, device=s.device,
+               youngs_modulus=s.youngs_modulus, poisson_ratio=s.poisson_ratio, peak_stress=s.peak_stress,
+               tensile_strength=s.bts, broken_joints=s.broken_joints["total"])  # BD: 2 P / (pi D)
+    row["us_per_step"] = 1e6 * s.wall_seconds / max(s.steps, 1)
     return row
 
 
 def warm_up(device, cache, precisions):
     """Compile (or load) every kernel of both precisions outside the timed runs; seconds spent."""
-    from warpfdem import labtests
+    from warpfdem import lab
 
     t0 = time.perf_counter()
     h = TESTS["ucs"]["sizes"][0]
     for p in precisions:
         cfg = run_config(dict(test="ucs", h=h, precision=p, safety=0.8, penalty=1.0), device, cache)
-        cfg["solver"]["max_steps"] = 2 * cfg["solver"]["graph_steps"]
+        cfg = cfg.replace(**{"solver.max_steps": 2 * cfg.solver.graph_steps})
         with tempfile.TemporaryDirectory() as d:
-            labtests.run_test(cfg, out_dir=d)
+            lab.run_lab(cfg, out_dir=d)
     return time.perf_counter() - t0
 
 
@@ -234,7 +239,7 @@ def rel(x, ref):
 
 def add_errors(rows, test):
     """Errors of each row of one test against its reference row (signed, [-]); the reference."""
-    ref = next((r for r in rows if r["role"] == "reference" and r["status"].startswith("complete")), None)
+    ref = next((r for r in rows if r["role"] == "reference" and r["test_ended"]), None)
     default = next((r for r in rows if r["role"] == "default"), None)
     for r in rows:
         for name, other in (("error", ref), ("change_vs_default", default)):
@@ -247,7 +252,7 @@ def add_errors(rows, test):
                 e = dict(youngs_modulus=rel(r["youngs_modulus"], other["youngs_modulus"]),
                          peak_stress=rel(r["peak_stress"], other["peak_stress"]))
             vals = [abs(v) for v in e.values() if v is not None]
-            e["max"] = max(vals) if len(vals) == len(e) and r["status"].startswith("complete") else None
+            e["max"] = max(vals) if len(vals) == len(e) and r["test_ended"] else None
             r[name] = e
     return ref
 
@@ -433,12 +438,12 @@ def main(argv=None):
     import warp as wp
 
     wp.config.log_level = wp.LOG_WARNING
-    from warpfdem import config
+    from warpfdem import lab
 
     if args.mesh_only:
         for t in tests:
             for h in TESTS[t]["sizes"]:
-                cfg = config.load(TESTS[t]["config"], [f"mesh.element_size={h!r}"])
+                cfg = lab.load_config(TESTS[t]["config"], [f"mesh.element_size={h!r}"])
                 print(cached_mesh(args.mesh_cache, t, cfg))
         return
 
@@ -484,7 +489,7 @@ def main(argv=None):
         row = execute(r, cfg)
         row["predicted_seconds"] = guess if math.isfinite(guess) else None
         cost.add(row["steps"], row["triangles"], row["wall_seconds"])
-        if row["role"] == "default" and row["status"].startswith("complete"):
+        if row["role"] == "default" and row["test_ended"]:
             sim_time[r["test"]] = row["steps"] * row["time_step"]
         rows.append(row)
         shown = row["tensile_strength"] if r["test"] == "bd" else row["peak_stress"]

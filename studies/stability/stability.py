@@ -38,8 +38,7 @@ import numpy as np
 import warp as wp
 
 import warpfdem as wf
-from warpfdem import config as configmod
-from warpfdem import labtests
+from warpfdem import lab
 from warpfdem import mesh as meshmod
 from warpfdem.device import resolve_device
 from warpfdem.io import SNAPSHOT_FIELDS, read_run
@@ -166,15 +165,19 @@ def finish(sol, st, smp, steps, tol, sample_every=SAMPLE_EVERY):
 
 
 def run_lab_case(overrides, device, work_dir, name, tol=BALANCE_TOL_CONTACT):
-    """A UCS through labtests.run_test (the config is examples/ucs.toml plus `overrides`); reads back run.h5."""
+    """A UCS through warpfdem.lab.run_lab (the config is examples/ucs.toml plus `overrides`); reads back run.h5.
+
+    outcome: "completed" unless the run stopped (BlowUpError): a test that ended at its strain
+    limit or at solver.max_steps ran without blowing up (its status is kept as run_status).
+    """
     out = os.path.join(work_dir, name)
-    cfg = configmod.load(UCS_EXAMPLE, overrides=list(overrides) + [
+    cfg = lab.load_config(UCS_EXAMPLE, overrides=list(overrides) + [
         f'output.dir="{out}"', "output.pictures=false", "output.progress=false", "output.checkpoint_every=0",
         "output.snapshots=10"])
-    scene = labtests.build_scene(cfg, device)
-    dt_crit = wf.Solver(scene.model, contact=True).dt_critical  # what run_test's Solver computes
-    del scene
-    summary = labtests.run_test(cfg, out, device=device)
+    spec = lab.build_specimen(cfg, device)
+    dt_crit = wf.Solver(spec.model, contact=True).dt_critical  # what run_lab's Solver computes
+    del spec
+    summary = lab.run_lab(cfg, out_dir=out, device=device)
     with open(os.path.join(out, "summary.json")) as f:
         text = f.read()
     saved = json.loads(text)
@@ -184,33 +187,35 @@ def run_lab_case(overrides, device, work_dir, name, tol=BALANCE_TOL_CONTACT):
     for k in SNAPSHOT_FIELDS:
         arrays[f"snapshots.{k}"] = run.series(k)
     nans = nan_report(arrays)
-    # summary.json writes non-finite numbers as null: list the nulls among its measurements
-    nulls = [k for k, v in saved.items() if v is None]
+    # summary.json writes non-finite numbers as null: list the nulls among its measurements (not the
+    # keys that do not apply to a UCS and are None in any LabResult: bts, bd_crack_origin, batch, ...)
+    blank = lab.LabResult(test="ucs")
+    nulls = [k for k, v in saved.items() if v is None and getattr(blank, k, 0.0) is not None]
     if "NaN" in text or "Infinity" in text:
         nans.append("summary.json")
     be = np.asarray(hist.get("balance_error", [np.nan]), float)
     created = np.maximum(0.0, -np.asarray(hist.get("contact_elastic", [0.0]), float))
     scale = max(energy_scale(dict(initial=0.0, **{k: float(hist[k][i]) for k in (
         "external_work", "kinetic", "elastic", "joint_elastic")})) for i in range(len(be))) if len(be) else 1e-300
-    status = summary["status"]
-    return dict(triangles=summary["triangles"], joints=summary["joints"], precision=summary["precision"],
-                steps=summary["steps"], dt=summary["time_step"], dt_critical=dt_crit,
-                dt_ratio=summary["time_step"] / dt_crit, simulated_time=summary["simulated_time"],
-                outcome="completed" if status.startswith("complete") else status, run_status=status,
+    status = summary.status
+    return dict(triangles=summary.triangles, joints=summary.joints, precision=summary.precision,
+                steps=summary.steps, dt=summary.time_step, dt_critical=dt_crit,
+                dt_ratio=summary.time_step / dt_crit, simulated_time=summary.simulated_time,
+                outcome=status if status.startswith("stopped") else "completed", run_status=status,
                 balance_error_max=float(np.nanmax(be)) if np.isfinite(be).any() else math.inf,
                 balance_error_end=float(be[-1]), balance_samples=int(len(be)), balance_tol=tol,
                 contact_created=float(created[-1]) if len(created) else 0.0,
                 contact_created_rel_max=float(created.max() / scale) if len(created) else 0.0,
-                broken_joints=summary["broken_joints"]["total"], nan=nans, summary_nulls=nulls,
-                peak_stress=summary.get("peak_stress"), youngs_modulus=summary.get("youngs_modulus"),
-                poisson_ratio=summary.get("poisson_ratio"))
+                broken_joints=summary.broken_joints["total"], nan=nans, summary_nulls=nulls,
+                peak_stress=summary.peak_stress, youngs_modulus=summary.youngs_modulus,
+                poisson_ratio=summary.poisson_ratio)
 
 
 # -------------------------------------------------------------------------------- cases
 
 def case_penalty_1000E(device, quick, work):
     """UCS to the post-peak drop with joint and contact penalties p_f = p_n = 1000 E."""
-    E_ucs = configmod.load(UCS_EXAMPLE)["material"]["youngs_modulus"]
+    E_ucs = lab.load_config(UCS_EXAMPLE).material.youngs_modulus
     return run_lab_case(ucs_overrides(quick) + [f"material.fracture_penalty={1000 * E_ucs}",
                                                 f"material.contact_penalty={1000 * E_ucs}"],
                         device, work, "penalty_1000E")
@@ -245,7 +250,7 @@ def case_sliver50(device, quick, work):
 def case_nu049(device, quick, work):
     """Plane-strain UCS with nu = 0.49 (lambda = 16 E): elastic range and peak; E and nu measured back."""
     rec = run_lab_case(ucs_overrides(quick) + ["material.poisson_ratio=0.49"], device, work, "nu049")
-    E_in = configmod.load(UCS_EXAMPLE)["material"]["youngs_modulus"]
+    E_in = lab.load_config(UCS_EXAMPLE).material.youngs_modulus
     rec["input_youngs_modulus"], rec["input_poisson_ratio"] = E_in, 0.49
     return rec
 
