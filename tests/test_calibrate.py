@@ -105,7 +105,7 @@ def test_elastic_step_recovers_input_constants(tmp_path):
 
 def test_tensile_step_recovers_ft(tmp_path):
     c = cal.Calibrator(cal.validate_targets(tiny()), str(tmp_path))
-    target = c.simulate("probe", [("bd", c.material(tensile_strength=5e6), 0.0)])[0]["tensile_strength"]
+    target = c.simulate("probe", [("bd", c.material(tensile_strength=5e6), 0.0)])[0].bts
     c.tg["targets"]["bd_tensile_strength"] = target
     c.p["tensile_strength"] = 3e6
     r = c.tensile_step()
@@ -117,7 +117,7 @@ def test_tensile_step_recovers_ft(tmp_path):
 def test_compressive_step_recovers_cohesion(tmp_path):
     c = cal.Calibrator(cal.validate_targets(tiny()), str(tmp_path))
     c.p["internal_friction_deg"] = 35.0
-    target = c.simulate("probe", [("ucs", c.material(cohesion=20e6), 0.0)])[0]["peak_stress"]
+    target = c.simulate("probe", [("ucs", c.material(cohesion=20e6), 0.0)])[0].peak_stress
     c.tg["targets"]["ucs"] = target
     c.p["cohesion"] = 14e6
     r = c._ucs_search()
@@ -189,8 +189,8 @@ def test_compressive_step_recovers_internal_friction(tmp_path):
     c.p.update(internal_friction_deg=24.0, cohesion=20e6 * mc_factor(28.0) / mc_factor(24.0))
     known = c.material(internal_friction_deg=28.0, cohesion=20e6)  # = the step's c_for(28)
     ucs, bi = c.simulate("probe", [("ucs", known, 0.0), ("biaxial", known, 5e6)])
-    c.tg["targets"].update(ucs=ucs["peak_stress"], biaxial=[dict(confining_pressure=5e6, peak=bi["peak_stress"])])
-    target = cal.envelope_slope(ucs["peak_stress"], c.tg["targets"]["biaxial"])
+    c.tg["targets"].update(ucs=ucs.peak_stress, biaxial=[dict(confining_pressure=5e6, peak=bi.peak_stress)])
+    target = cal.envelope_slope(ucs.peak_stress, c.tg["targets"]["biaxial"])
     r = c._phi_search()
     assert r.converged, r.history
     assert abs(r.value / target - 1) <= c.tg["tolerances"]["biaxial"] / 2

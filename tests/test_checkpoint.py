@@ -311,7 +311,8 @@ def test_two_runs_are_identical_and_checkpoints_do_not_perturb(reference, tmp_pa
     assert (tmp_path / "again" / "history.csv").read_text() == (ref_dir / "history.csv").read_text()
     off = lab.run_lab(ucs_data(checkpoint_every=0), out_dir=str(tmp_path / "off")).to_json()
     assert not (tmp_path / "off" / files.CHECKPOINT_FILE).exists()
-    assert (ref_dir / files.CHECKPOINT_FILE).exists()
+    # the reference checkpointed every 5 rows (removed when its test ended): many times over
+    assert ref["history_rows"] > 10 * ucs_data()["output"]["checkpoint_every"]
     h_ref, h_off = read_history_csv(ref_dir / "history.csv"), read_history_csv(tmp_path / "off" / "history.csv")
     for k in h_ref:
         assert np.array_equal(h_ref[k], h_off[k]), k
@@ -385,3 +386,28 @@ def test_a_finished_run_is_not_overwritten_without_asking(reference, tmp_path, c
     assert cli.main(["run", str(cfg_path), "--out", str(out), "--overwrite"]) == 0
     assert not (out / "stress_strain.png").exists()  # pictures = false in this config: the old one is gone
     assert json.loads((out / "summary.json").read_text())["status"] == "complete"
+
+
+def test_ctrl_c_ends_with_one_line_and_a_resumable_run(tmp_path):
+    """SIGINT (Ctrl-C) after the first checkpoint: exit 130, one line naming --resume, no traceback; the
+    run's summary says incomplete and `--resume` finishes it."""
+    cfg_path = tmp_path / "ucs.toml"
+    cfg_path.write_text(_toml(ucs_data()))
+    run_dir = tmp_path / "run"
+    p = subprocess.Popen([sys.executable, "-m", "warpfdem.cli", "run", str(cfg_path), "--out", str(run_dir)],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    t_end = time.time() + 120
+    while not (run_dir / files.CHECKPOINT_FILE).exists():
+        assert p.poll() is None and time.time() < t_end, "no checkpoint"
+        time.sleep(0.02)
+    p.send_signal(signal.SIGINT)
+    out, err = p.communicate(timeout=120)
+    assert p.returncode == 130, err
+    assert "Traceback" not in err
+    lines = [l for l in err.splitlines() if l.startswith("warpfdem:")]
+    assert len(lines) == 1 and "--resume" in lines[0], err
+    assert json.loads((run_dir / "summary.json").read_text())["status"] == "incomplete"
+    assert not read_run(run_dir / "run.h5").complete
+    r = subprocess.run([sys.executable, "-m", "warpfdem.cli", "run", "--resume", str(run_dir)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0 and json.loads(r.stdout)["status"] == "complete", r.stderr

@@ -112,3 +112,31 @@ def test_automatic_platen_velocity_is_quasi_static_and_capped(tmp_path):
     stiff = config.load(write(tmp_path, BASE), ["material.youngs_modulus=80e9", "material.cohesion=80e6"])
     assert config.platen_velocity(stiff) == config.MAX_AUTO_VELOCITY
     assert config.platen_velocity(stiff.replace(**{"test.platen_velocity": 0.3})) == 0.3
+
+
+def test_every_config_error_at_once_with_did_you_mean(tmp_path):
+    """Three problems in one file: one ConfigError, one line each, a suggestion for the misspelt key."""
+    text = BASE + "[material]\nyoungs_modulus = -1e9\npoisson_ratio = 0.7\n[solver]\nprecison = 'float64'\n"
+    with pytest.raises(ConfigError) as info:
+        config.load(write(tmp_path, text))
+    lines = str(info.value).splitlines()
+    assert len(lines) == 3, lines
+    assert any("unknown key solver.precison: did you mean 'precision'?" in l for l in lines)
+    assert any(l.startswith("material.youngs_modulus") for l in lines)
+    assert any(l.startswith("material.poisson_ratio") for l in lines)
+    r = subprocess.run([sys.executable, "-m", "warpfdem.cli", "run", write(tmp_path, text)],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and r.stderr.count("warpfdem: error:") == 3 and "Traceback" not in r.stderr
+
+
+def test_cli_version_and_subcommand_suggestion():
+    r = subprocess.run([sys.executable, "-m", "warpfdem.cli", "--version"], capture_output=True, text=True,
+                       timeout=60)
+    import warpfdem
+
+    assert r.returncode == 0 and r.stdout.strip() == f"warpfdem {warpfdem.__version__}"
+    r = subprocess.run([sys.executable, "-m", "warpfdem.cli", "rnu"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "did you mean 'run'?" in r.stderr and r.stderr.count("\n") == 1, r.stderr
+    r = subprocess.run([sys.executable, "-m", "warpfdem.cli", "run", "x.toml", "--device", "cpu"],
+                       capture_output=True, text=True, timeout=60)
+    assert "CUDA" not in r.stderr  # no driver warning on a machine without the driver

@@ -305,24 +305,41 @@ def test_bd_crack_origin_classification_of_events():
     assert not measure.bd_crack_origin([], (0, 0), D)["found"]
 
 
-@pytest.mark.slow
-def test_bd_crack_origin_central_disc_valid_weak_platen_spot_invalid(tmp_path):
-    """A disc loaded centrally splits from its centre (valid); the same disc with a weak spot (f_t / 5)
-    under the top platen starts cracking there: flagged as an invalid Brazilian test, with a warning."""
+def _bd_with_weak_zone(cfg, where):
+    """A BD Specimen whose triangles where(centroids, R) is true have f_t / 3 and G / 9 (a weak zone
+    with the same characteristic length E G / f_t^2: lowering f_t alone makes the softening longer,
+    and such a zone, held by its stronger surroundings, softens without breaking)."""
     from warpfdem.lab.specimen import Specimen
 
-    cfg = cfg_for("bd", "cpu").replace(**{"test.diameter": 0.04, "mesh.element_size": 0.002})
-    good = lab.run_lab(cfg, out_dir=str(tmp_path / "good"))
-    assert good.bd_crack_origin["found"] and good.bd_crack_origin["valid"], good.bd_crack_origin
     spec = Specimen.from_config(cfg)
     c = spec.mesh.points[spec.mesh.triangles].mean(1)
+    spec.mesh.material[:] = np.where(where(c, 0.5 * cfg.test.diameter), 1, 0)
+    m = cfg.material
+    spec.materials = {1: dataclasses.replace(m, tensile_strength=m.tensile_strength / 3, mode1_energy=m.mode1_energy / 9,
+                                             mode2_energy=m.mode2_energy / 9)}
+    return spec
+
+
+@pytest.mark.slow
+def test_bd_crack_origin_central_weak_zone_valid_platen_weak_zone_invalid(tmp_path):
+    """A disc whose crack starts at its centre (a weak zone there) is a valid Brazilian test; the same disc
+    with the weak zone under the top platen starts cracking there: invalid, with a warning naming it.
+
+    (A plain disc at this resolution, D / h = 20, is not used: its first Mode I break lies anywhere along
+    the loaded diameter, 0.18-0.48 D from the centre over four mesh seeds at h = D/20 and D/27, which is
+    the mesh dependence the calibration's convergence check exists for.)
+    """
+    cfg = cfg_for("bd", "cpu").replace(**{"test.diameter": 0.04, "mesh.element_size": 0.002})
     R = 0.5 * cfg.test.diameter
-    weak = (np.abs(c[:, 0]) < 0.15 * R) & (c[:, 1] > 0.75 * R)
-    spec.mesh.material[:] = np.where(weak, 1, 0)
-    spec.materials = {1: dataclasses.replace(cfg.material, tensile_strength=cfg.material.tensile_strength / 5)}
-    bad = lab.LabRun([cfg], specimens=[spec], out_dirs=[str(tmp_path / "bad")]).run()[0]
+    central = _bd_with_weak_zone(cfg, lambda c, R: np.hypot(c[:, 0], c[:, 1]) < 0.25 * R)
+    good = lab.LabRun([cfg], specimens=[central], out_dirs=[str(tmp_path / "good")]).run()[0]
+    o = good.bd_crack_origin
+    assert o["found"] and o["valid"] and o["distance"] < 0.15, o
+    assert not any(w.startswith("bd_crack_origin:") for w in good.warnings)
+    platen = _bd_with_weak_zone(cfg, lambda c, R: (np.abs(c[:, 0]) < 0.15 * R) & (c[:, 1] > 0.75 * R))
+    bad = lab.LabRun([cfg], specimens=[platen], out_dirs=[str(tmp_path / "bad")]).run()[0]
     o = bad.bd_crack_origin
-    assert o["found"] and not o["valid"] and o["y"] > 0.5 * R * 2 * measure.BD_ORIGIN_MAX, o
+    assert o["found"] and not o["valid"] and o["y"] > 2 * measure.BD_ORIGIN_MAX * R, o
     assert any(w.startswith("bd_crack_origin:") for w in bad.warnings)
 
 
@@ -335,3 +352,17 @@ def test_dynamic_test_is_flagged_quasi_static_one_is_not(tmp_path):
                        out_dir=str(tmp_path / "fast"))
     assert not fast.quasi_static["ok"], fast.quasi_static
     assert any(w.startswith("quasi_static:") and "test.platen_velocity" in w for w in fast.warnings)
+
+
+@pytest.mark.parametrize("over, words", [
+    ({"test.width": 1e-4, "test.height": 2e-4, "mesh.element_size": 2e-5}, "spans 0.0002 m"),
+    ({"mesh.element_size": 0.01}, "only 2.0 elements across"),
+])
+def test_geometry_sanity_warnings(over, words):
+    """A specimen of the wrong scale (a file in mm, test.width = 1e-4) or with a handful of elements across
+    is named in the result's warnings (checked on the Specimen, before any step)."""
+    from warpfdem.lab.specimen import Specimen
+
+    cfg = cfg_for("ucs", "cpu").replace(**over)
+    assert any(words in w for w in Specimen.from_config(cfg).sanity_warnings())
+    assert Specimen.from_config(cfg_for("ucs", "cpu").replace(**{"mesh.element_size": 0.001})).sanity_warnings() == []

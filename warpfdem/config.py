@@ -99,28 +99,50 @@ def read_toml(path: str, what: str) -> dict:
 def validate_sections(data: dict, schema: dict) -> dict:
     """Check `data` against a {section: {key: (default, check)}} schema; fill defaults.
 
-    Unknown sections and keys, missing required keys and failed checks raise ConfigError
-    naming `section.key`. Shared by run configs and calibration targets.
+    Unknown sections and keys, missing required keys and failed checks raise one ConfigError
+    naming every `section.key`, a line each. Shared by run configs and calibration targets.
     """
+    out, errors = check_sections(data, schema)
+    if errors:
+        raise ConfigError("\n".join(errors))
+    return out
+
+
+def check_sections(data: dict, schema: dict) -> tuple[dict, list[str]]:
+    """(the sections with defaults filled, the list of problems): validate_sections without raising,
+    for callers that check more (e.g. the material) before reporting every problem at once."""
+    errors = []
     for section in data:
         if section not in schema:
-            raise ConfigError(f"unknown section [{section}] (known: {', '.join(schema)})")
-        if not isinstance(data[section], dict):
-            raise ConfigError(f"[{section}] must be a table")
+            errors.append(f"unknown section [{section}]{_did_you_mean(section, schema)} (known: {', '.join(schema)})")
+        elif not isinstance(data[section], dict):
+            errors.append(f"[{section}] must be a table")
     out = {}
     for section, keys in schema.items():
         given = data.get(section, {})
+        if not isinstance(given, dict):
+            continue
         for key in given:
             if key not in keys:
-                raise ConfigError(f"unknown key {section}.{key} (known: {', '.join(keys)})")
+                errors.append(f"unknown key {section}.{key}{_did_you_mean(key, keys)} (known: {', '.join(keys)})")
         sec = {}
         for key, (default, check) in keys.items():
             name = f"{section}.{key}"
-            if key in given:
-                sec[key] = check(name, given[key]) if check else given[key]
-            elif default is REQUIRED:
-                raise ConfigError(f"missing required key {name}")
-            else:
-                sec[key] = copy.deepcopy(default)
+            try:
+                if key in given:
+                    sec[key] = check(name, given[key]) if check else given[key]
+                elif default is REQUIRED:
+                    raise ConfigError(f"missing required key {name}")
+                else:
+                    sec[key] = copy.deepcopy(default)
+            except ConfigError as exc:
+                errors.append(str(exc))
         out[section] = sec
-    return out
+    return out, errors
+
+
+def _did_you_mean(word, known) -> str:
+    import difflib
+
+    close = difflib.get_close_matches(word, list(known), n=1)
+    return f": did you mean {close[0]!r}?" if close else ""

@@ -17,13 +17,55 @@ def configure_logging():
         wp.config.log_level = wp.LOG_WARNING
 
 
+def _cuda_driver_loadable() -> bool:
+    """Whether the NVIDIA driver library loads (Warp's own probe, done first in Python)."""
+    import ctypes
+    import sys
+
+    if not sys.platform.startswith("linux"):
+        return True  # only the Linux probe is mirrored here; elsewhere Warp speaks for itself
+    for name in ("libcuda.so", "libcuda.so.1"):
+        try:
+            ctypes.CDLL(name)
+            return True
+        except OSError:
+            pass
+    return False
+
+
 def init():
-    """Initialise Warp once, quietly."""
+    """Initialise Warp once, quietly.
+
+    On a machine without the NVIDIA driver Warp's native init prints "Warp CUDA warning:
+    Could not find or load the NVIDIA CUDA driver" on every start, also for --device cpu;
+    that says nothing a CPU run needs, so there (and only there) its stderr is held back.
+    """
     global _initialised
     if not _initialised:
         configure_logging()
-        wp.init()
+        if _cuda_driver_loadable():
+            wp.init()
+        else:
+            _quiet_native_stderr(wp.init)
         _initialised = True
+
+
+def _quiet_native_stderr(fn):
+    """fn() with file descriptor 2 pointed at /dev/null (native code writes there, not to sys.stderr)."""
+    import os
+    import sys
+
+    sys.stderr.flush()
+    saved = os.dup(2)
+    try:
+        with open(os.devnull, "w") as null:
+            os.dup2(null.fileno(), 2)
+            try:
+                return fn()
+            finally:
+                os.dup2(saved, 2)
+    finally:
+        os.close(saved)
 
 
 def scalar_type(precision: str):

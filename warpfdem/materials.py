@@ -56,15 +56,19 @@ class Material:
     softening: str = "energy"
 
     def __post_init__(self):
+        errors = []
+
         def need(name, ok, what):
-            if not ok:
-                raise ConfigError(f"material.{name} = {getattr(self, name)!r}: {what}")
+            if not ok and not any(e.startswith(f"material.{name} ") for e in errors):
+                errors.append(f"material.{name} = {getattr(self, name)!r}: {what}")
 
         for f in fields(self):
             if f.name != "softening":
                 val = getattr(self, f.name)
-                need(f.name, isinstance(val, (int, float)) and not isinstance(val, bool) and math.isfinite(val),
-                     "must be a finite number")
+                if not (isinstance(val, (int, float)) and not isinstance(val, bool) and math.isfinite(val)):
+                    need(f.name, False, "must be a finite number")
+        if errors:  # the range checks below need numbers
+            raise ConfigError("\n".join(errors))
         need("density", self.density > 0, "must be > 0 [kg/m^3]")
         need("youngs_modulus", self.youngs_modulus > 0, "must be > 0 [Pa]")
         need("poisson_ratio", -1.0 < self.poisson_ratio < 0.5, "must satisfy -1 < nu < 0.5")
@@ -78,6 +82,8 @@ class Material:
             need(name, getattr(self, name) >= 0, "must be >= 0 [Pa] (0 picks the default)")
         need("damping", 0 <= self.damping <= 1, "must be in [0, 1]")
         need("softening", self.softening in SOFTENING_CONVENTIONS, f"must be one of {SOFTENING_CONVENTIONS}")
+        if errors:  # every problem at once, one line each
+            raise ConfigError("\n".join(errors))
 
     # --- derived constants -------------------------------------------------------------
     def lame(self, plane: str = "strain") -> tuple[float, float]:

@@ -70,7 +70,7 @@ def fixed_interval(cfgs):
     from warpfdem import lab
 
     probe = lab.LabRun(cfgs)  # builds the model and its solver only (not timed)
-    return min(tr.coarse for tr in probe.tracks)
+    return probe.coarse_interval
 
 
 def main():

@@ -1,8 +1,9 @@
 """The laboratory-test layer: typed configs, specimens, the one run loop, measurements, results.
 
-    cfg = lab.load_config("examples/ucs.toml", ["mesh.seed=3"])
-    result = lab.run_lab(cfg, out_dir="runs/ucs")          # -> LabResult
-    results = lab.LabRun([cfg_a, cfg_b]).run()             # a batch: K specimens in one model
+    result = lab.run_lab("examples/ucs.toml", {"mesh.seed": 3}, out_dir="runs/ucs")   # -> LabResult
+    df = lab.read_history("runs/ucs")                      # pandas, units in df.attrs["units"]
+    cfg = lab.load_config("examples/ucs.toml", ["mesh.seed=3"])                     # a typed LabConfig
+    results = lab.run_batch([cfg_a, cfg_b])                # a batch: K specimens in one model
 """
 from __future__ import annotations
 
@@ -41,6 +42,30 @@ def run_lab(config, overrides=(), out_dir: str | None = None, device=None, resum
     return LabRun([cfg], device=device, out_dirs=[out_dir or cfg.output.dir], resume=resume, interval=interval).run()[0]
 
 
+def read_history(run_dir, table: str = "history"):
+    """A run directory's history (table="history") or crack events ("crack_events") as a pandas
+    DataFrame; its columns' units (units.json) are in `df.attrs["units"]`, the sign convention in
+    `df.attrs["sign_convention"]`."""
+    import json
+    import os
+
+    import pandas as pd
+
+    from . import files
+
+    name = {"history": files.HISTORY_FILE, "crack_events": files.EVENTS_FILE}.get(table)
+    if name is None:
+        raise ValueError(f"table {table!r}: 'history' or 'crack_events'")
+    df = pd.read_csv(os.path.join(run_dir, name))
+    units_path = os.path.join(run_dir, files.UNITS_FILE)
+    if os.path.isfile(units_path):
+        with open(units_path) as f:
+            units = json.load(f)
+        df.attrs["units"] = units.get(name, {})
+        df.attrs["sign_convention"] = units.get("sign_convention", "")
+    return df
+
+
 def build_specimen(config, device=None) -> Specimen:
     """The Specimen of one config (a dict of tables or a LabConfig) in a finalized model of its own
     (`.model`); what tests and studies step by hand."""
@@ -58,4 +83,4 @@ def run_batch(configs, device=None, interval: int | None = None, gap: float | No
 
 
 __all__ = ["LabConfig", "LabResult", "LabRun", "BatchError", "Specimen", "load_config", "validate_config",
-           "run_lab", "run_batch", "build_specimen"]
+           "run_lab", "run_batch", "build_specimen", "read_history"]

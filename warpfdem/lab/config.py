@@ -14,7 +14,7 @@ import math
 import os
 from dataclasses import dataclass, field, fields
 
-from ..config import REQUIRED, bool_check, choice, integer, number, read_toml, apply_overrides, string, validate_sections
+from ..config import REQUIRED, apply_overrides, bool_check, check_sections, choice, integer, number, read_toml, string
 from ..errors import ConfigError
 from ..materials import Material
 
@@ -167,16 +167,23 @@ def validate(data: dict | LabConfig) -> LabConfig:
     """A LabConfig from raw TOML tables (defaults filled, every value checked)."""
     if isinstance(data, LabConfig):
         return data
-    out = validate_sections(data, SCHEMA)
-    try:
-        material = Material(**out["material"])
-    except TypeError as exc:
-        raise ConfigError(f"[material]: {exc}") from None
-    t = out["test"]
-    if t["kind"] == "biaxial" and t["confining_pressure"] <= 0:
-        raise ConfigError("test.confining_pressure must be > 0 [Pa] for a biaxial test")
-    if out["mesh"]["file"] and not os.path.isfile(out["mesh"]["file"]):
-        raise ConfigError(f"mesh.file = {out['mesh']['file']!r}: file not found")
+    out, errors = check_sections(data, SCHEMA)
+    material = None
+    if "material" in out:
+        try:
+            material = Material(**out["material"])
+        except ConfigError as exc:
+            errors += str(exc).splitlines()
+        except TypeError as exc:
+            errors.append(f"[material]: {exc}")
+    t = out.get("test", {})
+    if t.get("kind") == "biaxial" and isinstance(t.get("confining_pressure"), float) and t["confining_pressure"] <= 0:
+        errors.append("test.confining_pressure must be > 0 [Pa] for a biaxial test")
+    mesh_file = out.get("mesh", {}).get("file")
+    if isinstance(mesh_file, str) and mesh_file and not os.path.isfile(mesh_file):
+        errors.append(f"mesh.file = {mesh_file!r}: file not found")
+    if errors:  # every problem at once, one line each
+        raise ConfigError("\n".join(errors))
     if not out["output"]["dir"]:
         out["output"]["dir"] = os.path.join("runs", t["kind"])
     return LabConfig(test=TestSpec(**t), mesh=MeshSpec(**out["mesh"]), material=material,
@@ -191,13 +198,14 @@ def units(cls) -> dict:
 def estimated_peak_strain(cfg: LabConfig) -> float:
     """A rough axial strain at the peak from the strengths [-] (sizes the history and the speed).
 
-    UCS/biaxial: (4 c + sigma_3) / E x 1.5; BD: f_t / E x 3 (the platen gap closes more
-    than the centre strains).
+    UCS/biaxial: (4 c + sigma_3) / E x 1.2 (the joints' compliance); BD: f_t / E x 7.5 (the
+    platen gap closes far more than the centre strains). Fitted to the examples (UCS peak
+    strain 3.7e-3, estimate 4.1e-3; BD 1.7e-3, estimate 1.7e-3).
     """
     mat, t = cfg.material, cfg.test
     if t.kind == "bd":
-        return mat.tensile_strength / mat.youngs_modulus * 3.0
-    return (4.0 * mat.cohesion + t.confining_pressure) / mat.youngs_modulus * 1.5
+        return mat.tensile_strength / mat.youngs_modulus * 7.5
+    return (4.0 * mat.cohesion + t.confining_pressure) / mat.youngs_modulus * 1.2
 
 
 def loaded_height(cfg: LabConfig) -> float:

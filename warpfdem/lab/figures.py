@@ -25,6 +25,14 @@ def _figure(width_in=10.0, height_in=4.2):
     return fig
 
 
+def _peak_label(ax, xs, x, y, text):
+    """The peak's label, on the side of the point that has room (never past the axes' edge)."""
+    right = x > 0.5 * (np.nanmin(xs) + np.nanmax(xs))
+    ax.annotate(text, (x, y), textcoords="offset points", xytext=(-8 if right else 8, 4), fontsize=9, color="C3",
+                ha="right" if right else "left", va="bottom")
+    ax.set_ylim(top=1.1 * y)
+
+
 def lab_curves(rows: list[dict], events: list[dict], kind: str, path_stem: str, diameter: float | None = None) -> list[str]:
     """Write <path_stem>.png (300 dpi) and .svg: the test's curve and its crack events; returns the paths."""
     if not rows:
@@ -38,8 +46,7 @@ def lab_curves(rows: list[dict], events: list[dict], kind: str, path_stem: str, 
         ax.plot(x, P, color="k", lw=1.6)
         k = int(np.argmax(P))
         ax.plot(x[k], P[k], marker="o", color="C3", ls="none")
-        ax.annotate(f"peak {P[k]:.3g} kN/m", (x[k], P[k]), textcoords="offset points", xytext=(6, 4), fontsize=9,
-                    color="C3")
+        _peak_label(ax, x, x[k], P[k], f"peak {P[k]:.3g} kN/m")
         ax.set_xlabel("platen displacement [mm]")
         ax.set_ylabel("load per unit thickness P [kN/m]")
         D = diameter or 1.0
@@ -58,8 +65,7 @@ def lab_curves(rows: list[dict], events: list[dict], kind: str, path_stem: str, 
             ax.plot(col["volumetric_strain"] * 1e3, s, color="C2", lw=1.4, ls="-.", label="volumetric \u03b5$_v$")
         k = int(np.argmax(s))
         ax.plot(ea[k], s[k], marker="o", color="C3", ls="none")
-        ax.annotate(f"peak {s[k]:.3g} MPa", (ea[k], s[k]), textcoords="offset points", xytext=(6, 4), fontsize=9,
-                    color="C3")
+        _peak_label(ax, np.concatenate([ea, col.get("lateral_strain", ea) * 1e3]), ea[k], s[k], f"peak {s[k]:.3g} MPa")
         ax.axvline(0, color="0.6", lw=0.8)
         ax.set_xlabel("strain [10$^{-3}$] (compression positive)")
         ax.set_ylabel("axial stress \u03c3$_a$ [MPa]")

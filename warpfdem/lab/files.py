@@ -9,8 +9,8 @@ import numpy as np
 from ..errors import ConfigError
 from ..io import write_history_csv
 from .config import LabConfig
-from .measure import EVENT_COLUMNS
-from .result import write_json
+from .measure import EVENT_COLUMNS, HISTORY_UNITS
+from .result import SIGN_CONVENTION, write_json
 
 CHECKPOINT_FILE = "checkpoint.npz"  # every output.checkpoint_every history rows
 CONFIG_FILE = "config.json"  # the validated config, saved at the start (what --resume DIR runs)
@@ -18,6 +18,8 @@ SUMMARY_FILE = "summary.json"
 HISTORY_FILE = "history.csv"
 EVENTS_FILE = "crack_events.csv"
 RUN_FILE = "run.h5"
+LOG_FILE = "run.log"
+UNITS_FILE = "units.json"  # the units of history.csv's and crack_events.csv's columns
 EVENTS_GROUP = "crack_events"  # in run.h5
 
 
@@ -50,9 +52,13 @@ def event_columns(events: list[dict]) -> dict:
 
 
 def write_tables(out_dir, rows: list[dict], events: list[dict]):
-    """history.csv and crack_events.csv of one specimen."""
+    """history.csv and crack_events.csv of one specimen, and units.json: their columns' units and signs."""
     write_history_csv(os.path.join(out_dir, HISTORY_FILE), rows)
     write_history_csv(os.path.join(out_dir, EVENTS_FILE), events, columns=list(EVENT_COLUMNS))
+    cols = list(rows[0]) if rows else []
+    write_json(os.path.join(out_dir, UNITS_FILE), {
+        HISTORY_FILE: {c: HISTORY_UNITS.get(c, "") for c in cols}, EVENTS_FILE: dict(EVENT_COLUMNS),
+        "sign_convention": SIGN_CONVENTION})
 
 
 def finished_status(out_dir) -> str | None:
@@ -73,7 +79,7 @@ def finished_status(out_dir) -> str | None:
 #: what makes a directory a run directory
 RUN_MARKERS = (SUMMARY_FILE, RUN_FILE, CHECKPOINT_FILE, CONFIG_FILE)
 #: what a run writes into its directory (removed by claim_run_dir(overwrite=True))
-RUN_OUTPUTS = RUN_MARKERS + (HISTORY_FILE, EVENTS_FILE, "run.xdmf", "run.h5.lock", "stress_strain.png",
+RUN_OUTPUTS = RUN_MARKERS + (HISTORY_FILE, EVENTS_FILE, LOG_FILE, UNITS_FILE, "run.xdmf", "run.h5.lock", "stress_strain.png",
                              "stress_strain.svg", "fracture.png")
 
 

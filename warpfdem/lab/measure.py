@@ -37,6 +37,16 @@ MAX_KINETIC_RATIO = 0.01
 
 FRACTURE_MODES = {1: "mode1", 2: "mode2", 3: "mixed"}
 
+#: the unit of every history column (counts and strains have none)
+HISTORY_UNITS = {
+    "step": "", "time": "s", "platen_force": "N/m", "force_top": "N/m", "force_bottom": "N/m",
+    "platen_displacement": "m", "axial_strain": "", "axial_stress": "Pa", "tensile_stress": "Pa",
+    "lateral_strain": "", "volumetric_strain": "", "kinetic_specimen": "J/m", "broken": "", "mode1": "",
+    "mode2": "", "mixed": "", "softening": "", "kinetic": "J/m", "elastic": "J/m", "joint_elastic": "J/m",
+    "fracture": "J/m", "damping": "J/m", "friction": "J/m", "contact_elastic": "J/m", "external_work": "J/m",
+    "balance_error": "",
+}
+
 #: the columns of the crack-event table, with units
 EVENT_COLUMNS = {
     "joint": "", "step": "", "time": "s", "axial_strain": "", "axial_stress": "Pa", "x": "m", "y": "m",

@@ -21,9 +21,9 @@ others; the run ends when every specimen has stopped.
 """
 from __future__ import annotations
 
+import logging
 import math
 import os
-import sys
 import time
 
 import numpy as np
@@ -34,7 +34,8 @@ from ..io import RunWriter
 from ..solver import Solver
 from . import files, measure
 from .config import LabConfig, estimated_peak_strain, validate
-from .result import LabResult
+from .console import Console
+from .result import SIGN_CONVENTION, LabResult
 from .specimen import Specimen, build_model
 
 #: history rows reach run.h5 in batches at least this often [s] (and before every checkpoint)
@@ -95,6 +96,7 @@ class _Track:
         self.rows: list[dict] = []
         self.events: list[dict] = []
         self.peak = 0.0
+        self.peak_row = 0  # index of the peak's row
         self.status: str | None = None  # set when the specimen's test ends
         self.final_js = None  # its joint states then
         self.final_step = self.final_time = None
@@ -102,11 +104,11 @@ class _Track:
 
     # -- checkpoint
     def state_dict(self) -> dict:
-        return dict(rows=self.rows, events=self.events, interval=self.interval, peak=self.peak)
+        return dict(rows=self.rows, events=self.events, interval=self.interval, peak=self.peak, peak_row=self.peak_row)
 
     def load_state_dict(self, d: dict, joint_state):
         self.rows, self.events = list(d["rows"]), list(d["events"])
-        self.interval, self.peak = int(d["interval"]), float(d["peak"])
+        self.interval, self.peak, self.peak_row = int(d["interval"]), float(d["peak"]), int(d["peak_row"])
         self.prev_js = np.asarray(joint_state).copy()
 
     # -- one row
@@ -121,7 +123,8 @@ class _Track:
                                           row["time"], row)
         self.prev_js = js.copy()
         self.rows.append(row)
-        self.peak = max(self.peak, row["axial_stress"])
+        if row["axial_stress"] > self.peak:
+            self.peak, self.peak_row = row["axial_stress"], len(self.rows) - 1
         loading = row["time"] > spec.load_start + spec.ramp
         if loading and self.peak > 0 and row["broken"] > 0 and row["axial_stress"] < t.stop_after_peak * self.peak:
             return "complete"
@@ -150,6 +153,11 @@ class _Track:
         change = abs(r["axial_stress"] - prev["axial_stress"])
         factor = 2.0 if change <= 0 else min(2.0, max(1.0 / 16.0, target / change))
         return int(min(cap, max(self.finest, round(self.interval * factor))))
+
+    @property
+    def past_peak(self) -> bool:
+        """The latest row lies after the peak, with joints broken (the post-peak branch)."""
+        return self.peak_row < len(self.rows) - 1 and self.rows[-1]["broken"] > 0
 
     def end(self, status, step, time_, js):
         self.status, self.final_step, self.final_time = status, step, time_
@@ -226,6 +234,12 @@ class LabRun:
         self.writer = None
         self.resumed_at = []
 
+    @property
+    def coarse_interval(self) -> int:
+        """[steps] the smallest of the specimens' coarse history intervals (about output.history_points
+        rows to the estimated peak): a fixed interval a batch and its single-run checks can share."""
+        return min(tr.coarse for tr in self.tracks)
+
     # ------------------------------------------------------------------ the loop
     def run(self) -> list[LabResult]:
         """Run every specimen's test to its end; one LabResult per configuration."""
@@ -238,9 +252,11 @@ class LabRun:
                 os.makedirs(d, exist_ok=True)
         try:
             return self._run(single)
-        except BaseException:
+        except BaseException as exc:
             if self.writer is not None:  # a file every HDF5 reader opens, labelled incomplete
                 self.writer.close(complete=False)
+            if getattr(self, "console", None) is not None:
+                self.console.end(f"run ended by {type(exc).__name__}: {exc}")
             raise
 
     def _run(self, single) -> list[LabResult]:
@@ -254,9 +270,6 @@ class LabRun:
                        callback=lambda st: self._on_interval(st, single, apart))
         except BlowUpError as err:
             failure = f"stopped: {err}"
-        finally:
-            if single and self.configs[0].output.progress:
-                sys.stderr.write("\n")
         js_end = state.joint_state.numpy()[: self.model.n_joints]
         limit = self.configs[0].solver.max_steps
         for tr in self.tracks:
@@ -267,6 +280,11 @@ class LabRun:
         results = [self._result(i, tr, balance) for i, tr in enumerate(self.tracks)]
         if single:
             self._close_files(results[0])
+            r = results[0]
+            self.console.end(f"{r.test}: {r.status}; peak {r.peak_stress / 1e6:.3f} MPa"
+                             + (f", bts {r.bts / 1e6:.3f} MPa" if r.bts is not None else "")
+                             + f"; {r.steps} steps, {r.history_rows} history rows ({r.post_peak_rows} after the "
+                             f"peak), {r.wall_seconds:.1f} s", r.warnings)
         elif self.out_dirs:
             for d, r, tr in zip(self.out_dirs, results, self.tracks):
                 files.write_json(os.path.join(d, files.SUMMARY_FILE), r.to_json())
@@ -303,8 +321,7 @@ class LabRun:
         self.writer.append_history(row)
         if self._snaps.due(st.step, row["broken"]):
             self._snapshot(st)
-        if out.progress:
-            self._progress(st, tr, row)
+        self.console.row(st.step, st.time, row, tr.peak, post_peak=tr.past_peak)
         if tr.status is not None:
             return False
         if out.checkpoint_every and len(tr.rows) % out.checkpoint_every == 0:
@@ -314,25 +331,6 @@ class LabRun:
                 n_snapshots=self.writer.n_snapshots, step=st.step, wall_seconds=time.perf_counter() - self.t0,
                 resumed_at_steps=self.resumed_at, config=self.configs[0].result_keys()))
         return tr.interval
-
-    def _progress(self, st, tr, row):
-        tty = sys.stderr.isatty()
-        if not tty and len(tr.rows) % max(1, self.configs[0].output.history_points // 20):
-            return
-        kind = tr.spec.kind
-        shown = row["tensile_stress"] if kind == "bd" else row["axial_stress"]
-        el = time.perf_counter() - self.t0
-        k = int(np.argmax([r["axial_stress"] for r in tr.rows]))
-        if row["axial_stress"] < 0.98 * tr.peak and k < len(tr.rows) - 1:
-            tail = f"post-peak {row['axial_stress'] / tr.peak:6.1%} of the peak (stops at " \
-                   f"{tr.spec.config.test.stop_after_peak:.0%})"
-        else:
-            frac = min(0.99, st.step / max(tr.steps_est, 1.0))
-            tail = f"~{frac:4.0%} of the way to the estimated peak, {el:5.0f} s"
-        line = (f"{kind}: step {st.step:>9d}  t {st.time:.3e} s  stress {shown / 1e6:8.3f} MPa  broken "
-                f"{row['broken']:>6d}  {tail}")
-        sys.stderr.write(("\r" + line + " ") if tty else (line + "\n"))
-        sys.stderr.flush()
 
     # ------------------------------------------------------------------ batch helpers
     def _separation_check(self):
@@ -391,6 +389,16 @@ class LabRun:
             files.save_config(out_dir, cfg)
             if os.path.exists(self._ckpt_path):  # an earlier run's: it does not belong to this run.h5
                 os.unlink(self._ckpt_path)
+        spec = self.specimens[0]
+        self.console = Console(os.path.join(out_dir, files.LOG_FILE), cfg.output.progress, cfg.kind,
+                               estimated_peak_strain(cfg), cfg.test.stop_after_peak)
+        self.console.start(
+            f"{cfg.kind} in {out_dir}{' (resumed at step ' + str(self.state.step) + ')' if self.resume else ''}: "
+            f"{self.model.n_triangles} triangles, {self.model.n_joints} joints on {self.model.device} "
+            f"({self.model.precision}); dt {self.solver.dt:.3e} s; platens at {spec.velocity:.3g} m/s; "
+            f"about {tr.steps_est:.3g} steps to the estimated peak")
+        for w in spec.sanity_warnings():
+            self.console.say(f"warning: {w}", logging.WARNING)
         # until the run ends, summary.json says it is incomplete (a killed run leaves it so)
         files.write_json(os.path.join(out_dir, files.SUMMARY_FILE),
                          dict(self._result(0, tr, float("nan"), partial=True).to_json(), status="incomplete"))
@@ -412,7 +420,9 @@ class LabRun:
     def _summary_base(self) -> dict:
         cfg = self.configs[0]
         return dict(test=cfg.kind, triangles=self.model.n_triangles, joints=self.model.n_joints,
-                    device=str(self.model.device), precision=self.model.precision, config=cfg.to_dict())
+                    device=str(self.model.device), precision=self.model.precision, config=cfg.to_dict(),
+                    history_units=measure.HISTORY_UNITS, crack_event_units=measure.EVENT_COLUMNS,
+                    sign_convention=SIGN_CONVENTION)
 
     def _snapshot(self, st):
         self.writer.write_state(st, self.solver)
@@ -445,6 +455,7 @@ class LabRun:
                       joints=self.model.n_joints if self.K == 1 else len(spec.joints),
                       device=str(self.model.device), precision=self.model.precision, config=cfg.to_dict(),
                       resumed_at_steps=list(self.resumed_at))
+        r.warnings.extend(spec.sanity_warnings())
         if partial:
             return r
         measure_rows(r, tr.rows, spec, cfg.solver.plane)

@@ -24,6 +24,10 @@ from .config import LabConfig, platen_velocity
 
 #: the largest specimen a lab driver builds [triangles]
 MAX_TRIANGLES = 2_000_000
+#: a specimen outside this extent [m] gets a units warning (a mesh file in mm, test.width = 1e-6)
+MIN_EXTENT, MAX_EXTENT = 1e-3, 10.0
+#: fewer elements than this across the specimen get a resolution warning
+MIN_ELEMENTS_ACROSS = 10
 #: the lateral gauge: side nodes within this fraction of H of mid-height
 GAUGE_HALF_BAND = 0.1
 
@@ -128,6 +132,23 @@ class Specimen:
         """[s] a P-wave's transit of the loaded height."""
         mat = self.config.material
         return self.height / math.sqrt(mat.p_wave_modulus(self.config.solver.plane) / mat.density)
+
+    def sanity_warnings(self) -> list[str]:
+        """What about this specimen's geometry makes its result doubtful (units, resolution), one line each."""
+        cfg, out = self.config, []
+        P = self.mesh.points
+        extent = float(max(np.ptp(P[:, 0]), np.ptp(P[:, 1]))) if len(P) else 0.0
+        where = "mesh.file" if cfg.mesh.file else ("test.diameter" if self.kind == "bd" else "test.width/height")
+        if not (MIN_EXTENT <= extent <= MAX_EXTENT):
+            out.append(f"{where}: the specimen spans {extent:.3g} m; laboratory specimens span "
+                       f"{MIN_EXTENT * 1e3:g} mm to {MAX_EXTENT:g} m (coordinates are read in metres: a file in mm?)")
+        size = float(min(np.ptp(P[:, 0]), np.ptp(P[:, 1]))) if len(P) else 0.0
+        across = size / cfg.mesh.element_size
+        if across < MIN_ELEMENTS_ACROSS:
+            out.append(f"mesh.element_size = {cfg.mesh.element_size:g} m: only {across:.1f} elements across the "
+                       f"specimen ({len(self.mesh.triangles)} triangles); strengths are mesh-dependent below "
+                       f"about {MIN_ELEMENTS_ACROSS} (studies/speed_error)")
+        return out
 
     def add_to(self, b: ModelBuilder) -> "Specimen":
         """Add the specimen, its two rigid platens, load programmes and confinement to b."""
