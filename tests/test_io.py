@@ -1,5 +1,7 @@
-"""run.h5 / XDMF / history.csv: round trips, the XDMF read back by meshio and VTK, and a
-writer killed with SIGKILL mid-run leaving every flushed snapshot readable."""
+"""run.h5 / XDMF / history.csv: round trips, the XDMF read back by meshio and VTK, a writer
+killed with SIGKILL (between appends: plain h5py opens the file; mid-append: recover() makes
+it whole), checksums catching flipped bytes, and a full disk giving a one-line RunFileError."""
+import json
 import os
 import signal
 import subprocess
@@ -13,8 +15,8 @@ import numpy as np
 import pytest
 
 from warpfdem import Material, ModelBuilder, Solver, mesh
-from warpfdem.io import (RunWriter, read_history_csv, read_run, recover, status_flags, von_mises, write_history_csv,
-                         write_xdmf, writer_alive)
+from warpfdem.io import (RunFileError, RunWriter, read_history_csv, read_run, recover, status_flags, von_mises,
+                         write_history_csv, write_xdmf, writer_alive)
 
 
 def small_model(precision="float32"):
@@ -49,7 +51,9 @@ def test_round_trip_real_model(tmp_path):
             written.append(dict(u=state.u.numpy().copy(), stress=stress, damage=state.damage.numpy().max(1),
                                 js=state.joint_state.numpy(), mr=state.mode_ratio.numpy(), step=state.step,
                                 time=state.time))
-        assert w.swmr
+        assert status_flags(path) == 0  # closed between appends: plain readers open a live run
+        with h5py.File(path, "r") as f:
+            assert f["snapshots/step"].shape == (4,) and f["history/step"].shape == (4,)
     run = read_run(path)
     assert run.complete and not run.swmr
     assert run.attrs["case"] == "unit" and run.attrs["material"] == {"E": 30e9, "nu": 0.25}
@@ -156,9 +160,12 @@ def test_batched_history_rows_reach_the_file_at_flush_and_close(tmp_path):
     w = RunWriter(tmp_path / "run.h5", m, xdmf=False, flush_seconds=3600.0)
     for k in range(5):
         w.append_history(dict(step=k, stress=0.5 * k))
-    assert w.n_history == 5 and len(w.f["history"]["step"]) == 0  # nothing written yet
+    assert w.n_history == 5
+    with h5py.File(tmp_path / "run.h5", "r") as f:  # the live run is a closed file: plain h5py reads it
+        assert "step" not in f["history"]  # nothing written yet
     w.flush_history()
-    assert len(w.f["history"]["step"]) == 5
+    with h5py.File(tmp_path / "run.h5", "r") as f:
+        assert len(f["history"]["step"]) == 5
     for k in range(5, 8):
         w.append_history(dict(step=k, stress=0.5 * k))
     w.close()
@@ -209,9 +216,8 @@ def _kill_writer(tmp_path, ready_after, with_history, delay):
         time.sleep(delay)
         if with_history:
             assert writer_alive(path) is True
-            live = read_run(path)  # a concurrent reader of a live SWMR run: no recovery, SWMR read
-            assert live.swmr and live.n_snapshots >= ready_after
-            assert status_flags(path) != 0
+            live = read_run(path)  # a concurrent reader of a live run (mid-append: SWMR read; else plain)
+            assert live.n_snapshots >= ready_after and not live.complete
     finally:
         p.send_signal(signal.SIGKILL)
         p.wait()
@@ -264,8 +270,12 @@ def test_recover_refuses_live_writer(tmp_path):
     w.append_history(dict(a=1.0))
     w.write_snapshot(0, 0.0, np.zeros((9, 2)), np.zeros((3, 3)), np.zeros((1, 3)), np.zeros(1), np.zeros(1))
     assert writer_alive(path) is True
-    with pytest.raises(OSError, match="still be running"):
-        recover(path)
+    assert recover(path) is False  # closed cleanly between appends: no mark to clear
+    with h5py.File(path, "r+", libver="latest", locking=False) as f:  # the writer's file as inside an append
+        f.swmr_mode = True
+        assert status_flags(path) != 0
+        with pytest.raises(OSError, match="still be running"):
+            recover(path)
     with pytest.raises(OSError, match="another process"):
         RunWriter(path, m)
     w.close(attrs=dict(summary={"peak": 1.5}))
@@ -289,3 +299,263 @@ def test_no_joints_and_frame_indexing(tmp_path):
     with meshio.xdmf.TimeSeriesReader(str(tmp_path / "run.xdmf")) as r:
         r.read_points_cells()
         assert r.num_steps == 2 and r.read_data(1)[2]["max_damage"][0].tolist() == [0.0]
+
+
+# ------------------------------------------------------- a killed writer, plain readers
+PAUSED_WRITER = textwrap.dedent("""
+    import sys, time
+    import h5py
+    import numpy as np
+    from warpfdem.io import RunWriter
+    path, n, where = sys.argv[1], int(sys.argv[2]), sys.argv[3]
+    tri = np.arange(3 * 50).reshape(-1, 3)
+    X = np.random.default_rng(0).random((len(tri) * 3, 2))
+    je = np.stack([np.arange(49), np.zeros(49, int), np.arange(1, 50), np.ones(49, int)], 1)
+    jn = np.stack([3 * je[:, 0], 3 * je[:, 0] + 1, 3 * je[:, 2] + 1, 3 * je[:, 2] + 2], 1)
+    w = RunWriter(path, dict(points=X, triangles=tri, joint_nodes=jn, joint_edges=je), dict(case="killed"),
+                  flush_seconds=1e9)
+    if where == "mid":  # block inside snapshot n's append, its data written, before its commit marker
+        setitem = h5py.Dataset.__setitem__
+        def blocking(self, key, value):
+            if self.name == "/snapshots/step" and w.n_snapshots == n:
+                print("paused", flush=True)
+                time.sleep(600)
+            return setitem(self, key, value)
+        h5py.Dataset.__setitem__ = blocking
+    for i in range(n + 1):
+        for j in range(3):
+            w.append_history(dict(step=3 * i + j, value=0.5 * (3 * i + j)))
+        w.flush_history()
+        if i == n and where == "between":
+            print("paused", flush=True)
+            time.sleep(600)
+        w.write_snapshot(i, 1e-6 * i, np.full((len(X), 2), i, np.float32), np.full((len(tri), 3), 1e6 * i),
+                         np.full((49, 3), 0.5), np.zeros(49), np.zeros(49))
+""")
+
+
+def _kill_paused_writer(tmp_path, n, where):
+    path = tmp_path / "run.h5"
+    script = tmp_path / "paused_writer.py"
+    script.write_text(PAUSED_WRITER)
+    p = subprocess.Popen([sys.executable, str(script), str(path), str(n), where], stdout=subprocess.PIPE, text=True)
+    try:
+        assert p.stdout.readline().strip() == "paused", "writer did not get to its pause"
+        assert writer_alive(path) is True
+    finally:
+        p.send_signal(signal.SIGKILL)
+        p.wait()
+    assert writer_alive(path) is False
+    return path
+
+
+def _check_every_row(f, n):
+    """The plain-h5py view of a run killed after n snapshots and n + 1 history batches of 3 rows."""
+    assert f.attrs["case"] == "killed" and f.attrs["complete"] == 0
+    np.testing.assert_array_equal(f["history/_row"][()], np.arange(3 * (n + 1)))
+    np.testing.assert_array_equal(f["history/step"][()], np.arange(3 * (n + 1)))
+    np.testing.assert_array_equal(f["history/value"][()], 0.5 * np.arange(3 * (n + 1)))
+    np.testing.assert_array_equal(f["snapshots/step"][:n], np.arange(n))
+    assert np.all(f["snapshots/displacement"][n - 1] == n - 1)
+
+
+def test_killed_between_appends_opens_with_plain_h5py(tmp_path):
+    """A run killed between appends (where a run spends nearly all its time) is a closed HDF5 file:
+    plain h5py opens it as it is, no recovery, every appended row there."""
+    path = _kill_paused_writer(tmp_path, 4, "between")
+    assert status_flags(path) == 0
+    with h5py.File(path, "r") as f:
+        _check_every_row(f, 4)
+        assert f["snapshots/step"].shape == (4,)
+    run = read_run(path)
+    assert run.n_snapshots == 4 and len(run.history["step"]) == 15 and not run.complete
+
+
+def test_killed_mid_append_is_recovered_and_checksummed(tmp_path):
+    """Killed inside an append (snapshot 3's data written, not its commit marker): the write mark
+    is cleared by recover(), then plain h5py opens it, every earlier row there, and every
+    dataset's checksum holds."""
+    path = _kill_paused_writer(tmp_path, 3, "mid")
+    assert status_flags(path) != 0
+    assert recover(path) is True
+    datasets = []
+    with h5py.File(path, "r") as f:
+        _check_every_row(f, 3)
+        f.visititems(lambda name, obj: datasets.append(obj) if isinstance(obj, h5py.Dataset) else None)
+        assert len(datasets) >= 8 + 3 + 7
+        for d in datasets:
+            assert d.fletcher32, d.name
+            d[()]  # reads through the checksums
+    run = read_run(path)
+    assert run.n_snapshots == 3 and len(run.history["step"]) == 12
+    assert np.all(run.snapshot(-1)["displacement"] == 2)
+
+
+# ------------------------------------------------------------------------ checksums
+def _flip_byte(path, dataset, chunk=0):
+    """Flip one bit in the middle of a dataset's stored data (of its chunk `chunk`)."""
+    with h5py.File(path, "r") as f:
+        d = f[dataset]
+        if d.chunks:
+            info = d.id.get_chunk_info(chunk)
+            at = info.byte_offset + info.size // 2
+        else:  # contiguous (files without checksums)
+            at = d.id.get_offset() + d.id.get_storage_size() // 2
+    with open(path, "r+b") as fh:
+        fh.seek(at)
+        b = fh.read(1)
+        fh.seek(at)
+        fh.write(bytes([b[0] ^ 0x10]))
+
+
+def _small_run(path, n=3):
+    with RunWriter(path, synthetic_mesh(), xdmf=False) as w:
+        for i in range(n):
+            w.append_history(dict(step=i, value=0.25 * i))
+            w.write_snapshot(i, 0.1 * i, np.full((9, 2), float(i)), np.full((3, 3), 1e6), np.full((1, 3), 0.5),
+                             np.zeros(1), np.zeros(1))
+
+
+@pytest.mark.parametrize("dataset", ["history/value", "mesh/points"])
+def test_flipped_bytes_in_a_dataset_are_detected(tmp_path, dataset):
+    path = tmp_path / "run.h5"
+    _small_run(path)
+    _flip_byte(path, dataset)
+    with pytest.raises(RunFileError, match=f"{path}: dataset /{dataset} is corrupt.*checksum"):
+        read_run(path)
+
+
+def test_flipped_bytes_in_a_snapshot_are_detected_when_read(tmp_path):
+    path = tmp_path / "run.h5"
+    _small_run(path)
+    _flip_byte(path, "snapshots/displacement", chunk=1)  # the chunk of snapshot 1
+    run = read_run(path)  # mesh and history are intact
+    assert np.all(run.snapshot(0)["displacement"] == 0) and np.all(run.snapshot(2)["displacement"] == 2)
+    with pytest.raises(RunFileError, match=f"{path}: dataset /snapshots/displacement is corrupt"):
+        run.snapshot(1)
+    with pytest.raises(RunFileError, match="/snapshots/displacement is corrupt"):
+        run.series("displacement")
+
+
+# ------------------------------------------------------------------------ a full disk
+FULL_DISK_WRITER = textwrap.dedent("""
+    import json, os, sys
+    import numpy as np
+    import warpfdem.h5safe as h5safe
+    from warpfdem.io import RunFileError, RunWriter, write_history_csv, write_xdmf
+    out, how = sys.argv[1], sys.argv[2]
+    if how == "hdf5":  # no reservation: HDF5 itself meets the full disk, and must be let go of
+        reserve = h5safe._reserve
+        h5safe._reserve = lambda path, nbytes, what: reserve(path, 0, what)
+    tri = np.arange(3 * 800).reshape(-1, 3)
+    X = np.random.default_rng(0).random((len(tri) * 3, 2))
+    path = os.path.join(out, "run.h5")
+    w = RunWriter(path, dict(points=X, triangles=tri), dict(case="full"), flush_seconds=1e9, xdmf=how != "hdf5")
+    k, message = 0, None
+    try:
+        for i in range(1000):
+            for _ in range(7):
+                w.append_history(dict(step=k, value=0.5 * k))
+                k += 1
+            w.flush_history()
+            w.write_snapshot(i, 1e-6 * i, np.full((len(X), 2), float(i)), np.full((len(tri), 3), 1e6), np.zeros(0),
+                             np.zeros(0), np.zeros(0))
+    except RunFileError as err:
+        message = str(err)
+    flushed, snapshots = w.n_history - len(w._pending), w.n_snapshots
+    w.close(attrs=dict(summary={"x": 1}), complete=False)  # after the failure: no write, no crash
+    fd = os.open(os.path.join(out, "filler"), os.O_WRONLY | os.O_CREAT)  # whatever room is left
+    try:
+        while True:
+            os.write(fd, bytes(4096))
+    except OSError:
+        os.close(fd)
+    more = []
+    for write in (lambda: write_history_csv(os.path.join(out, "history.csv"), [dict(a=1)] * 5000),
+                  lambda: write_xdmf(path, os.path.join(out, "again.xdmf"))):
+        try:
+            write()
+        except RunFileError as err:
+            more.append(str(err))
+    print(json.dumps(dict(message=message, flushed=flushed, snapshots=snapshots, more=more)))
+""")
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A 1 MiB tmpfs (Linux, as root); skipped where it cannot be mounted."""
+    d = tmp_path / "disk"
+    d.mkdir()
+    if not sys.platform.startswith("linux") or os.geteuid() != 0:
+        pytest.skip("mounting a small tmpfs needs root on Linux")
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(d)], capture_output=True, text=True)
+    if r.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {r.stderr.strip()}")
+    try:
+        yield d
+    finally:
+        subprocess.run(["umount", "-l", str(d)], check=False)
+
+
+@pytest.mark.parametrize("how", ["reserved", "hdf5"])
+def test_full_disk_is_one_line_error_keeping_flushed_rows(small_disk, tmp_path, how):
+    """ENOSPC while run.h5 (and the XDMF, history.csv) is written: a RunFileError with one line naming
+    the file and saying the disk may be full; every row flushed before is readable (plain h5py too),
+    the writer closes, no temporary file is left, and the interpreter exits cleanly. "hdf5": without
+    the space reservation, so the HDF5 library itself meets the full disk."""
+    script = tmp_path / "full_disk_writer.py"
+    script.write_text(FULL_DISK_WRITER)
+    r = subprocess.run([sys.executable, str(script), str(small_disk), how], capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 0, r.stderr[-3000:]
+    for bad in ("Traceback", "Segmentation", "Exception ignored"):
+        assert bad not in r.stderr, r.stderr[-3000:]
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    for msg in [out["message"]] + out["more"]:
+        assert msg and "\n" not in msg and "the disk may be full" in msg, msg
+        assert msg.startswith(str(small_disk)), msg
+    if how == "hdf5":
+        assert out["message"].startswith(str(small_disk / "run.h5"))
+    assert any("history.csv" in m for m in out["more"]) and any("again" in m for m in out["more"]), out["more"]
+    assert out["flushed"] >= 7 and out["snapshots"] >= 1
+    path = small_disk / "run.h5"
+    assert status_flags(path) == 0 and not (small_disk / "run.h5.lock").exists()
+    with h5py.File(path, "r") as f:
+        assert f["history/_row"].shape[0] >= out["flushed"]
+    run = read_run(path)
+    assert len(run.history["step"]) == out["flushed"] and run.n_snapshots == out["snapshots"]
+    np.testing.assert_array_equal(run.history["step"], np.arange(out["flushed"]))
+    assert np.all(run.snapshot(-1)["displacement"] == out["snapshots"] - 1) and not run.complete
+    left = [str(p) for p in small_disk.rglob("*") if p.name.endswith(".tmp")]
+    assert not left and not (small_disk / "history.csv").exists()
+
+
+def test_disk_full_injected_at_the_file_layer(tmp_path, monkeypatch):
+    """Without a small disk to fill (any user): ENOSPC from the space reservation and from os.write."""
+    import errno
+
+    path = tmp_path / "run.h5"
+    w = RunWriter(path, synthetic_mesh(), xdmf=True)
+    w.append_history(dict(step=0, value=0.0))
+    w.write_snapshot(0, 0.0, np.zeros((9, 2)), np.zeros((3, 3)), np.zeros((1, 3)), np.zeros(1), np.zeros(1))
+
+    def no_room(*args):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    with monkeypatch.context() as m:
+        m.setattr(os, "posix_fallocate", no_room)
+        with pytest.raises(RunFileError, match=f"^{path}: history append failed: .*the disk may be full"):
+            w.append_history(dict(step=1, value=1.0))
+    w.close()
+    run = read_run(path)
+    assert len(run.history["step"]) == 1 and run.n_snapshots == 1 and status_flags(path) == 0
+    write_history_csv(tmp_path / "history.csv", run)
+    before = (tmp_path / "history.csv").read_bytes()
+    with monkeypatch.context() as m:
+        m.setattr(os, "write", no_room)
+        with pytest.raises(RunFileError, match="history.csv: .*the disk may be full"):
+            write_history_csv(tmp_path / "history.csv", [dict(a=1)])
+        with pytest.raises(RunFileError, match="run_xdmf/mesh.h5: .*the disk may be full"):
+            write_xdmf(path)
+    assert (tmp_path / "history.csv").read_bytes() == before  # the old file stays whole
+    assert not [p for p in tmp_path.rglob("*.tmp")]

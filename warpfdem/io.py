@@ -17,42 +17,49 @@ run.h5 layout (format "warpfdem-run", version 1)::
                       int8 (0 intact, 1 Mode I, 2 Mode II, 3 mixed), mode_ratio (k, nj);
                       "step" is written last and is the commit marker (fill value -1)
 
-Crash safety. The file is created with libver="latest" and switched to SWMR
-(single-writer/multiple-reader) mode as soon as every dataset exists (both groups are
-created lazily, from the first history row and the first snapshot, because SWMR forbids
-creating objects later; pass `history_columns` to create the history at once). In SWMR
-mode HDF5 writes metadata in an order that keeps the file consistent at every instant,
-and every append ends with a flush, so a SIGKILL leaves a file holding every snapshot
-and history row appended before it. HDF5 then leaves the superblock marked "open for
-writing": plain readers (h5py's default, meshio, ParaView) refuse such a file until the
-mark is cleared (what `h5clear -s` does). `read_run` handles this: it opens a live run
-in SWMR-read mode, and clears the mark of a run whose writer is dead (`recover`). The
-writer holds an exclusive lock on `<run.h5>.lock` for its lifetime, which the kernel
-releases when the process dies: that is how a dead writer is told from a live one.
+Every dataset carries a Fletcher-32 checksum: `read_run` raises RunFileError naming the file
+and the dataset when stored bytes changed, instead of returning wrong numbers. The file is
+written in the HDF5 1.10 format (`h5safe.LIBVER`), which HDF5 1.10 to 2.0 read.
 
-XDMF. ParaView's and meshio's XDMF readers differ in what they accept (meshio reads only
-whole HDF5 datasets, no hyperslabs), and a killed run.h5 is unreadable for them until
-recovered, so the XDMF file refers to small side files in `<stem>_xdmf/`: `mesh.h5`
-and one `sNNNNNN.h5` per snapshot with the fields ParaView shows (node vector
-"displacement" padded to 3 components for Warp By Vector; cell fields stress_xx,
-stress_yy, stress_xy, von_mises [Pa], max_damage, broken_edges, tri_kind). Each side file
-and the XDMF file itself are written to a temporary name and renamed, so the XDMF is
-valid after a kill at any instant.
+Crash safety. The file is not held open for the run: each append (a batch of history
+rows, one snapshot) opens it, writes, flushes and closes it (`h5safe.WriteSession`), so
+between appends it is an ordinary closed HDF5 file that h5py, h5dump, HDFView and
+ParaView open, also after a kill (the cost per append: studies/run_file/README.md).
+Inside an append the file is in SWMR (single-writer/multiple-reader) mode, in which HDF5
+writes metadata in an order that keeps the file consistent at every instant: a SIGKILL
+in the middle of an append leaves the appends before it intact, under an "open for
+writing" mark that `recover` clears (what `h5clear -s` does; `read_run` does it when the
+writer is dead). Dataset creation (the first history row, the first snapshot), close()
+and the reopen of a resumed run are short non-SWMR sessions. The writer holds an
+exclusive lock on `<run.h5>.lock` for its lifetime, which the kernel releases when the
+process dies: that tells a live writer (mid-append: read in SWMR mode, or retried) from a
+dead one (recovered).
+
+A full disk (or any write error) is a RunFileError with a one-line message naming the
+file; what earlier appends wrote stays readable, and no temporary file is left (see
+`warpfdem.h5safe`, which also explains why HDF5 is never let near the full disk). The
+writer is then closed without further writes.
+
+The XDMF view (`<stem>.xdmf` over side files, for ParaView and meshio) is
+`warpfdem.xdmf`; its names are importable from here too.
 """
 from __future__ import annotations
 
 import csv
 import datetime as _dt
-import errno
-import fcntl
+import io as _io
 import json
 import os
-import struct
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import h5py
 import numpy as np
+
+from .h5safe import (FLAG_SWMR_WRITE, LIBVER, RESERVE_MARGIN, RunFileError, WriteSession, _reason, recover,
+                     release_lock, status_flags, take_lock, write_atomic, writer_alive)
+from .xdmf import XdmfSeries, write_xdmf
 
 FORMAT = "warpfdem-run"
 FORMAT_VERSION = 1
@@ -65,9 +72,13 @@ HISTORY_MARKER = "_row"
 
 JOINT_INTACT, JOINT_MODE_I, JOINT_MODE_II, JOINT_MIXED = 0, 1, 2, 3
 
+#: a reader retries this long [s] while a live writer is inside an append (or rewriting a chunk it reads)
+READ_RETRY_SECONDS = 5.0
 
-class RunFileError(OSError):
-    """run.h5 cannot be opened or written as asked (the message says why)."""
+__all__ = ["FORMAT", "FORMAT_VERSION", "SNAPSHOT_FIELDS", "MESH_FIELDS", "HISTORY_MARKER", "JOINT_INTACT",
+           "JOINT_MODE_I", "JOINT_MODE_II", "JOINT_MIXED", "RunFileError", "RunWriter", "Run", "read_run", "recover",
+           "status_flags", "writer_alive", "mesh_arrays", "von_mises", "joint_fields_per_triangle", "cell_fields",
+           "XdmfSeries", "write_xdmf", "write_history_csv", "read_history_csv"]
 
 
 # ------------------------------------------------------------------------------ helpers
@@ -191,145 +202,21 @@ def cell_fields(mesh, snap, plane="strain") -> dict:
                 von_mises=von_mises(s, mesh.get("tri_poisson"), plane), max_damage=dmax, broken_edges=broken)
 
 
-# ----------------------------------------------------------------- superblock status
-_M32 = 0xFFFFFFFF
-_SUPER_SIGNATURE = b"\x89HDF\r\n\x1a\n"
-_FLAG_WRITE = 0x01
-_FLAG_SWMR_WRITE = 0x04
-
-
-def _rot(x, k):
-    return ((x << k) | (x >> (32 - k))) & _M32
-
-
-def _lookup3(data: bytes, initval: int = 0) -> int:
-    """Bob Jenkins' lookup3 hashlittle, the checksum HDF5 puts on v2/v3 superblocks."""
-    n = len(data)
-    a = b = c = (0xDEADBEEF + n + initval) & _M32
-    i = 0
-    w = lambda j: int.from_bytes(data[j:j + 4], "little")  # noqa: E731
-    while n > 12:
-        a, b, c = (a + w(i)) & _M32, (b + w(i + 4)) & _M32, (c + w(i + 8)) & _M32
-        a = (a - c) & _M32; a ^= _rot(c, 4); c = (c + b) & _M32  # noqa: E702
-        b = (b - a) & _M32; b ^= _rot(a, 6); a = (a + c) & _M32  # noqa: E702
-        c = (c - b) & _M32; c ^= _rot(b, 8); b = (b + a) & _M32  # noqa: E702
-        a = (a - c) & _M32; a ^= _rot(c, 16); c = (c + b) & _M32  # noqa: E702
-        b = (b - a) & _M32; b ^= _rot(a, 19); a = (a + c) & _M32  # noqa: E702
-        c = (c - b) & _M32; c ^= _rot(b, 4); b = (b + a) & _M32  # noqa: E702
-        n -= 12
-        i += 12
-    if n == 0:
-        return c
-    tail = data[i:i + n] + bytes(12 - n)
-    a, b, c = (a + int.from_bytes(tail[0:4], "little")) & _M32, \
-        (b + int.from_bytes(tail[4:8], "little")) & _M32, (c + int.from_bytes(tail[8:12], "little")) & _M32
-    c ^= b; c = (c - _rot(b, 14)) & _M32  # noqa: E702
-    a ^= c; a = (a - _rot(c, 11)) & _M32  # noqa: E702
-    b ^= a; b = (b - _rot(a, 25)) & _M32  # noqa: E702
-    c ^= b; c = (c - _rot(b, 16)) & _M32  # noqa: E702
-    a ^= c; a = (a - _rot(c, 4)) & _M32  # noqa: E702
-    b ^= a; b = (b - _rot(a, 14)) & _M32  # noqa: E702
-    c ^= b; c = (c - _rot(b, 24)) & _M32  # noqa: E702
-    return c
-
-
-def _superblock(path):
-    """(offset, raw bytes, version, size_of_offsets) of the v2/v3 superblock, or None."""
-    size = os.path.getsize(path)
-    with open(path, "rb") as f:
-        base = 0
-        while base + 64 <= size:
-            f.seek(base)
-            head = f.read(64)
-            if head[:8] == _SUPER_SIGNATURE:
-                version, so = head[8], head[9]
-                if version < 2:
-                    return base, head, version, so
-                n = 12 + 4 * so + 4
-                f.seek(base)
-                return base, f.read(n), version, so
-            base = 512 if base == 0 else 2 * base
-    return None
-
-
-def status_flags(path) -> int:
-    """The file-consistency flags of an HDF5 file (0 = closed cleanly or old format)."""
-    sb = _superblock(path)
-    if sb is None or sb[2] < 3:
-        return 0
-    return sb[1][11]
-
-
-def _lock_path(path_h5):
-    return os.fspath(path_h5) + ".lock"
-
-
-def writer_alive(path_h5) -> bool | None:
-    """True if a RunWriter process holds the file, False if its writer is gone, None if unknown."""
-    lock = _lock_path(path_h5)
-    if os.path.exists(lock):
-        return _locked(lock)
-    if status_flags(path_h5) & _FLAG_SWMR_WRITE:
-        return None  # a SWMR writer gives up HDF5's own lock: nothing to tell by
-    return _locked(path_h5)  # HDF5 holds a flock() on files it has open for writing
-
-
-def _locked(path) -> bool:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return False
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except OSError as err:
-        if err.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
-            return True
-        raise
-    finally:
-        os.close(fd)  # closing releases a lock we took
-    return False
-
-
-def recover(path_h5, force: bool = False) -> bool:
-    """Clear the "open for writing" mark a killed writer left on run.h5 (like `h5clear -s`).
-
-    Also raises the superblock's end-of-allocation address to the file size, so data
-    written after the last superblock flush is addressable. Refuses while the writer is
-    alive (or cannot be told dead) unless force=True. Returns True if the file changed.
-    """
-    sb = _superblock(path_h5)
-    if sb is None:
-        raise RunFileError(f"{path_h5}: not an HDF5 file")
-    base, raw, version, so = sb
-    if version < 3 or raw[11] == 0:
-        return False
-    if not force and writer_alive(path_h5) is not False:
-        raise RunFileError(f"{path_h5}: its writer may still be running; not clearing the write mark "
-                           "(pass force=True if you know it is dead)")
-    stored = struct.unpack("<I", raw[-4:])[0]
-    if _lookup3(raw[:-4]) != stored:
-        raise RunFileError(f"{path_h5}: superblock checksum mismatch; not touching the file")
-    fmt = {4: "<I", 8: "<Q"}[so]
-    eoa_at = 12 + 2 * so
-    eoa = struct.unpack(fmt, raw[eoa_at:eoa_at + so])[0]
-    eof = os.path.getsize(path_h5) - base
-    new = bytearray(raw)
-    new[11] = 0
-    new[eoa_at:eoa_at + so] = struct.pack(fmt, max(eoa, eof))
-    new[-4:] = struct.pack("<I", _lookup3(bytes(new[:-4])))
-    with open(path_h5, "r+b") as f:
-        f.seek(base)
-        f.write(new)
-        f.flush()
-        os.fsync(f.fileno())
-    return True
-
-
 def _complete_rows(marker, lengths) -> int:
     """Rows whose commit marker was written (marker >= 0) and every column holds."""
     k = min([len(marker)] + list(lengths))
     bad = np.nonzero(np.asarray(marker)[:k] < 0)[0]
     return int(bad[0]) if len(bad) else int(k)
+
+
+def _checksummed(group, name, data):
+    """A dataset holding `data`, with a Fletcher-32 checksum (chunked; a 0-d array cannot be)."""
+    data = np.asarray(data)
+    return group.create_dataset(name, data=data, fletcher32=data.ndim > 0)
+
+
+def _json_size(attrs) -> int:
+    return len(json.dumps(attrs or {}, default=_json_default))
 
 
 # ------------------------------------------------------------------------------ writer
@@ -338,14 +225,18 @@ class RunWriter:
 
     path_h5: the HDF5 file (overwritten); model: a warpfdem Model (or a dict of the /mesh
     arrays, with "plane"); attrs: root attributes (dicts and lists are JSON-encoded);
-    history_columns: the history's column names, to create it (and enter SWMR mode) at
-    once; xdmf: True = `<stem>.xdmf` beside the file, a path, or False for none.
+    history_columns: the history's column names (float64), to create the history at once;
+    xdmf: True = `<stem>.xdmf` beside the file, a path, or False for none.
 
     append=True reopens an existing run.h5 of the same mesh instead (a resumed run, e.g.
     after a kill): the dead writer's write mark is cleared, the history is cut back to its
     first `keep_history` rows and the snapshots to the first `keep_snapshots` (None = every
     complete one), `attrs` are merged into the root attributes, complete is reset to 0,
     and the XDMF view is rebuilt from the kept snapshots; appends then continue.
+
+    The file is open only inside an append (`self.f` is the h5py.File of the latest one,
+    closed after it). After a failed write (RunFileError) the writer writes nothing more:
+    close() then only releases the lock.
     """
 
     def __init__(self, path_h5, model, attrs: dict | None = None, *, history_columns=None, xdmf=True,
@@ -360,29 +251,31 @@ class RunWriter:
         self.n_triangles = len(self.mesh["triangles"])
         self.n_joints = len(self.mesh["joint_nodes"])
         self.chunk_rows = int(chunk_rows)
-        self._lock_fd = None
-        self._take_lock()
-        if append:
-            try:
-                self._reopen(attrs, keep_history, keep_snapshots, xdmf)
-            except Exception:
-                if getattr(self, "f", None) is not None:
-                    self.f.close()
-                self._closed = True
-                self._release_lock()
-                raise
-            return
-        try:
-            self.f = h5py.File(self.path, "w", libver="latest")
-        except Exception:
-            self._release_lock()
-            raise
-        self.swmr = False
+        self.f = None
+        self.xdmf = None
         self.n_snapshots = 0
         self.n_history = 0
-        self._history_cols = None
+        self._history_cols = None  # column names, fixed by the first row
+        self._history_dtypes = None
+        self._history_in_file = False  # the history datasets exist in the file
+        self._failed = None  # the RunFileError of a failed write
         self._closed = False
-        f = self.f
+        self._lock_fd = None
+        self._lock_fd = take_lock(self.path)
+        try:
+            if append:
+                self._reopen(attrs, keep_history, keep_snapshots)
+            else:
+                self._create(attrs, history_columns)
+            if xdmf:
+                path_x = os.path.splitext(self.path)[0] + ".xdmf" if xdmf is True else os.fspath(xdmf)
+                self._start_xdmf(path_x, rebuild=append)
+        except BaseException:
+            self._closed = True
+            self._release_lock()
+            raise
+
+    def _create(self, attrs, history_columns):
         root = dict(format=FORMAT, format_version=FORMAT_VERSION, plane=self.plane, complete=0,
                     created=_dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"))
         try:
@@ -391,87 +284,95 @@ class RunWriter:
         except ImportError:  # pragma: no cover
             pass
         root.update(attrs or {})
-        _set_attrs(f.attrs, root)
-        g = f.create_group("mesh")
-        for k, v in self.mesh.items():
-            g.create_dataset(k, data=v)
-        f.create_group("history")
-        f.create_group("snapshots")
         if history_columns is not None:
-            self._create_history({c: 0.0 for c in history_columns})
-        f.flush()
-        self.xdmf = None
-        if xdmf:
-            path_x = os.path.splitext(self.path)[0] + ".xdmf" if xdmf is True else os.fspath(xdmf)
-            self.xdmf = XdmfSeries(path_x, self.mesh)
+            self._set_history_columns({c: 0.0 for c in history_columns})
+        # made in memory and written by os.write + rename: a full disk leaves no partial run.h5
+        buf = _io.BytesIO()
+        with h5py.File(buf, "w", libver=LIBVER) as f:
+            _set_attrs(f.attrs, root)
+            g = f.create_group("mesh")
+            for k, v in self.mesh.items():
+                _checksummed(g, k, v)
+            f.create_group("history")
+            f.create_group("snapshots")
+            if self._history_cols is not None:
+                self._create_history(f["history"])
+                self._history_in_file = True
+        write_atomic(self.path, buf.getvalue(), "creating the run file")
 
-    def _reopen(self, attrs, keep_history, keep_snapshots, xdmf):
+    def _reopen(self, attrs, keep_history, keep_snapshots):
         """append=True: reopen, cut back and continue an existing run file (see the class docstring)."""
-        self.f = None
         if not os.path.isfile(self.path):
             raise RunFileError(f"{self.path}: no run file to append to")
         recover(self.path, force=True)  # we hold the writer lock: any earlier writer is gone
-        self.f = f = h5py.File(self.path, "r+", libver="latest")
-        self.swmr = False
-        self._closed = False
-        self._history_cols = None
-        if _decode_attrs(f.attrs).get("format") != FORMAT:
-            raise RunFileError(f"{self.path} is not a warpfdem run file")
-        for k, v in self.mesh.items():
-            if k not in f["mesh"] or not np.array_equal(f["mesh"][k][()], v):
-                raise RunFileError(f"{self.path}: its mesh ({k}) differs from the model's; not appending")
-        hg, sg = f["history"], f["snapshots"]
-        have = _complete_rows(hg[HISTORY_MARKER][()], [len(hg[c]) for c in json.loads(hg.attrs["columns"])]) \
-            if HISTORY_MARKER in hg else 0
-        keep = have if keep_history is None else int(keep_history)
-        if not 0 <= keep <= have:
-            raise RunFileError(f"{self.path}: asked to keep {keep} history rows, it has {have}")
-        if HISTORY_MARKER in hg:
-            self._history_cols = json.loads(hg.attrs["columns"])
-            for c in self._history_cols + [HISTORY_MARKER]:
-                hg[c].resize((keep,))
-        self.n_history = keep
-        have = _complete_rows(sg["step"][()], [len(sg[c]) for c in SNAPSHOT_FIELDS]) if "step" in sg else 0
-        keep = have if keep_snapshots is None else int(keep_snapshots)
-        if not 0 <= keep <= have:
-            raise RunFileError(f"{self.path}: asked to keep {keep} snapshots, it has {have}")
-        if "step" in sg:
-            for c in SNAPSHOT_FIELDS:
-                sg[c].resize(keep, axis=0)
-        self.n_snapshots = keep
-        _set_attrs(f.attrs, dict(attrs or {}, complete=0))
-        f.flush()
-        self._maybe_start_swmr()
-        self.xdmf = None
-        if xdmf:
-            path_x = os.path.splitext(self.path)[0] + ".xdmf" if xdmf is True else os.fspath(xdmf)
-            self.xdmf = XdmfSeries(path_x, self.mesh)
-            for i in range(self.n_snapshots):
-                snap = {k: sg[k][i] for k in SNAPSHOT_FIELDS}
-                self.xdmf.add(i, float(snap["time"]), int(snap["step"]), snap["displacement"],
-                              cell_fields(self.mesh, snap, self.plane), write_xml=False)
-            self.xdmf.write()
+
+        def check(f):
+            if _decode_attrs(f.attrs).get("format") != FORMAT:
+                raise RunFileError(f"{self.path} is not a warpfdem run file")
+            for k, v in self.mesh.items():
+                if k not in f["mesh"] or not np.array_equal(_get(f["mesh"][k]), v):
+                    raise RunFileError(f"{self.path}: its mesh ({k}) differs from the model's; not appending")
+            hg, sg = f["history"], f["snapshots"]
+            cols = json.loads(hg.attrs["columns"]) if HISTORY_MARKER in hg else None
+            have_h = _complete_rows(_get(hg[HISTORY_MARKER]), [len(hg[c]) for c in cols]) if cols else 0
+            dtypes = [hg[c].dtype for c in cols] if cols else None
+            have_s = _complete_rows(_get(sg["step"]), [len(sg[c]) for c in SNAPSHOT_FIELDS]) if "step" in sg else 0
+            return cols, dtypes, have_h, have_s, "step" in sg
+
+        cols, dtypes, have_h, have_s, has_snaps = _reading(self.path, False, check, retry=False)[0]
+        keep_h = have_h if keep_history is None else int(keep_history)
+        if not 0 <= keep_h <= have_h:
+            raise RunFileError(f"{self.path}: asked to keep {keep_h} history rows, it has {have_h}")
+        keep_s = have_s if keep_snapshots is None else int(keep_snapshots)
+        if not 0 <= keep_s <= have_s:
+            raise RunFileError(f"{self.path}: asked to keep {keep_s} snapshots, it has {have_s}")
+        with self._session(RESERVE_MARGIN + _json_size(attrs), "reopening the run file to append") as f:
+            if cols is not None:
+                hg = f["history"]
+                for c in cols + [HISTORY_MARKER]:
+                    hg[c].resize((keep_h,))
+            if has_snaps:
+                sg = f["snapshots"]
+                for c in SNAPSHOT_FIELDS:
+                    sg[c].resize(keep_s, axis=0)
+            _set_attrs(f.attrs, dict(attrs or {}, complete=0))
+        if cols is not None:
+            self._history_cols, self._history_dtypes, self._history_in_file = cols, dtypes, True
+        self.n_history, self.n_snapshots = keep_h, keep_s
+
+    def _start_xdmf(self, path_x, rebuild):
+        self.xdmf = XdmfSeries(path_x, self.mesh)
+        if not rebuild:
+            return
+
+        def snapshots(f):
+            sg = f["snapshots"]
+            return [{k: _get(sg[k], i) for k in SNAPSHOT_FIELDS} for i in range(self.n_snapshots)]
+
+        for i, snap in enumerate(_reading(self.path, False, snapshots, retry=False)[0] if self.n_snapshots else []):
+            self.xdmf.add(i, float(snap["time"]), int(snap["step"]), snap["displacement"],
+                          cell_fields(self.mesh, snap, self.plane), write_xml=False)
+        self.xdmf.write()
 
     # --- lock ---------------------------------------------------------------------------
-    def _take_lock(self):
-        fd = os.open(_lock_path(self.path), os.O_RDWR | os.O_CREAT, 0o644)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            os.close(fd)
-            raise RunFileError(f"{self.path} is being written by another process")
-        os.ftruncate(fd, 0)
-        os.write(fd, f"{os.getpid()}\n".encode())
-        self._lock_fd = fd
-
     def _release_lock(self):
         if self._lock_fd is not None:
-            try:
-                os.unlink(_lock_path(self.path))
-            except FileNotFoundError:
-                pass
-            os.close(self._lock_fd)
+            release_lock(self.path, self._lock_fd)
             self._lock_fd = None
+
+    # --- one append ---------------------------------------------------------------------
+    @contextmanager
+    def _session(self, reserve, what):
+        """The file open for one append (h5safe.WriteSession); a failure stops the writer."""
+        if self._failed is not None:
+            raise RunFileError(f"{self.path}: not written since an earlier write failed ({self._failed})")
+        try:
+            with WriteSession(self.path, reserve, what) as f:
+                self.f = f
+                yield f
+        except RunFileError as err:
+            self._failed = err
+            raise
 
     # --- datasets -----------------------------------------------------------------------
     def _resizable(self, group, name, shape_tail, dtype, chunk_len):
@@ -480,31 +381,29 @@ class RunWriter:
         return group.create_dataset(name, shape=(0,) + tuple(shape_tail),
                                     maxshape=(None,) + tuple(s if s > 0 else None for s in shape_tail),
                                     chunks=(chunk_len,) + tuple(max(s, 1) for s in shape_tail), dtype=dtype,
-                                    fillvalue=fill)
+                                    fillvalue=fill, fletcher32=True)
 
-    def _create_history(self, row):
-        if self.swmr:
-            raise RunFileError("history columns must be known before SWMR mode starts (pass history_columns)")
-        g = self.f["history"]
-        cols = []
+    def _set_history_columns(self, row):
+        cols, dtypes = [], []
         for k, v in row.items():
             if k == HISTORY_MARKER:
                 raise ValueError(f"history column name {k!r} is reserved")
             if isinstance(v, (bool, np.bool_, int, np.integer)):
-                dt = np.int64
+                dtypes.append(np.dtype(np.int64))
             elif isinstance(v, (float, np.floating)):
-                dt = np.float64
+                dtypes.append(np.dtype(np.float64))
             else:
                 raise ValueError(f"history column {k!r}: {type(v).__name__} is not a scalar number")
-            self._resizable(g, k, (), dt, self.chunk_rows)
             cols.append(k)
-        self._resizable(g, HISTORY_MARKER, (), np.int64, self.chunk_rows)
-        g.attrs["columns"] = json.dumps(cols)
-        self._history_cols = cols
-        self._maybe_start_swmr()
+        self._history_cols, self._history_dtypes = cols, dtypes
 
-    def _create_snapshots(self, u, stress, damage, mode_ratio):
-        g = self.f["snapshots"]
+    def _create_history(self, g):
+        for k, dt in zip(self._history_cols, self._history_dtypes):
+            self._resizable(g, k, (), dt, self.chunk_rows)
+        self._resizable(g, HISTORY_MARKER, (), np.int64, self.chunk_rows)
+        g.attrs["columns"] = json.dumps(self._history_cols)
+
+    def _create_snapshots(self, g, u, stress, damage, mode_ratio):
         n, m, nj = self.n_nodes, self.n_triangles, self.n_joints
         self._resizable(g, "displacement", (n, 2), _float_dtype(u), 1)
         self._resizable(g, "stress", (m, 3), _float_dtype(stress), 1)
@@ -513,13 +412,6 @@ class RunWriter:
         self._resizable(g, "mode_ratio", (nj,), _float_dtype(mode_ratio), 1)
         self._resizable(g, "time", (), np.float64, self.chunk_rows)
         self._resizable(g, "step", (), np.int64, self.chunk_rows)
-        self._maybe_start_swmr()
-
-    def _maybe_start_swmr(self):
-        if not self.swmr and self._history_cols is not None and "step" in self.f["snapshots"]:
-            self.f.flush()
-            self.f.swmr_mode = True
-            self.swmr = True
 
     # --- appends ------------------------------------------------------------------------
     def append_history(self, row: dict):
@@ -532,7 +424,7 @@ class RunWriter:
         """
         self._check_open()
         if self._history_cols is None:
-            self._create_history(row)
+            self._set_history_columns(row)
         cols = self._history_cols
         if set(row) != set(cols):
             missing, extra = sorted(set(cols) - set(row)), sorted(set(row) - set(cols))
@@ -543,29 +435,38 @@ class RunWriter:
             self.flush_history()
 
     def flush_history(self):
-        """Write the pending history rows and flush the file."""
+        """Write the pending history rows (one append: open, write, flush, close)."""
         self._last_flush = time.monotonic()
         if not self._pending:
             return
-        g = self.f["history"]
+        cols, rows = self._history_cols, self._pending
         n = self.n_history
-        i0 = n - len(self._pending)
-        for j, k in enumerate(self._history_cols):
-            d = g[k]
+        i0 = n - len(rows)
+        arrays = [np.array([r[j] for r in rows], dtype=dt) for j, dt in enumerate(self._history_dtypes)]
+        c = len(cols) + 1
+        # the rows, the chunks they start or move, the chunk indexes' growth, new datasets' headers
+        reserve = RESERVE_MARGIN + 8 * c * (len(rows) + 2 * self.chunk_rows) + 40 * c * (n // self.chunk_rows + 1) \
+            + (0 if self._history_in_file else 1024 * c)
+        with self._session(reserve, "history append") as f:
+            g = f["history"]
+            if not self._history_in_file:
+                self._create_history(g)
+            f.swmr_mode = True
+            for k, a in zip(cols, arrays):
+                d = g[k]
+                d.resize((n,))
+                d[i0:n] = a
+            for k in cols:
+                g[k].flush()
+            d = g[HISTORY_MARKER]
             d.resize((n,))
-            d[i0:n] = np.array([r[j] for r in self._pending], dtype=d.dtype)
-        for k in self._history_cols:
-            g[k].flush()
-        d = g[HISTORY_MARKER]
-        d.resize((n,))
-        d[i0:n] = np.arange(i0, n)
-        d.flush()
-        self.f.flush()
+            d[i0:n] = np.arange(i0, n)
+        self._history_in_file = True
         self._pending = []
 
     def write_snapshot(self, step, time, u, stress, damage, joint_state, mode_ratio):
         """Append one snapshot (arrays may be numpy or Warp; padding beyond the model's sizes
-        is cut); flushed, then the XDMF view is updated. Returns the snapshot index."""
+        is cut); then the XDMF view is updated. Returns the snapshot index."""
         self._check_open()
         n, m, nj = self.n_nodes, self.n_triangles, self.n_joints
         u = _numpy(u)[:n].reshape(n, 2)
@@ -574,27 +475,34 @@ class RunWriter:
         damage = damage.reshape(nj, -1).max(1) if nj and damage.ndim > 1 else damage.reshape(nj)
         joint_state = _numpy(joint_state)[:nj].reshape(nj)
         mode_ratio = _numpy(mode_ratio)[:nj].reshape(nj)
-        g = self.f["snapshots"]
-        if "step" not in g:
-            self._create_snapshots(u, stress, damage, mode_ratio)
         i = self.n_snapshots
         values = dict(displacement=u, stress=stress, damage=damage, joint_state=joint_state.astype(np.int8),
                       mode_ratio=mode_ratio, time=float(time), step=int(step))
-        for k in SNAPSHOT_FIELDS[:-1]:
-            d = g[k]
-            d.resize(i + 1, axis=0)
-            d[i] = values[k]
-        for k in SNAPSHOT_FIELDS[:-1]:
-            g[k].flush()
-        d = g["step"]
-        d.resize((i + 1,))
-        d[i] = int(step)
-        d.flush()
-        self.f.flush()
+        raw = sum(np.asarray(v).nbytes for v in values.values())
+        # the data, chunk padding, the time/step chunks, the chunk indexes' growth, new datasets' headers
+        reserve = RESERVE_MARGIN + raw + raw // 8 + 32 * self.chunk_rows + 200 * (i + 1) + 8192
+        with self._session(reserve, "snapshot append") as f:
+            g = f["snapshots"]
+            if "step" not in g:
+                self._create_snapshots(g, u, stress, damage, mode_ratio)
+            f.swmr_mode = True
+            for k in SNAPSHOT_FIELDS[:-1]:
+                d = g[k]
+                d.resize(i + 1, axis=0)
+                d[i] = values[k]
+            for k in SNAPSHOT_FIELDS[:-1]:  # on disk before the commit marker
+                g[k].flush()
+            d = g["step"]
+            d.resize((i + 1,))
+            d[i] = int(step)
         self.n_snapshots = i + 1
         if self.xdmf is not None:
             snap = dict(values, damage=damage, joint_state=joint_state)
-            self.xdmf.add(i, float(time), int(step), u, cell_fields(self.mesh, snap, self.plane))
+            try:
+                self.xdmf.add(i, float(time), int(step), u, cell_fields(self.mesh, snap, self.plane))
+            except RunFileError as err:
+                self._failed = err
+                raise
         return i
 
     def write_state(self, state, solver=None, stress=None):
@@ -612,26 +520,29 @@ class RunWriter:
             raise RunFileError(f"{self.path} is closed")
 
     def close(self, attrs: dict | None = None, complete: bool = True, tables: dict | None = None):
-        """Close the file; then store `attrs` (e.g. the run's summary), `tables` ({group: {column:
-        1-D array}}, e.g. the crack events; a group of that name is replaced) and complete = 1."""
+        """Write the pending history rows; then store `attrs` (e.g. the run's summary), `tables`
+        ({group: {column: 1-D array}}, e.g. the crack events; a group of that name is replaced)
+        and complete = 1, and release the lock. After a failed write it only releases the lock."""
         if self._closed:
             return
         try:
-            self.flush_history()
+            if self._failed is None:
+                self.flush_history()
+                tables = {name: {c: np.asarray(v) for c, v in cols.items()} for name, cols in (tables or {}).items()}
+                reserve = RESERVE_MARGIN + _json_size(attrs) + sum(
+                    v.nbytes + 4096 for cols in tables.values() for v in cols.values())
+                with self._session(reserve, "closing the run file") as f:
+                    _set_attrs(f.attrs, attrs or {})
+                    for name, cols in tables.items():
+                        if name in f:
+                            del f[name]
+                        g = f.create_group(name)
+                        for col, values in cols.items():
+                            _checksummed(g, col, values)
+                    f.attrs["complete"] = int(bool(complete))
         finally:
             self._closed = True
-        try:
-            self.f.close()
-            with h5py.File(self.path, "r+") as f:
-                _set_attrs(f.attrs, attrs or {})
-                for name, cols in (tables or {}).items():
-                    if name in f:
-                        del f[name]
-                    g = f.create_group(name)
-                    for col, values in cols.items():
-                        g.create_dataset(col, data=np.asarray(values))
-                f.attrs["complete"] = int(bool(complete))
-        finally:
+            self._pending = []
             self._release_lock()
 
     def __enter__(self):
@@ -644,132 +555,46 @@ class RunWriter:
     def __del__(self):  # pragma: no cover - best effort
         try:
             if not self._closed:
-                self.f.close()
+                self._closed = True
                 self._release_lock()
         except Exception:
             pass
 
 
-# -------------------------------------------------------------------------------- XDMF
-def _xdmf_type(a):
-    a = np.asarray(a)
-    kind = "Int" if np.issubdtype(a.dtype, np.integer) else "Float"
-    return kind, a.dtype.itemsize
-
-
-def _write_h5_atomic(path, arrays: dict):
-    tmp = path + ".tmp"
-    with h5py.File(tmp, "w") as f:
-        for k, v in arrays.items():
-            f.create_dataset(k, data=v)
-    os.replace(tmp, path)
-
-
-class XdmfSeries:
-    """An XDMF 3 temporal collection over side files in `<stem>_xdmf/`, rewritten per snapshot."""
-
-    CELL_FIELDS = ("stress_xx", "stress_yy", "stress_xy", "von_mises", "max_damage", "broken_edges")
-
-    def __init__(self, path_xdmf, mesh: dict):
-        self.path = os.fspath(path_xdmf)
-        stem = os.path.splitext(os.path.basename(self.path))[0]
-        self.rel_dir = f"{stem}_xdmf"
-        self.dir = os.path.join(os.path.dirname(os.path.abspath(self.path)), self.rel_dir)
-        os.makedirs(self.dir, exist_ok=True)
-        for name in os.listdir(self.dir):  # leftovers of an earlier run with this name
-            if name.endswith(".h5") or name.endswith(".tmp"):
-                os.unlink(os.path.join(self.dir, name))
-        self.n_nodes = len(mesh["points"])
-        self.n_triangles = len(mesh["triangles"])
-        _write_h5_atomic(os.path.join(self.dir, "mesh.h5"),
-                         dict(points=mesh["points"], triangles=mesh["triangles"].astype(np.int32),
-                              tri_kind=mesh["tri_kind"].astype(np.int32), tri_body=mesh["tri_body"].astype(np.int32),
-                              tri_material=mesh["tri_material"].astype(np.int32)))
-        self.entries = []  # (time, step, file name, {name: (kind, precision)})
-        self._text = {}  # file name -> its <Grid> element
-
-    def add(self, index, time, step, u, fields: dict, write_xml: bool = True):
-        """Write snapshot `index`'s side file, then (write_xml) the XDMF file listing it."""
-        name = f"s{index:06d}.h5"
-        u = np.asarray(u)
-        disp = np.zeros((len(u), 3), dtype=u.dtype if u.dtype in (np.float32, np.float64) else np.float64)
-        disp[:, :2] = u
-        arrays = dict(displacement=disp)
-        for k in self.CELL_FIELDS:
-            v = np.asarray(fields[k])
-            arrays[k] = v.astype(np.int32) if np.issubdtype(v.dtype, np.integer) else v.astype(np.float64)
-        _write_h5_atomic(os.path.join(self.dir, name), arrays)
-        types = {k: _xdmf_type(v) for k, v in arrays.items()}
-        self.entries = [e for e in self.entries if e[2] != name] + [(float(time), int(step), name, types)]
-        self._text.pop(name, None)
-        if write_xml:
-            self.write()
-
-    def _entry(self, time, step, name, types):
-        n, m, d = self.n_nodes, self.n_triangles, self.rel_dir
-
-        def item(dims, kind, prec, ref):
-            return (f'<DataItem Dimensions="{dims}" NumberType="{kind}" Precision="{prec}" '
-                    f'Format="HDF">{d}/{ref}</DataItem>')
-
-        lines = [f'      <Grid Name="step_{step}" GridType="Uniform">',
-                 f'        <Time Value="{time!r}"/>',
-                 f'        <Topology TopologyType="Triangle" NumberOfElements="{m}">',
-                 "          " + item(f"{m} 3", "Int", 4, "mesh.h5:/triangles"),
-                 "        </Topology>",
-                 '        <Geometry GeometryType="XY">',
-                 "          " + item(f"{n} 2", "Float", 8, "mesh.h5:/points"),
-                 "        </Geometry>"]
-        kind, prec = types["displacement"]
-        lines += ['        <Attribute Name="displacement" AttributeType="Vector" Center="Node">',
-                  "          " + item(f"{n} 3", kind, prec, f"{name}:/displacement"),
-                  "        </Attribute>"]
-        for k in self.CELL_FIELDS:
-            kind, prec = types[k]
-            lines += [f'        <Attribute Name="{k}" AttributeType="Scalar" Center="Cell">',
-                      "          " + item(f"{m}", kind, prec, f"{name}:/{k}"),
-                      "        </Attribute>"]
-        lines += ['        <Attribute Name="tri_kind" AttributeType="Scalar" Center="Cell">',
-                  "          " + item(f"{m}", "Int", 4, "mesh.h5:/tri_kind"),
-                  "        </Attribute>",
-                  "      </Grid>"]
-        return "\n".join(lines)
-
-    def write(self):
-        """(Re)write the XDMF file listing every snapshot added so far (temporary name + rename)."""
-        lines = ['<?xml version="1.0" encoding="utf-8"?>',
-                 '<Xdmf Version="3.0" xmlns:xi="http://www.w3.org/2001/XInclude">',
-                 "  <Domain>",
-                 '    <Grid Name="warpfdem" GridType="Collection" CollectionType="Temporal">']
-        for e in self.entries:
-            if e[2] not in self._text:
-                self._text[e[2]] = self._entry(*e)
-            lines.append(self._text[e[2]])
-        lines += ["    </Grid>", "  </Domain>", "</Xdmf>", ""]
-        tmp = self.path + ".tmp"
-        with open(tmp, "w") as f:
-            f.write("\n".join(lines))
-        os.replace(tmp, self.path)
-
-
-def write_xdmf(path_h5, path_xdmf=None) -> str | None:
-    """Write the XDMF view (and its side files) of a run.h5, e.g. of a finished or killed run.
-
-    Returns the XDMF path, or None when the run has no snapshot yet.
-    """
-    run = read_run(path_h5)
-    path_xdmf = os.path.splitext(os.fspath(path_h5))[0] + ".xdmf" if path_xdmf is None else os.fspath(path_xdmf)
-    if run.n_snapshots == 0:
-        return None
-    series = XdmfSeries(path_xdmf, run.mesh)
-    for i in range(run.n_snapshots):
-        s = run.snapshot(i)
-        series.add(i, s["time"], s["step"], s["displacement"], cell_fields(run.mesh, s, run.plane), write_xml=False)
-    series.write()
-    return path_xdmf
-
-
 # ------------------------------------------------------------------------------ reader
+class _DatasetError(Exception):
+    """A dataset's data could not be read (raised as RunFileError naming it, see _read_error)."""
+
+    def __init__(self, name, err):
+        super().__init__(name)
+        self.name, self.err = name, err
+
+
+def _get(ds, sel=()):
+    """ds[sel], a failed read (a checksum mismatch, ...) raised as _DatasetError naming the dataset."""
+    try:
+        return ds[sel]
+    except (OSError, RuntimeError) as err:
+        raise _DatasetError(ds.name, err) from None
+
+
+def _read_error(path, err) -> RunFileError:
+    if isinstance(err, RunFileError):
+        return err
+    if isinstance(err, _DatasetError):
+        why = _reason(err.err)
+        if "filter returned failure" in why or "checksum" in why.lower():
+            return RunFileError(f"{path}: dataset {err.name} is corrupt: its data does not match its checksum "
+                                "(bytes changed on disk or in a copy)")
+        return RunFileError(f"{path}: dataset {err.name} cannot be read: {why}")
+    why = _reason(err)
+    if isinstance(err, KeyError):
+        return RunFileError(f"{path}: not a complete warpfdem run file ({why})")
+    if "checksum" in why.lower():
+        return RunFileError(f"{path}: corrupt HDF5 metadata (checksum mismatch): {why}")
+    return RunFileError(f"{path}: cannot be read: {why}")
+
+
 def _open_for_read(path, recover_dead: bool):
     """(h5py.File, swmr) for reading a finished, live or killed run."""
     try:
@@ -785,10 +610,37 @@ def _open_for_read(path, recover_dead: bool):
             return h5py.File(path, "r"), False
         except OSError:
             pass  # e.g. a read-only file: read it as it is if we can
-    if flags & _FLAG_SWMR_WRITE:
+    if flags & FLAG_SWMR_WRITE:
         return h5py.File(path, "r", swmr=True), True
     raise RunFileError(f"{path}: written by a writer that is {'still running' if alive else 'gone'} "
                        "and not in SWMR mode; recover(path) clears the write mark of a dead writer's file")
+
+
+def _alive(path) -> bool:
+    try:
+        return writer_alive(path) is True
+    except OSError:
+        return False
+
+
+def _reading(path, recover_dead: bool, fn, retry: bool = True):
+    """(fn(open file), swmr). A live writer may be inside an append (its file open for writing, or a
+    chunk being rewritten under the reader): retried for up to READ_RETRY_SECONDS (retry=False: the
+    writer itself reads). Failures are RunFileError (naming the dataset where one could not be
+    read); a missing file FileNotFoundError."""
+    deadline = time.monotonic() + READ_RETRY_SECONDS
+    while True:
+        try:
+            f, swmr = _open_for_read(path, recover_dead)
+            with f:
+                return fn(f), swmr
+        except FileNotFoundError:
+            raise
+        except (OSError, RuntimeError, KeyError, _DatasetError) as err:
+            if retry and time.monotonic() < deadline and _alive(path):
+                time.sleep(0.02)
+                continue
+            raise _read_error(path, err) from None
 
 
 @dataclass
@@ -828,10 +680,12 @@ class Run:
         i = self.frame_index(frame)
         if i in self._cache:
             return self._cache[i]
-        f, _ = _open_for_read(self.path, self.recover_dead)
-        with f:
+
+        def read(f):
             g = f["snapshots"]
-            out = {k: g[k][i] for k in SNAPSHOT_FIELDS}
+            return {k: _get(g[k], i) for k in SNAPSHOT_FIELDS}
+
+        out = _reading(self.path, self.recover_dead, read)[0]
         out["time"] = float(out["time"])
         out["step"] = int(out["step"])
         out["index"] = i
@@ -846,45 +700,42 @@ class Run:
 
     def series(self, name: str) -> np.ndarray:
         """A whole snapshot dataset (k, ...) (e.g. "joint_state"), the complete snapshots only."""
-        f, _ = _open_for_read(self.path, self.recover_dead)
-        with f:
-            return f["snapshots"][name][: self.n_snapshots]
+        k = self.n_snapshots
+        return _reading(self.path, self.recover_dead, lambda f: _get(f["snapshots"][name], slice(0, k)))[0]
 
 
 def read_run(path, recover: bool = True) -> Run:
-    """Read a run.h5: finished, still being written (SWMR read), or killed.
+    """Read a run.h5: finished, being written, or killed.
 
     A killed run's "open for writing" mark is cleared (see `recover`) when its writer is
     certainly dead and recover=True, so other tools open the file afterwards too; only
     complete snapshots and history rows (those whose commit marker was written) count.
+    Mesh and history are read (and checksum-verified) here, a snapshot when asked for:
+    a corrupt dataset raises RunFileError naming the file and the dataset.
     """
     path = os.fspath(path)
-    f, swmr = _open_for_read(path, recover)
-    with f:
+
+    def read(f):
         attrs = _decode_attrs(f.attrs)
         if attrs.get("format") != FORMAT:
             raise RunFileError(f"{path} is not a warpfdem run file (format {attrs.get('format')!r})")
-        mesh = {k: f["mesh"][k][()] for k in f["mesh"]}
+        mesh = {k: _get(f["mesh"][k]) for k in f["mesh"]}
         history = {}
         hg = f["history"]
         if HISTORY_MARKER in hg:
             cols = json.loads(hg.attrs["columns"])
-            marker = hg[HISTORY_MARKER][()]
-            lens = [len(hg[c]) for c in cols]
-            k = min([len(marker)] + lens)
-            bad = np.nonzero(marker[:k] < 0)[0]
-            k = int(bad[0]) if len(bad) else k
-            history = {c: hg[c][:k] for c in cols}
+            k = _complete_rows(_get(hg[HISTORY_MARKER]), [len(hg[c]) for c in cols])
+            history = {c: _get(hg[c], slice(0, k)) for c in cols}
         sg = f["snapshots"]
         if "step" in sg:
-            steps = sg["step"][()]
-            k = min(len(sg[c]) for c in SNAPSHOT_FIELDS)
-            bad = np.nonzero(steps[:k] < 0)[0]
-            k = int(bad[0]) if len(bad) else k
-            steps = steps[:k]
-            times = sg["time"][:k]
+            steps = _get(sg["step"])
+            k = _complete_rows(steps, [len(sg[c]) for c in SNAPSHOT_FIELDS])
+            steps, times = steps[:k], _get(sg["time"], slice(0, k))
         else:
             steps, times = np.zeros(0, np.int64), np.zeros(0)
+        return attrs, mesh, history, steps, times
+
+    (attrs, mesh, history, steps, times), swmr = _reading(path, recover, read)
     return Run(path=path, attrs=attrs, mesh=mesh, history=history, times=times, steps=steps,
                plane=attrs.get("plane", "strain"), complete=bool(attrs.get("complete", 0)), swmr=swmr,
                recover_dead=recover)
@@ -905,12 +756,11 @@ def write_history_csv(path, rows, columns=None) -> str:
                 for i in range(n)]
     rows = list(rows)
     cols = list(columns) if columns is not None else (list(rows[0]) if rows else [])
-    tmp = os.fspath(path) + ".tmp"
-    with open(tmp, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=cols)
-        w.writeheader()
-        w.writerows(rows)
-    os.replace(tmp, path)
+    buf = _io.StringIO(newline="")
+    w = csv.DictWriter(buf, fieldnames=cols)
+    w.writeheader()
+    w.writerows(rows)
+    write_atomic(path, buf.getvalue().encode("utf-8"), "writing the table")
     return os.fspath(path)
 
 
