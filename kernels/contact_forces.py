@@ -24,15 +24,17 @@ CT_COLUMNS = 3
 # The contact table stays a 2-D array (unlike the material and joint rows, cst.material_row):
 # with every argument 1-D, Warp's CPU backend compiles a kernel twice (constant-stride and
 # generic), and contact_forces' couple function, called from both copies, was then no
-# longer inlined: CPU contact_forces 15.2 -> 19.0 ms at 2e4 triangles, fractured.
+# longer inlined, which made CPU contact slower.
+# measured: studies/bench_core/README.md (contact table)
 
 NO_KEY = 9223372036854775807  # int64 max: sorts after every real key
 #: slip history of a couple of vertex-only neighbours not yet armed (see arm_state)
 UNARMED = 1.0e30
 UNARMED_TEST = 0.5e30  # slip above this: unarmed (a real slip is a few element sizes at most)
 #: slots of the friction-work accumulator (its total is their sum): threads add into slot
-#: tid % FRICTION_SLOTS, since float64 atomics on one address serialise (on an H100 about
-#: 1.7 ns each: with every couple slipping that alone was the fractured contact step)
+#: tid % FRICTION_SLOTS, since float64 atomics on one address serialise (with every couple
+#: slipping that alone was the fractured contact step)
+#: measured: studies/bench_core/README.md (FRICTION_SLOTS)
 FRICTION_SLOTS = 1024
 
 

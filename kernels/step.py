@@ -232,7 +232,8 @@ def make_step(scalar):
         """wp.isfinite by a comparison: NaN compares false, inf exceeds the largest finite value.
 
         On the CPU wp.isfinite is a call into the C library, and the registers it clobbers
-        made the four checks per node a third of split_step's time there.
+        made the four checks per node a large share of split_step's time there
+        (measured: studies/bench_core/README.md (finite)).
         """
         return wp.abs(x) <= S(largest)
 
@@ -331,7 +332,8 @@ def make_step(scalar):
         wc = S(0.0)
         if track_work:
             # the products of terms that are zero here are skipped (on the CPU the work
-            # accounting was about a quarter of split_step)
+            # accounting was a large share of split_step)
+            # measured: studies/bench_core/README.md (triangle_update work)
             visc_on = visc != S(0.0)
             we, wj, wd, wc = work_components(fx0x + mgx, fx0y + mgy, fj0x, fj0y, fv0x, fv0y, fc0x, fc0y, r0x, r0y,
                                              v0x, v0y, vn0x, vn0y, dt, d0, has_ext, visc_on, has_contact)
@@ -445,8 +447,9 @@ def make_step(scalar):
             gravity[0], gravity[1], dt, alpha, ext, has_contact != 0, track_work != 0 and own)
         # The stores come after every input is loaded: the arrays may alias as far as the
         # compiler knows, so a load behind a store waits for it. Clearing f_contact where it
-        # was read made split_step 3x slower in a fractured scene (H100, 1e6 triangles: 301
-        # vs 103 us). Only the work slot's read-modify-write (one lane per block) follows.
+        # was read made split_step much slower in a fractured scene. Only the work slot's
+        # read-modify-write (one lane per block) follows.
+        # measured: studies/bench_core/README.md (split_triangle store order)
         if own:
             u[n0] = V(un0x, un0y)
             u[n1] = V(un1x, un1y)
@@ -504,13 +507,13 @@ def make_step(scalar):
         triangle and store nothing (every lane must reach the block's work sum).
 
         Registers (sm_90, float32): above 128 per thread only one block of 256 threads fits
-        on an SM, and split_step takes ~1.6x as long (137 registers: 101 -> 172 us on an
-        H100 at 1e6 triangles). Small edits move the count by 10-20 either way, so the
-        float32 kernel is compiled with launch_bounds=(SPLIT_BLOCK, 2), which caps it at 128:
-        this source needs 138 and spills 72 B under the cap, and runs 92.8 us against 94.7
-        for the 126-register code before triangle_update (H200, 1e6 triangles, same call).
-        float64 needs 231 registers with or without it (one block per SM either way) and is
-        left unbounded. `studies/bench_core/cuda_registers.py` prints the counts without a GPU.
+        on an SM, and split_step then takes much longer. Small source edits move the count
+        across 128, so the float32 kernel is compiled with launch_bounds=(SPLIT_BLOCK, 2),
+        which caps it at 128: this source needs a few more and spills a little under the
+        cap, and is no slower for it than the unbounded code under 128 before it. float64
+        needs far more than 128 with or without the bound (one block per SM either way) and
+        is left unbounded. `studies/bench_core/cuda_registers.py` prints the counts without
+        a GPU; measured: studies/bench_core/README.md (split_step registers).
         """
         lane = wp.tid()
         t = wp.min(lane, n_split - 1)
