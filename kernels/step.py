@@ -59,6 +59,12 @@ SPLIT_BLOCK = 256
 SPLIT_CHUNK = 64
 
 
+def split_work_slots(n_split: int) -> int:
+    """Work slots of the split triangles: one per SPLIT_BLOCK of them (beside SPLIT_BLOCK, so
+    that the Model's layout and the memory estimate read it from where the kernels define it)."""
+    return -(-n_split // SPLIT_BLOCK)
+
+
 def make_step(scalar):
     """Step kernels for one float type."""
     S = scalar

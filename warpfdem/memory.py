@@ -22,9 +22,9 @@ import numpy as np
 
 from warpfdem.kernels.contact_forces import FRICTION_SLOTS
 from warpfdem.kernels.joints import JP_COLUMNS
+from warpfdem.kernels.step import split_work_slots
 
 from .errors import ConfigError, DeviceMemoryError
-from .model import split_work_slots
 
 ENV_LIMIT = "WARPFDEM_MEMORY_LIMIT"
 #: contact couples per triangle of the broad phase's initial list (BroadPhase's default capacity)

@@ -18,6 +18,7 @@ from . import mesh as meshmod
 from .device import resolve_device, scalar_type
 from .errors import ConfigError, MeshError
 from .materials import PLANES, JointProperties, Material
+from .memory import check as check_memory
 from .mesh import TriMesh
 
 from warpfdem.kernels.cst import MAT_COLUMNS, MAT_DENSITY, MAT_LAMBDA, MAT_MU, MAT_VISCOSITY, material_row
@@ -26,15 +27,11 @@ from warpfdem.kernels.joints import (
     derived_joint_columns, joint_row,
 )
 from warpfdem.kernels.step import (
-    BC_X, BC_Y, LOAD_NODAL, LOAD_PRESSURE, LOAD_TRACTION, SPLIT_BLOCK, TRI_HAS_BC, TRI_HAS_LOAD, TRI_MATERIAL_SHIFT,
+    BC_X, BC_Y, LOAD_NODAL, LOAD_PRESSURE, LOAD_TRACTION, TRI_HAS_BC, TRI_HAS_LOAD, TRI_MATERIAL_SHIFT,
+    split_work_slots,
 )
 
 Selector = Callable[[np.ndarray], np.ndarray]
-
-
-def split_work_slots(n_split: int) -> int:
-    """Work slots of the split triangles: one per SPLIT_BLOCK of them (kernels.step)."""
-    return -(-n_split // SPLIT_BLOCK)
 
 KIND_SPLIT = 0
 KIND_CONTINUOUS = 1
@@ -181,8 +178,6 @@ class ModelBuilder:
         compared with what the device has (or `memory_limit` bytes, or the environment's
         WARPFDEM_MEMORY_LIMIT); DeviceMemoryError names both if it does not fit.
         """
-        from .memory import check as check_memory
-
         scalar = scalar_type(precision)
         device = resolve_device(device)
         if not self._bodies:
