@@ -53,7 +53,7 @@ def test_estimate_within_2x_of_allocated(device, precision, contact):
         sol = wf.Solver(model, contact=bool(contact), deterministic=deterministic)
         st = model.state()
         sol.run(st, 10, interval=10)  # allocates the solver's buffers, detects the couples
-        objs = [model, st] + ([sol.contact, sol.contact.bp] if contact else [])
+        objs = [model, st, sol.control, sol] + ([sol.contact, sol.contact.bp] if contact else [])
         real = allocated_bytes(*objs)
         if contact:
             grid_dim = int(min(1024, max(4, np.ceil(np.sqrt(model.n_triangles)))))

@@ -1,6 +1,6 @@
 """Device memory: estimate what a scene allocates, and refuse one that cannot fit, before any work.
 
-:func:`estimate` sums the arrays that Model, State, Solver and Contact (broad phase, hash
+:func:`estimate` sums the arrays that Model, State, Control, Solver and Contact (broad phase, hash
 grid, couple list and friction history) allocate, from the counts of a scene, plus the
 largest temporary of an output interval (the stress and energy fields). It leaves out
 what does not scale with the scene (CUDA context, kernel modules) and the growth of the
@@ -61,7 +61,7 @@ def counts_of(scene) -> dict:
 
 def breakdown(scene, precision: str = "float32", contact: bool = True, capacity: int | None = None,
               deterministic: bool = False, sort_couples: bool = False) -> dict:
-    """Bytes per group (model, state, solver, contact, temporaries) of :func:`estimate`."""
+    """Bytes per group (model, state, control, solver, contact, temporaries) of :func:`estimate`."""
     if precision not in ("float32", "float64"):
         raise ConfigError(f"solver.precision = {precision!r}: must be float32 or float64")
     c = counts_of(scene)
@@ -71,7 +71,7 @@ def breakdown(scene, precision: str = "float32", contact: bool = True, capacity:
     n, m, ns = c["n_nodes"], c["n_triangles"], c["n_split"]
     nc, nsh, nj, nl = c["n_continuous"], c["n_shared_nodes"], c["n_joints"], c["n_loads"]
     one = lambda k: max(k, 1)  # noqa: E731  arrays allocated with at least one entry
-    model = (n * (v + s + i4 + v + i4)  # X, mass, node_bc, node_bc_vel, node_bc_prog
+    model = (n * (v + s + i4 + i4)  # X, mass, node_bc, node_bc_prog
              + m * (3 * i4 + i4 + i4)  # tri_nodes, tri_material, tri_rigid
              + ns * (i4 + 3 * i4)  # tri_info, tri_edge_joint
              + nj * (2 * i4 + i4 + v)  # joint_ends, joint_prop, joint_edge
@@ -82,6 +82,7 @@ def breakdown(scene, precision: str = "float32", contact: bool = True, capacity:
     state = (5 * n * v  # u, v, f_ext, f_contact, reaction
              + one(2 * nj) * v + one(nj) * (3 * s + i4 + s)  # joint_force, damage, joint_state, mode_ratio
              + one(split_work_slots(ns) + nsh) * 32 + 64)  # work (vec4d per slot), clock, status, flags
+    control = n * v  # node_bc_vel
     solver = 2 * one(3 * nc) * v  # corner_elastic, corner_viscous
     cont = 0
     if contact:
@@ -101,12 +102,12 @@ def breakdown(scene, precision: str = "float32", contact: bool = True, capacity:
                      + 2 * one(n) * i4 + 256 * 8)  # seg_start, seg_end, friction lanes
     # measurement at an output interval: stress + energy per triangle, mid-step u, kinetic energy
     temporaries = m * (3 * s + 8) + n * (v + 8) + nj * 8
-    return dict(model=model, state=state, solver=solver, contact=cont, temporaries=temporaries)
+    return dict(model=model, state=state, control=control, solver=solver, contact=cont, temporaries=temporaries)
 
 
 def estimate(scene, precision: str = "float32", contact: bool = True, capacity: int | None = None,
              deterministic: bool = False, sort_couples: bool = False) -> int:
-    """Bytes of device memory a scene allocates (Model + State + Solver + Contact + interval temporaries).
+    """Bytes of device memory a scene allocates (Model + State + Control + Solver + Contact + interval temporaries).
 
     scene: a Model, a Model.host dict or a dict of counts (n_nodes, n_triangles, n_split,
     n_continuous, n_shared_nodes, n_joints, n_loads, ...); contact: whether the solver runs

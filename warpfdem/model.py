@@ -20,6 +20,7 @@ from .errors import ConfigError, MeshError
 from .materials import PLANES, JointProperties, Material
 from .memory import check as check_memory
 from .mesh import TriMesh
+from .state import Control, State
 
 from warpfdem.kernels.cst import MAT_COLUMNS, MAT_DENSITY, MAT_LAMBDA, MAT_MU, MAT_VISCOSITY, material_row
 from warpfdem.kernels.joints import (
@@ -419,7 +420,11 @@ def _free_edges(n_split, tri_edge_joint, tri_nodes, tri_kind, b, shared, n_split
 
 
 class Model:
-    """The frozen scene on a device. Host copies of every array are kept in `host`."""
+    """The frozen scene on a device. Host copies of every array are kept in `host`.
+
+    What a driver may change during a run (the prescribed velocities) is in a Control
+    (:meth:`control`), what the steps change in a State (:meth:`state`).
+    """
 
     def __init__(self, host: dict, device, precision: str, scalar):
         self.host = host
@@ -466,7 +471,8 @@ class Model:
             self.shared_mass = a(host["mass"][self.n_split * 3:], S)
             self.shared_h = a(host["h_node"][self.n_split * 3:], S)
             self.node_bc = a(host["node_bc"], wp.int32)
-            self.node_bc_vel = a(host["node_bc_vel"], V)
+            # node_bc_vel (the prescribed velocities) is not here: it may change during a run, so
+            # it lives in a Control (Model.control(); the Solver holds one)
             self.node_bc_prog = a(host["node_bc_prog"], wp.int32)
             self.programs = a(host["programs"], wp.vec2d)
             self.load_nodes = a(host["load_nodes"], wp.vec2i)
@@ -475,11 +481,18 @@ class Model:
             self.load_prog = a(host["load_prog"], wp.int32)
         self.deformable_triangles = np.nonzero(host["tri_kind"] != KIND_RIGID)[0]
 
-    def state(self):
+    def state(self) -> State:
         """A fresh State at rest in the reference configuration."""
-        from .state import State
-
         return State(self)
+
+    def control(self) -> Control:
+        """A fresh Control holding the prescribed velocities as built (host["node_bc_vel"])."""
+        return Control(self)
+
+    @property
+    def node_bc_vel(self):
+        raise AttributeError("Model.node_bc_vel moved to the Control (the Model does not change during a run): "
+                             "change solver.control.node_bc_vel, e.g. solver.control.prescribe_velocity(nodes, v)")
 
     def __repr__(self):
         return (f"Model({self.n_triangles} triangles ({self.n_split} split, {self.n_continuous} continuous), "

@@ -41,17 +41,26 @@ class Solver:
         wall time per phase: steps, contact, checks, callback) attributes device time to
         the phase that launched it. Without it the phases are timed all the same, but device
         work shows up in whichever phase next reads from the device.
+    control: the Control whose prescribed velocities the steps read (None = model.control());
+        a driver changes them in place through `solver.control` between steps.
+
+    Ownership: the Solver owns dt (passed to the contact per call), its captured graphs and
+    the per-step scratch (corner forces); it pulls `contact.generation` before each chunk to
+    know when its graphs must be recaptured.
     """
 
     def __init__(self, model, time_step: float | None = None, safety: float = DEFAULT_SAFETY,
                  nodal_damping: float = 0.0, track_work: bool = True, graph_steps: int = 50,
                  allow_unstable_time_step: bool = False, use_graphs: bool | None = None, contact=False,
-                 deterministic: bool = False, profile: bool = False):
+                 deterministic: bool = False, profile: bool = False, control=None):
         if not (0 < safety <= 1):
             raise ConfigError(f"solver.time_step_safety = {safety!r}: must be in (0, 1]")
         if not (nodal_damping >= 0 and math.isfinite(nodal_damping)):
             raise ConfigError(f"solver.nodal_damping = {nodal_damping!r}: must be >= 0 [1/s]")
         self.model = model
+        if control is not None and control.model is not model:
+            raise ConfigError("this Control belongs to another Model")
+        self.control = model.control() if control is None else control
         self.k = kernels_for(model.scalar)
         self.force_hooks = []  # callables(state) that launch kernels adding into state.f_contact
         self.contact = None
@@ -93,6 +102,12 @@ class Solver:
         self.counters = defaultdict(int)
         self._interval_energies = None  # (state, energies) of the run loop's current interval
         self._scratch_arrays = None  # see _scratch
+        # the continuous triangles' corner forces: written and read within each step, so one
+        # pair serves every State this solver steps
+        n = max(3 * model.n_continuous, 1)
+        with wp.ScopedDevice(model.device):
+            self.corner_elastic = wp.zeros(n, dtype=model.vec)
+            self.corner_viscous = wp.zeros(n, dtype=model.vec)
 
     def _phase_end(self, phase, t0):
         """Add the time since t0 to `phase` (after waiting for the device when profiling); returns now."""
@@ -118,15 +133,15 @@ class Solver:
             hook(st)
         if m.n_continuous:
             wp.launch(k.step.corner_forces, m.n_continuous, device=dev, inputs=[
-                m.X, st.u, st.v, m.cont_tri, m.cont_mat, m.mat, st.corner_elastic, st.corner_viscous])
+                m.X, st.u, st.v, m.cont_tri, m.cont_mat, m.mat, self.corner_elastic, self.corner_viscous])
         if m.n_split:
             self._launch_split_step(st, chunked)
         if m.n_shared_nodes:
             S = m.scalar
             wp.launch(k.step.shared_node_step, m.n_shared_nodes, device=dev, inputs=[
-                m.shared_nodes, m.corner_start, m.corners, st.corner_elastic, st.corner_viscous,
+                m.shared_nodes, m.corner_start, m.corners, self.corner_elastic, self.corner_viscous,
                 m.shared_mass, m.shared_h, st.u, st.v, st.f_ext, st.f_contact, int(bool(self.force_hooks)),
-                m.node_bc, m.node_bc_vel, m.node_bc_prog, m.programs, st.clock_time, st.clock_step,
+                m.node_bc, self.control.node_bc_vel, m.node_bc_prog, m.programs, st.clock_time, st.clock_step,
                 S(self.dt), m.vec(*m.gravity), S(self.nodal_damping), int(self.track_work), st.work,
                 m.n_split_work_slots, st.reaction, st.status])
         wp.launch(k.step.advance_clock, 1, device=dev, inputs=[st.clock_time, st.clock_step, m.scalar(self.dt)])
@@ -148,7 +163,7 @@ class Solver:
         """split_step (one thread per triangle), or its chunked SIMD form (the same results)."""
         m, S = self.model, self.model.scalar
         inputs = [m.X, st.u, st.v, st.f_ext, st.f_contact, int(bool(self.force_hooks)), st.joint_force,
-                  m.tri_edge_joint, m.tri_info, m.mat, m.node_bc, m.node_bc_vel, m.node_bc_prog, m.programs,
+                  m.tri_edge_joint, m.tri_info, m.mat, m.node_bc, self.control.node_bc_vel, m.node_bc_prog, m.programs,
                   st.clock_time, st.clock_step, S(self.dt), m.vec(*m.gravity), S(self.nodal_damping),
                   int(self.track_work), st.work, st.reaction, st.status, m.n_split]
         if chunked:
@@ -226,11 +241,6 @@ class Solver:
             done += n
 
     def _prepare(self, state):
-        if not hasattr(state, "corner_elastic"):
-            n = max(3 * self.model.n_continuous, 1)
-            with wp.ScopedDevice(self.model.device):
-                state.corner_elastic = wp.zeros(n, dtype=self.model.vec)
-                state.corner_viscous = wp.zeros(n, dtype=self.model.vec)
         if state.initial_energy is None:
             e = self._stored_energies(state)
             state.initial_energy = e["kinetic"] + e["elastic"] + e["joint_elastic"]

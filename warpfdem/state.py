@@ -1,10 +1,33 @@
-"""State: everything that changes during a run, on the model's device."""
+"""What changes during a run, on the model's device: State (what the steps advance) and
+Control (what a driver changes between steps); both give their part of a checkpoint as
+`state_dict()` (numpy arrays and JSON-able values) and take it back with `load_state_dict`."""
 from __future__ import annotations
 
 import numpy as np
 import warp as wp
 
 from warpfdem.kernels.step import STATUS_NO_STEP
+
+from .errors import ConfigError
+
+
+def restore_array(dst, values, what: str):
+    """Copy host `values` into the device array `dst` in place (captured graphs keep reading
+    `dst`); refused, naming `what`, unless shape and dtype match."""
+    values = np.asarray(values)
+    have = dst.numpy()
+    if have.shape != values.shape or have.dtype != values.dtype:
+        raise ConfigError(f"{what} is {values.dtype}{values.shape}, the scene's is {have.dtype}{have.shape}")
+    dst.assign(values)
+
+
+def same_total(values, slots: int) -> np.ndarray:
+    """An accumulator of another slot count (an older layout's: one friction-work slot, or a
+    work slot per split triangle) as `slots` slots with the same total [J/m]."""
+    values = np.asarray(values, np.float64)
+    out = np.zeros((slots,) + values.shape[1:], np.float64)
+    out[0] = values.sum(axis=0)
+    return out
 
 
 class State:
@@ -19,6 +42,10 @@ class State:
     contact) work per slot [J/m], float64; reaction: force needed to keep prescribed
     velocities [N/m]; clock_time [s], clock_step; status: blow-up flag, step, where.
     """
+
+    #: the device arrays of a checkpoint: every one a step reads or accumulates
+    ARRAYS = ("u", "v", "f_ext", "f_contact", "reaction", "joint_force", "damage", "joint_state", "mode_ratio",
+              "joint_broke", "work", "clock_time", "clock_step", "status")
 
     def __init__(self, model):
         self.model = model
@@ -41,6 +68,23 @@ class State:
             self.status = wp.array(np.array([0, STATUS_NO_STEP, -1, 0], np.int32), dtype=wp.int32)
         self.initial_energy = None  # kinetic + elastic + joint energy before the first step [J/m]
         self.initial_joint_energy = 0.0  # [J/m], part of initial_energy
+
+    def state_dict(self) -> dict:
+        """Host copies of the dynamic arrays and the initial energies [J/m] (None before the first step)."""
+        d = {k: getattr(self, k).numpy().copy() for k in self.ARRAYS}
+        d["initial_energy"] = None if self.initial_energy is None else float(self.initial_energy)
+        d["initial_joint_energy"] = float(self.initial_joint_energy)
+        return d
+
+    def load_state_dict(self, d: dict):
+        """Restore a state_dict of a State of the same scene (arrays in place)."""
+        for k in self.ARRAYS:
+            values = d[k]
+            if k == "work" and len(values) != len(self.work):  # an older slot layout
+                values = same_total(values, self.work.shape[0])
+            restore_array(getattr(self, k), values, f"state.{k}")
+        self.initial_energy = d["initial_energy"]
+        self.initial_joint_energy = d["initial_joint_energy"]
 
     @property
     def time(self) -> float:
@@ -68,3 +112,29 @@ class State:
     def positions(self) -> np.ndarray:
         """Current coordinates X + u [m] (host copy, float64)."""
         return self.model.host["X"] + self.u.numpy().astype(np.float64)
+
+
+class Control:
+    """What a driver may change during a run: the prescribed nodal velocities [m/s]
+    (``node_bc_vel``, times their load programme's amplitude; which components are
+    prescribed stays the Model's ``node_bc``). The Model stays as built; the step kernels
+    read these. Change them in place (:meth:`prescribe_velocity`, or ``node_bc_vel.assign``):
+    captured graphs keep reading the same array.
+    """
+
+    def __init__(self, model):
+        self.model = model
+        with wp.ScopedDevice(model.device):
+            self.node_bc_vel = wp.array(np.ascontiguousarray(model.host["node_bc_vel"]), dtype=model.vec)
+
+    def prescribe_velocity(self, nodes, velocity):
+        """Set the prescribed velocity [m/s] of the given nodes (e.g. 0 to stop a platen)."""
+        v = self.node_bc_vel.numpy()
+        v[np.asarray(nodes)] = np.asarray(velocity, dtype=v.dtype)
+        self.node_bc_vel.assign(v)
+
+    def state_dict(self) -> dict:
+        return {"node_bc_vel": self.node_bc_vel.numpy().copy()}
+
+    def load_state_dict(self, d: dict):
+        restore_array(self.node_bc_vel, d["node_bc_vel"], "control.node_bc_vel")

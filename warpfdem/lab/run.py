@@ -359,9 +359,9 @@ class LabRun:
 
     def _halt(self, i):
         spec = self.specimens[i]
-        vel = self.model.node_bc_vel.numpy()
-        vel[np.concatenate([spec.bottom_nodes, spec.top_nodes])] = 0.0
-        self.model.node_bc_vel.assign(vel)  # in place: captured graphs keep reading the same array
+        # the Control, not the Model, holds what may change during a run; set in place, so
+        # captured graphs keep reading the same array
+        self.solver.control.prescribe_velocity(np.concatenate([spec.bottom_nodes, spec.top_nodes]), 0.0)
 
     # ------------------------------------------------------------------ files of a single run
     def _open_files(self):
