@@ -221,24 +221,16 @@ def test_fractured_mesh(device):
 
 # ---------------------------------------------------------------------- (c) overflow
 
-class _FakeSolver:
-    invalidated = 0
-
-    def invalidate_graphs(self):
-        self.invalidated += 1
-
-
 def test_overflow_grows(device):
     rng = np.random.default_rng(11)
     model = _model([(_soup(300, rng), {})], device)
     state = model.state()
-    solver = _FakeSolver()
-    bp = BroadPhase(model, buffer=0.04, capacity=4, solver=solver)
-    gen0, inv0 = bp.generation, solver.invalidated
+    bp = BroadPhase(model, buffer=0.04, capacity=4)
+    gen0 = bp.generation
     n = bp.detect(state)
     ref = _reference(model, state, 0.04)
     assert n == len(ref) > 4 and bp.capacity >= n
-    assert bp.generation > gen0 and solver.invalidated > inv0
+    assert bp.generation > gen0  # the list was re-allocated: whoever captured it must recapture
     _check_list(bp)
     assert _pairs_set(bp.couples()) == _pairs_set(ref)
     # a second detection fits: no growth, same couples

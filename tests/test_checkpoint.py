@@ -147,6 +147,31 @@ def test_resume_without_contact_and_wrong_scene(tmp_path):
         checkpoint.load(tmp_path / "none.npz", sol2, st2)
 
 
+def test_checkpoint_holds_the_control_and_refuses_the_old_format(tmp_path):
+    """The Control (what a driver changes during a run: a batch stops a finished specimen's platens)
+    is part of the checkpoint; a format-1 checkpoint (fixed field lists) is refused by name."""
+    cfg = lab.validate_config(ucs_data(velocity=0.4))
+    scene, sol, st = _scene(cfg, contact=False)
+    sol.run(st, 200, interval=100)
+    top = scene.top_nodes
+    sol.control.prescribe_velocity(top, 0.0)  # the top platen stops
+    path = checkpoint.save(tmp_path / "ck.npz", sol, st)
+    sol.run(st, 200, interval=100)
+    _, sol2, st2 = _scene(cfg, contact=False)
+    assert np.any(sol2.control.node_bc_vel.numpy()[top] != 0)
+    checkpoint.load(path, sol2, st2)
+    assert np.all(sol2.control.node_bc_vel.numpy()[top] == 0)
+    sol2.run(st2, 200, interval=100)
+    assert_same(dynamic_arrays(sol, st), dynamic_arrays(sol2, st2), exact=True)
+
+    z = dict(np.load(path))
+    meta = json.loads(str(z["meta"][()]))
+    z["meta"] = np.array(json.dumps(dict(meta, format_version=1)))
+    np.savez(tmp_path / "v1.npz", **z)
+    with pytest.raises(ConfigError, match="format 1, from an older warpfdem"):
+        checkpoint.load(tmp_path / "v1.npz", sol2, st2)
+
+
 def test_run_writer_append_cuts_back_and_continues(tmp_path):
     mesh = dict(points=np.zeros((6, 2)), triangles=np.arange(6).reshape(2, 3), plane="strain",
                 joint_nodes=np.array([[0, 1, 4, 3]]), joint_edges=np.array([[0, 0, 1, 0]]))

@@ -167,7 +167,7 @@ def test_screened_couples_strided_equal_one_lane():
         c.friction_work.assign(work0)
         st.f_contact.zero_()
         c._split, c._lanes = split, lanes
-        c.launch(st)
+        c.launch(st, sol.dt)
         n_touch = int(c.touch_count.numpy()[0])
         runs.append((st.f_contact.numpy().copy(), c.slip.numpy().copy(), c.friction_dissipation(),
                      np.sort(c.touching.numpy()[:n_touch])))

@@ -117,7 +117,7 @@ def _rigid_penalty_depth(model, A, B, energy):
         st.set_displacement(u)
         sol.contact._redetect(st)
         st.f_contact.zero_()
-        sol.contact.launch(st)
+        sol.contact.launch(st, sol.dt)
         F.append(-st.f_contact.numpy()[A, 0].sum())
         x = st.positions()
         depth.append(max(_depth_in_polygon(x, a_nodes, b_edges), _depth_in_polygon(x, b_nodes, a_edges)))

@@ -1,18 +1,20 @@
 """Checkpoints: the full dynamic state of a run in one .npz, written atomically, to resume exactly.
 
-What a checkpoint holds (everything a step reads that is not rebuilt from the config):
+What a checkpoint holds: the `state_dict()` of every object that owns dynamic state, each
+under its name, its numpy arrays as ``name.key`` entries of the .npz and its other values
+(JSON) in the meta record:
 
-- every State array: u, v, f_ext, f_contact, reaction, joint_force, damage (with the
-  joints' damage history), joint_state, mode_ratio, joint_broke, work, clock_time,
-  clock_step, status, and initial_energy / initial_joint_energy;
-- the solver's dt;
-- with contact: the broad phase's couple list (in its device order: the slip history is
-  indexed by slot), count, capacity, u_ref, redetect, max_travel, max_speed, r_max,
-  points, radius, the active set (device ids, host mask, broken-joint mask, grid cell
-  width), the slip history of every couple and of every broken joint's faces
-  (Contact.joint_slip), and friction_work;
+- ``state``: the State (every array a step reads or accumulates, the initial energies);
+- ``solver``: the Solver's dt;
+- ``control``: the Control's prescribed velocities (a batch stops finished specimens' platens);
+- ``contact`` (with contact): slip histories and friction work, and under
+  ``contact.broad_phase`` the couple list (in its device order: the slip history is
+  indexed by slot), the Verlet reference and the active set;
 - `extra`: a JSON-able dict of the caller's (warpfdem.lab stores the history rows so far,
   the run.h5 row and snapshot counts, the elapsed wall time and the config).
+
+This module knows no field of those objects: what a state_dict holds, and how an older
+layout of it loads, is its owner's.
 
 The loading programme and every other static input live in the Model, rebuilt from the
 config; programme amplitudes are functions of clock_time, which is stored. Nothing in a
@@ -37,20 +39,54 @@ import zipfile
 import zlib
 
 import numpy as np
-import warp as wp
 
 from .errors import ConfigError
 
 FORMAT = "warpfdem-checkpoint"
-FORMAT_VERSION = 1
+#: 2: the objects' state_dicts (1: fixed field lists, written before 2; not read)
+FORMAT_VERSION = 2
 
-STATE_ARRAYS = ("u", "v", "f_ext", "f_contact", "reaction", "joint_force", "damage", "joint_state", "mode_ratio",
-                "joint_broke", "work", "clock_time", "clock_step", "status")
-#: BroadPhase device arrays (the hash grid is rebuilt at every detection and not stored)
-BROAD_PHASE_ARRAYS = ("couple_list", "count", "u_ref", "max_travel", "max_speed", "redetect", "r_max",
-                      "points", "radius", "active", "active_nodes")
-#: Contact device arrays (keys, order, sorted_slip are scratch of a re-detection)
-CONTACT_ARRAYS = ("slip", "joint_slip", "friction_work")
+
+def _objects(solver, state) -> dict:
+    """The objects a checkpoint collects, by name (each has state_dict / load_state_dict)."""
+    objs = dict(state=state, solver=solver, control=solver.control)
+    if solver.contact is not None:
+        objs["contact"] = solver.contact
+    return objs
+
+
+def _flatten(prefix, d, arrays, values):
+    """A nested state_dict into ``prefix.key`` entries: arrays for the .npz, the rest for JSON."""
+    for k, v in d.items():
+        if "." in k:
+            raise ValueError(f"state_dict key {k!r} of {prefix}: '.' separates the levels")
+        name = f"{prefix}.{k}"
+        if isinstance(v, dict):
+            _flatten(name, v, arrays, values)
+        elif isinstance(v, np.ndarray):
+            arrays[name] = v
+        else:
+            values[name] = v
+
+
+def _unflatten(prefix, z, values) -> dict:
+    """The nested state_dict of `prefix` from the .npz entries and the JSON values."""
+    out = {}
+
+    def put(name, v):
+        *path, leaf = name[len(prefix) + 1:].split(".")
+        d = out
+        for p in path:
+            d = d.setdefault(p, {})
+        d[leaf] = v
+
+    for name in z.files:
+        if name.startswith(prefix + "."):
+            put(name, z[name])
+    for name, v in values.items():
+        if name.startswith(prefix + "."):
+            put(name, v)
+    return out
 
 
 def fingerprint(model) -> dict:
@@ -71,24 +107,12 @@ def save(path, solver, state, extra: dict | None = None) -> str:
     path = os.fspath(path)
     if state.model is not solver.model:
         raise ConfigError("checkpoint.save: the State belongs to another Model than the Solver")
-    arrays = {f"state.{k}": getattr(state, k).numpy() for k in STATE_ARRAYS}
-    meta = dict(format=FORMAT, format_version=FORMAT_VERSION, model=fingerprint(solver.model), dt=solver.dt,
-                initial_energy=state.initial_energy, initial_joint_energy=state.initial_joint_energy,
-                contact=solver.contact is not None)
-    c = solver.contact
-    if c is not None:
-        bp = c.bp
-        for k in BROAD_PHASE_ARRAYS:
-            arrays[f"bp.{k}"] = getattr(bp, k).numpy()
-        for k in CONTACT_ARRAYS:
-            arrays[f"contact.{k}"] = getattr(c, k).numpy()
-        if bp._active_mask is not None:
-            arrays["bp.active_mask"] = bp._active_mask
-        if bp._broken is not None:
-            arrays["bp.broken"] = bp._broken
-        meta["broad_phase"] = dict(capacity=bp.capacity, n_active=bp.n_active, cell=bp.cell, buffer=bp.buffer,
-                                   active_nodes_count=bp._active_nodes_count, generation=bp.generation,
-                                   has_mask=bp._active_mask is not None, has_broken=bp._broken is not None)
+    arrays, values = {}, {}
+    objs = _objects(solver, state)
+    for name, obj in objs.items():
+        _flatten(name, obj.state_dict(), arrays, values)
+    meta = dict(format=FORMAT, format_version=FORMAT_VERSION, model=fingerprint(solver.model), objects=list(objs),
+                values=values)
     arrays["meta"] = np.array(json.dumps(meta))
     arrays["extra"] = np.array(json.dumps(extra or {}))
     folder = os.path.dirname(os.path.abspath(path))
@@ -138,30 +162,13 @@ def read_extra(path) -> dict:
                           "the start (warpfdem run CONFIG --overwrite)") from None
 
 
-def _assign(dst, values, what):
-    values = np.asarray(values)
-    have = dst.numpy()
-    if have.shape != values.shape or have.dtype != values.dtype:
-        raise ConfigError(f"checkpoint: {what} is {values.dtype}{values.shape}, the scene's is "
-                          f"{have.dtype}{have.shape}")
-    dst.assign(values)
-
-
-def _same_total(values, slots):
-    """An accumulator of another slot count (an older checkpoint's: one friction-work slot,
-    or a work slot per split triangle) as `slots` slots with the same total [J/m]."""
-    values = np.asarray(values, np.float64)
-    out = np.zeros((slots,) + values.shape[1:], np.float64)
-    out[0] = values.sum(axis=0)
-    return out
-
-
 def load(path, solver, state) -> dict:
     """Restore a checkpoint into a State (and the Solver's contact) of the same scene; returns its `extra`.
 
     The Model, Solver and State are built as for the original run (same config); this
-    overwrites their dynamic part. Re-allocates the couple list and slip history if the
-    checkpoint's capacity differs, then invalidates the solver's captured graphs.
+    overwrites their dynamic part (each object's load_state_dict: the contact re-allocates
+    its couple list and slip history if the checkpoint's capacity differs, and the solver
+    recaptures its graphs).
     """
     path = os.fspath(path)
     if not os.path.isfile(path):
@@ -181,50 +188,28 @@ def _load(path, solver, state) -> dict:
         meta = json.loads(str(z["meta"][()]))
         if meta.get("format") != FORMAT:
             raise ConfigError(f"{path} is not a warpfdem checkpoint")
-        if meta.get("format_version", 0) > FORMAT_VERSION:
-            raise ConfigError(f"{path}: checkpoint format {meta['format_version']} is newer than this warpfdem's")
+        version = meta.get("format_version", 0)
+        if version > FORMAT_VERSION:
+            raise ConfigError(f"{path}: checkpoint format {version} is newer than this warpfdem's")
+        if version < FORMAT_VERSION:
+            raise ConfigError(f"checkpoint {path} has format {version}, from an older warpfdem (this one reads "
+                              f"{FORMAT_VERSION}): run again from the start (warpfdem run CONFIG --overwrite)")
         fp = fingerprint(model)
         if meta["model"] != fp:
             diff = {k: (meta["model"].get(k), fp[k]) for k in fp if meta["model"].get(k) != fp[k]}
             raise ConfigError(f"checkpoint {path} was written for another scene (checkpoint, this scene: {diff})")
-        if meta["contact"] != (solver.contact is not None):
-            raise ConfigError(f"checkpoint {path}: written {'with' if meta['contact'] else 'without'} contact, "
-                              f"the solver runs {'with' if solver.contact is not None else 'without'}")
-        for k in STATE_ARRAYS:
-            values = z[f"state.{k}"]
-            if k == "work" and len(values) != len(state.work):  # an older slot layout
-                values = _same_total(values, state.work.shape[0])
-            _assign(getattr(state, k), values, f"state.{k}")
-        state.initial_energy = meta["initial_energy"]
-        state.initial_joint_energy = meta["initial_joint_energy"]
-        solver.dt = float(meta["dt"])
-        c = solver.contact
-        if c is not None:
-            bp, info = c.bp, meta["broad_phase"]
-            if abs(info["buffer"] - bp.buffer) > 0:
-                raise ConfigError(f"checkpoint {path}: contact buffer {info['buffer']} m, the solver's {bp.buffer} m")
-            if info["capacity"] != bp.capacity:
-                bp.capacity = int(info["capacity"])
-                with wp.ScopedDevice(model.device):
-                    bp.couple_list = wp.zeros(bp.capacity, dtype=wp.vec2i)
-                c._alloc_history()
-                c._history_capacity = bp.capacity
-            for k in BROAD_PHASE_ARRAYS:
-                _assign(getattr(bp, k), z[f"bp.{k}"], f"broad phase {k}")
-            for k in CONTACT_ARRAYS:
-                values = z[f"contact.{k}"]
-                if k == "friction_work" and values.shape != c.friction_work.shape:
-                    values = _same_total(values, c.friction_work.shape[0])
-                _assign(getattr(c, k), values, f"contact {k}")
-            bp.n_active = int(info["n_active"])
-            bp._active_nodes_count = int(info["active_nodes_count"])
-            bp.cell = float(info["cell"])
-            bp._active_mask = np.array(z["bp.active_mask"]) if info["has_mask"] else None
-            bp._broken = np.array(z["bp.broken"]) if info["has_broken"] else None
-            bp.generation = int(info["generation"])
-            bp._resize_travel_check()
-            bp._changed()  # launch sizes and the couple array may differ: recapture
-            c._size_launch()  # the couple-force launches, from the restored count
+        objs = _objects(solver, state)
+        written = "contact" in meta["objects"]
+        if written != ("contact" in objs):
+            raise ConfigError(f"checkpoint {path}: written {'with' if written else 'without'} contact, "
+                              f"the solver runs {'with' if 'contact' in objs else 'without'}")
+        missing = sorted(set(objs) - set(meta["objects"]))
+        if missing:
+            raise ConfigError(f"checkpoint {path} holds no {', '.join(missing)}")
+        for name, obj in objs.items():
+            try:
+                obj.load_state_dict(_unflatten(name, z, meta["values"]))
+            except ConfigError as exc:
+                raise ConfigError(f"checkpoint {path}: {exc}") from None
         extra = json.loads(str(z["extra"][()]))
-    solver.invalidate_graphs()
     return extra

@@ -27,6 +27,7 @@ from warpfdem.kernels.joints import JP_PENALTY
 
 from .errors import ConfigError
 from .model import KIND_SPLIT
+from .state import restore_array, same_total
 
 
 @functools.lru_cache(maxsize=None)
@@ -128,9 +129,6 @@ class BroadPhase:
         triangles). Larger: more couples, fewer re-detections.
     capacity: initial size of the couple list (None = 4 x the number of triangles);
         grown on overflow by :meth:`detect`.
-    solver: optional Solver whose captured graphs are invalidated
-        (``Solver.invalidate_graphs()``) whenever this object re-allocates an array or
-        changes a launch size that a graph may have captured.
 
     Device arrays (allocated once, reused by every detection):
       ``active`` (int32, first n_active entries valid): triangle ids of the active set;
@@ -146,21 +144,25 @@ class BroadPhase:
     Graph capture: :meth:`launch_detection` and :meth:`check_travel` only launch kernels
     and build the grid (no host reads, no allocation), so they can be captured, e.g.
     ``check_travel`` every step and ``wp.capture_if(bp.redetect, ...)`` around
-    ``launch_detection``. What a capture bakes in and must be recaptured
-    (``Solver.invalidate_graphs()``) after it changes: the couple array and ``capacity``
+    ``launch_detection``. What a capture bakes in and must be recaptured after it
+    changes: the couple array and ``capacity``
     (they change when :meth:`detect` or :meth:`grow_if_needed` grows the list), and
     the travel check's launch size (the active nodes' count rounded up to a power of two:
     :meth:`update_active` changes it only when the count crosses one). ``generation`` counts
-    those changes. The overflow count is only read by :meth:`detect` /
+    those changes: whoever captures compares it with its value at the capture (the Solver
+    does, through ``Contact.generation``). The overflow count is only read by :meth:`detect` /
     :meth:`grow_if_needed`: under capture, call ``grow_if_needed`` at output intervals.
     """
 
-    def __init__(self, model, buffer: float | None = None, capacity: int | None = None, solver=None):
+    #: device arrays of its state_dict (the hash grid is rebuilt at every detection)
+    ARRAYS = ("couple_list", "count", "u_ref", "max_travel", "max_speed", "redetect", "r_max", "points", "radius",
+              "active", "active_nodes")
+
+    def __init__(self, model, buffer: float | None = None, capacity: int | None = None):
         self.model = model
         self.device = model.device
         self.scalar = model.scalar
         self.k = broad_phase_kernels(model.scalar)
-        self.solver = solver
         h = model.host
         n_tri = model.n_triangles
         P = h["X"][h["tri_nodes"]]
@@ -214,8 +216,35 @@ class BroadPhase:
     # --- bookkeeping --------------------------------------------------------------------
     def _changed(self):
         self.generation += 1
-        if self.solver is not None:
-            self.solver.invalidate_graphs()
+
+    def state_dict(self) -> dict:
+        """Host copies of the couple list, the Verlet reference and the active set, with the
+        list's capacity, the buffer [m], the grid cell [m] and the active counts (checkpoints)."""
+        d = {k: getattr(self, k).numpy().copy() for k in self.ARRAYS}
+        d.update(capacity=self.capacity, buffer=self.buffer, n_active=self.n_active, cell=self.cell,
+                 active_nodes_count=self._active_nodes_count,
+                 active_mask=None if self._active_mask is None else self._active_mask.copy(),
+                 broken=None if self._broken is None else self._broken.copy())
+        return d
+
+    def load_state_dict(self, d: dict):
+        """Restore a state_dict of a broad phase of the same scene and buffer; re-allocates the
+        couple list if its capacity differs (``generation`` + 1 in any case)."""
+        if d["buffer"] != self.buffer:
+            raise ConfigError(f"contact buffer {d['buffer']} m, the solver's {self.buffer} m")
+        if int(d["capacity"]) != self.capacity:
+            self.capacity = int(d["capacity"])
+            with wp.ScopedDevice(self.device):
+                self.couple_list = wp.zeros(self.capacity, dtype=wp.vec2i)
+        for k in self.ARRAYS:
+            restore_array(getattr(self, k), d[k], f"broad phase {k}")
+        self.n_active = int(d["n_active"])
+        self._active_nodes_count = int(d["active_nodes_count"])
+        self.cell = float(d["cell"])
+        self._active_mask = None if d["active_mask"] is None else np.array(d["active_mask"])
+        self._broken = None if d["broken"] is None else np.array(d["broken"])
+        self._resize_travel_check()
+        self._changed()  # launch sizes and the couple array may differ: recapture
 
     def update_active(self, state) -> bool:
         """Recompute the active set from state.joint_state (one host read); True if a re-detection is due.
@@ -313,8 +342,8 @@ class BroadPhase:
     def grow_if_needed(self, state) -> bool:
         """Read the counter; if the last detection overflowed, grow the list and re-run the query.
 
-        Returns True if it grew (captured graphs referring to the old list are invalid;
-        the attached solver's are invalidated). The grid and bounds of the last detection
+        Returns True if it grew (captured graphs referring to the old list are invalid:
+        ``generation`` + 1). The grid and bounds of the last detection
         are reused, so `state` must not have stepped since (else call :meth:`detect`).
         """
         needed = int(self.count.numpy()[0])
@@ -503,18 +532,27 @@ class Contact:
     broad phase's atomic slot counter leaves it in launch order). The CPU gives the same
     results in both modes (there the sums are formed in the order the atomics form them).
     sort_couples: sort the couple list after detection (None = deterministic on CUDA).
+
+    The time step is the caller's (the Solver's): :meth:`launch` and :meth:`plan_chunk` take
+    it. ``generation`` counts the changes after which a captured step must be recaptured
+    (launch sizes, re-allocated arrays; the broad phase's included): the Solver compares it
+    with the value at its captures.
     """
 
-    def __init__(self, model, solver=None, buffer: float | None = None, capacity: int | None = None,
+    #: device arrays of its state_dict, besides the broad phase's (keys, order and sorted_slip
+    #: are scratch of a re-detection)
+    ARRAYS = ("slip", "joint_slip", "friction_work")
+
+    def __init__(self, model, buffer: float | None = None, capacity: int | None = None,
                  deterministic: bool = False, sort_couples: bool | None = None):
         self.model = model
-        self.solver = solver
+        self._generation = 0  # this object's part of `generation`
         self.deterministic = bool(deterministic)
         self.sort_couples = self.deterministic and model.device.is_cuda if sort_couples is None else bool(sort_couples)
         # friction-work sum lanes: one on the CPU (the atomics' order), a block's worth on CUDA
         self.lanes = 256 if model.device.is_cuda else 1
         self._lists_stale = True
-        self.bp = BroadPhase(model, buffer=buffer, capacity=capacity, solver=solver)
+        self.bp = BroadPhase(model, buffer=buffer, capacity=capacity)
         # CUDA: the fast mode's kernels with fast math (approximate division and square root in
         # float32: H100, 1e6 fractured triangles, the integrals 22 % faster); the CPU keeps IEEE
         # arithmetic, where the fast mode equals the deterministic one bit for bit
@@ -535,7 +573,31 @@ class Contact:
         self._lanes = self.bp.capacity if model.device.is_cuda else 1
         self._split = False  # screen + integrals instead of the fused pass (_size_launch)
         self._alloc_history()
-        self._history_capacity = self.bp.capacity
+
+    @property
+    def generation(self) -> int:
+        """Changes a captured step must be recaptured after (this object's and its broad phase's)."""
+        return self._generation + self.bp.generation
+
+    def state_dict(self) -> dict:
+        """Host copies of the slip histories and the friction work, with the broad phase's state_dict."""
+        d = {k: getattr(self, k).numpy().copy() for k in self.ARRAYS}
+        d["broad_phase"] = self.bp.state_dict()
+        return d
+
+    def load_state_dict(self, d: dict):
+        """Restore a state_dict of a Contact of the same scene (``generation`` + 1)."""
+        self.bp.load_state_dict(d["broad_phase"])
+        if len(self.slip) != self.bp.capacity:
+            self._alloc_history()
+        for k in self.ARRAYS:
+            values = d[k]
+            if k == "friction_work" and values.shape != self.friction_work.shape:  # an older slot count
+                values = same_total(values, self.friction_work.shape[0])
+            restore_array(getattr(self, k), values, f"contact {k}")
+        self.invalidate()
+        self._size_launch()  # the couple-force launches, from the restored count
+        self._generation += 1
 
     def _alloc_history(self):
         n = self.bp.capacity
@@ -561,14 +623,15 @@ class Contact:
                 self.seg_start = wp.zeros(max(self.model.n_nodes, 1), dtype=wp.int32)
                 self.seg_end = wp.zeros(max(self.model.n_nodes, 1), dtype=wp.int32)
         self._lists_stale = True
+        self._generation += 1  # new arrays: a captured step refers to the old ones
 
-    def launch(self, state):
-        """Per-step work (force hook of the Solver): travel check and couple forces."""
+    def launch(self, state, dt: float):
+        """Per-step work (force hook of the Solver): travel check and couple forces; dt: the time step [s]."""
         self.bp.check_travel(state)
         if self.deterministic:
-            self._launch_fixed_order(state)
+            self._launch_fixed_order(state, dt)
             return
-        m, lanes, dt = self.model, self._lanes, self.model.scalar(self.solver.dt)
+        m, lanes, dt = self.model, self._lanes, self.model.scalar(dt)
         if not self._split:
             wp.launch(self.k.contact_forces, lanes, device=m.device, inputs=[
                 m.X, state.u, state.v, m.tri_nodes, m.tri_material, m.tri_rigid, self.table, self.bp.couple_list,
@@ -593,10 +656,10 @@ class Contact:
             m.X, state.u, state.v, m.tri_nodes, m.tri_material, m.tri_rigid, self.table, self.bp.couple_list,
             self.touching, self.touch_count, self.slip, dt, state.f_contact, self.friction_work, lanes])
 
-    def _launch_fixed_order(self, state):
+    def _launch_fixed_order(self, state, dt):
         """Deterministic mode: forces and friction work into slots, then fixed-order sums."""
         m, k, dev = self.model, self.k, self.model.device
-        dt = m.scalar(self.solver.dt)
+        dt = m.scalar(dt)
         cap = self.bp.capacity
         wp.launch(k.contact_parts, cap, device=dev, inputs=[
             m.X, state.u, state.v, m.tri_nodes, m.tri_material, m.tri_rigid, self.table, self.bp.couple_list,
@@ -642,7 +705,7 @@ class Contact:
         wp.copy(self.bp.couple_list, self.sorted_couples)
 
     def invalidate(self):
-        """Arrays were replaced or reloaded (e.g. a checkpoint): rebuild the per-node lists before the next chunk."""
+        """The couple list was reloaded (a checkpoint): rebuild the per-node lists before the next chunk."""
         self._lists_stale = True
 
     def refresh(self, state) -> bool:
@@ -650,9 +713,9 @@ class Contact:
         broke, redetect, travel, _ = self._read_flags(state)
         return self._refresh(state, broke, redetect, travel)[0]
 
-    def plan_chunk(self, state, limit: int) -> int:
-        """Between chunks: refresh() and the steps the next chunk may take without outrunning
-        the Verlet buffer (BroadPhase.steps_for), with one host read."""
+    def plan_chunk(self, state, limit: int, dt: float) -> int:
+        """Between chunks: refresh() and the steps of dt [s] the next chunk may take without
+        outrunning the Verlet buffer (BroadPhase.steps_for), with one host read."""
         if self.bp._active_mask is None:
             self.refresh(state)  # the first chunk: the active set (whose nodes the travel check reads)
         self.bp.check_travel(state)  # the current speeds count (a body launched fast is seen now)
@@ -663,7 +726,7 @@ class Contact:
             self.bp.check_travel(state)
             speed = max(speed, self._read_flags(state)[3])
             self.bp.max_speed.zero_()
-        return self.bp.steps_for(travel, speed, self.solver.dt, limit)
+        return self.bp.steps_for(travel, speed, dt, limit)
 
     def _read_flags(self, state):
         """(a joint broke, re-detection due, largest travel [m], largest speed [m/s]).
@@ -706,8 +769,6 @@ class Contact:
             self._sort_couples()
         wp.launch(k.restore_history, self.bp.capacity, device=dev, inputs=[
             self.bp.couple_list, self.bp.count, n_tri, old_keys, n_old, old_slip, self.slip, self.corner_vertex])
-        if self.bp.capacity != n_old and self.solver is not None:
-            self.solver.invalidate_graphs()
         self._size_launch()
         if self.deterministic:
             self._build_node_lists()
@@ -728,8 +789,7 @@ class Contact:
         split = split_contact(self.bp.n_couples, cuda)
         if lanes != self._lanes or split != self._split:
             self._lanes, self._split = lanes, split
-            if self.solver is not None:
-                self.solver.invalidate_graphs()
+            self._generation += 1
 
     def friction_dissipation(self) -> float:
         """Energy dissipated by sliding friction so far [J/m]."""

@@ -73,9 +73,9 @@ class Solver:
         if contact:
             from .contact import Contact
 
-            self.contact = Contact(model, solver=self, deterministic=self.deterministic,
+            self.contact = Contact(model, deterministic=self.deterministic,
                                    **(contact if isinstance(contact, dict) else {}))
-            self.force_hooks.append(self.contact.launch)
+            self.force_hooks.append(self._contact_forces)
         p_n = self.contact.max_normal_penalty if self.contact else 0.0
         self.dt_critical, self.limiting_node = critical_time_step(model.host, contact_penalty=p_n)
         self.safety = safety
@@ -94,6 +94,7 @@ class Solver:
         self.graph_steps = int(graph_steps)
         self.use_graphs = model.device.is_cuda if use_graphs is None else bool(use_graphs)
         self._graphs = {}
+        self._graph_generation = None  # contact.generation when the graphs in _graphs were captured
         self._views = weakref.WeakKeyDictionary()  # state -> its scalar views (see _scalar_views)
         self.profile = bool(profile)
         self.phase_seconds = defaultdict(float)  # [s] host wall time per phase (see profile)
@@ -118,6 +119,9 @@ class Solver:
         return t
 
     # --- the step -------------------------------------------------------------------------
+    def _contact_forces(self, st):
+        self.contact.launch(st, self.dt)
+
     def _launch_step(self, st):
         m, k = self.model, self.k
         dev = m.device
@@ -193,8 +197,23 @@ class Solver:
         self._graphs.clear()
         self._views.clear()
         self._interval_energies = None
-        if self.contact is not None:
-            self.contact.invalidate()  # its fixed-order gather lists refer to the same arrays
+
+    def _forget_stale_graphs(self):
+        """Forget the captured graphs if the contact changed what they captured since (a launch
+        size, a re-allocated array: its generation moved)."""
+        generation = self.contact.generation if self.contact is not None else 0
+        if generation != self._graph_generation:
+            self._graphs.clear()
+            self._graph_generation = generation
+
+    def state_dict(self) -> dict:
+        """The solver's part of a checkpoint: the time step [s]."""
+        return {"dt": self.dt}
+
+    def load_state_dict(self, d: dict):
+        """Restore dt; captured graphs baked the old one in, so they go."""
+        self.dt = float(d["dt"])
+        self.invalidate_graphs()
 
     def step(self, state, steps: int = 1):
         """Advance `steps` steps on the device (no blow-up check).
@@ -214,9 +233,10 @@ class Solver:
             n = min(self.graph_steps, steps - done)
             if self.contact is not None:
                 # fast fragments: shorter chunks, so that couples are re-detected in time
-                n = self.contact.plan_chunk(state, n)
+                n = self.contact.plan_chunk(state, n, self.dt)
                 t = self._phase_end("contact", t)
             if self.use_graphs:
+                self._forget_stale_graphs()
                 if n < self.graph_steps:
                     # a short chunk (fast fragments) replays the graph of the largest power of
                     # two that fits: a few graphs serve every length, no step runs uncaptured
