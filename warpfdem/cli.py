@@ -101,6 +101,22 @@ def _calibrate(args):
     return 0 if res["status"] == "converged" else 1
 
 
+def _sweep(args):
+    from .sweep import run_sweep
+
+    res = run_sweep(args.sweep, args.out, scheduler=args.scheduler, workers=args.workers, dry_run=args.dry_run)
+    if args.dry_run:
+        if "job_script" in res:
+            print(f"# the job script dask-jobqueue submits for each of jobqueue.jobs (dry run: nothing submitted; "
+                  f"the scheduler address is a placeholder)\n{res['job_script']}")
+        return 0
+    stats = f"; statistics {', '.join(os.path.relpath(p) for p in res['statistics'])}" if res["statistics"] else ""
+    print(f"sweep {res['name']}: {res['runs']} runs ({res['skipped']} already done, {res['ran']} ran): "
+          f"{res['ok']} with a result ({res['complete']} complete), {res['failed']} failed; "
+          f"{res['wall_seconds']:.0f} s; table {os.path.relpath(res['table'])}{stats}")
+    return 0 if res["failed"] == 0 else 1
+
+
 def _choices_hint(value, choices) -> str:
     close = difflib.get_close_matches(str(value), list(choices), n=1)
     hint = f"did you mean {close[0]!r}? " if close else ""
@@ -154,6 +170,15 @@ def parser() -> argparse.ArgumentParser:
     cal.add_argument("--out", required=True, help="output directory")
     cal.add_argument("--device", default=None, help="cpu | cuda (default: solver.device of the targets file)")
     cal.set_defaults(func=_calibrate)
+
+    swp = sub.add_parser("sweep", help="a parameter sweep / mesh-seed repeats of a lab test on Dask (results table, statistics)")
+    swp.add_argument("sweep", help="TOML sweep file ([sweep] base, seeds; [grid]; [sample]; [cluster]; [jobqueue])")
+    swp.add_argument("--out", required=True, help="sweep directory (results.parquet/.csv, runs/, stats); a rerun skips done runs")
+    swp.add_argument("--scheduler", default=None, metavar="local|ADDRESS|slurm|pbs|lsf",
+                     help="where the tasks run (default: cluster.scheduler, local = a LocalCluster for this command)")
+    swp.add_argument("--workers", type=int, default=None, help="local worker processes (default: one per GPU, else per core)")
+    swp.add_argument("--dry-run", action="store_true", help="validate and list the runs (a batch system: print the job script); run nothing")
+    swp.set_defaults(func=_sweep)
     return p
 
 
