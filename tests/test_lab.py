@@ -366,3 +366,18 @@ def test_geometry_sanity_warnings(over, words):
     cfg = cfg_for("ucs", "cpu").replace(**over)
     assert any(words in w for w in Specimen.from_config(cfg).sanity_warnings())
     assert Specimen.from_config(cfg_for("ucs", "cpu").replace(**{"mesh.element_size": 0.001})).sanity_warnings() == []
+
+
+def test_size_limit_is_checked_before_meshing(tmp_path):
+    """element_size = 6e-5 on the 50 x 100 mm UCS: refused from the estimate (about 3e6 triangles) in well
+    under a second, where gmsh once meshed for minutes at gigabytes before the count was checked."""
+    import time
+
+    from warpfdem.errors import ConfigError
+    from warpfdem.lab.specimen import Specimen
+
+    cfg = cfg_for("ucs", "cpu").replace(**{"test.width": 0.05, "test.height": 0.1, "mesh.element_size": 6e-5})
+    t0 = time.perf_counter()
+    with pytest.raises(ConfigError, match="mesh.element_size = 6e-05: about 3.2e\\+06 triangles"):
+        Specimen.from_config(cfg)
+    assert time.perf_counter() - t0 < 1.0

@@ -301,7 +301,7 @@ def _picture(run, frame, field, deform_scale, clim=None, bounds=None) -> _Pictur
     b = bounds or _bounds(x)
     bar = _nice(0.25 * (b[1] - b[0]))
     t = snap["time"]
-    tstr = f"{t * 1e6:.4g} us" if t < 1e-2 else f"{t:.4g} s"
+    tstr = f"{t * 1e3:.4g} ms" if t < 1.0 else f"{t:.4g} s"
     title = f"{label}, step {snap['step']}, t = {tstr}, deformation x{scale:g}"
     return _Picture(x=x, tri=mesh["triangles"], deformable=deformable, values=values, clim=tuple(clim), cmap=cmap,
                     bar_title=f"{label} [{unit}]" if unit != "-" else label, segments=segs, counts=counts,

@@ -42,9 +42,13 @@ def json_safe(x):
 def write_json(path, data):
     """Write data as JSON atomically (a temporary file, then a rename)."""
     tmp = f"{path}.tmp"
-    with open(tmp, "w") as f:
-        json.dump(json_safe(data), f, indent=2)
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "w") as f:
+            json.dump(json_safe(data), f, indent=2)
+        os.replace(tmp, path)
+    finally:  # a failed write (a full disk) leaves the old file and no temporary
+        if os.path.exists(tmp):
+            os.unlink(tmp)
 
 
 NAN = float("nan")

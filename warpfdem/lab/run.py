@@ -6,13 +6,14 @@ measured on its own, and each with its own stop. Every history row of every spec
 taken by the one interval callback: measure (warpfdem.lab.measure), record crack events,
 decide the next interval, stop.
 
-History spacing (per specimen, `_Track`): the coarse interval spaces about
+History spacing (per specimen, `_Track._next_interval`): the coarse interval spaces about
 output.history_points rows up to the earlier of the estimated peak and the strain limit;
-as joints break it is capped at a quarter of that, and from then on a controller keeps the
-stress change per row near (1 - stop_after_peak) x peak / POST_PEAK_ROWS, halving or
-doubling the interval (never below a fraction of a P-wave transit), so the post-peak drop
-is resolved row by row and the stop lands within a row of stop_after_peak x peak. A batch
-advances by the smallest interval its running specimens ask for.
+once joints break (or 1 % soften) it is capped at an eighth of that near the peak, and a
+controller keeps the stress change per row near (1 - stop_after_peak) x peak /
+POST_PEAK_ROWS, cutting the interval by up to 16x or doubling it per row (never below a
+thousandth of a P-wave transit), so the post-peak drop is resolved row by row and the
+stop lands within a row of stop_after_peak x peak. A batch advances by the smallest
+interval its running specimens ask for.
 
 A batch's slots are separated by a gap the specimens do not cross before their tests end
 (checked at every row: BatchError, not assumed). A specimen that has stopped keeps its
@@ -49,6 +50,9 @@ MIN_INTERVAL_TRANSITS = 1.0 / 1000.0
 #: rows come at least every COARSE_FRACTION of the coarse interval
 NEAR_PEAK = 0.8
 COARSE_FRACTION = 1.0 / 8.0
+#: the share of a specimen's joints softening (D > 0, intact) that counts as cracking: a few joints
+#: under a BD platen soften from a fifth of the peak on, the UCS's body from about 90 % of it
+SOFTENING_ALERT = 0.01
 #: an event snapshot when the broken joints grew by this share since the last snapshot (or
 #: EVENT_SNAPSHOT_JOINTS of the specimen's joints, whichever is more)
 EVENT_SNAPSHOT_GROWTH = 0.1
@@ -135,16 +139,17 @@ class _Track:
         return None
 
     def _next_interval(self) -> int:
-        """The steps to the next row: coarse in the elastic stage; once joints soften or break, at most
-        COARSE_FRACTION of coarse near the peak and cut (by up to 16x per row) so that the stress changes by
-        about (1 - stop_after_peak) x peak / POST_PEAK_ROWS per row; never below `finest`."""
+        """The steps to the next row: coarse in the elastic stage; once a joint breaks or SOFTENING_ALERT of
+        them soften, at most COARSE_FRACTION of coarse near the peak (or while the damage grows) and cut
+        (by up to 16x per row) so that the stress changes by about (1 - stop_after_peak) x peak /
+        POST_PEAK_ROWS per row; never below `finest`."""
         if self.fixed:
             return self.fixed
         rows = self.rows
         if len(rows) < 2:
             return self.interval
         r, prev = rows[-1], rows[-2]
-        if not (r["broken"] or r["softening"]):
+        if not (r["broken"] or r["softening"] >= SOFTENING_ALERT * max(len(self.spec.joints), 1)):
             return min(self.coarse, 2 * self.interval)
         grew = r["broken"] > prev["broken"] or r["softening"] > prev["softening"]
         near = r["axial_stress"] >= NEAR_PEAK * self.peak
