@@ -44,8 +44,12 @@ Candidate evaluation: the independent runs of a step (the UCS and biaxial confin
 one phi_i candidate, the verification runs) go side by side into one model
 (warpfdem.lab.LabRun: one GPU run for all of them) with calibration.batch = true, the default
 ("auto") on CUDA; otherwise to separate processes with calibration.workers > 1
-(ProcessPoolExecutor, spawn), else one after the other. Runs with pictures (the final
-verification) are single runs: a batch writes no per-specimen run.h5.
+(ProcessPoolExecutor, spawn), else one after the other. With calibration.executor = "dask"
+they go to a Dask cluster instead, as the sweeps' tasks do (warpfdem.sweep.cluster): the
+targets file's [cluster] and [jobqueue] tables say which (a LocalCluster by default, an
+address, or Slurm / PBS / LSF jobs), and a step's batch (calibration.batch) is one task.
+Runs with pictures (the final verification) are single runs: a batch writes no per-specimen
+run.h5.
 """
 from __future__ import annotations
 
@@ -62,6 +66,7 @@ from . import config as configmod
 from .lab.config import SCHEMA as LAB_SCHEMA
 from .errors import ConfigError, WarpFDEMError
 from .materials import Material
+from .sweep import cluster as clustermod
 
 REQUIRED = configmod.REQUIRED
 _num = configmod.number
@@ -123,12 +128,18 @@ TARGETS_SCHEMA = {
         "max_evaluations": (8, _int(2)),  # per 1-D search
         "max_rounds": (3, _int(1)),  # re-check loops
         "workers": (1, _int(1)),  # processes for independent runs
+        "executor": ("local", configmod.choice("local", "dask")),  # dask: [cluster] / [jobqueue] run them
         "batch": ("auto", _batch_option),  # independent runs side by side in one model (warpfdem.lab.LabRun)
         "quasi_static_check": (False, _bool),
         "history_points": (200, _int(10)),
         "verify_pictures": (True, _bool),
     },
+    "cluster": dict(clustermod.CLUSTER_SCHEMA),  # calibration.executor = "dask": where the runs go
+    "jobqueue": dict(clustermod.JOBQUEUE_SCHEMA),
 }
+
+#: Dask retries of a calibration run whose task raised outside the run (or lost its worker)
+DASK_RETRIES = 3
 
 
 class CalibrationError(WarpFDEMError):
@@ -145,6 +156,10 @@ def load_targets(path: str | None = None, data: dict | None = None) -> dict:
 
 def validate_targets(data: dict) -> dict:
     out = configmod.validate_sections(copy.deepcopy(data), TARGETS_SCHEMA)
+    if out["calibration"]["executor"] == "dask":
+        errors = clustermod.check(out["cluster"], out["jobqueue"], data.get("jobqueue"))
+        if errors:
+            raise ConfigError("\n".join(errors))
     t = out["targets"]
     # biaxial list
     bi = []
@@ -336,6 +351,17 @@ def find_root(f, target: float, x0: float, bounds: tuple[float, float], rtol: fl
 
 
 # ------------------------------------------------------------------ evaluations
+def _run_batch(datas: list, out_dirs: list, keep: bool):
+    """A step's independent runs side by side in one model (a Dask task); their LabResults."""
+    from .lab import run_batch
+
+    results = run_batch(datas, out_dirs=out_dirs)
+    if not keep:
+        for d in out_dirs:
+            _drop_bulk(d)
+    return results
+
+
 def _drop_bulk(run_dir):
     """A search run keeps summary.json, history.csv and crack_events.csv; the field output is dropped (disk)."""
     import shutil
@@ -347,11 +373,17 @@ def _drop_bulk(run_dir):
     shutil.rmtree(os.path.join(run_dir, "run_xdmf"), ignore_errors=True)
 
 
-def _run_one(data: dict, out_dir: str, keep: bool):
-    """One lab test from a raw config table (picklable: runs in a worker process too); its LabResult."""
+def _run_one(data: dict, out_dir: str, keep: bool, pin_gpu: bool = False):
+    """One lab test from a raw config table (picklable: runs in a worker process too); its LabResult.
+    pin_gpu: on a Dask worker that shares its host's GPUs (no dask-cuda), the GPU of its index."""
     from .lab import run_lab
 
-    r = run_lab(data, out_dir=out_dir)
+    device = None
+    if pin_gpu:
+        from .sweep.tasks import _pinned_device, _worker
+
+        device = _pinned_device(data.get("solver", {}).get("device", "auto"), _worker()[1])
+    r = run_lab(data, out_dir=out_dir, device=device)
     if not keep:
         _drop_bulk(out_dir)
     return r
@@ -454,6 +486,7 @@ class Calibrator:
         self.history = {}  # step -> list of rows
         self.last = {}  # latest simulated value per target key
         self.t0 = time.perf_counter()
+        self._dask = None  # (ExitStack, client, info) once the first run goes to Dask
 
     # -- the material of the current parameters
     def material(self, **over) -> dict:
@@ -499,7 +532,9 @@ class Calibrator:
             items.append((kind, mat, conf, d, self.config_data(kind, mat, conf, pictures, velocity_factor)))
         workers = min(self.tg["calibration"]["workers"], len(items))
         t0 = time.perf_counter()
-        if len(items) > 1 and not pictures and self.batched():
+        if self.tg["calibration"]["executor"] == "dask":
+            results = self._on_dask(items, keep, batched=len(items) > 1 and not pictures and self.batched())
+        elif len(items) > 1 and not pictures and self.batched():
             from .lab import run_batch
 
             results = run_batch([it[4] for it in items], out_dirs=[it[3] for it in items])
@@ -522,6 +557,33 @@ class Calibrator:
                      + (f", BD {r.bts / 1e6:.3f} MPa" if kind == "bd" else "")
                      + f"  ({r.wall_seconds:.0f} s)")
         return results
+
+    def _on_dask(self, items, keep: bool, batched: bool) -> list:
+        """The runs as Dask tasks (one per run, or one for the batch) on the [cluster] of the targets file."""
+        if self._dask is None:
+            import contextlib
+
+            stack = contextlib.ExitStack()
+            want_gpu = self.solver.get("device", "auto") != "cpu"
+            client, info = stack.enter_context(clustermod.client(self.tg["cluster"], self.tg["jobqueue"],
+                                                                 want_gpu=want_gpu, log=self.log,
+                                                                 allowed_failures=DASK_RETRIES))
+            self.log(f"calibration runs go to {info['description']}")
+            self._dask = (stack, client, info)
+        _, client, info = self._dask
+        if batched:
+            fut = client.submit(_run_batch, [it[4] for it in items], [it[3] for it in items], keep,
+                                retries=DASK_RETRIES, pure=False)
+            return fut.result()
+        futs = [client.submit(_run_one, it[4], it[3], keep, info["pin_gpu"], retries=DASK_RETRIES, pure=False)
+                for it in items]
+        return client.gather(futs)
+
+    def close(self):
+        """Stop the Dask cluster this calibration started (if any)."""
+        if self._dask is not None:
+            stack, self._dask = self._dask[0], None
+            stack.close()
 
     def batched(self) -> bool:
         """Independent runs go into one batched model (calibration.batch; "auto": on CUDA only)."""
@@ -848,4 +910,8 @@ def _fmt(v):
 def calibrate(targets_path: str, out_dir: str, device: str | None = None, log=None, data: dict | None = None) -> dict:
     """`warpfdem calibrate`: read the targets, run the procedure, write calibrated.toml and report.md."""
     tg = load_targets(targets_path, data)
-    return Calibrator(tg, out_dir, device=device, log=log).run()
+    cal = Calibrator(tg, out_dir, device=device, log=log)
+    try:
+        return cal.run()
+    finally:
+        cal.close()
