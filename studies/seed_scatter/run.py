@@ -31,6 +31,10 @@ REDUCED_SEEDS = 8
 
 
 def git_commit() -> str:
+    """The commit the code came from: BENCH_GIT_COMMIT when run from an exported tree (git archive), else HEAD
+    (with -dirty where warpfdem/, kernels/, examples/ or this study differ from it)."""
+    if os.environ.get("BENCH_GIT_COMMIT"):
+        return os.environ["BENCH_GIT_COMMIT"]
     try:
         out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True,
                              check=True).stdout.strip()
