@@ -138,7 +138,7 @@ def run_task(items: list[dict], options: dict) -> list[dict]:
 
     items: dict(run_id, index, factors, config, run_dir) each; options: dict(pin_gpu, keep_fields).
     """
-    from ..errors import ConfigError, WarpFDEMError
+    from ..errors import WarpFDEMError
     from ..lab import files, run_batch, run_lab
 
     t0 = time.perf_counter()
@@ -155,8 +155,8 @@ def run_task(items: list[dict], options: dict) -> list[dict]:
             if os.path.isfile(os.path.join(it["run_dir"], files.CHECKPOINT_FILE)):
                 try:  # an earlier attempt was killed: continue from its checkpoint
                     result = run_lab(it["config"], out_dir=it["run_dir"], device=device, resume=True)
-                except ConfigError:
-                    result = None
+                except Exception:  # noqa: BLE001  a checkpoint that cannot be resumed (refused, damaged):
+                    result = None  # the run starts again from the beginning, as it would without one
             if result is None:
                 files.claim_run_dir(it["run_dir"], overwrite=True)
                 result = run_lab(it["config"], out_dir=it["run_dir"], device=device)
