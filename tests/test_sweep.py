@@ -408,3 +408,16 @@ def test_readme_sweep_files_and_the_study_load():
     for test in ("ucs", "bd"):
         s = sw.load(os.path.join(ROOT, "studies", "seed_scatter", f"{test}.toml"))
         assert len(s.runs) == 48 and s.seed_repeats and s.runs[0].config["test"]["kind"] == test
+
+
+def test_batched_task(base, cluster, tmp_path):
+    """sweep.batch = 2: two runs side by side in one model (warpfdem.lab.run_batch), one row and one run
+    directory each (what a GPU worker does with small specimens)."""
+    f = _sweep_file(tmp_path / "batch.toml", base, 'seeds = 2\nbatch = 2\n')
+    res = sw.run_sweep(str(f), str(tmp_path / "out"), scheduler=cluster.scheduler_address, log=lambda m: None)
+    assert res["ran"] == 2 and res["ok"] == 2
+    df = sw.read_table(str(tmp_path / "out"))
+    assert (df["batch_size"] == 2).all() and (df["batch.size"] == 2).all() and sorted(df["batch.index"]) == [0, 1]
+    assert (df["status"] == "complete").all() and df["ucs"].nunique() == 2 and df["worker"].nunique() == 1
+    for d in df["run_dir"]:
+        assert (tmp_path / "out" / d / "summary.json").is_file()
