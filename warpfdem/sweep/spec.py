@@ -210,7 +210,10 @@ def load(path: str | None = None, data: dict | None = None, scheduler: str | Non
     if scheduler is not None:
         cl["scheduler"] = scheduler
     if workers is not None:
-        cl["workers"] = workers
+        try:
+            cl["workers"] = configmod.integer(0)("--workers", workers)
+        except ConfigError as exc:
+            errors.append(str(exc))
     errors += clustermod.check(cl, jq, raw_jobqueue=data.get("jobqueue"))
     # the base config
     base = {}
