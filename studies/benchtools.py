@@ -136,7 +136,7 @@ def kernel_breakdown(record, device, unit, target, repeats, saved=(), before=Non
     return breakdown
 
 
-def contact_hooks(contact, state):
+def contact_hooks(contact, state, dt):
     """(before, prologue) for kernel_breakdown of Contact.launch's fast-mode kernels.
 
     screen_couples appends to a list whose counter Contact.launch zeroes first: each timed
@@ -145,7 +145,7 @@ def contact_hooks(contact, state):
     faked every launch, so the list is empty then).
     """
     def screen_inputs():
-        return [c for c in record_launches(lambda: contact.launch(state)) if "screen_couples" in c["kernel"].key][0]
+        return [c for c in record_launches(lambda: contact.launch(state, dt)) if "screen_couples" in c["kernel"].key][0]
 
     def before(key):
         if "touching_couples" in key:

@@ -69,14 +69,8 @@ CHECK_LIMIT = 2500  # brute-force couple check up to this many active triangles 
 # ------------------------------------------------------------------------------- scene
 
 
-class _Host:
-    """Stand-in for the Solver that Contact needs: the time step and graph invalidation."""
-
-    def __init__(self, dt):
-        self.dt = dt
-
-    def invalidate_graphs(self):
-        pass
+#: the time step [s] the contact forces are integrated with (Contact takes it per launch)
+DT = 1e-8
 
 
 def build(n_target, device, precision, scene, seed=0):
@@ -125,10 +119,10 @@ CONTACT_KERNELS = ("node_travel", "joint_contact", "screen_couples", "touching_c
 def bench_size(n_target, device, precision, scene, args):
     cuda = device.is_cuda
     model, state, info = build(n_target, device, precision, scene)
-    contact = Contact(model, solver=_Host(1e-8))
+    contact = Contact(model)
     t0 = time.perf_counter()
     contact.refresh(state)  # active set + first detection (grows the couple list), compiles kernels
-    contact.launch(state)
+    contact.launch(state, DT)
     sync(device)
     warm = time.perf_counter() - t0
     bp = contact.bp
@@ -151,10 +145,10 @@ def bench_size(n_target, device, precision, scene, args):
     assert bp.capacity == cap0 and bp.n_couples == n_couples, "the scene must not change while timing"
 
     state.f_contact.zero_()
-    t_launch, n_launch, s_launch = per_launch(lambda: contact.launch(state), device, GRAPH_LAUNCHES,
+    t_launch, n_launch, s_launch = per_launch(lambda: contact.launch(state, DT), device, GRAPH_LAUNCHES,
                                               args.target_seconds, reps)
-    before, prologue = contact_hooks(contact, state)
-    breakdown = kernel_breakdown(lambda: contact.launch(state), device, GRAPH_LAUNCHES, args.target_seconds / 2, reps,
+    before, prologue = contact_hooks(contact, state, DT)
+    breakdown = kernel_breakdown(lambda: contact.launch(state, DT), device, GRAPH_LAUNCHES, args.target_seconds / 2, reps,
                                  (contact.slip, contact.joint_slip), before, prologue)
     for b in breakdown:
         b["kernel"] = kernel_name(b["kernel"], CONTACT_KERNELS)

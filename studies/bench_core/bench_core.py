@@ -160,8 +160,8 @@ def build(n_target, device, precision, track_work, scene="intact", shape="square
     # top velocity: small enough that STEP_CAP steps stay well below the tensile strength
     eps_t = mat.tensile_strength / mat.youngs_modulus
     v_top = min(MAX_TOP_VELOCITY, STRETCH_FRACTION * eps_t * HEIGHT / (solver.dt * STEP_CAP))
-    model.host["node_bc_vel"] = model.host["node_bc_vel"] * v_top
-    model.node_bc_vel.assign(model.host["node_bc_vel"].astype(np.float32 if precision == "float32" else np.float64))
+    vel = solver.control.node_bc_vel  # the prescribed velocities were unit vectors: scale them in place
+    vel.assign(vel.numpy() * v_top)
     state = model.state()
     if scene == "fractured":
         state.joint_state.assign(np.full(model.n_joints, 2, np.int32))  # every joint broken (Mode II)

@@ -37,7 +37,7 @@ def main(size, out):
         solver.step(state)
     wp.synchronize()
     c = solver.contact
-    before, prologue = bt.contact_hooks(c, state)
+    before, prologue = bt.contact_hooks(c, state, solver.dt)
     saved = (c.slip, c.joint_slip, state.f_contact, c.friction_work, c.touching, c.touch_count)
     doc = dict(bt.provenance(dev), n_triangles=model.n_triangles, couples=c.bp.n_couples, lanes=c._lanes,
                variants=[])
@@ -47,7 +47,7 @@ def main(size, out):
             if name == "default" or short not in NAMES:
                 return base
             return wp.kernel(enable_backward=False, module="unique", name=f"{short}_{name}", **opts)(base.func)
-        breakdown = bt.kernel_breakdown(lambda: c.launch(state), dev, 10, 0.3, 3, saved, before, prologue, replace)
+        breakdown = bt.kernel_breakdown(lambda: c.launch(state, solver.dt), dev, 10, 0.3, 3, saved, before, prologue, replace)
         row = dict(variant=name)
         row.update({bt.kernel_name(b["kernel"], NAMES) + "_us": round(b["us_per_launch"], 1) for b in breakdown
                     if bt.kernel_name(b["kernel"], NAMES) in NAMES})

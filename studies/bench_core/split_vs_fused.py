@@ -34,7 +34,7 @@ def main(sizes, out):
         row = dict(n_triangles=model.n_triangles, couples=c.bp.n_couples, lanes=c._lanes, chosen_split=c._split)
         for split in (False, True):
             c._split = split
-            t, _, _ = bt.per_launch(lambda: c.launch(state), dev, 20, 0.3, 3)
+            t, _, _ = bt.per_launch(lambda: c.launch(state, solver.dt), dev, 20, 0.3, 3)
             row["split_us" if split else "fused_us"] = round(t * 1e6, 2)
             bt.restore(saved)
         c._split = row["chosen_split"]
