@@ -108,7 +108,12 @@ def test_automatic_platen_velocity_is_quasi_static_and_capped(tmp_path):
     c_p = math.sqrt(soft.material.p_wave_modulus("strain") / soft.material.density)
     eps = config.estimated_peak_strain(soft)
     assert v < config.MAX_AUTO_VELOCITY
-    assert eps * soft.test.height / (2 * v) == pytest.approx(config.QUASI_STATIC_TRANSITS * soft.test.height / c_p)
+    assert eps * soft.test.height / (2 * v) == pytest.approx(config.QUASI_STATIC_TRANSITS["ucs"] * soft.test.height / c_p)
+    disc = soft.replace(**{"test.kind": "bd"})
+    c_d = math.sqrt(disc.material.p_wave_modulus("strain") / disc.material.density)
+    v_d = config.platen_velocity(disc)
+    assert config.estimated_peak_strain(disc) * disc.test.diameter / (2 * v_d) == pytest.approx(
+        config.QUASI_STATIC_TRANSITS["bd"] * disc.test.diameter / c_d)
     stiff = config.load(write(tmp_path, BASE), ["material.youngs_modulus=80e9", "material.cohesion=80e6"])
     assert config.platen_velocity(stiff) == config.MAX_AUTO_VELOCITY
     assert config.platen_velocity(stiff.replace(**{"test.platen_velocity": 0.3})) == 0.3

@@ -10,7 +10,8 @@ mortar's do (f_t = E/4333, c = E/1182), so every case has the mortar's peak stra
 
     python3 studies/loading_rate/loading_rate.py [--device cpu] [--cases all|quick] [--jobs 2]
 
-Writes results/<device>-<date>-<commit>.json and .md.
+Writes results/<device>-<date>-<commit>.json and .md; each finished case goes to
+results/.partial-<device>.jsonl at once, and a rerun continues from it.
 """
 import argparse
 import datetime
@@ -19,18 +20,18 @@ import os
 import subprocess
 import sys
 import tempfile
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 
 #: (test, specimen size [m] (W of a UCS with H = 2 W, or D), element size [m], E [Pa])
 CASES = [
-    ("ucs", 0.02, 0.001, 10e9), ("ucs", 0.02, 0.002, 80e9), ("ucs", 0.05, 0.002, 10e9),
-    ("ucs", 0.05, 0.004, 80e9), ("ucs", 0.05, 0.0025, 30e9), ("ucs", 0.1, 0.004, 10e9),
-    ("ucs", 0.1, 0.004, 80e9), ("bd", 0.02, 0.001, 80e9), ("bd", 0.05, 0.002, 10e9),
-    ("bd", 0.05, 0.002, 80e9), ("bd", 0.1, 0.004, 30e9),
+    ("ucs", 0.02, 0.002, 80e9), ("ucs", 0.05, 0.004, 80e9), ("bd", 0.1, 0.004, 30e9),
+    ("ucs", 0.1, 0.004, 10e9), ("bd", 0.05, 0.004, 10e9), ("bd", 0.05, 0.002, 10e9),
+    ("ucs", 0.02, 0.001, 10e9), ("ucs", 0.05, 0.0025, 30e9), ("bd", 0.02, 0.001, 80e9),
+    ("ucs", 0.1, 0.004, 80e9), ("ucs", 0.05, 0.002, 10e9), ("bd", 0.05, 0.002, 80e9),
 ]
-QUICK = [CASES[0], CASES[4], CASES[8]]
+QUICK = [CASES[0], CASES[1], CASES[2]]
 
 
 def data_for(kind, size, h, E, device, velocity=0.0):
@@ -73,18 +74,35 @@ def main():
     ap.add_argument("--cases", choices=("all", "quick"), default="all")
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--out", default=os.path.join(HERE, "results"))
+    ap.add_argument("--report-only", action="store_true",
+                    help="tabulate the cases finished so far (the partial file) without running more")
     args = ap.parse_args()
     cases = CASES if args.cases == "all" else QUICK
-    if args.jobs > 1:
-        with ProcessPoolExecutor(args.jobs) as ex:
-            rows = list(ex.map(run_case, cases, [args.device] * len(cases)))
-    else:
-        rows = [run_case(c, args.device) for c in cases]
+    # each finished case goes to a JSON-lines file at once (a long matrix loses nothing when stopped)
+    os.makedirs(args.out, exist_ok=True)
+    partial = os.path.join(args.out, f".partial-{args.device}.jsonl")
+    done = {}
+    if os.path.exists(partial):
+        for line in open(partial):
+            r = json.loads(line)
+            done[(r["test"], r["size"], r["element_size"], r["youngs_modulus"])] = r
+    todo = [] if args.report_only else [c for c in cases if tuple(c) not in done]
+    with ProcessPoolExecutor(max(1, args.jobs)) as ex, open(partial, "a") as log:
+        futures = [ex.submit(run_case, c, args.device) for c in todo]
+        for fut in as_completed(futures):
+            r = fut.result()
+            done[(r["test"], r["size"], r["element_size"], r["youngs_modulus"])] = r
+            log.write(json.dumps(r) + "\n")
+            log.flush()
+            print(f"{r['test']} {r['size']} m h {r['element_size']} E {r['youngs_modulus']:.3g}: "
+                  f"{100 * r['strength_change']:+.2f} %", flush=True)
+    rows = [done[tuple(c)] for c in cases if tuple(c) in done]
+    missing = [c for c in cases if tuple(c) not in done]
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
                             cwd=HERE).stdout.strip() or "unknown"
     date = datetime.date.today().isoformat()
     device = rows[0]["runs"][0]["device"].replace(":", "")
-    result = dict(date=date, commit=commit, device=device, cases=rows,
+    result = dict(date=date, commit=commit, device=device, cases=rows, not_run=[list(c) for c in missing],
                   max_abs_change=max(abs(r["strength_change"]) for r in rows))
     os.makedirs(args.out, exist_ok=True)
     stem = os.path.join(args.out, f"{device}-{date}-{commit}")
@@ -106,8 +124,14 @@ def main():
                      f"{q['force_mismatch']:.2%} | {q['kinetic_ratio']:.2e} | {a['steps']} | "
                      f"{a['wall_seconds'] + b['wall_seconds']:.0f} |")
     lines += ["", f"Largest change: {100 * result['max_abs_change']:.2f} % (target < 2 %)."]
+    if missing:
+        lines += ["", "Not run in this round (the matrix was cut short; run the script again to continue from "
+                  "the partial file):", ""]
+        lines += [f"- {t} {size * 1e3:g} mm, h {h * 1e3:g} mm, E {E / 1e9:g} GPa" for t, size, h, E in missing]
     with open(stem + ".md", "w") as f:
         f.write("\n".join(lines) + "\n")
+    if not missing:
+        os.unlink(partial)
     print("\n".join(lines))
     return 0 if result["max_abs_change"] < 0.02 else 1
 

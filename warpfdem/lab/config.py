@@ -26,8 +26,10 @@ TEST_KINDS = ("ucs", "bd", "biaxial")
 LAB_DAMPING = 0.1
 
 #: an automatic platen speed (test.platen_velocity = 0) gives the estimated time to the
-#: peak at least this many P-wave transit times of the specimen (spec section 6)
-QUASI_STATIC_TRANSITS = 60.0
+#: peak at least this many P-wave transit times of the specimen (spec section 6). A disc
+#: needs more: at 60 transits halving the speed lowered a 100 mm BD's bts by 2.04 %
+#: (studies/loading_rate), the UCS peaks by 0.07-0.15 % at 130 transits
+QUASI_STATIC_TRANSITS = {"ucs": 60.0, "biaxial": 60.0, "bd": 120.0}
 #: and is never faster than this [m/s] (each platen), the examples' speed
 MAX_AUTO_VELOCITY = 0.1
 
@@ -223,4 +225,5 @@ def platen_velocity(cfg: LabConfig) -> float:
     if cfg.test.platen_velocity > 0:
         return cfg.test.platen_velocity
     c_p = math.sqrt(cfg.material.p_wave_modulus(cfg.solver.plane) / cfg.material.density)
-    return min(MAX_AUTO_VELOCITY, estimated_peak_strain(cfg) * c_p / (2.0 * QUASI_STATIC_TRANSITS))
+    n = QUASI_STATIC_TRANSITS[cfg.test.kind]
+    return min(MAX_AUTO_VELOCITY, estimated_peak_strain(cfg) * c_p / (2.0 * n))
