@@ -98,11 +98,11 @@ def test_xdmf_read_by_meshio_and_vtk(tmp_path):
             t, pd, cd = r.read_data(k)
             s, cf = run.snapshot(k), run.cell_fields(k)
             assert t == s["time"]
-            np.testing.assert_array_equal(pd["displacement"][:, :2], s["displacement"])
-            assert np.all(pd["displacement"][:, 2] == 0)
-            for col, name in enumerate(("stress_xx", "stress_yy", "stress_xy")):
+            np.testing.assert_array_equal(pd["displacement [m]"][:, :2], s["displacement"])
+            assert np.all(pd["displacement [m]"][:, 2] == 0)
+            for col, name in enumerate(("stress_xx [Pa]", "stress_yy [Pa]", "stress_xy [Pa]")):
                 np.testing.assert_array_equal(cd[name][0], s["stress"][:, col])
-            np.testing.assert_allclose(cd["von_mises"][0], cf["von_mises"])
+            np.testing.assert_allclose(cd["von_mises [Pa]"][0], cf["von_mises"])
             np.testing.assert_array_equal(cd["broken_edges"][0], cf["broken_edges"])
     # VTK's XDMF reader (the library behind ParaView's "XDMF Reader")
     import pyvista as pv
@@ -110,15 +110,15 @@ def test_xdmf_read_by_meshio_and_vtk(tmp_path):
     reader = pv.XdmfReader(str(tmp_path / "run.xdmf"))
     assert len(reader.time_values) == 3
     reader.set_active_time_value(reader.time_values[1])
-    grid = reader.read()
+    grid = reader.read()["triangles"]  # beside the "cracks" block (tests/test_xdmf.py)
     assert grid.n_cells == model.n_triangles and grid.n_points == model.n_nodes
-    np.testing.assert_array_equal(np.asarray(grid.cell_data["stress_yy"]), run.snapshot(1)["stress"][:, 1])
+    np.testing.assert_array_equal(np.asarray(grid.cell_data["stress_yy [Pa]"]), run.snapshot(1)["stress"][:, 1])
     # regenerated from the h5 alone: same series
     out = write_xdmf(path, tmp_path / "again.xdmf")
     with meshio.xdmf.TimeSeriesReader(out) as r:
         r.read_points_cells()
         assert r.num_steps == 3
-        np.testing.assert_array_equal(r.read_data(2)[2]["stress_xy"][0], run.snapshot(2)["stress"][:, 2])
+        np.testing.assert_array_equal(r.read_data(2)[2]["stress_xy [Pa]"][0], run.snapshot(2)["stress"][:, 2])
 
 
 def test_cell_fields_and_von_mises():
@@ -246,7 +246,7 @@ def _check_killed(path, ready_after):
         r.read_points_cells()
         assert ready_after <= r.num_steps <= k
         t, pd, cd = r.read_data(r.num_steps - 1)
-        assert np.isfinite(cd["stress_xx"][0]).all()
+        assert np.isfinite(cd["stress_xx [Pa]"][0]).all()
     return run
 
 
@@ -383,8 +383,8 @@ def test_killed_mid_append_is_recovered_and_checksummed(tmp_path):
         _check_every_row(f, 3)
         f.visititems(lambda name, obj: datasets.append(obj) if isinstance(obj, h5py.Dataset) else None)
         assert len(datasets) >= 8 + 3 + 7
-        for d in datasets:
-            assert d.fletcher32, d.name
+        for d in datasets:  # the XDMF view's virtual datasets read through /snapshots' checksums
+            assert d.fletcher32 or d.is_virtual, d.name
             d[()]  # reads through the checksums
     run = read_run(path)
     assert run.n_snapshots == 3 and len(run.history["step"]) == 12
@@ -555,7 +555,7 @@ def test_disk_full_injected_at_the_file_layer(tmp_path, monkeypatch):
         m.setattr(os, "write", no_room)
         with pytest.raises(RunFileError, match="history.csv: .*the disk may be full"):
             write_history_csv(tmp_path / "history.csv", [dict(a=1)])
-        with pytest.raises(RunFileError, match="run_xdmf/mesh.h5: .*the disk may be full"):
+        with pytest.raises(RunFileError, match="run.xdmf: writing the XDMF file failed: .*the disk may be full"):
             write_xdmf(path)
     assert (tmp_path / "history.csv").read_bytes() == before  # the old file stays whole
     assert not [p for p in tmp_path.rglob("*.tmp")]

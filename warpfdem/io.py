@@ -12,14 +12,28 @@ run.h5 layout (format "warpfdem-run", version 1)::
     /history          one resizable 1-D dataset per scalar column (int64 or float64); the
                       columns are fixed by the first row; "_row" is the commit marker
     /snapshots        resizable datasets with a leading time axis: time (k,) [s], step (k,),
-                      displacement (k, n, 2) [m], stress (k, m, 3) xx, yy, xy [Pa],
-                      damage (k, nj) (largest of the 3 integration points), joint_state (k, nj)
-                      int8 (0 intact, 1 Mode I, 2 Mode II, 3 mixed), mode_ratio (k, nj);
-                      "step" is written last and is the commit marker (fill value -1)
+                      displacement (k, n, 2) [m], stress (k, m, 3) xx, yy, xy [Pa] (tension
+                      positive), damage (k, nj) (largest of the 3 integration points),
+                      joint_state (k, nj) int8 (0 intact, 1 Mode I, 2 Mode II, 3 mixed),
+                      mode_ratio (k, nj); "step" is written last and is the commit marker (fill
+                      value -1)
+    /xdmf             the frames of the XDMF view (`warpfdem.xdmf`), when it is written
+    /<table>          tables stored at close (e.g. a lab run's /crack_events), one 1-D
+                      dataset per column
 
-Every dataset carries a Fletcher-32 checksum: `read_run` raises RunFileError naming the file
-and the dataset when stored bytes changed, instead of returning wrong numbers. The file is
-written in the HDF5 1.10 format (`h5safe.LIBVER`), which HDF5 1.10 to 2.0 read.
+Units and conventions are in the file: every dataset of /mesh, /history (where the run
+says them: the root attribute `history_units`, which the lab layer writes), /snapshots and
+the tables (`<table>_units` or, for /crack_events, `crack_event_units` in the root
+attributes) has a `units` attribute ("" = dimensionless: counts, ratios, indices); the
+stress has `sign_convention` "tension positive" and `components`, joint_state `values`;
+/history carries `units` (a JSON dict) and the run's `sign_convention` (the lab layer's
+says the lab curves are compression positive). `Run.history_frame()` is the history as a
+pandas DataFrame with its units in `df.attrs["units"]`.
+
+Every dataset with stored data carries a Fletcher-32 checksum (the XDMF view's virtual
+datasets read through the checksummed /snapshots): `read_run` raises RunFileError naming
+the file and the dataset when stored bytes changed, instead of returning wrong numbers. The
+file is written in the HDF5 1.10 format (`h5safe.LIBVER`), which HDF5 1.10 to 2.0 read.
 
 Crash safety. The file is not held open for the run: each append (a batch of history
 rows, one snapshot) opens it, writes, flushes and closes it (`h5safe.WriteSession`), so
@@ -30,7 +44,9 @@ writes metadata in an order that keeps the file consistent at every instant: a S
 in the middle of an append leaves the appends before it intact, under an "open for
 writing" mark that `recover` clears (what `h5clear -s` does; `read_run` does it when the
 writer is dead). Dataset creation (the first history row, the first snapshot), close()
-and the reopen of a resumed run are short non-SWMR sessions. The writer holds an
+and the reopen of a resumed run are short non-SWMR sessions, and a snapshot append with
+the XDMF view starts with a short non-SWMR part that creates the snapshot's frame, in a
+group nothing listed depends on (`warpfdem.xdmf`). The writer holds an
 exclusive lock on `<run.h5>.lock` for its lifetime, which the kernel releases when the
 process dies: that tells a live writer (mid-append: read in SWMR mode, or retried) from a
 dead one (recovered).
@@ -40,8 +56,9 @@ file; what earlier appends wrote stays readable, and no temporary file is left (
 `warpfdem.h5safe`, which also explains why HDF5 is never let near the full disk). The
 writer is then closed without further writes.
 
-The XDMF view (`<stem>.xdmf` over side files, for ParaView and meshio) is
-`warpfdem.xdmf`; its names are importable from here too.
+The XDMF view (`<stem>.xdmf` over datasets in run.h5, for ParaView, VTK, pyvista and
+meshio's TimeSeriesReader) is `warpfdem.xdmf`; `write_xdmf` (re)writes it for an existing
+run.h5.
 """
 from __future__ import annotations
 
@@ -51,6 +68,7 @@ import io as _io
 import json
 import os
 import time
+import warnings
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 
@@ -59,7 +77,8 @@ import numpy as np
 
 from .h5safe import (FLAG_SWMR_WRITE, LIBVER, RESERVE_MARGIN, RunFileError, WriteSession, _reason, recover,
                      release_lock, status_flags, take_lock, write_atomic, writer_alive)
-from .xdmf import XdmfSeries, write_xdmf
+from . import xdmf as _xdmf
+from .xdmf import XdmfSeries, cell_fields, joint_fields_per_triangle, von_mises
 
 FORMAT = "warpfdem-run"
 FORMAT_VERSION = 1
@@ -75,10 +94,26 @@ JOINT_INTACT, JOINT_MODE_I, JOINT_MODE_II, JOINT_MIXED = 0, 1, 2, 3
 #: a reader retries this long [s] while a live writer is inside an append (or rewriting a chunk it reads)
 READ_RETRY_SECONDS = 5.0
 
+#: the `units` attribute of each dataset ("" = dimensionless: counts, ratios, indices)
+MESH_UNITS = dict(points="m", triangles="", tri_kind="", tri_body="", tri_material="", tri_poisson="",
+                  joint_nodes="", joint_edges="")
+SNAPSHOT_UNITS = dict(displacement="m", stress="Pa", damage="", joint_state="", mode_ratio="", time="s", step="")
+#: other attributes of datasets, by path
+DATASET_NOTES = {
+    "mesh/points": dict(components="x, y"),
+    "mesh/tri_kind": dict(values="0 split, 1 continuous, 2 rigid"),
+    "mesh/joint_nodes": dict(description="(a0, a1, b0, b1): side A's edge a0-a1, side B's b0-b1 (X[a0] = X[b1])"),
+    "mesh/joint_edges": dict(description="(tri_a, edge_a, tri_b, edge_b)"),
+    "snapshots/displacement": dict(components="x, y"),
+    "snapshots/stress": dict(components="xx, yy, xy", sign_convention=_xdmf.FIELD_SIGN_CONVENTION),
+    "snapshots/damage": dict(description="largest damage of the joint's integration points, 0 to 1"),
+    "snapshots/joint_state": dict(values=_xdmf.JOINT_STATE_VALUES),
+}
+
 __all__ = ["FORMAT", "FORMAT_VERSION", "SNAPSHOT_FIELDS", "MESH_FIELDS", "HISTORY_MARKER", "JOINT_INTACT",
            "JOINT_MODE_I", "JOINT_MODE_II", "JOINT_MIXED", "RunFileError", "RunWriter", "Run", "read_run", "recover",
            "status_flags", "writer_alive", "mesh_arrays", "von_mises", "joint_fields_per_triangle", "cell_fields",
-           "XdmfSeries", "write_xdmf", "write_history_csv", "read_history_csv"]
+           "XdmfSeries", "write_xdmf", "write_history_csv", "read_history_csv", "MESH_UNITS", "SNAPSHOT_UNITS"]
 
 
 # ------------------------------------------------------------------------------ helpers
@@ -111,7 +146,8 @@ def _set_attrs(h5attrs, attrs: dict):
             del h5attrs[k]
         h5attrs[k] = v
         names.add(k) if is_json else names.discard(k)
-    h5attrs["json_attrs"] = json.dumps(sorted(names))
+    if names or "json_attrs" in h5attrs:
+        h5attrs["json_attrs"] = json.dumps(sorted(names))
 
 
 def _json_default(o):
@@ -166,40 +202,44 @@ def mesh_arrays(model) -> dict:
     return mesh, plane
 
 
-# --------------------------------------------------------------------- derived fields
-def von_mises(stress, poisson=None, plane="strain") -> np.ndarray:
-    """Von Mises stress [Pa] of in-plane stresses (m, 3) = xx, yy, xy.
-
-    Plane strain: sigma_zz = nu (sigma_xx + sigma_yy) with the triangle's Poisson's ratio
-    (`poisson`, scalar or (m,)); plane stress: sigma_zz = 0.
-    """
-    s = np.asarray(stress, dtype=np.float64).reshape(-1, 3)
-    sxx, syy, sxy = s[:, 0], s[:, 1], s[:, 2]
-    szz = np.zeros_like(sxx) if plane == "stress" or poisson is None else np.asarray(poisson) * (sxx + syy)
-    return np.sqrt(0.5 * ((sxx - syy) ** 2 + (syy - szz) ** 2 + (szz - sxx) ** 2) + 3.0 * sxy ** 2)
+def _set_missing(h5attrs, attrs: dict):
+    """_set_attrs of the attributes not there yet (an object header is rewritten only where it must be)."""
+    new = {k: v for k, v in attrs.items() if k not in h5attrs}
+    if new:
+        _set_attrs(h5attrs, new)
 
 
-def joint_fields_per_triangle(mesh, damage, joint_state):
-    """(max_damage (m,), broken_edges (m,) int32): per triangle, over the joints on its edges."""
-    m = len(mesh["triangles"])
-    je = mesh["joint_edges"]
-    dmax = np.zeros(m)
-    broken = np.zeros(m, np.int32)
-    if len(je):
-        d = np.asarray(damage, dtype=np.float64).reshape(len(je), -1).max(1)
-        b = (np.asarray(joint_state).reshape(-1) > 0).astype(np.int32)
-        for col in (0, 2):
-            np.maximum.at(dmax, je[:, col], d)
-            np.add.at(broken, je[:, col], b)
-    return dmax, broken
+def _label(f, root: dict):
+    """Write the units and conventions attributes of the datasets and groups present that lack
+    them (not in SWMR mode). root: the run's root attributes (history_units, sign_convention)."""
+    for group, units in (("mesh", MESH_UNITS), ("snapshots", SNAPSHOT_UNITS)):
+        if group not in f:
+            continue
+        for k, unit in units.items():
+            if k in f[group]:
+                _set_missing(f[group][k].attrs, dict(units=unit, **DATASET_NOTES.get(f"{group}/{k}", {})))
+    if "snapshots" in f:
+        _set_missing(f["snapshots"].attrs, dict(sign_convention=f"fields: stress {_xdmf.FIELD_SIGN_CONVENTION}"))
+    if "history" in f:
+        hg = f["history"]
+        units = root.get("history_units")
+        if isinstance(units, dict):
+            _set_missing(hg.attrs, dict(units=units))
+            for c, unit in units.items():
+                if c in hg and c != HISTORY_MARKER:
+                    _set_missing(hg[c].attrs, dict(units=str(unit)))
+        sign = root.get("history_sign_convention", root.get("sign_convention"))
+        if isinstance(sign, str):
+            _set_missing(hg.attrs, dict(sign_convention=sign))
 
 
-def cell_fields(mesh, snap, plane="strain") -> dict:
-    """Per-triangle fields of one snapshot: stress_xx/yy/xy, von_mises [Pa], max_damage, broken_edges."""
-    s = np.asarray(snap["stress"], dtype=np.float64)
-    dmax, broken = joint_fields_per_triangle(mesh, snap["damage"], snap["joint_state"])
-    return dict(stress_xx=s[:, 0], stress_yy=s[:, 1], stress_xy=s[:, 2],
-                von_mises=von_mises(s, mesh.get("tri_poisson"), plane), max_damage=dmax, broken_edges=broken)
+def _table_units(root: dict, name: str):
+    """The units of table `name` from the root attributes: `<name>_units` (or the singular, e.g.
+    crack_event_units for crack_events), a dict {column: unit}; else None."""
+    for key in (f"{name}_units", f"{name[:-1]}_units" if name.endswith("s") else None):
+        if key and isinstance(root.get(key), dict):
+            return root[key]
+    return None
 
 
 def _complete_rows(marker, lengths) -> int:
@@ -226,13 +266,15 @@ class RunWriter:
     path_h5: the HDF5 file (overwritten); model: a warpfdem Model (or a dict of the /mesh
     arrays, with "plane"); attrs: root attributes (dicts and lists are JSON-encoded);
     history_columns: the history's column names (float64), to create the history at once;
-    xdmf: True = `<stem>.xdmf` beside the file, a path, or False for none.
+    xdmf: True = `<stem>.xdmf` beside the file, a path, or False for none (then no /xdmf
+    frames are written either; `write_xdmf` adds them later).
 
     append=True reopens an existing run.h5 of the same mesh instead (a resumed run, e.g.
     after a kill): the dead writer's write mark is cleared, the history is cut back to its
     first `keep_history` rows and the snapshots to the first `keep_snapshots` (None = every
     complete one), `attrs` are merged into the root attributes, complete is reset to 0,
-    and the XDMF view is rebuilt from the kept snapshots; appends then continue.
+    and the XDMF view is rebuilt from the kept snapshots (if it cannot be, a warning says so
+    and the run goes on without it); appends then continue.
 
     The file is open only inside an append (`self.f` is the h5py.File of the latest one,
     closed after it). After a failed write (RunFileError) the writer writes nothing more:
@@ -252,7 +294,12 @@ class RunWriter:
         self.n_joints = len(self.mesh["joint_nodes"])
         self.chunk_rows = int(chunk_rows)
         self.f = None
-        self.xdmf = None
+        self.xdmf = None  # the XdmfSeries (run.xdmf) when the view is written
+        self._view = bool(xdmf)  # write the /xdmf frames with each snapshot
+        self._blocks = set()  # frame blocks that exist in the file
+        self._break_time = np.full(self.n_joints, np.nan)  # [s] first snapshot time each joint is broken in
+        self._root = {}  # the root attributes (units of the history and the tables)
+        self._snap_dtypes = None  # (displacement, stress, damage) dtypes of the snapshot datasets
         self.n_snapshots = 0
         self.n_history = 0
         self._history_cols = None  # column names, fixed by the first row
@@ -269,7 +316,15 @@ class RunWriter:
                 self._create(attrs, history_columns)
             if xdmf:
                 path_x = os.path.splitext(self.path)[0] + ".xdmf" if xdmf is True else os.fspath(xdmf)
-                self._start_xdmf(path_x, rebuild=append)
+                try:
+                    self._start_xdmf(path_x, rebuild=append)
+                except (RunFileError, OSError, RuntimeError, KeyError) as err:
+                    if not append:
+                        raise
+                    # the view is derived data: a resumed run goes on without it rather than not at all
+                    warnings.warn(f"{self.path}: the XDMF view cannot be rebuilt ({_reason(err)}); the run goes "
+                                  "on without it (write_xdmf may rebuild it later)", RuntimeWarning, stacklevel=2)
+                    self.xdmf, self._view, self._failed = None, False, None
         except BaseException:
             self._closed = True
             self._release_lock()
@@ -288,6 +343,7 @@ class RunWriter:
             self._set_history_columns({c: 0.0 for c in history_columns})
         # made in memory and written by os.write + rename: a full disk leaves no partial run.h5
         buf = _io.BytesIO()
+        self._root = dict(root)
         with h5py.File(buf, "w", libver=LIBVER) as f:
             _set_attrs(f.attrs, root)
             g = f.create_group("mesh")
@@ -298,6 +354,9 @@ class RunWriter:
             if self._history_cols is not None:
                 self._create_history(f["history"])
                 self._history_in_file = True
+            if self._view:
+                _xdmf.create_view_group(f, _set_attrs)
+            _label(f, self._root)
         write_atomic(self.path, buf.getvalue(), "creating the run file")
 
     def _reopen(self, attrs, keep_history, keep_snapshots):
@@ -317,16 +376,17 @@ class RunWriter:
             have_h = _complete_rows(_get(hg[HISTORY_MARKER]), [len(hg[c]) for c in cols]) if cols else 0
             dtypes = [hg[c].dtype for c in cols] if cols else None
             have_s = _complete_rows(_get(sg["step"]), [len(sg[c]) for c in SNAPSHOT_FIELDS]) if "step" in sg else 0
-            return cols, dtypes, have_h, have_s, "step" in sg
+            sdt = tuple(sg[c].dtype for c in ("displacement", "stress", "damage")) if "step" in sg else None
+            return cols, dtypes, have_h, have_s, "step" in sg, sdt
 
-        cols, dtypes, have_h, have_s, has_snaps = _reading(self.path, False, check, retry=False)[0]
+        cols, dtypes, have_h, have_s, has_snaps, self._snap_dtypes = _reading(self.path, False, check, retry=False)[0]
         keep_h = have_h if keep_history is None else int(keep_history)
         if not 0 <= keep_h <= have_h:
             raise RunFileError(f"{self.path}: asked to keep {keep_h} history rows, it has {have_h}")
         keep_s = have_s if keep_snapshots is None else int(keep_snapshots)
         if not 0 <= keep_s <= have_s:
             raise RunFileError(f"{self.path}: asked to keep {keep_s} snapshots, it has {have_s}")
-        with self._session(RESERVE_MARGIN + _json_size(attrs), "reopening the run file to append") as f:
+        with self._session(RESERVE_MARGIN + _json_size(attrs) + 64 * 1024, "reopening the run file to append") as f:
             if cols is not None:
                 hg = f["history"]
                 for c in cols + [HISTORY_MARKER]:
@@ -336,23 +396,30 @@ class RunWriter:
                 for c in SNAPSHOT_FIELDS:
                     sg[c].resize(keep_s, axis=0)
             _set_attrs(f.attrs, dict(attrs or {}, complete=0))
+            self._root = _decode_attrs(f.attrs)
+            _label(f, self._root)  # (a file of an earlier version has none)
+            try:  # the frames of the snapshots cut off no longer show a snapshot
+                _xdmf.drop_frames(f, keep_s)
+            except (OSError, RuntimeError, KeyError):
+                pass  # a damaged view: rebuilt or given up in _start_xdmf
         if cols is not None:
             self._history_cols, self._history_dtypes, self._history_in_file = cols, dtypes, True
         self.n_history, self.n_snapshots = keep_h, keep_s
 
     def _start_xdmf(self, path_x, rebuild):
-        self.xdmf = XdmfSeries(path_x, self.mesh)
-        if not rebuild:
-            return
-
-        def snapshots(f):
-            sg = f["snapshots"]
-            return [{k: _get(sg[k], i) for k in SNAPSHOT_FIELDS} for i in range(self.n_snapshots)]
-
-        for i, snap in enumerate(_reading(self.path, False, snapshots, retry=False)[0] if self.n_snapshots else []):
-            self.xdmf.add(i, float(snap["time"]), int(snap["step"]), snap["displacement"],
-                          cell_fields(self.mesh, snap, self.plane), write_xml=False)
-        self.xdmf.write()
+        """The XDMF view: run.xdmf listing the frames (rebuild: of the kept snapshots, made where missing)."""
+        _xdmf.remove_side_files(path_x)
+        self.xdmf = XdmfSeries(path_x, self.path, (self.n_nodes, self.n_triangles))
+        if rebuild and self.n_snapshots:
+            counts, dtypes, self._break_time = _fill_view(self.path, self.mesh, self.plane, self.n_snapshots,
+                                                          self._session, self._blocks)
+            self.xdmf.dtypes = dtypes
+            steps, times = _reading(self.path, False, lambda f: (_get(f["snapshots/step"], slice(0, self.n_snapshots)),
+                                                                 _get(f["snapshots/time"], slice(0, self.n_snapshots))),
+                                    retry=False)[0]
+            for i in range(self.n_snapshots):
+                self.xdmf.add(i, float(times[i]), int(steps[i]), counts[i], write=False)
+        self.xdmf.write()  # also before the first snapshot: no stale listing of an earlier run
 
     # --- lock ---------------------------------------------------------------------------
     def _release_lock(self):
@@ -402,6 +469,7 @@ class RunWriter:
             self._resizable(g, k, (), dt, self.chunk_rows)
         self._resizable(g, HISTORY_MARKER, (), np.int64, self.chunk_rows)
         g.attrs["columns"] = json.dumps(self._history_cols)
+        _label(g.file, self._root)
 
     def _create_snapshots(self, g, u, stress, damage, mode_ratio):
         n, m, nj = self.n_nodes, self.n_triangles, self.n_joints
@@ -412,6 +480,7 @@ class RunWriter:
         self._resizable(g, "mode_ratio", (nj,), _float_dtype(mode_ratio), 1)
         self._resizable(g, "time", (), np.float64, self.chunk_rows)
         self._resizable(g, "step", (), np.int64, self.chunk_rows)
+        _label(g.file, self._root)
 
     # --- appends ------------------------------------------------------------------------
     def append_history(self, row: dict):
@@ -478,13 +547,28 @@ class RunWriter:
         i = self.n_snapshots
         values = dict(displacement=u, stress=stress, damage=damage, joint_state=joint_state.astype(np.int8),
                       mode_ratio=mode_ratio, time=float(time), step=int(step))
+        if self._snap_dtypes is None:
+            self._snap_dtypes = (_float_dtype(u), _float_dtype(stress), _float_dtype(damage))
         raw = sum(np.asarray(v).nbytes for v in values.values())
         # the data, chunk padding, the time/step chunks, the chunk indexes' growth, new datasets' headers
         reserve = RESERVE_MARGIN + raw + raw // 8 + 32 * self.chunk_rows + 200 * (i + 1) + 8192
+        view = block = None
+        if self._view:  # this snapshot's frame of the XDMF view (warpfdem.xdmf), and its block if new
+            dtypes = _xdmf.frame_dtypes(*self._snap_dtypes)
+            break_time = _xdmf.update_break_time(self._break_time, joint_state, time)
+            view = _xdmf.frame_arrays(self.mesh, values, self.plane, break_time, dtypes)
+            block = _xdmf.block_of(i)
+            reserve += _view_reserve(view, None if block in self._blocks else block)
         with self._session(reserve, "snapshot append") as f:
             g = f["snapshots"]
             if "step" not in g:
                 self._create_snapshots(g, u, stress, damage, mode_ratio)
+            if view is not None:  # before SWMR, which cannot create objects (see warpfdem.xdmf)
+                if _xdmf.GROUP not in f:
+                    _xdmf.create_view_group(f, _set_attrs)
+                if block not in self._blocks:
+                    _xdmf.create_block(f, block)
+                _xdmf.write_frame(f, i, (n, m, nj), dtypes, view)
             f.swmr_mode = True
             for k in SNAPSHOT_FIELDS[:-1]:
                 d = g[k]
@@ -496,10 +580,14 @@ class RunWriter:
             d.resize((i + 1,))
             d[i] = int(step)
         self.n_snapshots = i + 1
+        if view is not None:
+            self._blocks.add(block)
+            self._break_time = break_time
         if self.xdmf is not None:
-            snap = dict(values, damage=damage, joint_state=joint_state)
             try:
-                self.xdmf.add(i, float(time), int(step), u, cell_fields(self.mesh, snap, self.plane))
+                if self.xdmf.dtypes is None:
+                    self.xdmf.dtypes = dtypes
+                self.xdmf.add(i, float(time), int(step), len(view["crack_joint"]))
             except RunFileError as err:
                 self._failed = err
                 raise
@@ -533,12 +621,18 @@ class RunWriter:
                     v.nbytes + 4096 for cols in tables.values() for v in cols.values())
                 with self._session(reserve, "closing the run file") as f:
                     _set_attrs(f.attrs, attrs or {})
+                    root = _decode_attrs(f.attrs)
                     for name, cols in tables.items():
                         if name in f:
                             del f[name]
                         g = f.create_group(name)
+                        units = _table_units(root, name) or {}
+                        if units:
+                            _set_attrs(g.attrs, dict(units=units))
                         for col, values in cols.items():
-                            _checksummed(g, col, values)
+                            d = _checksummed(g, col, values)
+                            if col in units:
+                                _set_attrs(d.attrs, dict(units=str(units[col])))
                     f.attrs["complete"] = int(bool(complete))
         finally:
             self._closed = True
@@ -559,6 +653,47 @@ class RunWriter:
                 self._release_lock()
         except Exception:
             pass
+
+
+def _view_reserve(arrays: dict, new_block) -> int:
+    """Bytes an append writing a frame of the XDMF view (and filling block new_block, unless None) may take."""
+    start, stop = _xdmf.block_range(new_block) if new_block is not None else (0, 0)
+    raw = sum(v.nbytes for v in arrays.values())
+    return raw + raw // 8 + _xdmf.FRAME_BYTES + _xdmf.GROUP_BYTES * (stop - start)
+
+
+def _fill_view(path, mesh, plane, k, session, blocks: set):
+    """Make the XDMF view's frames of snapshots 0..k-1 that are not in run.h5 (a run written
+    without the view, or an earlier version's file), one append each; `session(reserve, what)`
+    opens the file for one (the caller holds the writer lock). Updates `blocks` (the frame
+    blocks in the file). Returns (crack cells per frame, frame dtypes, break times (nj,))."""
+    m = len(mesh["triangles"])
+    dims = (len(mesh["points"]), m, len(mesh["joint_nodes"]))
+    ok, counts = _reading(path, False, lambda f: _xdmf.frames_in_file(f, k), retry=False)[0]
+    blocks.update(j for j, there in enumerate(ok) if there)
+
+    def read_joints(f):
+        sg = f["snapshots"]
+        return (_get(sg["joint_state"], slice(0, k)), _get(sg["time"], slice(0, k)),
+                tuple(sg[c].dtype for c in ("displacement", "stress", "damage")))
+
+    js, times, sdt = _reading(path, False, read_joints, retry=False)[0]
+    frame_dtypes = _xdmf.frame_dtypes(*sdt)
+    for i in [i for i, c in enumerate(counts) if c is None]:
+        snap = _reading(path, False, lambda f: {c: _get(f["snapshots"][c], i) for c in ("stress", "damage",
+                                                                                   "joint_state")}, retry=False)[0]
+        arrays = _xdmf.frame_arrays(mesh, snap, plane, _xdmf.break_times(js[:i + 1], times[:i + 1]), frame_dtypes)
+        j = _xdmf.block_of(i)
+        with session(RESERVE_MARGIN + _view_reserve(arrays, None if j in blocks else j),
+                     "writing the XDMF view's frames") as f:
+            if _xdmf.GROUP not in f:
+                _xdmf.create_view_group(f, _set_attrs)
+            if j not in blocks:
+                _xdmf.create_block(f, j)
+            _xdmf.write_frame(f, i, dims, frame_dtypes, arrays)
+        blocks.add(j)
+        counts[i] = len(arrays["crack_joint"])
+    return counts, frame_dtypes, _xdmf.break_times(js, times)
 
 
 # ------------------------------------------------------------------------------ reader
@@ -657,6 +792,7 @@ class Run:
     complete: bool = False
     swmr: bool = False
     recover_dead: bool = True
+    history_units: dict = field(default_factory=dict)  # {column: unit} from the history datasets' attributes
     _cache: dict = field(default_factory=dict, repr=False)
 
     @property
@@ -698,6 +834,22 @@ class Run:
         """Per-triangle stress_xx/yy/xy, von_mises [Pa], max_damage, broken_edges of a snapshot."""
         return cell_fields(self.mesh, self.snapshot(frame), self.plane)
 
+    def history_frame(self):
+        """The history as a pandas DataFrame (a column per history column, in order), with
+        df.attrs["units"] = {column: unit} ("" dimensionless; from the root attribute
+        history_units when present, else the datasets' units attributes; columns without a
+        stated unit are left out) and df.attrs["sign_convention"] where the run states one."""
+        import pandas as pd
+
+        df = pd.DataFrame({c: np.asarray(v) for c, v in self.history.items()})
+        units = self.attrs.get("history_units")
+        units = units if isinstance(units, dict) else self.history_units
+        df.attrs["units"] = {c: str(units[c]) for c in df.columns if c in units}
+        sign = self.attrs.get("history_sign_convention", self.attrs.get("sign_convention"))
+        if isinstance(sign, str):
+            df.attrs["sign_convention"] = sign
+        return df
+
     def series(self, name: str) -> np.ndarray:
         """A whole snapshot dataset (k, ...) (e.g. "joint_state"), the complete snapshots only."""
         k = self.n_snapshots
@@ -720,12 +872,16 @@ def read_run(path, recover: bool = True) -> Run:
         if attrs.get("format") != FORMAT:
             raise RunFileError(f"{path} is not a warpfdem run file (format {attrs.get('format')!r})")
         mesh = {k: _get(f["mesh"][k]) for k in f["mesh"]}
-        history = {}
+        history, units = {}, {}
         hg = f["history"]
         if HISTORY_MARKER in hg:
             cols = json.loads(hg.attrs["columns"])
             k = _complete_rows(_get(hg[HISTORY_MARKER]), [len(hg[c]) for c in cols])
             history = {c: _get(hg[c], slice(0, k)) for c in cols}
+            for c in cols:
+                if "units" in hg[c].attrs:
+                    u = hg[c].attrs["units"]
+                    units[c] = u.decode() if isinstance(u, bytes) else str(u)
         sg = f["snapshots"]
         if "step" in sg:
             steps = _get(sg["step"])
@@ -733,12 +889,52 @@ def read_run(path, recover: bool = True) -> Run:
             steps, times = steps[:k], _get(sg["time"], slice(0, k))
         else:
             steps, times = np.zeros(0, np.int64), np.zeros(0)
-        return attrs, mesh, history, steps, times
+        return attrs, mesh, history, steps, times, units
 
-    (attrs, mesh, history, steps, times), swmr = _reading(path, recover, read)
+    (attrs, mesh, history, steps, times, units), swmr = _reading(path, recover, read)
     return Run(path=path, attrs=attrs, mesh=mesh, history=history, times=times, steps=steps,
                plane=attrs.get("plane", "strain"), complete=bool(attrs.get("complete", 0)), swmr=swmr,
-               recover_dead=recover)
+               recover_dead=recover, history_units=units)
+
+
+# ------------------------------------------------------------------------------ XDMF
+def write_xdmf(path_h5, path_xdmf=None) -> str | None:
+    """Write the XDMF view of a run.h5 (`<stem>.xdmf` beside it unless path_xdmf), e.g. of a
+    finished or killed run, or of one written with xdmf=False or by an earlier version.
+
+    The frames missing from run.h5 are added to it first (taking the writer lock: refused
+    while a writer runs). Returns the XDMF path, or None when the run has no snapshot yet.
+    A failure is a RunFileError naming the XDMF file first.
+    """
+    path_h5 = os.fspath(path_h5)
+    path_xdmf = os.path.splitext(path_h5)[0] + ".xdmf" if path_xdmf is None else os.fspath(path_xdmf)
+    run = read_run(path_h5)
+    k = run.n_snapshots
+    if k == 0:
+        return None
+    mesh = mesh_arrays(dict(run.mesh, plane=run.plane))[0]
+    try:
+        m = len(mesh["triangles"])
+        counts = _reading(path_h5, True, lambda f: _xdmf.frames_in_file(f, k))[0][1]
+        if any(c is None for c in counts):
+            fd = take_lock(path_h5)
+            try:
+                counts, dtypes, _ = _fill_view(path_h5, mesh, run.plane, k,
+                                               lambda reserve, what: WriteSession(path_h5, reserve, what), set())
+            finally:
+                release_lock(path_h5, fd)
+        else:
+            dtypes = _reading(path_h5, True, lambda f: _xdmf.frame_dtypes(
+                *(f["snapshots"][c].dtype for c in ("displacement", "stress", "damage"))))[0]
+        series = XdmfSeries(path_xdmf, path_h5, (len(mesh["points"]), m), dtypes)
+        for i in range(k):
+            series.add(i, float(run.times[i]), int(run.steps[i]), counts[i], write=False)
+        series.write()
+    except RunFileError as err:
+        out = RunFileError(f"{path_xdmf}: not written: {err}" if not str(err).startswith(path_xdmf) else str(err))
+        out.errno = err.errno
+        raise out from None
+    return path_xdmf
 
 
 # ------------------------------------------------------------------------------- CSV
