@@ -4,7 +4,7 @@ accident of what an earlier test imported):
 - the engine (model, state, solver, contact, ... and every kernel module) never imports a driver
   (the lab layer, calibration, the CLI, rendering, run files, sweeps), nor the package root
   `warpfdem`, whose __init__ re-exports the lab layer: of warpfdem it imports only the engine;
-- warpfdem's modules import each other without a cycle (KNOWN_CYCLES: one being removed now).
+- warpfdem's modules import each other without a cycle.
 
 Edges are the `import` / `from ... import` statements anywhere in a file (module level and inside
 functions; under `if TYPE_CHECKING:` left out). `from pkg import name` is an edge to `pkg.name` when
@@ -134,7 +134,7 @@ def test_the_engine_never_imports_a_driver():
 #: cycles of modules other people are splitting now, tolerated until they land (a cycle of any
 #: other modules, or one of these reaching further, fails): warpfdem/xdmf.py's write_xdmf imports
 #: read_run and cell_fields from warpfdem.io, which imports xdmf at module level
-KNOWN_CYCLES = [{"warpfdem.io", "warpfdem.xdmf"}]
+KNOWN_CYCLES = []  # none: the io <-> xdmf cycle of the run-file split went when xdmf.py took the derived fields
 
 
 def _parents(m):

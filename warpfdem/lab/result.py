@@ -18,8 +18,9 @@ UNITS = {
     "crack_damage_stress": "Pa", "crack_length": "m", "simulated_time": "s", "energy_balance_error": "",
     "wall_seconds": "s", "crack_energy": "J/m",
 }
-SIGN_CONVENTION = ("lab curves (history, summary): compression positive; lateral strain negative in expansion; "
-                   "volumetric strain = axial + lateral (in-plane); fields (run.h5 stress): tension positive")
+HISTORY_SIGN_CONVENTION = ("compression positive; lateral strain negative in expansion; volumetric strain = "
+                           "axial + lateral (in-plane)")
+SIGN_CONVENTION = f"lab curves (history, summary): {HISTORY_SIGN_CONVENTION}; fields (run.h5 stress): tension positive"
 
 
 def json_safe(x):

@@ -36,7 +36,7 @@ from ..solver import Solver
 from . import files, measure
 from .config import LabConfig, estimated_peak_strain, validate
 from .console import Console
-from .result import SIGN_CONVENTION, LabResult
+from .result import HISTORY_SIGN_CONVENTION, SIGN_CONVENTION, LabResult
 from .specimen import Specimen, build_model
 
 #: history rows reach run.h5 in batches at least this often [s] (and before every checkpoint)
@@ -427,7 +427,7 @@ class LabRun:
         return dict(test=cfg.kind, triangles=self.model.n_triangles, joints=self.model.n_joints,
                     device=str(self.model.device), precision=self.model.precision, config=cfg.to_dict(),
                     history_units=measure.HISTORY_UNITS, crack_event_units=measure.EVENT_COLUMNS,
-                    sign_convention=SIGN_CONVENTION)
+                    sign_convention=SIGN_CONVENTION, history_sign_convention=HISTORY_SIGN_CONVENTION)
 
     def _snapshot(self, st):
         self.writer.write_state(st, self.solver)
