@@ -124,6 +124,9 @@ def save(path, solver, state, extra: dict | None = None) -> str:
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
+    except OSError as exc:  # e.g. a full disk: the previous checkpoint stays; say which file
+        raise OSError(exc.errno, f"{path}: the checkpoint could not be written ({exc.strerror or exc}); "
+                                 "the disk may be full (the previous checkpoint is kept)") from None
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)

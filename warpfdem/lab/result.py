@@ -47,6 +47,8 @@ def write_json(path, data):
         with open(tmp, "w") as f:
             json.dump(json_safe(data), f, indent=2)
         os.replace(tmp, path)
+    except OSError as exc:
+        raise OSError(exc.errno, f"{path}: could not be written ({exc.strerror or exc}); the disk may be full") from None
     finally:  # a failed write (a full disk) leaves the old file and no temporary
         if os.path.exists(tmp):
             os.unlink(tmp)
