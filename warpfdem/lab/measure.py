@@ -31,8 +31,10 @@ E_TAN_WINDOW = (0.45, 0.55)
 #: a BD test is valid (ISRM) when its first Mode I break lies within this fraction of D of the centre
 BD_ORIGIN_MAX = 0.25
 #: quasi-static thresholds of the loading: top/bottom platen force mismatch, and kinetic energy of the
-#: specimen over the work the platens did on it (studies/quasi_static)
-MAX_FORCE_MISMATCH = 0.05
+#: specimen over the work the platens did on it. In studies/loading_rate every case whose peak moved
+#: < 1.1 % when the speed was halved stayed below 7 % and 0.4 %; an undamped UCS at 1 m/s reached a
+#: kinetic ratio of 3.9 % with a mismatch of 0.02 % (symmetric ringing: the ratio is the sharper test)
+MAX_FORCE_MISMATCH = 0.10
 MAX_KINETIC_RATIO = 0.01
 
 FRACTURE_MODES = {1: "mode1", 2: "mode2", 3: "mixed"}
