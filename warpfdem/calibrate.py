@@ -531,7 +531,6 @@ class Calibrator:
             d = os.path.join(self.out, "sims", name)
             items.append((kind, mat, conf, d, self.config_data(kind, mat, conf, pictures, velocity_factor)))
         workers = min(self.tg["calibration"]["workers"], len(items))
-        t0 = time.perf_counter()
         if self.tg["calibration"]["executor"] == "dask":
             results = self._on_dask(items, keep, batched=len(items) > 1 and not pictures and self.batched())
         elif len(items) > 1 and not pictures and self.batched():
@@ -547,7 +546,6 @@ class Calibrator:
                                       [keep] * len(items)))
         else:
             results = [_run_one(it[4], it[3], keep) for it in items]
-        wall = time.perf_counter() - t0
         for (kind, mat, conf, d, _), r in zip(items, results):
             self.sims.append(dict(step=step, kind=kind, confinement=conf, dir=os.path.relpath(d, self.out),
                                   material=mat, result=r, wall=r.wall_seconds))

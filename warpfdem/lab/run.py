@@ -248,7 +248,6 @@ class LabRun:
     # ------------------------------------------------------------------ the loop
     def run(self) -> list[LabResult]:
         """Run every specimen's test to its end; one LabResult per configuration."""
-        solver, state = self.solver, self.state
         single = self.K == 1 and self.out_dirs is not None
         if single:
             self._open_files()
