@@ -447,7 +447,7 @@ def _draw_pyvista(pic: _Picture, size) -> np.ndarray:
                         show_scalar_bar=False)
             pl.add_scalar_bar(title="", color="black", vertical=True, position_x=lay.bar_x,
                               position_y=0.42, width=0.075, height=0.46, n_labels=5, fmt="%.3g",
-                              label_font_size=fs, unconstrained_font_size=True)
+                              label_font_size=int(round(1.5 * fs)), unconstrained_font_size=True)  # VTK draws points small
             pl.add_text(pic.bar_title, position=(int(lay.bar_x * w), int(0.895 * h)), color="black",
                         font_size=_fit(fs, pic.bar_title, (0.99 - lay.bar_x) * w))
         if (~d).any():
