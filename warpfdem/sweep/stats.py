@@ -121,6 +121,15 @@ def _fmt(v):
     return str(v)
 
 
+def _save(plt, fig, out_dir, name, dpi) -> str:
+    """Lay out, write and close one figure; its path."""
+    fig.tight_layout()
+    path = os.path.join(out_dir, name)
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+    return path
+
+
 def _strength_column(test: str) -> str:
     return {"bd": "bts", "ucs": "ucs"}.get(test, "peak_stress")
 
@@ -170,11 +179,7 @@ def figures(out_dir: str, df, st, factors, confidence: float = 0.95) -> list[str
             ax.grid(alpha=0.3)
             if ax.get_legend_handles_labels()[0]:
                 ax.legend(fontsize=7)
-        fig.tight_layout()
-        p = os.path.join(out_dir, FIG_SIZE)
-        fig.savefig(p, dpi=130)
-        plt.close(fig)
-        written.append(p)
+        written.append(_save(plt, fig, out_dir, FIG_SIZE, 130))
     # histograms: a row per level, a column per quantity
     if not ok.empty and keys:
         groups = list(ok.groupby(keys, dropna=False, sort=True))
@@ -197,9 +202,5 @@ def figures(out_dir: str, df, st, factors, confidence: float = 0.95) -> list[str
                         ax.axvline(vals.mean(), color="k", lw=1)
                     ax.set_title(f"{name}\n{q}{f' [{unit}]' if unit else ''}, n={len(vals)}", fontsize=7)
                     ax.tick_params(labelsize=7)
-            fig.tight_layout()
-            p = os.path.join(out_dir, FIG_HIST)
-            fig.savefig(p, dpi=110)
-            plt.close(fig)
-            written.append(p)
+            written.append(_save(plt, fig, out_dir, FIG_HIST, 110))
     return written
