@@ -11,11 +11,11 @@ continues it).
 from __future__ import annotations
 
 import argparse
-import difflib
 import json
 import os
 import sys
 
+from .config import closest
 from .errors import ConfigError, WarpFDEMError
 
 EXIT_INTERRUPTED = 130
@@ -118,8 +118,8 @@ def _sweep(args):
 
 
 def _choices_hint(value, choices) -> str:
-    close = difflib.get_close_matches(str(value), list(choices), n=1)
-    hint = f"did you mean {close[0]!r}? " if close else ""
+    close = closest(value, choices)
+    hint = f"did you mean {close!r}? " if close else ""
     return f"{hint}(choose from {', '.join(choices)})"
 
 

@@ -141,8 +141,15 @@ def check_sections(data: dict, schema: dict) -> tuple[dict, list[str]]:
     return out, errors
 
 
-def _did_you_mean(word, known) -> str:
+def closest(word, known) -> str | None:
+    """The one name of `known` that `word` most likely misspells (difflib's closest match), or None:
+    the did-you-mean of every config, CLI and sweep message."""
     import difflib
 
-    close = difflib.get_close_matches(word, list(known), n=1)
-    return f": did you mean {close[0]!r}?" if close else ""
+    close = difflib.get_close_matches(str(word), list(known), n=1)
+    return close[0] if close else None
+
+
+def _did_you_mean(word, known) -> str:
+    close = closest(word, known)
+    return f": did you mean {close!r}?" if close else ""

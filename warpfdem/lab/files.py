@@ -63,7 +63,7 @@ def write_tables(out_dir, rows: list[dict], events: list[dict]):
 
 def finished_status(out_dir) -> str | None:
     """The status of a run directory whose test has ended (its summary.json), else None."""
-    from .result import LabResult
+    from .result import status_ended
 
     path = os.path.join(out_dir, SUMMARY_FILE)
     try:
@@ -73,7 +73,7 @@ def finished_status(out_dir) -> str | None:
         return None
     if not isinstance(status, str):
         return None
-    return status if LabResult(test="", status=status).test_ended else None
+    return status if status_ended(status) else None
 
 
 #: what makes a directory a run directory

@@ -57,6 +57,11 @@ def write_json(path, data):
 NAN = float("nan")
 
 
+def status_ended(status: str) -> bool:
+    """Whether a run with this status has finished its test (complete, or at its strain limit)."""
+    return status == "complete" or status.startswith("strain limit")
+
+
 @dataclass
 class LabResult:
     """The result of one lab test (one specimen of a LabRun). Units SI (see UNITS).
@@ -125,7 +130,7 @@ class LabResult:
     @property
     def test_ended(self) -> bool:
         """The test reached its end (past the post-peak drop, or its strain limit): nothing to resume."""
-        return self.status == "complete" or self.status.startswith("strain limit")
+        return status_ended(self.status)
 
     @property
     def strength(self) -> float:
@@ -138,10 +143,3 @@ class LabResult:
         out["units"] = {k: u for k, u in UNITS.items() if k in out and u}
         out["sign_convention"] = SIGN_CONVENTION
         return json_safe(out)
-
-    @classmethod
-    def from_json(cls, data: dict) -> "LabResult":
-        names = {f.name for f in dataclasses.fields(cls)}
-        kw = {k: (NAN if v is None and isinstance(getattr(cls, k, None), float) else v)
-              for k, v in data.items() if k in names}
-        return cls(**kw)

@@ -51,10 +51,8 @@ def _scheduler_check(key, v):
                           f"{', '.join(JOBQUEUE_SYSTEMS)}")
     if v in ("local", *JOBQUEUE_SYSTEMS) or _ADDRESS.match(v):
         return v
-    import difflib
-
-    close = difflib.get_close_matches(v, ["local", *JOBQUEUE_SYSTEMS], n=1)
-    hint = f"did you mean {close[0]!r}? " if close else ""
+    close = configmod.closest(v, ["local", *JOBQUEUE_SYSTEMS])
+    hint = f"did you mean {close!r}? " if close else ""
     raise ConfigError(f"{key} = {v!r}: {hint}(\"local\", a scheduler address such as tcp://host:8786, or one of "
                       f"{', '.join(JOBQUEUE_SYSTEMS)})")
 

@@ -146,18 +146,16 @@ def run_id(cfg) -> str:
 
 def lab_key(name: str, where: str) -> tuple[str, str]:
     """("section", "key") of a "section.key" factor name; ConfigError naming `where` if not a lab-test key."""
-    import difflib
-
     if not isinstance(name, str) or "." not in name:
         raise ConfigError(f"{where}: {name!r} is not a lab-test key: use \"section.key\" (e.g. \"mesh.element_size\")")
     section, key = name.split(".", 1)
     if section not in LAB_SCHEMA:
-        close = difflib.get_close_matches(section, list(LAB_SCHEMA), n=1)
-        hint = f": did you mean {close[0]!r}?" if close else ""
+        close = configmod.closest(section, LAB_SCHEMA)
+        hint = f": did you mean {close!r}?" if close else ""
         raise ConfigError(f"{where}: unknown section {section!r} in {name!r}{hint} (known: {', '.join(LAB_SCHEMA)})")
     if key not in LAB_SCHEMA[section]:
-        close = difflib.get_close_matches(key, list(LAB_SCHEMA[section]), n=1)
-        hint = f": did you mean '{section}.{close[0]}'?" if close else ""
+        close = configmod.closest(key, LAB_SCHEMA[section])
+        hint = f": did you mean '{section}.{close}'?" if close else ""
         raise ConfigError(f"{where}: unknown key {name!r}{hint} (known in [{section}]: "
                           f"{', '.join(LAB_SCHEMA[section])})")
     return section, key
