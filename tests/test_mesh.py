@@ -115,6 +115,36 @@ def test_seed_reproducible_and_different():
     assert u1.points.shape != a.points.shape or not np.allclose(u1.points, a.points)
 
 
+def test_mesh_cache_serves_the_same_mesh_without_gmsh(tmp_path, monkeypatch):
+    """WARPFDEM_MESH_CACHE: the first call meshes and fills the folder, a second call with the same
+    arguments gives the identical mesh with gmsh unavailable, and any changed argument meshes again."""
+    monkeypatch.setenv(M.MESH_CACHE_ENV, str(tmp_path))
+    ref = M.rectangle(W, H, h, seed=3)
+    d_ref = M.disc(0.05, 0.01, seed=3)
+    assert len(list(tmp_path.glob("*.npz"))) == 2
+
+    def no_gmsh(*a, **k):
+        raise AssertionError("gmsh called although the mesh is cached")
+
+    monkeypatch.setattr(M, "_gmsh_outline", no_gmsh)
+    again, d_again = M.rectangle(W, H, h, seed=3), M.disc(0.05, 0.01, seed=3)
+    assert np.array_equal(again.points, ref.points) and np.array_equal(again.triangles, ref.triangles)
+    assert np.array_equal(d_again.points, d_ref.points) and np.array_equal(d_again.triangles, d_ref.triangles)
+    # the cache is keyed by every argument that changes gmsh's output, to the last bit
+    for call in (lambda: M.rectangle(W, H, h, seed=4), lambda: M.rectangle(W, H, h * (1 + 1e-12), seed=3),
+                 lambda: M.rectangle(W * 1.5, H, h, seed=3), lambda: M.disc(0.06, 0.01, seed=3)):
+        with pytest.raises(AssertionError, match="gmsh called"):
+            call()
+    # a damaged entry is meshed again (and replaced), not an error
+    monkeypatch.undo()
+    monkeypatch.setenv(M.MESH_CACHE_ENV, str(tmp_path))
+    for f in tmp_path.glob("rectangle-*.npz"):
+        f.write_bytes(b"not a zip file")
+    fixed = M.rectangle(W, H, h, seed=3)
+    assert np.array_equal(fixed.points, ref.points)
+    assert not list(tmp_path.glob("*.tmp"))
+
+
 def test_gmsh_state_left_alone():
     if gmsh.isInitialized():
         pytest.skip("another test left gmsh initialised")

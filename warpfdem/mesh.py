@@ -617,8 +617,77 @@ def _finish(pts, tri, material, body):
     return m
 
 
-def _mesh_outline(name, what, outline, h, seed):
-    """Mesh the plane surface bounded by the curves outline(gmsh.model.geo) returns; (points, triangles)."""
+#: environment variable naming a folder where the gmsh output of the generators is kept (see `_mesh_outline`)
+MESH_CACHE_ENV = "WARPFDEM_MESH_CACHE"
+#: bump when the generators' gmsh input (options, size field, outline) changes, so old entries are not reused
+_CACHE_FORMAT = 1
+
+
+def _cache_path(name, key):
+    """The cache file of one generator call, or None when WARPFDEM_MESH_CACHE is unset."""
+    folder = os.environ.get(MESH_CACHE_ENV)
+    if not folder:
+        return None
+    import hashlib
+    import json
+
+    # repr keeps every float bit: two element sizes that print alike are still two entries
+    text = json.dumps({"format": _CACHE_FORMAT, "generator": name, "size_modulation": repr(SIZE_MODULATION),
+                       "options": sorted(_GMSH_OPTIONS.items()), **{k: repr(v) for k, v in key.items()}},
+                      sort_keys=True)
+    return os.path.join(folder, f"{name}-{hashlib.sha256(text.encode()).hexdigest()[:20]}.npz")
+
+
+def _cache_read(path):
+    try:
+        with np.load(path) as z:
+            return z["points"].copy(), z["triangles"].copy()
+    except FileNotFoundError:
+        return None
+    except Exception as exc:  # a damaged or foreign entry: mesh again and replace it
+        log.warning("mesh cache entry %s unreadable (%s): meshing again", path, exc)
+        return None
+
+
+def _cache_write(path, pts, tri):
+    try:
+        import gmsh
+
+        version = gmsh.__version__
+    except Exception:
+        version = "unknown"
+    tmp = f"{path}.{os.getpid()}.tmp"
+    try:
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        with open(tmp, "wb") as f:
+            np.savez(f, points=pts, triangles=tri, gmsh_version=np.array(version))
+        os.replace(tmp, path)  # atomic: a reader sees the old entry or the whole new one
+    except OSError as exc:  # a cache that cannot be written costs time, never the mesh
+        log.warning("mesh cache %s not written: %s", path, exc)
+        with contextlib.suppress(OSError):
+            os.remove(tmp)
+
+
+def _mesh_outline(name, what, outline, h, seed, key):
+    """Mesh the plane surface bounded by the curves outline(gmsh.model.geo) returns; (points, triangles).
+
+    With WARPFDEM_MESH_CACHE set to a folder, gmsh's output is kept there under a hash of the
+    generator, its exact arguments (`key`), the size-field modulation and the gmsh options, and
+    read back instead of meshing again: a calibration or sweep meshes each specimen once, and a
+    host without gmsh (a GPU node) runs from a folder filled elsewhere. The deterministic numpy
+    steps after gmsh (snapping, repair, the seeded perturbation) run on every call."""
+    path = _cache_path(name, {"h": h, "seed": seed, **key})
+    if path:
+        hit = _cache_read(path)
+        if hit is not None:
+            return hit
+    pts, tri = _gmsh_outline(name, what, outline, h, seed)
+    if path:
+        _cache_write(path, pts, tri)
+    return pts, tri
+
+
+def _gmsh_outline(name, what, outline, h, seed):
     with _gmsh_model(name) as gmsh:
         try:
             g = gmsh.model.geo
@@ -658,7 +727,7 @@ def rectangle(width, height, element_size, seed=0, origin=(0.0, 0.0), material=0
         p = [g.addPoint(x, y, 0.0, h) for x, y in corners]
         return [g.addLine(p[k], p[(k + 1) % 4]) for k in range(4)]
 
-    pts, tri = _mesh_outline("rectangle", what, outline, h, seed)
+    pts, tri = _mesh_outline("rectangle", what, outline, h, seed, {"width": w, "height": hgt})
     # snap the sides exactly (gmsh puts them there up to round-off)
     for col, val in ((0, 0.0), (0, w), (1, 0.0), (1, hgt)):
         pts[np.abs(pts[:, col] - val) <= 1e-9 * h, col] = val
@@ -689,7 +758,7 @@ def disc(diameter, element_size, seed=0, center=(0.0, 0.0), material=0, body=0) 
         p = [g.addPoint(R * np.cos(t), R * np.sin(t), 0.0, h) for t in ang]
         return [g.addCircleArc(p[k], c, p[(k + 1) % 4]) for k in range(4)]
 
-    pts, tri = _mesh_outline("disc", what, outline, h, seed)
+    pts, tri = _mesh_outline("disc", what, outline, h, seed, {"diameter": dia})
     m, _ = check_and_repair(TriMesh(pts, tri))  # drops the unused centre node
     bnd = boundary_edges(m)
     on = np.unique(m.triangles[bnd[:, 0], bnd[:, 1]])
