@@ -56,6 +56,18 @@ def cpu_name() -> str:
     return platform.processor() or "cpu"
 
 
+def fill_mesh_cache(s, folder):
+    """Mesh the specimen of every run of sweep s with gmsh into the mesh cache folder."""
+    from warpfdem import mesh
+    from warpfdem.lab.config import validate
+    from warpfdem.lab.specimen import specimen_mesh
+
+    os.environ[mesh.MESH_CACHE_ENV] = os.path.abspath(folder)
+    for r in s.runs:
+        specimen_mesh(validate(r.config))
+    print(f"{s.name}: {len(s.runs)} specimens meshed into {folder}", flush=True)
+
+
 def main(argv=None):
     from warpfdem import sweep
     from warpfdem.config import read_toml
@@ -69,6 +81,9 @@ def main(argv=None):
     ap.add_argument("--workers", type=int, default=None, help="local worker processes")
     ap.add_argument("--out", default=None, help="sweep directories (default runs/seed_scatter[_reduced])")
     ap.add_argument("--results", default=None, help="results folder (default results/<device>-<date>-<commit>)")
+    ap.add_argument("--fill-mesh-cache", metavar="DIR", default=None,
+                    help="only mesh every run's specimen into the mesh cache DIR (WARPFDEM_MESH_CACHE) and stop: "
+                         "a GPU host without gmsh then runs the study with WARPFDEM_MESH_CACHE=DIR")
     args = ap.parse_args(argv)
 
     out = args.out or os.path.join(ROOT, "runs", "seed_scatter" + ("_reduced" if args.reduced else ""))
@@ -84,12 +99,18 @@ def main(argv=None):
         if args.seeds:
             data["sweep"]["seeds"] = args.seeds
         s = sweep.load(path, data=data, scheduler=args.scheduler, workers=args.workers)
+        if args.fill_mesh_cache:
+            fill_mesh_cache(s, args.fill_mesh_cache)
+            continue
         res = sweep.run_sweep(s, os.path.join(out, test))
         summaries[test] = {k: v for k, v in res.items() if k not in ("stats",)}
         frames.append(sweep.read_table(os.path.join(out, test)))
         print(f"{test}: {res['runs']} runs, {res['ok']} with a result ({res['complete']} complete), "
               f"{res['failed']} failed, {res['wall_seconds']:.0f} s", flush=True)
     wall = time.perf_counter() - t0
+    if args.fill_mesh_cache:
+        print(f"mesh cache {args.fill_mesh_cache} filled in {wall:.0f} s", flush=True)
+        return 0
 
     import pandas as pd
 

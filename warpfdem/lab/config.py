@@ -19,6 +19,11 @@ from ..errors import ConfigError
 from ..materials import Material
 
 TEST_KINDS = ("ucs", "bd", "biaxial")
+#: how a Brazilian disc is loaded (test.bd_loading): flat rigid platens; the ISRM (1978) curved
+#: jaws, whose radius is 1.5 times the disc's; flat platens with a soft cushion strip on each side
+BD_LOADINGS = ("flat", "jaws", "cushion")
+#: ISRM suggested method: the jaws' radius of curvature over the disc's radius
+ISRM_JAW_RADIUS_RATIO = 1.5
 
 #: material.damping of a lab test unless given: the element viscous stress (beta) that keeps
 #: the tests quasi-static over E 10-80 GPa, 20-100 mm, h 0.5-4 mm (studies/quasi_static);
@@ -57,6 +62,13 @@ class TestSpec:
     max_axial_strain: float = _f(0.02, number(0, 1, lo_open=True), "", "stop at this axial strain")
     ramp_time: float = _f(0.0, number(0), "s", "platen velocity ramp; 0 = 5 P-wave transit times")
     confining_time: float = _f(0.0, number(0), "s", "confinement ramp (and as long a hold); 0 = automatic")
+    bd_loading: str = _f("flat", choice(*BD_LOADINGS), "", "BD: flat platens | jaws (ISRM curved jaws) | "
+                         "cushion (flat platens on cushion strips)")
+    jaw_radius: float = _f(0.0, number(0), "m", "BD jaws' radius of curvature; 0 = 1.5 D/2 (ISRM)")
+    cushion_thickness: float = _f(0.0, number(0), "m", "BD cushion strip thickness; 0 = 0.04 D")
+    cushion_width: float = _f(0.0, number(0), "m", "BD cushion strip width; 0 = 0.2 D")
+    cushion_youngs_modulus: float = _f(1e9, number(0, lo_open=True), "Pa",
+                                       "BD cushion strip Young's modulus (cardboard / plywood: ~0.5-3 GPa)")
 
 
 @dataclass(frozen=True)
@@ -181,6 +193,12 @@ def validate(data: dict | LabConfig) -> LabConfig:
     t = out.get("test", {})
     if t.get("kind") == "biaxial" and isinstance(t.get("confining_pressure"), float) and t["confining_pressure"] <= 0:
         errors.append("test.confining_pressure must be > 0 [Pa] for a biaxial test")
+    if t.get("kind") in TEST_KINDS and t.get("kind") != "bd" and t.get("bd_loading", "flat") != "flat":
+        errors.append(f"test.bd_loading = {t['bd_loading']!r}: applies to a Brazilian disc (test.kind = \"bd\")")
+    if (t.get("kind") == "bd" and isinstance(t.get("jaw_radius"), float) and isinstance(t.get("diameter"), float)
+            and 0 < t["jaw_radius"] <= 0.5 * t["diameter"]):
+        errors.append(f"test.jaw_radius = {t['jaw_radius']}: must exceed the disc's radius "
+                      f"({0.5 * t['diameter']:g} m); ISRM jaws have 1.5 times it (0 = that)")
     mesh_file = out.get("mesh", {}).get("file")
     if isinstance(mesh_file, str) and mesh_file and not os.path.isfile(mesh_file):
         errors.append(f"mesh.file = {mesh_file!r}: file not found")

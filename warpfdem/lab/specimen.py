@@ -20,7 +20,7 @@ import numpy as np
 from .. import mesh as meshmod
 from ..errors import ConfigError
 from ..model import ModelBuilder
-from .config import LabConfig, platen_velocity
+from .config import ISRM_JAW_RADIUS_RATIO, LabConfig, platen_velocity
 
 #: the largest specimen a lab driver builds [triangles]
 MAX_TRIANGLES = 2_000_000
@@ -40,6 +40,43 @@ def platen_margin(width: float) -> float:
 def _platen(x0, x1, y0, thickness, h):
     nx = max(2, int(math.ceil((x1 - x0) / h - 1e-9)))  # not one more for a specimen shifted by round-off
     return meshmod.structured_rectangle(x1 - x0, thickness, nx, 1, origin=(x0, y0), pattern="alternating")
+
+
+#: the half-width of a BD jaw's curved face over the disc's radius (a 60 degree arc of the disc:
+#: several times the ~10 degree contact arc at failure the ISRM method expects)
+JAW_HALF_WIDTH = 0.5
+#: BD cushion strips (test.cushion_thickness / cushion_width = 0): fractions of D
+CUSHION_THICKNESS, CUSHION_WIDTH = 0.04, 0.2
+
+
+def _jaw(R, Rj, half_width, thickness, h, top: bool, surface=None):
+    """A rigid ISRM jaw over (top) or under a disc of radius R centred at the origin: its face is the
+    arc of radius Rj > R that touches the disc at (0, +-R); its back is flat, `thickness` beyond
+    that point. Structured (nx columns of two triangles, nx even: a face node at x = 0), nodes
+    spaced <= h along the face. surface: the disc's boundary nodes (relative to its centre); the
+    jaw is moved back until none of them is inside it (the discrete face's chords cut into a
+    circle of radius Rj, a mesh file's disc need not have a node at the top)."""
+    nx = 2 * max(2, int(math.ceil(half_width / h - 1e-9)))
+    x = np.linspace(-half_width, half_width, nx + 1)
+    face = (R - Rj) + np.sqrt(Rj * Rj - x * x)  # the top jaw's face; >= the disc's surface, = at x = 0
+    if surface is not None and len(surface):
+        sx, sy = surface[:, 0], surface[:, 1] if top else -surface[:, 1]
+        near = np.abs(sx) <= half_width
+        if near.any():
+            face += max(0.0, float(np.max(sy[near] - np.interp(sx[near], x, face))))
+    back = np.full_like(x, float(face.max()) + thickness)  # face.max(): the face's top, at x = 0
+    pts = np.concatenate([np.stack([x, face], 1), np.stack([x, back], 1)])
+    i = np.arange(nx)
+    lo, hi = i, i + nx + 1  # node i on the face, node i + nx + 1 behind it
+    tri = np.concatenate([np.stack([lo, lo + 1, hi + 1], 1), np.stack([lo, hi + 1, hi], 1)])
+    if not top:
+        pts[:, 1] *= -1.0
+        tri = tri[:, ::-1]  # the mirror reverses the orientation
+    return meshmod.TriMesh(pts, tri)
+
+
+def _shift(m, dx, dy):
+    return meshmod.TriMesh(m.points + np.array([dx, dy]), m.triangles, m.material, m.body)
 
 
 def specimen_mesh(cfg: LabConfig) -> meshmod.TriMesh:
@@ -78,7 +115,7 @@ class Specimen:
     #: the material of each mesh material id (physical group); missing ids take config.material
     materials: dict = field(default_factory=dict)
     # set by add_to
-    bodies: tuple = ()  # (specimen, bottom platen, top platen) body ids
+    bodies: tuple = ()  # (specimen, bottom platen, top platen[, bottom cushion, top cushion]) body ids
     xmin: float = 0.0
     xmax: float = 0.0
     ymin: float = 0.0
@@ -173,23 +210,50 @@ class Specimen:
         thick = max(2.0 * h, 0.04 * W)
         margin = platen_margin(W)
         self.velocity = v = platen_velocity(cfg)
-        bottom = b.add_body(_platen(self.xmin - margin, self.xmax + margin, self.ymin - thick, thick, h), platen_mat,
-                            rigid=True, velocity=(0.0, v), program=prog)
-        top = b.add_body(_platen(self.xmin - margin, self.xmax + margin, self.ymax, thick, h), platen_mat,
-                         rigid=True, velocity=(0.0, -v), program=prog)
+        loading = t.bd_loading if t.kind == "bd" else "flat"
+        cushions = ()
+        if loading == "jaws":
+            R = 0.5 * W
+            Rj = t.jaw_radius or ISRM_JAW_RADIUS_RATIO * R
+            cx, cy = self.center
+            be, tri = meshmod.boundary_edges(self.mesh), self.mesh.triangles
+            rim = self.mesh.points[np.unique(tri[be[:, 0], be[:, 1]])] - np.array([cx, cy])
+            jaw = lambda top: _shift(_jaw(R, Rj, JAW_HALF_WIDTH * R, thick, h, top, rim), cx, cy)  # noqa: E731
+            bottom = b.add_body(jaw(False), platen_mat, rigid=True, velocity=(0.0, v), program=prog)
+            top = b.add_body(jaw(True), platen_mat, rigid=True, velocity=(0.0, -v), program=prog)
+        else:
+            y0, y1 = self.ymin, self.ymax
+            if loading == "cushion":
+                # a soft strip (elastic, never breaks) between each flat platen and the disc
+                tc = t.cushion_thickness or CUSHION_THICKNESS * W
+                wc = t.cushion_width or CUSHION_WIDTH * W
+                cushion_mat = b.add_material(replace(mat, youngs_modulus=t.cushion_youngs_modulus, poisson_ratio=0.3,
+                                                     fracture_friction_deg=t.platen_friction_deg))
+                cx = self.center[0]
+                nx = max(4, int(math.ceil(wc / h - 1e-9)))
+                ny = max(2, int(math.ceil(tc / h - 1e-9)))
+                strip = lambda y: meshmod.structured_rectangle(wc, tc, nx, ny, origin=(cx - 0.5 * wc, y),  # noqa: E731
+                                                               pattern="alternating")
+                cushions = (b.add_body(strip(y0 - tc), cushion_mat, breakable=False),
+                            b.add_body(strip(y1), cushion_mat, breakable=False))
+                y0, y1 = y0 - tc, y1 + tc
+            bottom = b.add_body(_platen(self.xmin - margin, self.xmax + margin, y0 - thick, thick, h), platen_mat,
+                                rigid=True, velocity=(0.0, v), program=prog)
+            top = b.add_body(_platen(self.xmin - margin, self.xmax + margin, y1, thick, h), platen_mat,
+                             rigid=True, velocity=(0.0, -v), program=prog)
         if t.kind == "biaxial":
             eps = 1e-6 * W
             xmin, xmax = self.xmin, self.xmax
             lateral = lambda M: (M[:, 0] < xmin + eps) | (M[:, 0] > xmax - eps)  # noqa: E731
             b.add_edge_pressure(lateral, t.confining_pressure, program=conf, body=body)
-        self.bodies = (body, bottom, top)
+        self.bodies = (body, bottom, top, *cushions)
         return self
 
     def bind(self, model) -> "Specimen":
         """The specimen's node and joint sets in a finalized model."""
         X = model.host["X"]
         body = model.host["origin"][:, 0]
-        spec, bottom, top = self.bodies
+        spec, bottom, top = self.bodies[:3]
         self.model = model
         self.top_nodes = np.nonzero(body == top)[0]
         self.bottom_nodes = np.nonzero(body == bottom)[0]
