@@ -24,6 +24,8 @@ TEST_KINDS = ("ucs", "bd", "biaxial")
 BD_LOADINGS = ("flat", "jaws", "cushion")
 #: ISRM suggested method: the jaws' radius of curvature over the disc's radius
 ISRM_JAW_RADIUS_RATIO = 1.5
+#: BD cushion strips (test.cushion_thickness / cushion_width = 0): fractions of D
+CUSHION_THICKNESS, CUSHION_WIDTH = 0.04, 0.2
 
 #: material.damping of a lab test unless given: the element viscous stress (beta) that keeps
 #: the tests quasi-static over E 10-80 GPa, 20-100 mm, h 0.5-4 mm (studies/quasi_static);
@@ -224,7 +226,14 @@ def estimated_peak_strain(cfg: LabConfig) -> float:
     """
     mat, t = cfg.material, cfg.test
     if t.kind == "bd":
-        return mat.tensile_strength / mat.youngs_modulus * 7.5
+        eps = mat.tensile_strength / mat.youngs_modulus * 7.5
+        if t.bd_loading == "cushion":
+            # + both strips' compression under the peak load P = pi D f_t / 2 spread over their width:
+            # a lower bound (the disc indents the strip more than it compresses on average)
+            tc = t.cushion_thickness or CUSHION_THICKNESS * t.diameter
+            wc = t.cushion_width or CUSHION_WIDTH * t.diameter
+            eps += math.pi * mat.tensile_strength * tc / (wc * t.cushion_youngs_modulus)
+        return eps
     return (4.0 * mat.cohesion + t.confining_pressure) / mat.youngs_modulus * 1.2
 
 

@@ -20,7 +20,7 @@ import numpy as np
 from .. import mesh as meshmod
 from ..errors import ConfigError
 from ..model import ModelBuilder
-from .config import ISRM_JAW_RADIUS_RATIO, LabConfig, platen_velocity
+from .config import CUSHION_THICKNESS, CUSHION_WIDTH, ISRM_JAW_RADIUS_RATIO, LabConfig, platen_velocity
 
 #: the largest specimen a lab driver builds [triangles]
 MAX_TRIANGLES = 2_000_000
@@ -45,9 +45,6 @@ def _platen(x0, x1, y0, thickness, h):
 #: the half-width of a BD jaw's curved face over the disc's radius (a 60 degree arc of the disc:
 #: several times the ~10 degree contact arc at failure the ISRM method expects)
 JAW_HALF_WIDTH = 0.5
-#: BD cushion strips (test.cushion_thickness / cushion_width = 0): fractions of D
-CUSHION_THICKNESS, CUSHION_WIDTH = 0.04, 0.2
-
 
 def _jaw(R, Rj, half_width, thickness, h, top: bool, surface=None):
     """A rigid ISRM jaw over (top) or under a disc of radius R centred at the origin: its face is the
