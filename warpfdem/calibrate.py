@@ -54,9 +54,12 @@ run.h5.
 from __future__ import annotations
 
 import copy
+import dataclasses
+import hashlib
 import json
 import math
 import os
+import sys
 import time
 from dataclasses import dataclass, field, fields
 
@@ -66,6 +69,7 @@ from . import config as configmod
 from .lab.config import SCHEMA as LAB_SCHEMA
 from .errors import ConfigError, WarpFDEMError
 from .materials import Material
+from .lab.measure import BD_ORIGIN_MAX
 from .sweep import cluster as clustermod
 
 REQUIRED = configmod.REQUIRED
@@ -82,6 +86,38 @@ def _batch_option(key, v):
         raise ConfigError(f"{key} = {v!r}: must be true, false or \"auto\" (batch on CUDA, processes on the CPU)")
     return v
 
+
+def _candidates_option(key, v):
+    if v == "auto":
+        return v
+    return _int(1)(key, v)
+
+
+def _sizes_option(key, v):
+    if not isinstance(v, list) or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and x > 0 for x in v):
+        raise ConfigError(f"{key} = {v!r}: must be a list of element sizes [m] > 0 (finer than mesh.element_size)")
+    return sorted((float(x) for x in v), reverse=True)
+
+
+#: [targets.patterns] keys: <test>_<measure> for test ucs / biaxial and these measures (shares of the
+#: broken joints, 0-1): mode1 / mode2 / mixed (lab.measure.fracture_patterns) and axial (broken joints
+#: within AXIAL_DEG of the loading axis: axial splitting; a shear band lies at 45 - phi/2 from it)
+PATTERN_TESTS = ("ucs", "biaxial")
+PATTERN_MEASURES = ("mode1_share", "mode2_share", "mixed_share", "axial_share")
+AXIAL_DEG = 15.0
+
+
+def _patterns_option(key, v):
+    if not isinstance(v, dict):
+        raise ConfigError(f"{key} must be a table of <test>_<measure> = share (e.g. ucs_mode1_share = 0.4)")
+    known = [f"{t}_{m}" for t in PATTERN_TESTS for m in PATTERN_MEASURES]
+    out = {}
+    for k, x in v.items():
+        if k not in known:
+            raise ConfigError(f"unknown key {key}.{k}{configmod._did_you_mean(k, known)} (known: {', '.join(known)})")
+        out[k] = _num(0, 1)(f"{key}.{k}", x)
+    return out
+
 #: section -> key -> (default, check) of a targets file. Units SI. None default = optional.
 TARGETS_SCHEMA = {
     "targets": {
@@ -92,6 +128,7 @@ TARGETS_SCHEMA = {
         "bd_tensile_strength": (REQUIRED, _num(0, lo_open=True)),  # [Pa] 2 P_max / (pi D)
         "biaxial": ([], None),  # [{confining_pressure = Pa, peak = Pa}, ...]
         "bd_central_share": (0.6, _num(0, 1)),  # expected: >= this share of broken joints in |x| < 0.15 D
+        "patterns": ({}, _patterns_option),  # optional fracture-pattern targets (PATTERN_MEASURES)
     },
     "tolerances": {
         "youngs_modulus": (0.03, _num(0, 1, lo_open=True)),  # relative
@@ -99,6 +136,7 @@ TARGETS_SCHEMA = {
         "ucs": (0.03, _num(0, 1, lo_open=True)),
         "bd_tensile_strength": (0.03, _num(0, 1, lo_open=True)),
         "biaxial": (0.07, _num(0, 1, lo_open=True)),
+        "patterns": (0.1, _num(0, 1, lo_open=True)),  # absolute, on the shares of [targets.patterns]
     },
     "specimens": {
         "ucs_width": (0.05, _num(0, lo_open=True)),  # [m]
@@ -133,6 +171,13 @@ TARGETS_SCHEMA = {
         "quasi_static_check": (False, _bool),
         "history_points": (200, _int(10)),
         "verify_pictures": (True, _bool),
+        "candidates": ("auto", _candidates_option),  # K per search round; auto: 8 batched on CUDA, else 1
+        "search_rounds": (4, _int(1)),  # rounds of a K-candidate search (K > 1)
+        "convergence": (True, _bool),  # the mesh-convergence step (UCS and BD at finer element sizes)
+        "convergence_ratio": (1.5, _num(1, lo_open=True)),  # the finer size is h / ratio ...
+        "convergence_sizes": ([], _sizes_option),  # ... or this ladder of finer sizes [m]
+        "convergence_tolerance": (0.05, _num(0, 1, lo_open=True)),  # relative change above: mesh-dependent
+        "cache": (True, _bool),  # reuse finished simulations (DIR/cache, keyed by their config's hash)
     },
     "cluster": dict(clustermod.CLUSTER_SCHEMA),  # calibration.executor = "dask": where the runs go
     "jobqueue": dict(clustermod.JOBQUEUE_SCHEMA),
@@ -178,15 +223,44 @@ def validate_targets(data: dict) -> dict:
     for key, v in out["start"].items():
         if v is not None and key != "softening":
             out["start"][key] = _num()(f"start.{key}", v)
+            _check_range(f"start.{key}", key, out["start"][key])
     for key, v in out["bounds"].items():
         if v is None:
             continue
         if (not isinstance(v, list) or len(v) != 2 or
-                not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v) or not v[0] < v[1]):
-            raise ConfigError(f"bounds.{key} = {v!r}: must be [lo, hi] with lo < hi")
+                not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)):
+            raise ConfigError(f"bounds.{key} = {v!r}: must be [lo, hi], two numbers")
+        if not v[0] < v[1]:
+            raise ConfigError(f"bounds.{key} = {v!r}: lower bound must be below the upper one (lo < hi)")
+        for x in v:
+            _check_range(f"bounds.{key}", key, float(x), shown=v)
         out["bounds"][key] = [float(v[0]), float(v[1])]
     _check_conflicts(out)
     return out
+
+
+#: the admissible range of a searched / started parameter: (lo, hi, lo_open, hi_open, why)
+PARAMETER_RANGES = {
+    # spec section 6: the plane-strain apparent nu' = nu / (1 - nu) and its inverse (lab.measure.to_3d)
+    # hold for 0 <= nu < 0.5; Material takes -1 < nu < 0.5, the 2-D / 3-D conversion needs nu >= 0
+    "poisson_ratio": (0.0, 0.5, False, True, "0 <= nu < 0.5 (the plane-strain 2-D / 3-D conversion, spec section 6)"),
+    "internal_friction_deg": (0.0, 90.0, True, True, "0 < phi < 90 deg"),
+    "fracture_friction_deg": (0.0, 90.0, False, True, "0 <= phi_f < 90 deg"),
+}
+#: parameters that must be > 0 (moduli, strengths, energies, penalties, density)
+POSITIVE = ("youngs_modulus", "tensile_strength", "cohesion", "mode1_energy", "mode2_energy", "density",
+            "fracture_penalty", "contact_penalty")
+
+
+def _check_range(name: str, key: str, x: float, shown=None):
+    """One line naming `name` when x is outside the admissible range of parameter `key`."""
+    v = shown if shown is not None else x
+    if key in PARAMETER_RANGES:
+        lo, hi, lo_open, hi_open, why = PARAMETER_RANGES[key]
+        if (x <= lo if lo_open else x < lo) or (x >= hi if hi_open else x > hi):
+            raise ConfigError(f"{name} = {v!r}: outside {why}")
+    elif key in POSITIVE and not x > 0:
+        raise ConfigError(f"{name} = {v!r}: must be > 0")
 
 
 def _check_conflicts(tg: dict):
@@ -223,6 +297,9 @@ def _check_conflicts(tg: dict):
     h = tg["mesh"]["element_size"] or min(sp["ucs_width"], sp["bd_diameter"]) / 20.0
     if h > 0.25 * min(sp["ucs_width"], sp["bd_diameter"]):
         raise ConfigError(f"mesh.element_size = {h:g} m: larger than a quarter of the smallest specimen")
+    for x in tg["calibration"]["convergence_sizes"]:
+        if not x < h:
+            raise ConfigError(f"calibration.convergence_sizes: {x:g} m is not finer than mesh.element_size = {h:g} m")
 
 
 def envelope_slope(ucs: float, biaxial: list[dict]) -> float:
@@ -350,6 +427,124 @@ def find_root(f, target: float, x0: float, bounds: tuple[float, float], rtol: fl
     return best(f"not converged in {max_evals} evaluations")
 
 
+def find_root_k(f_batch, target: float, x0: float, bounds: tuple[float, float], k: int, rtol: float = 0.02,
+                max_rounds: int = 4, increasing: bool = True, proportional: bool = True) -> RootResult:
+    """find_root with K candidates per round: f_batch(list of x) -> list of f(x), one batch per round.
+
+    For a monotone f. Round 1 evaluates x0 and K - 1 points spread around it (a factor 2 either
+    side for a proportional response, else +-30 % of the bound interval), clipped to the bounds.
+    Not bracketed: the next round steps from the outermost point towards the side of the root, K
+    points geometrically wider up to the bound (which is among them). Bracketed by (a, b): the
+    next round puts one candidate at the interpolated root (regula falsi; through three points
+    when there are) and K - 1 around it, closer to it than to the bracket's ends (K-section
+    with the cells smallest where the root is expected), so a round shrinks the bracket by
+    about K + 1 or more. Converged when |f(x) - target| <= rtol |target|; at most max_rounds
+    rounds (K max_rounds evaluations). RootResult.evaluations counts the evaluations; the
+    rounds are in RootResult.message's companion attribute `rounds` (set on the result).
+    K = 1 is find_root (one Illinois step per evaluation).
+    """
+    lo, hi = float(bounds[0]), float(bounds[1])
+    if not lo < hi:
+        raise ValueError("bounds must satisfy lo < hi")
+    if k <= 1:
+        rounds = [0]
+
+        def one(x):
+            rounds[0] += 1
+            return f_batch([x])[0]
+
+        res = find_root(one, target, x0, bounds, rtol=rtol, max_evals=max_rounds, increasing=increasing,
+                        proportional=proportional)
+        res.rounds = rounds[0]
+        return res
+    sgn = 1.0 if increasing else -1.0
+    scale = abs(target) if target != 0 else 1.0
+    hist = []
+    nrounds = 0
+
+    def residual(y):
+        return sgn * (y - target) / scale
+
+    def done(msg, conv=False):
+        good = [(x, y) for x, y in hist if math.isfinite(y)]
+        if not good:
+            res = RootResult(float("nan"), float("nan"), False, len(hist), hist, msg or "no finite response")
+        else:
+            x, y = min(good, key=lambda p: abs(p[1] - target))
+            conv = conv or abs(y - target) <= rtol * scale
+            res = RootResult(x, y, conv, len(hist), hist, "" if conv else msg)
+        res.rounds = nrounds
+        return res
+
+    def clip(x):
+        return min(max(x, lo), hi)
+
+    x0 = clip(x0)
+    if proportional and x0 > 0:
+        lo_f, hi_f = max(lo, x0 / 2.0), min(hi, x0 * 2.0)
+        xs = [x0] + [float(v) for v in np.geomspace(lo_f, hi_f, k + 1) if abs(v - x0) > 1e-12 * abs(x0)][: k - 1]
+    else:
+        w = 0.3 * (hi - lo)
+        xs = [x0] + [float(v) for v in np.linspace(clip(x0 - w), clip(x0 + w), k + 1) if abs(v - x0) > 1e-12][: k - 1]
+    while nrounds < max_rounds:
+        xs = sorted({clip(x) for x in xs} - {x for x, _ in hist})
+        if not xs:
+            return done("bracket collapsed")
+        ys = [float(y) for y in f_batch(xs)]
+        nrounds += 1
+        hist.extend(zip(xs, ys))
+        pts = sorted((x, residual(y)) for x, y in hist if math.isfinite(y))
+        if not pts:
+            return done("no finite response")
+        if any(abs(r) <= rtol for _, r in pts):
+            return done("", True)
+        below = [p for p in pts if p[1] < 0]
+        above = [p for p in pts if p[1] > 0]
+        if below and above:
+            # the bracket: the largest x with r < 0 and the smallest x with r > 0 (monotone f: adjacent)
+            a = max(below)
+            b = min(above)
+            if a[0] > b[0]:  # noise: the order of the signs is not monotone; use the pair nearest the root
+                a, b = min(below, key=lambda p: -p[1]), min(above, key=lambda p: p[1])
+            (xa, ra), (xb, rb) = a, b
+            xm = xa - ra * (xb - xa) / (rb - ra)
+            if len(pts) >= 3:  # inverse quadratic through the bracket and its nearest third point
+                third = min((p for p in pts if p not in (a, b)), key=lambda p: abs(p[1]))
+                (x1, r1), (x2, r2), (x3, r3) = a, b, third
+                if len({r1, r2, r3}) == 3:
+                    xq = (x1 * r2 * r3 / ((r1 - r2) * (r1 - r3)) + x2 * r1 * r3 / ((r2 - r1) * (r2 - r3))
+                          + x3 * r1 * r2 / ((r3 - r1) * (r3 - r2)))
+                    if min(xa, xb) < xq < max(xa, xb):
+                        xm = xq
+            left, right = min(xa, xb), max(xa, xb)
+            w = right - left
+            xm = min(max(xm, left + 0.02 * w), right - 0.02 * w)
+            m_left = (k - 1) // 2 + ((k - 1) % 2 if xm - left > right - xm else 0)
+            m_right = k - 1 - m_left
+            xs = [xm]
+            for m, side, sign in ((m_left, xm - left, -1.0), (m_right, right - xm, 1.0)):
+                for i in range(m):  # offsets side * 2^-(m - i) ... side / 2: cells smallest at xm
+                    xs.append(xm + sign * side * 0.5 ** (m - i) * (0.6 if m == 1 else 1.0))
+            continue
+        # not bracketed: step from the outermost point towards the root, up to the bound
+        need_up = not above  # every r < 0: larger x
+        xe = pts[-1][0] if need_up else pts[0][0]
+        edge = hi if need_up else lo
+        if xe == edge:
+            return done(f"cannot bracket the target {target:g}: f = {dict(hist)[xe]:g} at the "
+                        f"{'upper' if need_up else 'lower'} bound x = {xe:g}")
+        if proportional and xe > 0 and edge > 0:
+            xs = [float(v) for v in np.geomspace(xe, edge, k + 1)[1:]]
+            ye = dict(hist)[xe]
+            if ye > 0:  # the proportional guess first, then the geometric steps to the bound
+                guess = xe * target / ye if increasing else xe * ye / target
+                if min(xe, edge) < guess < max(xe, edge):
+                    xs = [guess] + xs[1:]
+        else:
+            xs = [float(v) for v in np.linspace(xe, edge, k + 1)[1:]]
+    return done(f"not converged in {max_rounds} rounds of {k} candidates")
+
+
 # ------------------------------------------------------------------ evaluations
 def _run_batch(datas: list, out_dirs: list, keep: bool):
     """A step's independent runs side by side in one model (a Dask task); their LabResults."""
@@ -387,6 +582,60 @@ def _run_one(data: dict, out_dir: str, keep: bool, pin_gpu: bool = False):
     if not keep:
         _drop_bulk(out_dir)
     return r
+
+
+# ------------------------------------------------------------------ the simulation cache
+CACHE_DIR = "cache"
+
+
+def sim_key(data: dict) -> str:
+    """The cache key of one lab test: a hash of the canonical JSON of its result-affecting config
+    (lab.config result_keys(): every key but RESULT_NEUTRAL_KEYS, defaults filled) and the
+    package version (a new version may compute another result)."""
+    from . import __version__
+    from .lab import validate_config
+
+    cfg = validate_config(copy.deepcopy(data))
+    blob = json.dumps(dict(version=__version__, config=cfg.result_keys()), sort_keys=True, separators=(",", ":"),
+                      default=str)
+    return hashlib.sha256(blob.encode()).hexdigest()[:20]
+
+
+def _plain(x):
+    """x with numpy values as Python ones; non-finite floats kept (the cache is read back by Python)."""
+    if isinstance(x, dict):
+        return {k: _plain(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_plain(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _plain(x.tolist())
+    if isinstance(x, (np.floating, np.integer, np.bool_)):
+        return x.item()
+    return x
+
+
+def cache_write(cache_dir: str, key: str, result, run_dir: str):
+    """Store a finished simulation's LabResult under its key (atomically: a killed write leaves no entry)."""
+    os.makedirs(cache_dir, exist_ok=True)
+    path = os.path.join(cache_dir, f"{key}.json")
+    tmp = f"{path}.tmp{os.getpid()}"
+    with open(tmp, "w") as f:
+        json.dump(dict(key=key, dir=run_dir, result=_plain(dataclasses.asdict(result))), f)
+    os.replace(tmp, path)
+
+
+def cache_read(cache_dir: str, key: str):
+    """(LabResult, run dir) of a cached simulation, or None (absent or unreadable: it runs again)."""
+    from .lab import LabResult
+
+    path = os.path.join(cache_dir, f"{key}.json")
+    try:
+        with open(path) as f:
+            entry = json.load(f)
+        names = {f_.name for f_ in fields(LabResult)}
+        return LabResult(**{k: v for k, v in entry["result"].items() if k in names}), entry.get("dir", "")
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
 
 
 def linear_elastic_constants(material: dict, width: float, height: float, h: float, seed: int = 1,
@@ -432,6 +681,32 @@ def linear_elastic_constants(material: dict, width: float, height: float, h: flo
     return (*to_3d(E_app, nu_app, plane), E_app, nu_app)
 
 
+def pattern_share(patterns: dict, measure: str) -> float:
+    """A fracture-pattern share of a LabResult.patterns (PATTERN_MEASURES): a mode share, or axial_share,
+    the broken joints within AXIAL_DEG of the loading axis (axial splitting)."""
+    if measure == "axial_share":
+        n = patterns.get("broken", 0)
+        if not n:
+            return float("nan")
+        edges, counts = patterns["orientation_bins_deg"], patterns["orientation_counts"]
+        return float(sum(c for c, e in zip(counts, edges[1:]) if e <= AXIAL_DEG + 1e-9) / n)
+    v = patterns.get(measure)
+    return float(v) if v is not None else float("nan")
+
+
+def pattern_rows(targets: dict, tol: float, ucs, biaxial: list) -> list[dict]:
+    """[targets.patterns] against the verification runs: one row per target (each biaxial run for biaxial_*)."""
+    rows = []
+    for key, target in targets.items():
+        test, measure = key.split("_", 1)
+        runs = [("UCS", ucs)] if test == "ucs" else [(f"biaxial {r.confining_pressure / 1e6:g} MPa", r) for r in biaxial]
+        for label, r in runs:
+            sim = pattern_share(r.patterns, measure)
+            rows.append(dict(key=key, label=f"{label} {measure}", target=target, simulated=sim, tolerance=tol,
+                             ok=bool(math.isfinite(sim) and abs(sim - target) <= tol)))
+    return rows
+
+
 def _rel(sim, target):
     return (sim - target) / target if (sim is not None and math.isfinite(sim)) else float("nan")
 
@@ -439,11 +714,15 @@ def _rel(sim, target):
 class Calibrator:
     """The calibration procedure on a validated targets table; `run()` returns the result dict."""
 
-    def __init__(self, tg: dict, out_dir: str, device: str | None = None, log=None):
+    def __init__(self, tg: dict, out_dir: str, device: str | None = None, log=None, progress=None,
+                 dry_run: bool = False):
         self.tg = tg
         self.out = out_dir
         self.log = log or (lambda msg: None)
-        os.makedirs(out_dir, exist_ok=True)
+        self.progress = progress  # a Progress (advance(step, cached)) or None
+        self.is_cuda = None  # the device is CUDA (resolved on first use; a dry run may set it)
+        if not dry_run:
+            os.makedirs(out_dir, exist_ok=True)
         t, st, cal, sp = tg["targets"], tg["start"], tg["calibration"], tg["specimens"]
         self.solver = dict(tg["solver"])
         if device:
@@ -483,6 +762,9 @@ class Calibrator:
         self.elastic_targets = [t["youngs_modulus"], t["poisson_ratio"]]  # linear-solve targets (corrected)
         self.sims = []  # every simulation: dict(step, kind, params, result, dir, wall)
         self.linear_solves = 0
+        self.runs_done = 0  # simulations that ran in this process
+        self.runs_cached = 0  # simulations read back from the cache
+        self.step_stats = {}  # step -> dict(rounds, runs, cached, wall [s])
         self.history = {}  # step -> list of rows
         self.last = {}  # latest simulated value per target key
         self.t0 = time.perf_counter()
@@ -506,7 +788,7 @@ class Calibrator:
         return m
 
     def config_data(self, kind: str, material: dict, confinement: float = 0.0, pictures: bool = False,
-                    velocity_factor: float = 1.0) -> dict:
+                    velocity_factor: float = 1.0, h: float | None = None) -> dict:
         sp, te = self.tg["specimens"], self.tg["test"]
         v = te["platen_velocity_bd"] if (kind == "bd" and te["platen_velocity_bd"] > 0) else te["platen_velocity"]
         test = dict(kind=kind, width=sp["ucs_width"], height=sp["ucs_height"], diameter=sp["bd_diameter"],
@@ -514,47 +796,99 @@ class Calibrator:
                     stop_after_peak=te["stop_after_peak"], max_axial_strain=te["max_axial_strain"])
         if kind == "biaxial":
             test.update(confining_pressure=confinement, confining_time=te["confining_time"])
-        return dict(test=test, mesh=dict(element_size=self.h, seed=self.seed), material=dict(material),
+        return dict(test=test, mesh=dict(element_size=h or self.h, seed=self.seed), material=dict(material),
                     solver=dict(self.solver),
                     output=dict(pictures=pictures, progress=False, snapshots=10 if pictures else 0,
                                 history_points=self.tg["calibration"]["history_points"]))
 
     # -- simulations
-    def simulate(self, step: str, jobs: list[tuple[str, dict, float]], keep=False, pictures=False, tag="",
-                 velocity_factor=1.0) -> list[dict]:
-        """Run lab tests [(kind, material, confinement)]: batched (self.batched()), in worker processes
-        (calibration.workers > 1) or one after the other."""
+    def simulate(self, step: str, jobs: list[tuple], keep=False, pictures=False, tag="",
+                 velocity_factor=1.0) -> list:
+        """Run lab tests [(kind, material, confinement[, element size])], one round: the cached ones
+        (calibration.cache: DIR/cache/<sim_key>.json) are read back, the others run batched
+        (self.batched()), in worker processes (calibration.workers > 1), on Dask or one after the
+        other, each stored in the cache as soon as it (its batch) finishes."""
+        t_round = time.perf_counter()
         items = []
-        for kind, mat, conf in jobs:
+        for job in jobs:
+            kind, mat, conf = job[:3]
+            h = job[3] if len(job) > 3 else self.h
             n = len(self.sims) + len(items)
-            name = f"{n:03d}_{step}_{kind}" + (f"_{conf / 1e6:g}MPa" if kind == "biaxial" else "") + tag
+            name = (f"{n:03d}_{step}_{kind}" + (f"_{conf / 1e6:g}MPa" if kind == "biaxial" else "")
+                    + (f"_h{h * 1e3:g}mm" if h != self.h else "") + tag)
             d = os.path.join(self.out, "sims", name)
-            items.append((kind, mat, conf, d, self.config_data(kind, mat, conf, pictures, velocity_factor)))
-        workers = min(self.tg["calibration"]["workers"], len(items))
-        if self.tg["calibration"]["executor"] == "dask":
-            results = self._on_dask(items, keep, batched=len(items) > 1 and not pictures and self.batched())
-        elif len(items) > 1 and not pictures and self.batched():
-            from .lab import run_batch
+            data = self.config_data(kind, mat, conf, pictures, velocity_factor, h=h)
+            items.append(dict(kind=kind, mat=mat, conf=conf, h=h, dir=d, data=data, key=sim_key(data)))
+        use_cache = self.tg["calibration"]["cache"]
+        cache_dir = os.path.join(self.out, CACHE_DIR)
+        results = [None] * len(items)
+        for i, it in enumerate(items):
+            hit = cache_read(cache_dir, it["key"]) if use_cache else None
+            if hit is not None and (not pictures or os.path.isfile(os.path.join(self.out, hit[1], "fracture.png"))):
+                results[i], it["dir"], it["cached"] = hit[0], os.path.join(self.out, hit[1]), True
+        todo = [it for it, r in zip(items, results) if r is None]
 
-            results = run_batch([it[4] for it in items], out_dirs=[it[3] for it in items])
-        elif workers > 1:
-            import multiprocessing as mp
-            from concurrent.futures import ProcessPoolExecutor
+        fresh = []
+        if todo:
+            workers = min(self.tg["calibration"]["workers"], len(todo))
+            batched = len(todo) > 1 and not pictures and self.batched()
+            if self.tg["calibration"]["executor"] == "dask":
+                fresh = self._on_dask([(it["kind"], it["mat"], it["conf"], it["dir"], it["data"]) for it in todo],
+                                      keep, batched=batched)
+            elif batched:
+                from .lab import run_batch
 
-            with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as ex:
-                results = list(ex.map(_run_one, [it[4] for it in items], [it[3] for it in items],
-                                      [keep] * len(items)))
-        else:
-            results = [_run_one(it[4], it[3], keep) for it in items]
-        for (kind, mat, conf, d, _), r in zip(items, results):
-            self.sims.append(dict(step=step, kind=kind, confinement=conf, dir=os.path.relpath(d, self.out),
-                                  material=mat, result=r, wall=r.wall_seconds))
-            self.log(f"  [{len(self.sims):3d}] {step:<11s} {kind:<7s}"
-                     + (f" p={conf / 1e6:g} MPa" if kind == "biaxial" else "")
-                     + f"  -> peak {r.peak_stress / 1e6:.3f} MPa"
-                     + (f", BD {r.bts / 1e6:.3f} MPa" if kind == "bd" else "")
-                     + f"  ({r.wall_seconds:.0f} s)")
+                fresh = run_batch([it["data"] for it in todo], out_dirs=[it["dir"] for it in todo])
+            elif workers > 1:
+                import multiprocessing as mp
+                from concurrent.futures import ProcessPoolExecutor
+
+                with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as ex:
+                    fresh = list(ex.map(_run_one, [it["data"] for it in todo], [it["dir"] for it in todo],
+                                        [keep] * len(todo)))
+            else:  # one after the other: each cached as it ends (a kill loses one run at most)
+                fresh = [self._finished(step, it, _run_one(it["data"], it["dir"], keep)) for it in todo]
+                todo = []
+            for it, r in zip(todo, fresh):
+                self._finished(step, it, r)
+        it_fresh = iter(fresh)
+        for i, it in enumerate(items):
+            if results[i] is None:
+                results[i] = next(it_fresh)
+            else:
+                self.runs_cached += 1
+                self._progress(step, it, results[i], cached=True)
+        for it, r in zip(items, results):
+            self.sims.append(dict(step=step, kind=it["kind"], confinement=it["conf"], element_size=it["h"],
+                                  dir=os.path.relpath(it["dir"], self.out), material=it["mat"], result=r,
+                                  wall=r.wall_seconds, cached=bool(it.get("cached")), key=it["key"]))
+        st = self.step_stats.setdefault(step, dict(rounds=0, runs=0, cached=0, wall=0.0))
+        st["rounds"] += 1
+        n_cached = sum(1 for it in items if it.get("cached"))
+        st["runs"] += len(items) - n_cached
+        st["cached"] += n_cached
+        st["wall"] += time.perf_counter() - t_round
         return results
+
+    def _finished(self, step, it, r):
+        """A simulation that ran: into the cache (once its test ended), counted, shown; returns r."""
+        if self.tg["calibration"]["cache"] and r.test_ended:
+            cache_write(os.path.join(self.out, CACHE_DIR), it["key"], r, os.path.relpath(it["dir"], self.out))
+        self.runs_done += 1
+        self._progress(step, it, r, cached=False)
+        return r
+
+    def _progress(self, step, it, r, cached: bool):
+        """One line per finished (or cached) simulation; the progress display advances."""
+        msg = (f"  [{self.runs_done + self.runs_cached:3d}] {step:<11s} {it['kind']:<7s}"
+               + (f" p={it['conf'] / 1e6:g} MPa" if it["kind"] == "biaxial" else "")
+               + (f" h={it['h'] * 1e3:g} mm" if it["h"] != self.h else "")
+               + f"  -> peak {r.peak_stress / 1e6:.3f} MPa"
+               + (f", BD {r.bts / 1e6:.3f} MPa" if it["kind"] == "bd" and r.bts is not None else "")
+               + ("  (cached)" if cached else f"  ({r.wall_seconds:.0f} s)"))
+        self.log(msg)
+        if self.progress is not None:
+            self.progress.advance(step, cached)
 
     def _on_dask(self, items, keep: bool, batched: bool) -> list:
         """The runs as Dask tasks (one per run, or one for the batch) on the [cluster] of the targets file."""
@@ -588,15 +922,26 @@ class Calibrator:
         opt = self.tg["calibration"]["batch"]
         if opt != "auto":
             return bool(opt)
-        from .device import resolve_device
+        if self.is_cuda is None:
+            from .device import resolve_device
 
-        return resolve_device(self.solver["device"]).is_cuda
+            self.is_cuda = bool(resolve_device(self.solver["device"]).is_cuda)
+        return self.is_cuda
 
     def _record(self, step, row):
         self.history.setdefault(step, []).append(row)
 
     # -- step 2: elastic
     def elastic_step(self):
+        t_step, solves0 = time.perf_counter(), self.linear_solves
+        try:
+            self._elastic_step()
+        finally:
+            st = self.step_stats.setdefault("elastic", dict(rounds=0, runs=0, cached=0, wall=0.0))
+            st["rounds"] += self.linear_solves - solves0  # linear static solves, no dynamic runs
+            st["wall"] += time.perf_counter() - t_step
+
+    def _elastic_step(self):
         cal, tol = self.tg["calibration"], self.tg["tolerances"]
         E_t, nu_t = self.elastic_targets
         sp = self.tg["specimens"]
@@ -632,40 +977,58 @@ class Calibrator:
             raise CalibrationError(f"{target} cannot be reached with {param} in [{lo:g}, {hi:g}] "
                                    f"(best {r.value:g} at {param} = {r.x:g}; {r.message})")
 
+    # -- the 1-D searches: one candidate per run (find_root) or K per round (find_root_k)
+    def candidates(self) -> int:
+        """K, the candidates of a search round (calibration.candidates; auto: 8 when batched, else 1)."""
+        k = self.tg["calibration"]["candidates"]
+        return (8 if self.batched() else 1) if k == "auto" else int(k)
+
+    def search(self, f_batch, target, x0, bounds, rtol, max_evals, proportional=True) -> RootResult:
+        """The monotone 1-D search of a step: K = 1 find_root (max_evals runs), else find_root_k
+        (calibration.search_rounds rounds of K candidates, each round one simulate() call)."""
+        k = self.candidates()
+        if k == 1:
+            r = find_root(lambda x: f_batch([x])[0], target, x0, bounds, rtol=rtol, max_evals=max_evals,
+                          proportional=proportional)
+            r.rounds = r.evaluations
+            return r
+        return find_root_k(f_batch, target, x0, bounds, k, rtol=rtol, max_rounds=self.tg["calibration"]["search_rounds"],
+                           proportional=proportional)
+
     # -- step 3: tensile
     def tensile_step(self):
         cal, tol, t = self.tg["calibration"], self.tg["tolerances"], self.tg["targets"]
 
-        def bd(ft):
-            r = self.simulate("tensile", [("bd", self.material(tensile_strength=ft), 0.0)])[0]
-            self._record("tensile", dict(tensile_strength=ft, mode1_energy=self.material(tensile_strength=ft)[
-                "mode1_energy"], bd_sim=r.bts))
-            self.last["bd_tensile_strength"] = r.bts
-            return r.bts
+        def bd(fts):
+            res = self.simulate("tensile", [("bd", self.material(tensile_strength=ft), 0.0) for ft in fts])
+            for ft, r in zip(fts, res):
+                self._record("tensile", dict(tensile_strength=ft, mode1_energy=self.material(tensile_strength=ft)[
+                    "mode1_energy"], bd_sim=r.bts))
+            return [r.bts for r in res]
 
-        r = find_root(bd, t["bd_tensile_strength"], self.p["tensile_strength"], self.bounds["tensile_strength"],
-                      rtol=tol["bd_tensile_strength"] / 2, max_evals=cal["max_evaluations"])
+        r = self.search(bd, t["bd_tensile_strength"], self.p["tensile_strength"], self.bounds["tensile_strength"],
+                        rtol=tol["bd_tensile_strength"] / 2, max_evals=cal["max_evaluations"])
         self._fail_if_unbracketed(r, "targets.bd_tensile_strength", "tensile_strength")
         self.p["tensile_strength"] = r.x
         self.last["bd_tensile_strength"] = r.value
-        self.log(f"tensile: f_t {r.x / 1e6:.3f} MPa -> BD {r.value / 1e6:.3f} MPa ({r.evaluations} runs)")
+        self.log(f"tensile: f_t {r.x / 1e6:.3f} MPa -> BD {r.value / 1e6:.3f} MPa ({r.evaluations} runs, "
+                 f"{r.rounds} rounds)")
         return r
 
     # -- step 4: compressive
     def _ucs_search(self):
         cal, tol, t = self.tg["calibration"], self.tg["tolerances"], self.tg["targets"]
 
-        def ucs(c):
-            r = self.simulate("compressive", [("ucs", self.material(cohesion=c), 0.0)])[0]
-            self._record("compressive", dict(cohesion=c, internal_friction_deg=self.p["internal_friction_deg"],
-                                             ucs_sim=r.peak_stress, E_sim=r.youngs_modulus,
-                                             nu_sim=r.poisson_ratio))
-            self.last.update(ucs=r.peak_stress, youngs_modulus=r.youngs_modulus,
-                             poisson_ratio=r.poisson_ratio)
-            return r.peak_stress
+        def ucs(cs):
+            res = self.simulate("compressive", [("ucs", self.material(cohesion=c), 0.0) for c in cs])
+            for c, r in zip(cs, res):
+                self._record("compressive", dict(cohesion=c, internal_friction_deg=self.p["internal_friction_deg"],
+                                                 ucs_sim=r.peak_stress, E_sim=r.youngs_modulus,
+                                                 nu_sim=r.poisson_ratio))
+            return [r.peak_stress for r in res]
 
-        r = find_root(ucs, t["ucs"], self.p["cohesion"], self.bounds["cohesion"], rtol=tol["ucs"] / 2,
-                      max_evals=cal["max_evaluations"])
+        r = self.search(ucs, t["ucs"], self.p["cohesion"], self.bounds["cohesion"], rtol=tol["ucs"] / 2,
+                        max_evals=cal["max_evaluations"])
         self._fail_if_unbracketed(r, "targets.ucs", "cohesion")
         self.p["cohesion"] = r.x
         # the summaries of the best point
@@ -673,7 +1036,8 @@ class Calibrator:
             if row.get("cohesion") == r.x and "ucs_sim" in row:
                 self.last.update(ucs=row["ucs_sim"], youngs_modulus=row["E_sim"], poisson_ratio=row["nu_sim"])
                 break
-        self.log(f"compressive: c {r.x / 1e6:.3f} MPa -> UCS {r.value / 1e6:.3f} MPa ({r.evaluations} runs)")
+        self.log(f"compressive: c {r.x / 1e6:.3f} MPa -> UCS {r.value / 1e6:.3f} MPa ({r.evaluations} runs, "
+                 f"{r.rounds} rounds)")
         return r
 
     def _phi_search(self):
@@ -688,24 +1052,32 @@ class Calibrator:
         def c_for(phi):  # keeps the Mohr-Coulomb UCS = 2 c cos(phi) / (1 - sin(phi)) of (c0, phi0)
             return c0 * mc_factor(phi0) / mc_factor(phi)
 
-        def slope(phi):
-            mat = self.material(internal_friction_deg=phi, cohesion=c_for(phi))
-            jobs = [("ucs", mat, 0.0)] + [("biaxial", mat, b["confining_pressure"]) for b in t["biaxial"]]
+        def slopes(phis):
+            n = 1 + len(t["biaxial"])
+            jobs = []
+            for phi in phis:  # the UCS and every confinement of every candidate: one round
+                mat = self.material(internal_friction_deg=phi, cohesion=c_for(phi))
+                jobs += [("ucs", mat, 0.0)] + [("biaxial", mat, b["confining_pressure"]) for b in t["biaxial"]]
             res = self.simulate("compressive", jobs)
-            peaks = [dict(confining_pressure=b["confining_pressure"], peak=r.peak_stress)
-                     for b, r in zip(t["biaxial"], res[1:])]
-            k = envelope_slope(res[0].peak_stress, peaks)
-            self._record("compressive", dict(cohesion=c_for(phi), internal_friction_deg=phi,
-                                             ucs_sim=res[0].peak_stress, biaxial_sim=[p["peak"] for p in peaks],
-                                             slope_sim=k, slope_target=target_slope))
-            return k
+            out = []
+            for i, phi in enumerate(phis):
+                rs = res[i * n:(i + 1) * n]
+                peaks = [dict(confining_pressure=b["confining_pressure"], peak=r.peak_stress)
+                         for b, r in zip(t["biaxial"], rs[1:])]
+                k = envelope_slope(rs[0].peak_stress, peaks)
+                self._record("compressive", dict(cohesion=c_for(phi), internal_friction_deg=phi,
+                                                 ucs_sim=rs[0].peak_stress, biaxial_sim=[p["peak"] for p in peaks],
+                                                 slope_sim=k, slope_target=target_slope))
+                out.append(k)
+            return out
 
-        r = find_root(slope, target_slope, phi0, self.bounds["internal_friction_deg"],
-                      rtol=tol["biaxial"] / 2, max_evals=max(3, cal["max_evaluations"] // 2), proportional=False)
+        r = self.search(slopes, target_slope, phi0, self.bounds["internal_friction_deg"], rtol=tol["biaxial"] / 2,
+                        max_evals=max(3, cal["max_evaluations"] // 2), proportional=False)
         self._fail_if_unbracketed(r, "the slope of the targets.biaxial envelope", "internal_friction_deg")
         self.p["internal_friction_deg"] = r.x
         self.p["cohesion"] = c_for(r.x)
-        self.log(f"compressive: phi_i {r.x:.2f} deg -> envelope slope {r.value:.3f} (target {target_slope:.3f})")
+        self.log(f"compressive: phi_i {r.x:.2f} deg -> envelope slope {r.value:.3f} (target {target_slope:.3f}; "
+                 f"{r.evaluations} candidates, {r.rounds} rounds)")
         return r
 
     def compressive_step(self):
@@ -715,7 +1087,7 @@ class Calibrator:
             for _ in range(self.tg["calibration"]["max_rounds"]):
                 self._phi_search()
                 r = self._ucs_search()
-                if abs(r.value / self.tg["targets"]["ucs"] - 1) <= tol and r.evaluations <= 1:
+                if abs(r.value / self.tg["targets"]["ucs"] - 1) <= tol and r.rounds <= 1:
                     break
 
     # -- step 5: verification
@@ -743,8 +1115,57 @@ class Calibrator:
                               tolerance=tol[key], ok=bool(math.isfinite(err) and abs(err) <= tol[key])))
         share = bdr.patterns.get("central_share", float("nan"))
         pattern_ok = bool(math.isfinite(share) and share >= t["bd_central_share"])
+        origin = dict(bdr.bd_crack_origin or dict(found=False, valid=False, distance=float("nan"),
+                                                  max_distance=BD_ORIGIN_MAX))
+        patterns = pattern_rows(t["patterns"], tol["patterns"], u, res[2:])
+        dissimilar = []
+        if not origin.get("valid"):
+            where = (f"its first Mode I break lies {origin['distance']:.2f} D from the centre (> "
+                     f"{origin['max_distance']:.2f} D: started near a platen)" if origin.get("found")
+                     else "no Mode I break")
+            dissimilar.append(f"the BD crack of {sims[1]['dir']} is not central: {where}, an invalid Brazilian test")
+        for row in patterns:
+            if not row["ok"]:
+                dissimilar.append(f"targets.patterns.{row['key']} = {row['target']:.2f}: simulated {row['simulated']:.2f} "
+                                  f"(tolerance +-{row['tolerance']:.2f})")
         return dict(table=table, ucs=u, bd=bdr, biaxial=res[2:], sims=sims, pattern_ok=pattern_ok,
-                    central_share=share)
+                    central_share=share, bd_origin=origin, patterns=patterns, dissimilar=dissimilar)
+
+    # -- step 0 (checked after the search): mesh convergence
+    def convergence_step(self, ver: dict | None = None) -> dict:
+        """The UCS and BD strengths at the calibration's h and at finer sizes (calibration.convergence_sizes,
+        or h / convergence_ratio), the relative change of each from h to the next finer size, and
+        whether it exceeds calibration.convergence_tolerance (mesh_dependent). The runs at h are the
+        verification's (ver) when given. The coarsest size within the tolerance of its next finer one
+        is named (`coarsest_converged`) when the ladder has one."""
+        cal = self.tg["calibration"]
+        sizes = list(cal["convergence_sizes"]) or [self.h / cal["convergence_ratio"]]
+        mat = self.material()
+        if ver is not None:
+            base = [ver["ucs"], ver["bd"]]
+        else:
+            base = self.simulate("convergence", [("ucs", mat, 0.0), ("bd", mat, 0.0)])
+        res = self.simulate("convergence", [(kind, mat, 0.0, hh) for hh in sizes for kind in ("ucs", "bd")])
+        ladder = [dict(h=self.h, ucs=base[0].peak_stress, bd=base[1].bts)]
+        for i, hh in enumerate(sizes):
+            ladder.append(dict(h=hh, ucs=res[2 * i].peak_stress, bd=res[2 * i + 1].bts))
+        tol = cal["convergence_tolerance"]
+        for a, b in zip(ladder, ladder[1:]):  # the change from a to the next finer b, relative to b
+            a["ucs_change"] = _rel(a["ucs"], b["ucs"])
+            a["bd_change"] = _rel(a["bd"], b["bd"])
+            a["within"] = bool(all(math.isfinite(a[k]) and abs(a[k]) <= tol for k in ("ucs_change", "bd_change")))
+        first = ladder[0]
+        coarsest = next((row["h"] for row in ladder[:-1] if row["within"]), None)
+        out = dict(tolerance=tol, ladder=ladder, mesh_dependent=not first["within"], ucs_change=first["ucs_change"],
+                   bd_change=first["bd_change"], finer=sizes[0], coarsest_converged=coarsest)
+        worst = max(("ucs_change", "bd_change"), key=lambda k: abs(first[k]) if math.isfinite(first[k]) else math.inf)
+        out["message"] = (f"mesh-dependent at h = {self.h * 1e3:g} mm: the {'UCS' if worst == 'ucs_change' else 'BD strength'} "
+                          f"changes by {first[worst] * 100:+.1f} % at h = {sizes[0] * 1e3:g} mm (tolerance "
+                          f"{tol * 100:g} %; UCS {first['ucs_change'] * 100:+.1f} %, BD {first['bd_change'] * 100:+.1f} %)"
+                          if out["mesh_dependent"] else "")
+        self.log(f"convergence: UCS {first['ucs_change'] * 100:+.2f} %, BD {first['bd_change'] * 100:+.2f} % from "
+                 f"h = {self.h * 1e3:g} to {sizes[0] * 1e3:g} mm (tolerance {tol * 100:g} %)")
+        return out
 
     # -- the procedure
     def run(self) -> dict:
@@ -782,13 +1203,32 @@ class Calibrator:
                     self.compressive_step()
         except CalibrationError as exc:
             status, message = "conflict", str(exc)
+        warnings, conv = [], None
+        if ver is not None and status != "conflict":
+            # fracture similitude: a BD crack started at a platen (or a pattern target missed) is not the test
+            # the laboratory ran; the targets met by it do not make a calibration
+            for line in ver["dissimilar"]:
+                warnings.append(f"not similar: {line}")
+            if cal["convergence"]:
+                conv = self.convergence_step(ver)
+                if conv["mesh_dependent"]:
+                    warnings.append(conv["message"])
+            if status == "converged":
+                if conv is not None and conv["mesh_dependent"]:
+                    status = "mesh-dependent"
+                elif ver["dissimilar"]:
+                    status = "not similar"
+            if warnings:
+                message = "; ".join(([message] if message else []) + warnings)
         if cal["quasi_static_check"] and ver is not None:
             half = self.simulate("verify", [("ucs", self.material(), 0.0)], tag="_halfrate", velocity_factor=0.5)[0]
             qs = _rel(half.peak_stress, ver["ucs"].peak_stress)
             ver["quasi_static_change"] = qs
         wall = time.perf_counter() - self.t0
-        result = dict(status=status, message=message, material=self.material(), verification=ver,
-                      simulations=len(self.sims), linear_solves=self.linear_solves, wall_seconds=wall,
+        result = dict(status=status, message=message, warnings=warnings, material=self.material(), verification=ver,
+                      convergence=conv, simulations=len(self.sims), simulations_run=self.runs_done,
+                      simulations_cached=self.runs_cached, linear_solves=self.linear_solves, wall_seconds=wall,
+                      steps=self.step_stats, candidates=self.candidates(),
                       history=self.history, element_size=self.h, characteristic_length=self.l_ch)
         write_calibrated_toml(os.path.join(self.out, "calibrated.toml"), self)
         write_report(os.path.join(self.out, "report.md"), self, result)
@@ -818,8 +1258,13 @@ def write_calibrated_toml(path: str, cal: Calibrator):
     """A configuration for `warpfdem run` (the UCS test) with the calibrated material."""
     data = cal.config_data("ucs", cal.material(), pictures=True)
     data["output"] = dict(snapshots=20)
+    # the mesh the parameters hold for: `warpfdem run` warns when the material runs at another element size
+    data["material"]["calibrated_element_size"] = cal.h
     lines = ["# Calibrated by `warpfdem calibrate` (see report.md). Switch test.kind to \"bd\" or \"biaxial\"",
-             "# (with test.confining_pressure) for the other laboratory tests."]
+             "# (with test.confining_pressure) for the other laboratory tests.",
+             f"# Calibrated at mesh.element_size = {cal.h:g} m (gmsh, mesh.seed = {cal.seed}; "
+             "material.calibrated_element_size): the",
+             "# strengths are mesh-dependent, so another element size needs its own calibration (see report.md)."]
     for section in ("test", "mesh", "material", "solver", "output"):
         lines.append(f"\n[{section}]")
         for k, v in data[section].items():
@@ -835,10 +1280,38 @@ def write_report(path: str, cal: Calibrator, res: dict):
     L = ["# Calibration report", ""]
     L.append(f"Status: **{res['status']}**" + (f" - {res['message']}" if res["message"] else ""))
     L.append("")
-    L.append(f"Simulations: {res['simulations']} dynamic runs + {res['linear_solves']} linear static solves; "
+    L.append(f"Simulations: {res['simulations']} dynamic runs ({res['simulations_run']} ran, "
+             f"{res['simulations_cached']} from the cache) + {res['linear_solves']} linear static solves; "
              f"total wall time {res['wall_seconds']:.0f} s; element size {cal.h * 1e3:g} mm; "
-             f"device {cal.solver['device']}, {cal.solver['precision']}, plane {cal.solver['plane']}.")
+             f"device {cal.solver['device']}, {cal.solver['precision']}, plane {cal.solver['plane']}; "
+             f"{res['candidates']} candidate(s) per search round.")
     L.append("")
+    for w in res["warnings"]:
+        L.append(f"- **Warning:** {w}")
+    if res["warnings"]:
+        L.append("")
+    L += ["## Steps", "", "| step | rounds | runs | cached | wall [s] |", "|---|---|---|---|---|"]
+    for step, st in res["steps"].items():
+        what = f"{st['rounds']} linear solves" if step == "elastic" else str(st["rounds"])
+        L.append(f"| {step} | {what} | {st['runs']} | {st['cached']} | {st['wall']:.1f} |")
+    L += ["", "A round is one batch of simulations (the K candidates of a search step and their tests, or a "
+          "step's fixed runs); cached runs were read back from `cache/` (a rerun of a killed calibration).", ""]
+    conv = res.get("convergence")
+    if conv:
+        L += ["## Mesh convergence", "",
+              f"UCS and BD strengths of the final material at the calibration's element size and finer; the change "
+              f"is to the next finer size, relative to it; tolerance {conv['tolerance'] * 100:g} %.", "",
+              "| h [mm] | UCS [MPa] | BD [MPa] | UCS change | BD change | within tolerance |", "|---|---|---|---|---|---|"]
+        for row in conv["ladder"]:
+            ch = (f"{row['ucs_change'] * 100:+.2f} % | {row['bd_change'] * 100:+.2f} % | "
+                  f"{'yes' if row['within'] else 'NO'}") if "within" in row else " | | "
+            L.append(f"| {row['h'] * 1e3:g} | {row['ucs'] / 1e6:.3f} | {row['bd'] / 1e6:.3f} | {ch} |")
+        L.append("")
+        L.append(conv["message"] + "." if conv["mesh_dependent"] else
+                 f"Converged at h = {cal.h * 1e3:g} mm within {conv['tolerance'] * 100:g} %.")
+        if conv["coarsest_converged"] is not None and len(conv["ladder"]) > 2:
+            L.append(f" The coarsest size within the tolerance of the next finer one: {conv['coarsest_converged'] * 1e3:g} mm.")
+        L.append("")
     ver = res["verification"]
     if ver:
         L += ["## Targets (final verification runs)", "",
@@ -850,6 +1323,15 @@ def write_report(path: str, cal: Calibrator, res: dict):
                      f"{row['error'] * 100:+.2f} % | {row['tolerance'] * 100:g} % | {'yes' if row['ok'] else 'NO'} |")
         L.append(f"| BD central share of broken joints (abs(x) < 0.15 D) | >= {cal.tg['targets']['bd_central_share']:.2f} | "
                  f"{ver['central_share']:.2f} | | | {'yes' if ver['pattern_ok'] else 'NO'} |")
+        o = ver["bd_origin"]
+        L.append(f"| BD crack origin (first Mode I break) from the centre [D] | <= {o['max_distance']:.2f} | "
+                 + (f"{o['distance']:.2f}" if o.get("found") else "none") + f" | | | {'yes' if o.get('valid') else 'NO'} |")
+        for row in ver["patterns"]:
+            L.append(f"| pattern: {row['label']} | {row['target']:.2f} | {row['simulated']:.2f} | "
+                     f"{row['simulated'] - row['target']:+.2f} | +-{row['tolerance']:.2f} | {'yes' if row['ok'] else 'NO'} |")
+        L += ["", "Fracture similitude: " + ("; ".join(ver["dissimilar"]) + " (not similar)." if ver["dissimilar"] else
+              "the BD crack starts in the central region" + (" and the pattern targets are met." if ver["patterns"]
+                                                             else ".")), ""]
         if "quasi_static_change" in ver:
             L.append(f"\nQuasi-static check: halving the platen velocity changes the UCS by "
                      f"{ver['quasi_static_change'] * 100:+.2f} %.")
@@ -887,10 +1369,12 @@ def write_report(path: str, cal: Calibrator, res: dict):
         for i, r in enumerate(rows):
             L.append(f"| {i} | " + " | ".join(_fmt(r.get(k)) for k in keys) + " |")
         L.append("")
-    L += ["## Simulations", "", "| # | step | test | wall [s] | peak [MPa] | dir |", "|---|---|---|---|---|---|"]
+    L += ["## Simulations", "", "| # | step | test | h [mm] | wall [s] | cached | peak [MPa] | dir |",
+          "|---|---|---|---|---|---|---|---|"]
     for i, s in enumerate(cal.sims):
         L.append(f"| {i} | {s['step']} | {s['kind']}" + (f" {s['confinement'] / 1e6:g} MPa" if s['kind'] == 'biaxial' else "")
-                 + f" | {s['wall']:.1f} | {s['result'].peak_stress / 1e6:.3f} | `{s['dir']}` |")
+                 + f" | {s['element_size'] * 1e3:g} | {s['wall']:.1f} | {'yes' if s['cached'] else ''} | "
+                   f"{s['result'].peak_stress / 1e6:.3f} | `{s['dir']}` |")
     with open(path, "w") as f:
         f.write("\n".join(L) + "\n")
 
@@ -905,10 +1389,188 @@ def _fmt(v):
     return str(v)
 
 
-def calibrate(targets_path: str, out_dir: str, device: str | None = None, log=None, data: dict | None = None) -> dict:
-    """`warpfdem calibrate`: read the targets, run the procedure, write calibrated.toml and report.md."""
+# ------------------------------------------------------------------ dry run: the plan and its time
+#: throughput of a whole lab run (steps, checks, rows) per device kind [triangle-steps/s], and the least
+#: time of one step [s] (small scenes are latency / loop bound), from the committed measurements:
+DEVICE_RATES = {
+    "cuda": dict(rate=1.02e9, floor=4.3e-5,
+                 source="studies/lab_ucs/README.md, NVIDIA H100: 47 850 triangles x 614 250 steps in 28.7 s "
+                        "(4196ba3); the UCS example, 2010 triangles x 84 000 steps, 3.59 s of steps"),
+    "cpu": dict(rate=1.03e7, floor=5e-4,
+                source="studies/lab_ucs/README.md, 2-core Xeon: 215.8 steps/s at 47 850 triangles (c3c0984); "
+                       "README.md: the UCS example (2010 triangles, ~84 000 steps) in 40 s to 2 min"),
+}
+#: gmsh's triangles of a specimen: about TRI_PER_AREA A / h^2 + TRI_PER_PERIMETER P / h (measured: the
+#: 20 x 40 mm rectangle and the 20 mm disc at h = 1-4 mm: 134-1914 and 58-771 triangles, within 10 %)
+TRI_PER_AREA, TRI_PER_PERIMETER = 2.3, 0.6
+#: the automatic time step: about DT_PER_H h / c_p at penalty_factor 10 (measured 0.039 UCS, 0.037 BD), and
+#: proportional to 1 / sqrt(penalty_factor) (the joint springs dominate the stiffest node)
+DT_PER_H = 0.038
+#: a run's simulated time against the estimate to the peak (lab.config.estimated_peak_strain): the tiny
+#: scenes ran to their post-peak stop in 0.85 (UCS) and 1.8 (BD) times it
+STEPS_FACTOR = {"ucs": 0.85, "biaxial": 0.85, "bd": 1.8}
+
+
+def estimate_run(data: dict) -> dict:
+    """(triangles, steps) of one lab test from its config table, without meshing or running it."""
+    from .lab import validate_config
+    from .lab.config import estimated_peak_strain, loaded_height, platen_velocity
+
+    cfg = validate_config(copy.deepcopy(data))
+    t, h, mat = cfg.test, cfg.mesh.element_size, cfg.material
+    if t.kind == "bd":
+        area, perimeter = math.pi * t.diameter ** 2 / 4.0, math.pi * t.diameter
+    else:
+        area, perimeter = t.width * t.height, 2.0 * (t.width + t.height)
+    tri = TRI_PER_AREA * area / h ** 2 + TRI_PER_PERIMETER * perimeter / h
+    c_p = math.sqrt(mat.p_wave_modulus(cfg.solver.plane) / mat.density)
+    H = loaded_height(cfg)
+    transit = H / c_p
+    pf = mat.fracture_penalty / mat.youngs_modulus if mat.fracture_penalty else 10.0
+    dt = cfg.solver.time_step or DT_PER_H * h / c_p * math.sqrt(10.0 / max(pf, 1e-9))
+    t_end = (t.ramp_time or 5.0 * transit) + min(estimated_peak_strain(cfg), t.max_axial_strain) * H / (
+        2.0 * platen_velocity(cfg))
+    if t.kind == "biaxial":
+        t_end += 2.0 * (t.confining_time or 10.0 * transit)
+    return dict(triangles=int(round(tri)), steps=int(round(STEPS_FACTOR[t.kind] * t_end / dt)))
+
+
+def round_seconds(runs: list[dict], device: str, batched: bool) -> float:
+    """[s] of one round of runs [{triangles, steps}] on a device kind: side by side in one model
+    (the longest run's steps at the summed triangles) or one after the other."""
+    r = DEVICE_RATES["cuda" if device.startswith("cuda") else "cpu"]
+    if batched and len(runs) > 1:
+        return max(x["steps"] for x in runs) * max(sum(x["triangles"] for x in runs) / r["rate"], r["floor"])
+    return sum(x["steps"] * max(x["triangles"] / r["rate"], r["floor"]) for x in runs)
+
+
+def plan(tg: dict, device: str | None = None) -> dict:
+    """The simulations a calibration plans, without running any: a list of rounds (step, its tests, the
+    largest number of rounds the step may take, whether that number is fixed), each with its estimated
+    time on the device, and the totals of one pass and of the most the procedure may run."""
+    from .device import resolve_device
+
+    c = Calibrator(tg, "", device=device, dry_run=True)
+    name = str(c.solver["device"])
+    if name.startswith("cuda"):  # planned for a GPU (this host need not have one)
+        dev, c.is_cuda = name, True
+    else:
+        dev = resolve_device(name)
+        c.is_cuda = bool(dev.is_cuda)
+    dev_name = "cuda" if c.is_cuda else "cpu"
+    batched, K = c.batched(), c.candidates()
+    cal, t = tg["calibration"], tg["targets"]
+    mat = c.material()
+
+    def run(kind, conf=0.0, h=None):
+        e = estimate_run(c.config_data(kind, mat, conf, h=h))
+        return dict(kind=kind, confinement=conf, element_size=h or c.h, **e)
+
+    search_rounds = cal["max_evaluations"] if K == 1 else cal["search_rounds"]
+    phi_rounds = max(3, cal["max_evaluations"] // 2) if K == 1 else cal["search_rounds"]
+    rows = []
+
+    def add(step, what, runs, rounds, fixed, loop=True):
+        rows.append(dict(step=step, what=what, runs=runs, rounds=rounds, fixed=fixed, loop=loop,
+                         seconds_per_round=round_seconds(runs, dev_name, batched)))
+
+    bi = [b["confining_pressure"] for b in t["biaxial"]]
+    add("tensile", f"search f_t: {K} BD candidate(s) a round", [run("bd")] * K, search_rounds, False)
+    ucs_rounds = search_rounds * (1 + (cal["max_rounds"] if bi else 0))
+    add("compressive", f"search c: {K} UCS candidate(s) a round", [run("ucs")] * K, ucs_rounds, False)
+    if bi:
+        add("compressive", f"search phi_i: {K} candidate(s) x (UCS + {len(bi)} biaxial) a round",
+            ([run("ucs")] + [run("biaxial", p) for p in bi]) * K, phi_rounds * cal["max_rounds"], False)
+    add("verify", "every target once", [run("ucs"), run("bd")] + [run("biaxial", p) for p in bi], 1, True)
+    if cal["convergence"]:
+        sizes = list(cal["convergence_sizes"]) or [c.h / cal["convergence_ratio"]]
+        add("convergence", "UCS and BD at " + ", ".join(f"h = {x * 1e3:.3g} mm" for x in sizes),
+            [run(k, h=x) for x in sizes for k in ("ucs", "bd")], 1, True, loop=False)
+    if cal["quasi_static_check"]:
+        add("verify", "UCS at half the platen velocity", [run("ucs")], 1, True, loop=False)
+    one = sum(len(r["runs"]) * r["rounds"] for r in rows)
+    one_s = sum(r["seconds_per_round"] * r["rounds"] for r in rows)
+    loops = cal["max_rounds"]
+    most = sum(len(r["runs"]) * r["rounds"] * (loops if r["loop"] else 1) for r in rows)
+    most_s = sum(r["seconds_per_round"] * r["rounds"] * (loops if r["loop"] else 1) for r in rows)
+    n_lin = 2 * cal["max_rounds"] * (2 * cal["max_evaluations"] + 1)
+    return dict(device=str(dev), device_kind=dev_name, batched=batched, candidates=K, element_size=c.h, rounds=rows,
+                simulations_one_pass=one, seconds_one_pass=one_s, simulations_max=most, seconds_max=most_s,
+                verification_loops=loops, linear_solves_max=n_lin, rate=DEVICE_RATES[dev_name])
+
+
+def format_plan(p: dict) -> str:
+    """The dry run's listing (warpfdem calibrate --dry-run)."""
+    L = [f"dry run: nothing runs. Device {p['device']} ({'batched' if p['batched'] else 'one run at a time'}), "
+         f"{p['candidates']} candidate(s) per search round, element size {p['element_size'] * 1e3:g} mm.",
+         f"{'step':<12s} {'rounds':<12s} {'runs/round':>10s}  {'est. s/round':>12s}  tests",
+         f"{'elastic':<12s} {'<= ' + str(p['linear_solves_max']):<12s} {'-':>10s}  {'-':>12s}  "
+         "linear static solves of the UCS mesh (not estimated: seconds on the CPU)"]
+    for r in p["rounds"]:
+        tests = {}
+        for x in r["runs"]:
+            name = x["kind"] + (f" {x['confinement'] / 1e6:g} MPa" if x["kind"] == "biaxial" else "") + (
+                f" h={x['element_size'] * 1e3:.3g} mm" if x["element_size"] != p["element_size"] else "")
+            tests[name] = x
+        desc = ", ".join(f"{k} (~{x['triangles']} triangles, ~{x['steps']} steps)" for k, x in tests.items())
+        rounds = f"{r['rounds']} (fixed)" if r["fixed"] else f"<= {r['rounds']}"
+        L.append(f"{r['step']:<12s} {rounds:<12s} {len(r['runs']):>10d}  {r['seconds_per_round']:>12.1f}  "
+                 f"{r['what']}: {desc}")
+    L.append(f"one pass: at most {p['simulations_one_pass']} simulations, estimated {p['seconds_one_pass']:.0f} s; with "
+             f"{p['verification_loops']} verification rounds (calibration.max_rounds) at most {p['simulations_max']} "
+             f"simulations, estimated {p['seconds_max']:.0f} s.")
+    L.append(f"These times are an estimate, not a measurement: triangles x steps / {p['rate']['rate']:.3g} "
+             f"triangle-steps/s, at least {p['rate']['floor'] * 1e6:.0f} us a step, on {p['device_kind']} "
+             f"({p['rate']['source']}); cached simulations (DIR/cache) take none.")
+    return "\n".join(L)
+
+
+class Progress:
+    """The calibration's live display: a rich progress bar (simulations done against the planned most,
+    the step, the elapsed time) on a terminal, with the log lines above it; plain lines otherwise."""
+
+    def __init__(self, total: int, stream=None, live: bool | None = None):
+        self.stream = stream or sys.stderr
+        self.live = bool(getattr(self.stream, "isatty", lambda: False)()) if live is None else live
+        self.total, self.done = max(1, int(total)), 0
+        if self.live:
+            from rich.console import Console
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress as RichProgress, TextColumn, \
+                TimeElapsedColumn
+
+            self._bar = RichProgress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                                     TimeElapsedColumn(), console=Console(file=self.stream))
+            self._task = self._bar.add_task("calibrating", total=self.total)
+            self._bar.start()
+
+    def log(self, msg: str):
+        if self.live:
+            self._bar.console.print(msg, markup=False, highlight=False)
+        else:
+            print(msg, file=self.stream, flush=True)
+
+    def advance(self, step: str, cached: bool):
+        self.done += 1
+        if self.live:
+            self._bar.update(self._task, advance=1, total=max(self.total, self.done),
+                             description=f"{step}{' (cached)' if cached else ''}")
+
+    def close(self):
+        if self.live:
+            self._bar.stop()
+
+
+def calibrate(targets_path: str, out_dir: str, device: str | None = None, log=None, data: dict | None = None,
+              dry_run: bool = False, progress: Progress | None = None) -> dict:
+    """`warpfdem calibrate`: read the targets, run the procedure, write calibrated.toml and report.md.
+
+    A rerun into the same out_dir reads every simulation it finished back from out_dir/cache
+    (calibration.cache), so a killed calibration resumes where it stopped. dry_run: the plan
+    (`plan`), nothing runs and nothing is written."""
     tg = load_targets(targets_path, data)
-    cal = Calibrator(tg, out_dir, device=device, log=log)
+    if dry_run:
+        return plan(tg, device)
+    cal = Calibrator(tg, out_dir, device=device, log=log, progress=progress)
     try:
         return cal.run()
     finally:

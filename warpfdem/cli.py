@@ -92,9 +92,19 @@ def _render(args):
 def _calibrate(args):
     from . import calibrate
 
-    res = calibrate.calibrate(args.targets, args.out, device=args.device,
-                              log=lambda msg: print(msg, file=sys.stderr, flush=True))
-    print(f"{res['status']}: {res['simulations']} simulations, {res['wall_seconds']:.0f} s; "
+    if args.dry_run:
+        print(calibrate.format_plan(calibrate.calibrate(args.targets, args.out, device=args.device, dry_run=True)))
+        return 0
+    if not args.out:
+        raise ConfigError("give --out DIR (a rerun into the same DIR resumes from its cache)")
+    tg = calibrate.load_targets(args.targets)
+    progress = calibrate.Progress(calibrate.plan(tg, args.device)["simulations_one_pass"])
+    try:
+        res = calibrate.calibrate(args.targets, args.out, device=args.device, log=progress.log, progress=progress)
+    finally:
+        progress.close()
+    print(f"{res['status']}: {res['simulations']} simulations ({res['simulations_run']} ran, "
+          f"{res['simulations_cached']} cached), {res['wall_seconds']:.0f} s; "
           f"report {args.out}/report.md, config {args.out}/calibrated.toml")
     if res["message"]:
         print(res["message"], file=sys.stderr)
@@ -167,8 +177,11 @@ def parser() -> argparse.ArgumentParser:
 
     cal = sub.add_parser("calibrate", help="calibrate the material against laboratory targets (report.md, calibrated.toml)")
     cal.add_argument("targets", help="TOML targets file ([targets], [specimens], [tolerances], [start], [bounds], ...)")
-    cal.add_argument("--out", required=True, help="output directory")
+    cal.add_argument("--out", default=None, help="output directory (required unless --dry-run); a rerun into it "
+                     "reuses its finished simulations (DIR/cache)")
     cal.add_argument("--device", default=None, help="cpu | cuda (default: solver.device of the targets file)")
+    cal.add_argument("--dry-run", action="store_true",
+                     help="validate, list the planned simulations with an estimated time on the device; run nothing")
     cal.set_defaults(func=_calibrate)
 
     swp = sub.add_parser("sweep", help="a parameter sweep / mesh-seed repeats of a lab test on Dask (results table, statistics)")

@@ -100,9 +100,15 @@ class OutputSpec:
 SECTIONS = dict(test=TestSpec, mesh=MeshSpec, solver=SolverSpec, output=OutputSpec)
 
 
+#: informational [material] keys (not Material's): the element size a calibrated material was calibrated
+#: at (`warpfdem calibrate` writes it; a run at another mesh.element_size warns); 0 = not calibrated
+MATERIAL_INFO_KEYS = ("calibrated_element_size",)
+
+
 def _material_defaults() -> dict:
     out = {f.name: f.default for f in fields(Material)}
     out["damping"] = LAB_DAMPING
+    out["calibrated_element_size"] = 0.0
     return out
 
 
@@ -121,7 +127,8 @@ SCHEMA = {
 
 #: keys that do not change a run's result: a resumed run may change them
 RESULT_NEUTRAL_KEYS = {("solver", "device"), ("solver", "profile"), ("solver", "max_steps"), ("output", "dir"),
-                       ("output", "pictures"), ("output", "progress"), ("output", "checkpoint_every")}
+                       ("output", "pictures"), ("output", "progress"), ("output", "checkpoint_every"),
+                       ("material", "calibrated_element_size")}
 
 
 @dataclass(frozen=True)
@@ -133,6 +140,7 @@ class LabConfig:
     material: Material
     solver: SolverSpec
     output: OutputSpec
+    calibrated_element_size: float = 0.0  # [m] material.calibrated_element_size (informational)
 
     @property
     def kind(self) -> str:
@@ -140,7 +148,9 @@ class LabConfig:
 
     def to_dict(self) -> dict:
         """The TOML tables of this config ({section: {key: value}}), every default filled."""
-        return {name: dataclasses.asdict(getattr(self, name)) for name in SCHEMA}
+        out = {name: dataclasses.asdict(getattr(self, name)) for name in SCHEMA}
+        out["material"]["calibrated_element_size"] = self.calibrated_element_size
+        return out
 
     def replace(self, **changes) -> "LabConfig":
         """A validated copy with "section.key" changes, e.g. replace(**{"test.platen_velocity": 0.05})."""
@@ -170,8 +180,14 @@ def validate(data: dict | LabConfig) -> LabConfig:
     if isinstance(data, LabConfig):
         return data
     out, errors = check_sections(data, SCHEMA)
-    material = None
+    material, info = None, {}
     if "material" in out:
+        info = {k: out["material"].pop(k) for k in MATERIAL_INFO_KEYS}
+        if isinstance(info["calibrated_element_size"], bool) or not isinstance(info["calibrated_element_size"],
+                                                                              (int, float)) \
+                or info["calibrated_element_size"] < 0:
+            errors.append(f"material.calibrated_element_size = {info['calibrated_element_size']!r}: a size >= 0 [m]")
+            info = {}
         try:
             material = Material(**out["material"])
         except ConfigError as exc:
@@ -189,7 +205,8 @@ def validate(data: dict | LabConfig) -> LabConfig:
     if not out["output"]["dir"]:
         out["output"]["dir"] = os.path.join("runs", t["kind"])
     return LabConfig(test=TestSpec(**t), mesh=MeshSpec(**out["mesh"]), material=material,
-                     solver=SolverSpec(**out["solver"]), output=OutputSpec(**out["output"]))
+                     solver=SolverSpec(**out["solver"]), output=OutputSpec(**out["output"]),
+                     calibrated_element_size=float(info.get("calibrated_element_size", 0.0)))
 
 
 def units(cls) -> dict:

@@ -28,6 +28,8 @@ MAX_TRIANGLES = 2_000_000
 MIN_EXTENT, MAX_EXTENT = 1e-3, 10.0
 #: fewer elements than this across the specimen get a resolution warning
 MIN_ELEMENTS_ACROSS = 10
+#: a run whose mesh.element_size differs from material.calibrated_element_size by more than this warns
+CALIBRATED_SIZE_RTOL = 0.01
 #: the lateral gauge: side nodes within this fraction of H of mid-height
 GAUGE_HALF_BAND = 0.1
 
@@ -148,6 +150,11 @@ class Specimen:
             out.append(f"mesh.element_size = {cfg.mesh.element_size:g} m: only {across:.1f} elements across the "
                        f"specimen ({len(self.mesh.triangles)} triangles); strengths are mesh-dependent below "
                        f"about {MIN_ELEMENTS_ACROSS} (studies/speed_error)")
+        h_cal = cfg.calibrated_element_size
+        if h_cal > 0 and abs(cfg.mesh.element_size / h_cal - 1.0) > CALIBRATED_SIZE_RTOL:
+            out.append(f"material.calibrated_element_size = {h_cal:g} m: this material was calibrated at that element "
+                       f"size, the run uses mesh.element_size = {cfg.mesh.element_size:g} m (strengths are "
+                       "mesh-dependent: calibrate at this size, or run at the calibrated one)")
         return out
 
     def add_to(self, b: ModelBuilder) -> "Specimen":
