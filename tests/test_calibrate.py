@@ -1,8 +1,11 @@
 """Calibration (spec section 7, issue 6): targets validation and conflicts, the bounded root
 finder, and each step recovering a known parameter on a tiny scene (20 x 40 mm UCS, 20 mm
 BD, element size 4 mm, CPU float32)."""
+import dataclasses
+import json
 import math
 
+import numpy as np
 import pytest
 
 from warpfdem import calibrate as cal
@@ -13,7 +16,7 @@ TINY = dict(
     specimens=dict(ucs_width=0.02, ucs_height=0.04, bd_diameter=0.02),
     mesh=dict(element_size=0.004, seed=1),
     solver=dict(device="cpu", precision="float32"),
-    calibration=dict(history_points=60, max_evaluations=6, verify_pictures=False),
+    calibration=dict(history_points=60, max_evaluations=6, verify_pictures=False, convergence=False),
 )
 
 
@@ -154,7 +157,11 @@ def test_full_procedure_tiny_converges_and_writes_outputs(tmp_path):
 
     d = tiny(targets=dict(ucs=60e6), calibration=dict(verify_pictures=True, max_rounds=2))
     res = cal.calibrate(None, str(tmp_path), data=d)
-    assert res["status"] == "converged", res["message"]
+    # at D / h = 5 the BD crack may start anywhere on the loaded diameter: then the targets are met but the
+    # test is not the laboratory's (status "not similar", naming the BD run)
+    assert res["status"] in ("converged", "not similar"), res["message"]
+    if res["status"] == "not similar":
+        assert "BD crack" in res["message"] and "verify_bd" in res["message"]
     assert all(row["ok"] for row in res["verification"]["table"])
     assert res["simulations"] <= 16
     cfg = lab.load_config(str(tmp_path / "calibrated.toml"))
@@ -195,3 +202,276 @@ def test_compressive_step_recovers_internal_friction(tmp_path):
     assert r.converged, r.history
     assert abs(r.value / target - 1) <= c.tg["tolerances"]["biaxial"] / 2
     assert abs(c.p["internal_friction_deg"] - 28.0) <= 1.5, r.history
+
+
+# ------------------------------------------------------------------ issue 21: robust to interruption and users
+@pytest.mark.parametrize("change, key", [
+    (dict(bounds=dict(poisson_ratio=[0.1, 0.7])), "bounds.poisson_ratio"),
+    (dict(bounds=dict(poisson_ratio=[-0.1, 0.3])), "bounds.poisson_ratio"),
+    (dict(bounds=dict(cohesion=[-1e6, 5e6])), "bounds.cohesion"),
+    (dict(bounds=dict(tensile_strength=[5e6, 1e6])), "bounds.tensile_strength"),
+    (dict(bounds=dict(youngs_modulus=[0.0, 5e10])), "bounds.youngs_modulus"),
+    (dict(bounds=dict(internal_friction_deg=[20.0, 95.0])), "bounds.internal_friction_deg"),
+    (dict(start=dict(poisson_ratio=0.5)), "start.poisson_ratio"),
+    (dict(start=dict(cohesion=-2e6)), "start.cohesion"),
+    (dict(start=dict(mode1_energy=0.0)), "start.mode1_energy"),
+    (dict(bounds=dict(cohesion=[1e6, 2e6]), start=dict(cohesion=5e6)), "start.cohesion"),
+    (dict(calibration=dict(convergence_sizes=[0.004])), "calibration.convergence_sizes"),
+    (dict(targets=dict(patterns=dict(ucs_shear_share=0.3))), "targets.patterns.ucs_shear_share"),
+])
+def test_bad_bounds_and_starts_named_one_line(change, key):
+    with pytest.raises(ConfigError) as exc:
+        cal.validate_targets(tiny(**change))
+    msg = str(exc.value)
+    assert key in msg and "\n" not in msg
+    # admissible ones pass: nu in [0, 0.5), positive strengths, start inside
+    cal.validate_targets(tiny(bounds=dict(poisson_ratio=[0.0, 0.49], cohesion=[1e6, 5e7]), start=dict(cohesion=2e7)))
+
+
+def _toml_value(v):
+    if isinstance(v, bool):
+        return str(v).lower()
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items()) + "}"
+    return json.dumps(v)
+
+
+def _toml(d):
+    lines = []
+    for sec, tab in d.items():
+        lines.append(f"[{sec}]")
+        lines += [f"{k} = {_toml_value(v)}" for k, v in tab.items()]
+    return "\n".join(lines) + "\n"
+
+
+def test_cli_bad_bound_exit_2_one_line(tmp_path, capsys):
+    from warpfdem import cli
+
+    p = tmp_path / "targets.toml"
+    p.write_text(_toml(tiny(bounds=dict(poisson_ratio=[0.1, 0.7]))))
+    assert cli.main(["calibrate", str(p), "--out", str(tmp_path / "out")]) == 2
+    err = [line for line in capsys.readouterr().err.splitlines() if line.startswith("warpfdem:")]
+    assert len(err) == 1 and "bounds.poisson_ratio" in err[0] and "0.5" in err[0]
+    assert not (tmp_path / "out").exists()
+
+
+def test_sim_key_follows_result_affecting_config_only():
+    c = cal.Calibrator(cal.validate_targets(tiny()), "", dry_run=True)
+    d = c.config_data("bd", c.material(), 0.0)
+    k = cal.sim_key(d)
+    assert cal.sim_key(json.loads(json.dumps(d))) == k  # canonical: the same config, the same key
+    neutral = json.loads(json.dumps(d))
+    neutral["solver"]["device"] = "cuda:3"
+    neutral["output"].update(pictures=True, progress=True)
+    assert cal.sim_key(neutral) == k
+    for section, key, value in (("mesh", "seed", 2), ("material", "cohesion", 1.01 * d["material"]["cohesion"]),
+                                ("mesh", "element_size", 0.003), ("test", "platen_velocity", 0.2)):
+        other = json.loads(json.dumps(d))
+        other[section][key] = value
+        assert cal.sim_key(other) != k, (section, key)
+
+
+def test_dry_run_lists_plan_runs_nothing(tmp_path, capsys, monkeypatch):
+    from warpfdem import cli, lab
+
+    def boom(*a, **k):
+        raise AssertionError("a dry run ran a simulation")
+
+    monkeypatch.setattr(cal, "_run_one", boom)
+    monkeypatch.setattr(lab, "run_batch", boom)
+    d = tiny(targets=dict(biaxial=[dict(confining_pressure=5e6, peak=103e6)]), calibration=dict(convergence=True))
+    p = tmp_path / "targets.toml"
+    p.write_text(_toml(d))
+    out = tmp_path / "out"
+    assert cli.main(["calibrate", str(p), "--out", str(out), "--dry-run"]) == 0
+    text = capsys.readouterr().out
+    assert not out.exists()
+    for word in ("tensile", "compressive", "verify", "convergence", "estimate", "h=2.67 mm", "<= 6"):
+        assert word in text, word
+    # the plan's numbers: one pass = the rounds' runs at their bounds; a finer mesh costs more; a GPU batch less
+    tg = cal.validate_targets(d)
+    pl = cal.plan(tg, "cpu")
+    assert pl["simulations_one_pass"] == sum(len(r["runs"]) * r["rounds"] for r in pl["rounds"])
+    assert pl["simulations_max"] > pl["simulations_one_pass"]
+    fine = cal.plan(cal.validate_targets(tiny(mesh=dict(element_size=0.002), calibration=dict(convergence=True))), "cpu")
+    coarse = cal.plan(cal.validate_targets(tiny(calibration=dict(convergence=True))), "cpu")
+    assert fine["seconds_one_pass"] > 1.8 * coarse["seconds_one_pass"]  # twice the steps (the floor per step here)
+    gpu = cal.plan(tg, "cuda")
+    assert gpu["batched"] and gpu["candidates"] == 8 and gpu["seconds_one_pass"] < pl["seconds_one_pass"]
+
+
+def test_estimate_run_close_to_a_tiny_run_steps():
+    """The dry run's steps estimate against the tiny scene's runs (UCS 17 220 steps, BD 9 330 at f9456d9,
+    CPU float32): within 25 %; the triangles within 15 % of the mesh's."""
+    from warpfdem.lab import validate_config
+    from warpfdem.lab.specimen import Specimen
+
+    c = cal.Calibrator(cal.validate_targets(tiny()), "", dry_run=True)
+    for kind, steps in (("ucs", 17220), ("bd", 9330)):
+        d = c.config_data(kind, c.material(), 0.0)
+        e = cal.estimate_run(d)
+        assert abs(e["steps"] / steps - 1) < 0.25, (kind, e)
+        n = len(Specimen.from_config(validate_config(d)).mesh.triangles)
+        assert abs(e["triangles"] / n - 1) < 0.15, (kind, e, n)
+
+
+def test_killed_calibration_resumes_from_its_cache(tmp_path, monkeypatch):
+    """Killed (Ctrl-C) as its second simulation starts, the rerun of the same calibration into the same directory
+    runs only the simulations that had not finished; a third rerun runs none and gives the same result."""
+    d = tiny(bounds=dict(tensile_strength=[1e6, 2e6]), start=dict(tensile_strength=1.5e6))
+    real = cal._run_one
+    calls = []
+
+    def killed_at_second(*a, **k):
+        if len(calls) == 1:
+            raise KeyboardInterrupt
+        calls.append(a[1])
+        return real(*a, **k)
+
+    monkeypatch.setattr(cal, "_run_one", killed_at_second)
+    with pytest.raises(KeyboardInterrupt):
+        cal.calibrate(None, str(tmp_path), data=d)
+    assert len(calls) == 1 and len(list((tmp_path / "cache").glob("*.json"))) == 1
+
+    def counting(*a, **k):
+        calls.append(a[1])
+        return real(*a, **k)
+
+    monkeypatch.setattr(cal, "_run_one", counting)
+    calls.clear()
+    res = cal.calibrate(None, str(tmp_path), data=d)
+    assert res["status"] == "conflict" and res["simulations"] >= 2
+    assert res["simulations_cached"] == 1 and len(calls) == res["simulations_run"] == res["simulations"] - 1
+    calls.clear()
+    again = cal.calibrate(None, str(tmp_path), data=d)
+    assert calls == [] and again["simulations_cached"] == again["simulations"] == res["simulations"]
+    assert again["message"] == res["message"] and again["material"] == res["material"]
+    report = (tmp_path / "report.md").read_text()
+    assert "| tensile |" in report and f"{res['simulations']} from the cache" in report
+    # a changed result-affecting config (another mesh realisation) runs again
+    calls.clear()
+    c = cal.Calibrator(cal.validate_targets(tiny(mesh=dict(seed=2))), str(tmp_path))
+    c.simulate("probe", [("bd", c.material(), 0.0)])
+    assert len(calls) == 1 and c.runs_done == 1 and c.runs_cached == 0
+
+
+# ------------------------------------------------------------------ issue 21: mesh-aware calibration
+def test_convergence_step_flags_a_coarse_mesh(tmp_path):
+    """h = 5 mm (4 elements across the 20 mm disc and the 20 mm wide UCS specimen) against h / 2: the strengths
+    change by more than the 5 % tolerance; the step says mesh-dependent with the change it measured. The same
+    runs (from the cache) with a tolerance above that change pass."""
+    d = tiny(mesh=dict(element_size=0.005), test=dict(platen_velocity=0.5),
+             calibration=dict(convergence=True, convergence_ratio=2.0))
+    c = cal.Calibrator(cal.validate_targets(d), str(tmp_path))
+    conv = c.convergence_step()
+    assert c.runs_done == 4
+    coarse = {s["kind"]: s["result"] for s in c.sims if s["element_size"] == 0.005}
+    fine = {s["kind"]: s["result"] for s in c.sims if s["element_size"] == 0.0025}
+    ucs_change = coarse["ucs"].peak_stress / fine["ucs"].peak_stress - 1
+    bd_change = coarse["bd"].bts / fine["bd"].bts - 1
+    assert conv["ucs_change"] == pytest.approx(ucs_change) and conv["bd_change"] == pytest.approx(bd_change)
+    assert max(abs(ucs_change), abs(bd_change)) > 0.05
+    assert conv["mesh_dependent"] and "mesh-dependent at h = 5 mm" in conv["message"] and "2.5 mm" in conv["message"]
+    loose = max(abs(ucs_change), abs(bd_change)) * 1.1
+    if loose < 1:
+        d["calibration"]["convergence_tolerance"] = loose
+        c2 = cal.Calibrator(cal.validate_targets(d), str(tmp_path))
+        conv2 = c2.convergence_step()
+        assert c2.runs_done == 0 and c2.runs_cached == 4
+        assert not conv2["mesh_dependent"] and conv2["message"] == ""
+
+
+def test_calibrated_toml_stores_element_size_and_run_warns_at_another(tmp_path):
+    from warpfdem import lab
+    from warpfdem.lab.specimen import Specimen
+
+    c = cal.Calibrator(cal.validate_targets(tiny()), str(tmp_path))
+    path = str(tmp_path / "calibrated.toml")
+    cal.write_calibrated_toml(path, c)
+    cfg = lab.load_config(path)
+    assert cfg.calibrated_element_size == 0.004 and cfg.mesh.element_size == 0.004
+    assert cfg.to_dict()["material"]["calibrated_element_size"] == 0.004
+    assert "material.calibrated_element_size" not in cfg.result_keys()
+    same = Specimen.from_config(cfg).sanity_warnings()
+    assert not any("calibrated_element_size" in w for w in same)
+    other = Specimen.from_config(cfg.replace(**{"mesh.element_size": 0.003})).sanity_warnings()
+    hits = [w for w in other if w.startswith("material.calibrated_element_size")]
+    assert len(hits) == 1 and "0.003" in hits[0] and "0.004" in hits[0]
+
+
+# ------------------------------------------------------------------ issue 21: fracture similitude
+def test_verification_rejects_a_platen_initiated_bd_crack(tmp_path, monkeypatch):
+    """The verification's BD disc made to crack under its top platen (a weak zone there, as in
+    tests/test_lab.py): the BD origin check of the procedure reports the test as not similar, naming the run."""
+    from warpfdem.lab.specimen import Specimen
+
+    orig = Specimen.from_config.__func__
+
+    def weak_under_platen(cls, cfg):
+        spec = orig(cls, cfg)
+        if cfg.test.kind == "bd":
+            R = 0.5 * cfg.test.diameter
+            cen = spec.mesh.points[spec.mesh.triangles].mean(1)
+            spec.mesh.material[:] = np.where((np.abs(cen[:, 0]) < 0.15 * R) & (cen[:, 1] > 0.6 * R), 1, 0)
+            m = cfg.material
+            spec.materials = {1: dataclasses.replace(m, tensile_strength=m.tensile_strength / 3,
+                                                     mode1_energy=m.mode1_energy / 9, mode2_energy=m.mode2_energy / 9)}
+        return spec
+
+    monkeypatch.setattr(Specimen, "from_config", classmethod(weak_under_platen))
+    d = tiny(mesh=dict(element_size=0.002), test=dict(platen_velocity=0.3), calibration=dict(cache=False))
+    c = cal.Calibrator(cal.validate_targets(d), str(tmp_path))
+    bd = c.simulate("verify", [("bd", c.material(), 0.0)])[0]  # the verification's BD run (its UCS: not needed)
+    o = cal.bd_origin(bd)
+    assert o["found"] and not o["valid"] and o["distance"] > cal.BD_ORIGIN_MAX, o
+    lines = cal.dissimilarities(o, c.sims[0]["dir"], [])
+    assert len(lines) == 1 and "BD crack" in lines[0] and c.sims[0]["dir"] in lines[0] and "not central" in lines[0]
+    # and the status the procedure gives such a verification (targets met, crack at a platen): "not similar"
+    assert cal.dissimilarities(dict(found=True, valid=True, distance=0.1, max_distance=0.25), "x", []) == []
+
+
+def test_pattern_targets_compared_with_tolerance():
+    from warpfdem.lab import LabResult
+
+    pat = dict(broken=10, mode1_share=0.6, mode2_share=0.3, mixed_share=0.1,
+               orientation_bins_deg=[0, 15, 30, 45, 60, 75, 90], orientation_counts=[5, 2, 1, 1, 1, 0])
+    u = LabResult(test="ucs", patterns=pat)
+    assert cal.pattern_share(pat, "axial_share") == pytest.approx(0.5)
+    rows = cal.pattern_rows(dict(ucs_mode1_share=0.65, ucs_axial_share=0.2), 0.1, u, [])
+    ok = {r["key"]: r["ok"] for r in rows}
+    assert ok == dict(ucs_mode1_share=True, ucs_axial_share=False)
+    tg = cal.validate_targets(tiny(targets=dict(patterns=dict(biaxial_mode2_share=0.5))))
+    assert tg["targets"]["patterns"] == dict(biaxial_mode2_share=0.5) and tg["tolerances"]["patterns"] == 0.1
+
+
+# ------------------------------------------------------------------ issue 21: K candidates per round
+@pytest.mark.parametrize("f, target, x0, bounds, increasing", [
+    (lambda x: x ** 3, 8.0, 1.0, (0.0, 10.0), True),
+    (lambda x: 2.0 * x + 0.3 * math.sin(x), 7.0, 9.0, (0.0, 10.0), True),
+    (lambda x: 1.0 / (1.0 + x), 0.2, 1.0, (0.0, 20.0), False),
+    (lambda x: 0.8 * x ** 1.2, 5.0, 3.0, (0.3, 30.0), True),  # a strength about proportional to its parameter
+])
+def test_k_candidate_search_recovers_root_in_fewer_rounds(f, target, x0, bounds, increasing):
+    one = cal.find_root(f, target, x0, bounds, rtol=1e-3, max_evals=30, increasing=increasing)
+    batches = []
+
+    def fb(xs):
+        batches.append(list(xs))
+        return [f(x) for x in xs]
+
+    r = cal.find_root_k(fb, target, x0, bounds, 8, rtol=1e-3, max_rounds=30, increasing=increasing)
+    assert r.converged and abs(f(r.x) - target) <= 1e-3 * abs(target)
+    assert r.rounds == len(batches) < one.evaluations
+    assert all(1 <= len(b) <= 8 for b in batches) and r.evaluations == sum(map(len, batches))
+    assert all(bounds[0] <= x <= bounds[1] for b in batches for x in b)
+    # K = 1 is the one-at-a-time search
+    r1 = cal.find_root_k(fb, target, x0, bounds, 1, rtol=1e-3, max_rounds=30, increasing=increasing)
+    assert r1.x == one.x and r1.rounds == one.evaluations
+
+
+def test_k_candidate_search_reports_unreachable_target():
+    r = cal.find_root_k(lambda xs: list(xs), 20.0, 1.0, (0.0, 10.0), 4, rtol=1e-3, max_rounds=6)
+    assert not r.converged and "cannot bracket" in r.message and "upper bound" in r.message and r.x == 10.0
+    assert r.rounds <= 3

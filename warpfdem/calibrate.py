@@ -707,6 +707,28 @@ def pattern_rows(targets: dict, tol: float, ucs, biaxial: list) -> list[dict]:
     return rows
 
 
+def bd_origin(bd_result) -> dict:
+    """The BD crack origin of a LabResult (lab.measure.bd_crack_origin; not found when it has none)."""
+    return dict(bd_result.bd_crack_origin or dict(found=False, valid=False, distance=float("nan"),
+                                                  max_distance=BD_ORIGIN_MAX))
+
+
+def dissimilarities(origin: dict, bd_dir: str, patterns: list[dict]) -> list[str]:
+    """Fracture similitude of the verification, a line per failure: the BD crack must start in the central
+    region (its first Mode I break within BD_ORIGIN_MAX D of the centre, ISRM), and each [targets.patterns]
+    share within its tolerance."""
+    out = []
+    if not origin.get("valid"):
+        where = (f"its first Mode I break lies {origin['distance']:.2f} D from the centre (> "
+                 f"{origin['max_distance']:.2f} D: started near a platen)" if origin.get("found") else "no Mode I break")
+        out.append(f"the BD crack of {bd_dir} is not central: {where}, an invalid Brazilian test")
+    for row in patterns:
+        if not row["ok"]:
+            out.append(f"targets.patterns.{row['key']} = {row['target']:.2f}: {row['label']} simulated "
+                       f"{row['simulated']:.2f} (tolerance +-{row['tolerance']:.2f})")
+    return out
+
+
 def _rel(sim, target):
     return (sim - target) / target if (sim is not None and math.isfinite(sim)) else float("nan")
 
@@ -1115,19 +1137,9 @@ class Calibrator:
                               tolerance=tol[key], ok=bool(math.isfinite(err) and abs(err) <= tol[key])))
         share = bdr.patterns.get("central_share", float("nan"))
         pattern_ok = bool(math.isfinite(share) and share >= t["bd_central_share"])
-        origin = dict(bdr.bd_crack_origin or dict(found=False, valid=False, distance=float("nan"),
-                                                  max_distance=BD_ORIGIN_MAX))
+        origin = bd_origin(bdr)
         patterns = pattern_rows(t["patterns"], tol["patterns"], u, res[2:])
-        dissimilar = []
-        if not origin.get("valid"):
-            where = (f"its first Mode I break lies {origin['distance']:.2f} D from the centre (> "
-                     f"{origin['max_distance']:.2f} D: started near a platen)" if origin.get("found")
-                     else "no Mode I break")
-            dissimilar.append(f"the BD crack of {sims[1]['dir']} is not central: {where}, an invalid Brazilian test")
-        for row in patterns:
-            if not row["ok"]:
-                dissimilar.append(f"targets.patterns.{row['key']} = {row['target']:.2f}: simulated {row['simulated']:.2f} "
-                                  f"(tolerance +-{row['tolerance']:.2f})")
+        dissimilar = dissimilarities(origin, sims[1]["dir"], patterns)
         return dict(table=table, ucs=u, bd=bdr, biaxial=res[2:], sims=sims, pattern_ok=pattern_ok,
                     central_share=share, bd_origin=origin, patterns=patterns, dissimilar=dissimilar)
 
