@@ -3,10 +3,14 @@ after Tatone & Grasselli 2015): `warpfdem calibrate TARGETS.toml --out DIR`.
 
 The steps, in the paper's order:
 
-0. element size and loading rate are inputs of the targets file ([mesh], [test]); the
-   convergence and quasi-static checks are optional (calibration.quasi_static_check runs
-   the final UCS again at half the platen velocity and reports the change of the peak;
-   the element-size convergence is a study of its own, studies/loading_rate shows how).
+0. element size and loading rate are inputs of the targets file ([mesh], [test]). The mesh
+   convergence is checked after the search (calibration.convergence, default on): the final
+   material's UCS and BD strengths at h and at h / convergence_ratio (or a ladder,
+   convergence_sizes); a change above convergence_tolerance (5 %) makes the status
+   "mesh-dependent" at that h, by how much in the message. calibrated.toml records h as
+   material.calibrated_element_size; `warpfdem run` warns at another element size. The
+   quasi-static check is optional (calibration.quasi_static_check runs the final UCS again at
+   half the platen velocity and reports the change of the peak).
 1. penalties relative to E: p_f = p_n = penalty_factor * E (default 10, spec section 7.2),
    p_t = p_n; they follow the input E during the search.
 2. elastic: the input E and nu such that the simulated E and nu (3-D equivalents of the
@@ -33,12 +37,24 @@ The steps, in the paper's order:
    (BD: share of the broken joints within |x| < 0.15 D of the loaded diameter; UCS/biaxial:
    mode I / mode II / mixed shares and a histogram of the broken joints' orientations).
    Targets that drifted beyond their tolerance send the calibration back to their step,
-   at most calibration.max_rounds times.
+   at most calibration.max_rounds times. Fracture similitude is part of the result: a BD
+   crack whose first Mode I break lies beyond lab.measure.BD_ORIGIN_MAX D from the centre
+   (started at a platen: an invalid Brazilian test) or a missed [targets.patterns] share
+   makes the status "not similar", naming the run.
 
 Every search is bounded (calibration.max_evaluations per 1-D search, max_rounds for the
 loops). Targets that cannot be met together are detected up front where the laboratory
 values contradict each other (ConfigError naming them), and otherwise end the search with
 status "conflict" and a message naming the target and the parameter bound that stopped it.
+
+Searches: with calibration.candidates = K > 1 (auto: 8 when batched on CUDA) a 1-D search
+evaluates K candidates per round (find_root_k, parallel bracketing / K-section), the round
+one batch; K = 1 is find_root, one Illinois step per run.
+
+Interruption: every finished simulation is cached in DIR/cache/<sim_key>.json (a hash of its
+result-affecting config and the package version); a rerun reads them back, so a killed
+calibration resumes where it stopped. `plan` / --dry-run lists the planned rounds with an
+estimated time (DEVICE_RATES); Progress is the live display.
 
 Candidate evaluation: the independent runs of a step (the UCS and biaxial confinements of
 one phi_i candidate, the verification runs) go side by side into one model
@@ -601,26 +617,13 @@ def sim_key(data: dict) -> str:
     return hashlib.sha256(blob.encode()).hexdigest()[:20]
 
 
-def _plain(x):
-    """x with numpy values as Python ones; non-finite floats kept (the cache is read back by Python)."""
-    if isinstance(x, dict):
-        return {k: _plain(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_plain(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _plain(x.tolist())
-    if isinstance(x, (np.floating, np.integer, np.bool_)):
-        return x.item()
-    return x
-
-
 def cache_write(cache_dir: str, key: str, result, run_dir: str):
     """Store a finished simulation's LabResult under its key (atomically: a killed write leaves no entry)."""
     os.makedirs(cache_dir, exist_ok=True)
     path = os.path.join(cache_dir, f"{key}.json")
     tmp = f"{path}.tmp{os.getpid()}"
     with open(tmp, "w") as f:
-        json.dump(dict(key=key, dir=run_dir, result=_plain(dataclasses.asdict(result))), f)
+        json.dump(dict(key=key, dir=run_dir, result=_json_safe(dataclasses.asdict(result), strict=False)), f)
     os.replace(tmp, path)
 
 
@@ -944,11 +947,7 @@ class Calibrator:
         opt = self.tg["calibration"]["batch"]
         if opt != "auto":
             return bool(opt)
-        if self.is_cuda is None:
-            from .device import resolve_device
-
-            self.is_cuda = bool(resolve_device(self.solver["device"]).is_cuda)
-        return self.is_cuda
+        return self._on_cuda()
 
     def _record(self, step, row):
         self.history.setdefault(step, []).append(row)
@@ -1001,9 +1000,19 @@ class Calibrator:
 
     # -- the 1-D searches: one candidate per run (find_root) or K per round (find_root_k)
     def candidates(self) -> int:
-        """K, the candidates of a search round (calibration.candidates; auto: 8 when batched, else 1)."""
+        """K, the candidates of a search round (calibration.candidates; auto: 8 when batched on CUDA, where
+        K specimens share one launch, else 1: on the CPU a batch costs what its runs cost one by one)."""
         k = self.tg["calibration"]["candidates"]
-        return (8 if self.batched() else 1) if k == "auto" else int(k)
+        if k != "auto":
+            return int(k)
+        return 8 if self.batched() and self._on_cuda() else 1
+
+    def _on_cuda(self) -> bool:
+        if self.is_cuda is None:
+            from .device import resolve_device
+
+            self.is_cuda = bool(resolve_device(self.solver["device"]).is_cuda)
+        return self.is_cuda
 
     def search(self, f_batch, target, x0, bounds, rtol, max_evals, proportional=True) -> RootResult:
         """The monotone 1-D search of a step: K = 1 find_root (max_evals runs), else find_root_k
@@ -1249,10 +1258,10 @@ class Calibrator:
         return result
 
 
-def _json_safe(x):
+def _json_safe(x, strict: bool = True):
     from .lab.result import json_safe
 
-    return json_safe(x)
+    return json_safe(x, strict)
 
 
 # ------------------------------------------------------------------ outputs

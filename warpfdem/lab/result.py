@@ -23,19 +23,20 @@ HISTORY_SIGN_CONVENTION = ("compression positive; lateral strain negative in exp
 SIGN_CONVENTION = f"lab curves (history, summary): {HISTORY_SIGN_CONVENTION}; fields (run.h5 stress): tension positive"
 
 
-def json_safe(x):
-    """x with numpy scalars as Python numbers and non-finite floats as None (strict JSON)."""
+def json_safe(x, strict: bool = True):
+    """x with numpy scalars as Python numbers and non-finite floats as None (strict JSON); strict=False
+    keeps them (Python's json writes and reads NaN back: the calibration's cache)."""
     if hasattr(x, "to_json"):
         return x.to_json()
     if isinstance(x, dict):
-        return {k: json_safe(v) for k, v in x.items()}
+        return {k: json_safe(v, strict) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
-        return [json_safe(v) for v in x]
+        return [json_safe(v, strict) for v in x]
     if isinstance(x, np.ndarray):
-        return json_safe(x.tolist())
+        return json_safe(x.tolist(), strict)
     if isinstance(x, (np.floating, np.integer, np.bool_)):
-        return json_safe(x.item())
-    if isinstance(x, float) and not math.isfinite(x):
+        return json_safe(x.item(), strict)
+    if strict and isinstance(x, float) and not math.isfinite(x):
         return None
     return x
 
