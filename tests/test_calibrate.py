@@ -475,3 +475,79 @@ def test_k_candidate_search_reports_unreachable_target():
     r = cal.find_root_k(lambda xs: list(xs), 20.0, 1.0, (0.0, 10.0), 4, rtol=1e-3, max_rounds=6)
     assert not r.converged and "cannot bracket" in r.message and "upper bound" in r.message and r.x == 10.0
     assert r.rounds <= 3
+
+
+# ------------------------------------------------------------------ issue 21: the status the procedure gives
+def _fake_verification(c, origin_valid: bool):
+    from warpfdem.lab import LabResult
+
+    t = c.tg["targets"]
+    pat = dict(broken=10, mode1_share=0.8, mode2_share=0.1, mixed_share=0.1, central_share=0.9,
+               orientation_bins_deg=[0, 45, 90], orientation_counts=[8, 2])
+    u = LabResult(test="ucs", peak_stress=t["ucs"], youngs_modulus=t["youngs_modulus"],
+                  poisson_ratio=t["poisson_ratio"], patterns=pat)
+    bd = LabResult(test="bd", bts=t["bd_tensile_strength"], peak_stress=1.0, patterns=pat,
+                   bd_crack_origin=dict(found=True, valid=origin_valid, distance=0.1 if origin_valid else 0.4,
+                                        max_distance=cal.BD_ORIGIN_MAX))
+    sims = [dict(dir="sims/000_verify_ucs_r0", kind="ucs", wall=1.0, confinement=0.0),
+            dict(dir="sims/001_verify_bd_r0", kind="bd", wall=1.0, confinement=0.0)]
+    tol = c.tg["tolerances"]
+    table = [dict(key=k, label=k, target=v, simulated=v, error=0.0, unit=1.0, tolerance=tol[k], ok=True)
+             for k, v in (("ucs", t["ucs"]), ("bd_tensile_strength", t["bd_tensile_strength"]))]
+    o = cal.bd_origin(bd)
+    return dict(table=table, ucs=u, bd=bd, biaxial=[], sims=sims, pattern_ok=True, central_share=0.9, bd_origin=o,
+                patterns=[], dissimilar=cal.dissimilarities(o, sims[1]["dir"], []))
+
+
+@pytest.mark.parametrize("origin_valid, change, status", [
+    (True, 0.01, "converged"),
+    (True, 0.12, "mesh-dependent"),
+    (False, 0.01, "not similar"),
+    (False, 0.12, "mesh-dependent"),
+])
+def test_procedure_status_needs_similar_fracture_and_converged_mesh(tmp_path, monkeypatch, origin_valid, change,
+                                                                    status):
+    """Targets met is "converged" only with a central BD crack and a converged mesh; else the status says which,
+    the message and report.md say why (the steps stubbed: no simulation runs)."""
+    c = cal.Calibrator(cal.validate_targets(tiny(calibration=dict(convergence=True, max_rounds=1))), str(tmp_path))
+    for step in ("elastic_step", "tensile_step", "compressive_step"):
+        monkeypatch.setattr(c, step, lambda: None)
+    monkeypatch.setattr(c, "verify", lambda rnd, final_pictures: _fake_verification(c, origin_valid))
+    t = c.tg["targets"]
+
+    def fake_convergence(ver):  # the real step, its two runs at h / 1.5 stubbed: UCS `change` below h's
+        from warpfdem.lab import LabResult
+
+        fine = [LabResult(test="ucs", peak_stress=t["ucs"] / (1 + change)), LabResult(test="bd", bts=t["bd_tensile_strength"])]
+        monkeypatch.setattr(c, "simulate", lambda step, jobs, **k: fine)
+        return cal.Calibrator.convergence_step(c, ver)
+
+    monkeypatch.setattr(c, "convergence_step", fake_convergence)
+    res = c.run()
+    assert res["status"] == status, res["message"]
+    report = (tmp_path / "report.md").read_text()
+    assert "## Mesh convergence" in report and f"Status: **{status}**" in report
+    if change > 0.05:
+        assert "mesh-dependent at h = 4 mm" in res["message"] and f"{change * 100:+.1f} %" in res["message"]
+    if not origin_valid:
+        assert "001_verify_bd_r0" in res["message"] and "not central" in res["message"] and "(not similar)" in report
+    else:
+        assert "not similar" not in res["message"]
+
+
+def test_progress_plain_lines_off_a_terminal_and_a_bar_on_one():
+    import io
+
+    plain = io.StringIO()
+    p = cal.Progress(3, stream=plain)
+    assert not p.live
+    p.log("  [  1] tensile bd -> peak 1 MPa")
+    p.advance("tensile", cached=False)
+    p.close()
+    assert plain.getvalue() == "  [  1] tensile bd -> peak 1 MPa\n"
+    term = io.StringIO()
+    p = cal.Progress(2, stream=term, live=True)
+    p.log("a line")
+    p.advance("verify", cached=True)
+    p.close()
+    assert "a line" in term.getvalue() and p.done == 1
