@@ -333,7 +333,7 @@ def test_killed_calibration_resumes_from_its_cache(tmp_path, monkeypatch):
     monkeypatch.setattr(cal, "_run_one", killed_at_second)
     with pytest.raises(KeyboardInterrupt):
         cal.calibrate(None, str(tmp_path), data=d)
-    assert len(calls) == 1 and len(list((tmp_path / "cache").glob("*.json"))) == 1
+    assert len(calls) == 1 and len([p for p in (tmp_path / "cache").glob("*.json") if not p.name.startswith("linear-")]) == 1
 
     def counting(*a, **k):
         calls.append(a[1])
@@ -347,6 +347,7 @@ def test_killed_calibration_resumes_from_its_cache(tmp_path, monkeypatch):
     calls.clear()
     again = cal.calibrate(None, str(tmp_path), data=d)
     assert calls == [] and again["simulations_cached"] == again["simulations"] == res["simulations"]
+    assert again["linear_solves_cached"] == again["linear_solves"] == res["linear_solves"] > 0
     assert again["message"] == res["message"] and again["material"] == res["material"]
     report = (tmp_path / "report.md").read_text()
     assert "| tensile |" in report and f"{res['simulations']} from the cache" in report

@@ -787,6 +787,7 @@ class Calibrator:
         self.elastic_targets = [t["youngs_modulus"], t["poisson_ratio"]]  # linear-solve targets (corrected)
         self.sims = []  # every simulation: dict(step, kind, params, result, dir, wall)
         self.linear_solves = 0
+        self.linear_cached = 0  # of which read back from the cache
         self.runs_done = 0  # simulations that ran in this process
         self.runs_cached = 0  # simulations read back from the cache
         self.step_stats = {}  # step -> dict(rounds, runs, cached, wall [s])
@@ -970,8 +971,8 @@ class Calibrator:
         def lin(E, nu):
             self.linear_solves += 1
             m = self.material(youngs_modulus=E, poisson_ratio=nu)
-            E3, nu3, _, _ = linear_elastic_constants(m, sp["ucs_width"], sp["ucs_height"], self.h, self.seed,
-                                                     self.solver["plane"])
+            args = (m, sp["ucs_width"], sp["ucs_height"], self.h, self.seed, self.solver["plane"])
+            E3, nu3 = self._cached_linear(args)
             self._record("elastic", dict(youngs_modulus_in=E, poisson_ratio_in=nu, E_sim=E3, nu_sim=nu3))
             return E3, nu3
 
@@ -991,6 +992,30 @@ class Calibrator:
         self.last_linear = (E3, nu3)
         self.log(f"elastic: input E {self.p['youngs_modulus'] / 1e9:.3f} GPa, nu {self.p['poisson_ratio']:.4f}"
                  f" -> linear E {E3 / 1e9:.3f} GPa, nu {nu3:.4f}")
+
+    def _cached_linear(self, args: tuple) -> tuple[float, float]:
+        """linear_elastic_constants(*args)[:2], read back from DIR/cache/linear-<hash>.json when solved before
+        (a resumed calibration repeats its elastic step without the sparse solves)."""
+        from . import __version__
+
+        use = self.tg["calibration"]["cache"]
+        blob = json.dumps(dict(version=__version__, args=list(args)), sort_keys=True, default=str)
+        path = os.path.join(self.out, CACHE_DIR, f"linear-{hashlib.sha256(blob.encode()).hexdigest()[:20]}.json")
+        if use and os.path.isfile(path):
+            try:
+                with open(path) as f:
+                    E3, nu3 = json.load(f)
+                self.linear_cached += 1
+                return float(E3), float(nu3)
+            except (OSError, ValueError, TypeError):
+                pass
+        E3, nu3 = linear_elastic_constants(*args)[:2]
+        if use:
+            os.makedirs(os.path.dirname(path), exist_ok=True)
+            with open(f"{path}.tmp", "w") as f:
+                json.dump([E3, nu3], f)
+            os.replace(f"{path}.tmp", path)
+        return E3, nu3
 
     def _fail_if_unbracketed(self, r: RootResult, target: str, param: str):
         if not r.converged and r.message.startswith("cannot bracket"):
@@ -1248,7 +1273,8 @@ class Calibrator:
         wall = time.perf_counter() - self.t0
         result = dict(status=status, message=message, warnings=warnings, material=self.material(), verification=ver,
                       convergence=conv, simulations=len(self.sims), simulations_run=self.runs_done,
-                      simulations_cached=self.runs_cached, linear_solves=self.linear_solves, wall_seconds=wall,
+                      simulations_cached=self.runs_cached, linear_solves=self.linear_solves,
+                      linear_solves_cached=self.linear_cached, wall_seconds=wall,
                       steps=self.step_stats, candidates=self.candidates(),
                       history=self.history, element_size=self.h, characteristic_length=self.l_ch)
         write_calibrated_toml(os.path.join(self.out, "calibrated.toml"), self)
@@ -1302,7 +1328,8 @@ def write_report(path: str, cal: Calibrator, res: dict):
     L.append(f"Status: **{res['status']}**" + (f" - {res['message']}" if res["message"] else ""))
     L.append("")
     L.append(f"Simulations: {res['simulations']} dynamic runs ({res['simulations_run']} ran, "
-             f"{res['simulations_cached']} from the cache) + {res['linear_solves']} linear static solves; "
+             f"{res['simulations_cached']} from the cache) + {res['linear_solves']} linear static solves "
+             f"({res['linear_solves_cached']} from the cache); "
              f"total wall time {res['wall_seconds']:.0f} s; element size {cal.h * 1e3:g} mm; "
              f"device {cal.solver['device']}, {cal.solver['precision']}, plane {cal.solver['plane']}; "
              f"{res['candidates']} candidate(s) per search round.")
