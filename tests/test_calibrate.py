@@ -320,7 +320,7 @@ def test_estimate_run_close_to_a_tiny_run_steps():
 def test_killed_calibration_resumes_from_its_cache(tmp_path, monkeypatch):
     """Killed (Ctrl-C) as its second simulation starts, the rerun of the same calibration into the same directory
     runs only the simulations that had not finished; a third rerun runs none and gives the same result."""
-    d = tiny(bounds=dict(tensile_strength=[1e6, 2e6]), start=dict(tensile_strength=1.5e6))
+    d = tiny(bounds=dict(tensile_strength=[1e6, 2e6]), start=dict(tensile_strength=1.5e6), test=dict(platen_velocity=1.0))
     real = cal._run_one
     calls = []
 
@@ -353,17 +353,17 @@ def test_killed_calibration_resumes_from_its_cache(tmp_path, monkeypatch):
     assert "| tensile |" in report and f"{res['simulations']} from the cache" in report
     # a changed result-affecting config (another mesh realisation) runs again
     calls.clear()
-    c = cal.Calibrator(cal.validate_targets(tiny(mesh=dict(seed=2))), str(tmp_path))
+    c = cal.Calibrator(cal.validate_targets(dict(d, mesh=dict(element_size=0.004, seed=2))), str(tmp_path))
     c.simulate("probe", [("bd", c.material(), 0.0)])
     assert len(calls) == 1 and c.runs_done == 1 and c.runs_cached == 0
 
 
 # ------------------------------------------------------------------ issue 21: mesh-aware calibration
 def test_convergence_step_flags_a_coarse_mesh(tmp_path):
-    """h = 5 mm (4 elements across the 20 mm disc and the 20 mm wide UCS specimen) against h / 2: the strengths
-    change by more than the 5 % tolerance; the step says mesh-dependent with the change it measured. The same
-    runs (from the cache) with a tolerance above that change pass."""
-    d = tiny(mesh=dict(element_size=0.005), test=dict(platen_velocity=0.5),
+    """h = 5 mm (4 elements across the 20 mm disc and the 20 mm wide UCS specimen; platens at 1 m/s) against
+    h / 2: the strengths change by more than the 5 % tolerance; the step says mesh-dependent with the change
+    it measured. The same runs (from the cache) with a tolerance above that change pass."""
+    d = tiny(mesh=dict(element_size=0.005), test=dict(platen_velocity=1.0),
              calibration=dict(convergence=True, convergence_ratio=2.0))
     c = cal.Calibrator(cal.validate_targets(d), str(tmp_path))
     conv = c.convergence_step()
@@ -453,6 +453,7 @@ def test_pattern_targets_compared_with_tolerance():
     (lambda x: 2.0 * x + 0.3 * math.sin(x), 7.0, 9.0, (0.0, 10.0), True),
     (lambda x: 1.0 / (1.0 + x), 0.2, 1.0, (0.0, 20.0), False),
     (lambda x: 0.8 * x ** 1.2, 5.0, 3.0, (0.3, 30.0), True),  # a strength about proportional to its parameter
+    (lambda x: x ** 3, 300.0, 1.0, (0.0, 10.0), True),  # the root far outside the first round's spread
 ])
 def test_k_candidate_search_recovers_root_in_fewer_rounds(f, target, x0, bounds, increasing):
     one = cal.find_root(f, target, x0, bounds, rtol=1e-3, max_evals=30, increasing=increasing)
@@ -552,3 +553,25 @@ def test_progress_plain_lines_off_a_terminal_and_a_bar_on_one():
     p.advance("verify", cached=True)
     p.close()
     assert "a line" in term.getvalue() and p.done == 1
+
+
+def test_k_candidate_tensile_step_on_a_small_scene_takes_fewer_rounds(tmp_path):
+    """The tensile step on the tiny disc (h = 5 mm, platens at 1 m/s): the BD strength of f_t = 5 MPa as
+    the target, from 3 MPa. K = 4 candidates a round recovers f_t within 6 % in fewer rounds than the
+    one-at-a-time search (the runs both searches share come from the cache)."""
+    out = {}
+    for k in (1, 4):
+        dk = tiny(test=dict(platen_velocity=1.0), mesh=dict(element_size=0.005),
+                  calibration=dict(search_rounds=4, candidates=k))
+        c = cal.Calibrator(cal.validate_targets(dk), str(tmp_path))
+        if "target" not in out:
+            out["target"] = c.simulate("probe", [("bd", c.material(tensile_strength=5e6), 0.0)])[0].bts
+        c.tg["targets"]["bd_tensile_strength"] = out["target"]
+        c.p["tensile_strength"] = 3e6
+        r = c.tensile_step()
+        assert r.converged, r.history
+        assert abs(r.value / out["target"] - 1) <= c.tg["tolerances"]["bd_tensile_strength"] / 2
+        assert abs(c.p["tensile_strength"] / 5e6 - 1) < 0.06, r.history
+        assert c.step_stats["tensile"]["rounds"] == r.rounds
+        out[k] = r
+    assert out[4].rounds < out[1].rounds, (out[1].history, out[4].history)

@@ -447,12 +447,13 @@ def find_root_k(f_batch, target: float, x0: float, bounds: tuple[float, float], 
                 max_rounds: int = 4, increasing: bool = True, proportional: bool = True) -> RootResult:
     """find_root with K candidates per round: f_batch(list of x) -> list of f(x), one batch per round.
 
-    For a monotone f. Round 1 evaluates x0 and K - 1 points spread around it (a factor 2 either
-    side for a proportional response, else +-30 % of the bound interval), clipped to the bounds.
+    For a monotone f. Round 1 evaluates x0 and K - 1 points spread around it, out to a factor 2
+    either side for a proportional response (else +-30 % of the bound interval), within the bounds.
     Not bracketed: the next round steps from the outermost point towards the side of the root, K
     points geometrically wider up to the bound (which is among them). Bracketed by (a, b): the
-    next round puts one candidate at the interpolated root (regula falsi; through three points
-    when there are) and K - 1 around it, closer to it than to the bracket's ends (K-section
+    next round puts one candidate at the interpolated root (a power law through the bracket's
+    ends for a proportional response, else regula falsi; inverse quadratic through three points
+    when that falls inside) and K - 1 around it, closer to it than to the bracket's ends (K-section
     with the cells smallest where the root is expected), so a round shrinks the bracket by
     about K + 1 or more. Converged when |f(x) - target| <= rtol |target|; at most max_rounds
     rounds (K max_rounds evaluations). RootResult.evaluations counts the evaluations; the
@@ -497,11 +498,11 @@ def find_root_k(f_batch, target: float, x0: float, bounds: tuple[float, float], 
 
     x0 = clip(x0)
     if proportional and x0 > 0:
-        lo_f, hi_f = max(lo, x0 / 2.0), min(hi, x0 * 2.0)
-        xs = [x0] + [float(v) for v in np.geomspace(lo_f, hi_f, k + 1) if abs(v - x0) > 1e-12 * abs(x0)][: k - 1]
+        xs = [float(v) for v in np.geomspace(max(lo, x0 / 2.0), min(hi, x0 * 2.0), k)]
     else:
         w = 0.3 * (hi - lo)
-        xs = [x0] + [float(v) for v in np.linspace(clip(x0 - w), clip(x0 + w), k + 1) if abs(v - x0) > 1e-12][: k - 1]
+        xs = [float(v) for v in np.linspace(clip(x0 - w), clip(x0 + w), k)]
+    xs[int(np.argmin([abs(v - x0) for v in xs]))] = x0  # the spread's ends and x0 itself
     while nrounds < max_rounds:
         xs = sorted({clip(x) for x in xs} - {x for x, _ in hist})
         if not xs:
@@ -524,6 +525,11 @@ def find_root_k(f_batch, target: float, x0: float, bounds: tuple[float, float], 
                 a, b = min(below, key=lambda p: -p[1]), min(above, key=lambda p: p[1])
             (xa, ra), (xb, rb) = a, b
             xm = xa - ra * (xb - xa) / (rb - ra)
+            ya, yb = (target + sgn * r * scale for r in (ra, rb))
+            if proportional and min(xa, xb, ya, yb, target) > 0 and ya != yb:
+                # a response about proportional to its parameter: interpolate the power law through a and b
+                expo = math.log(yb / ya) / math.log(xb / xa)
+                xm = xa * (target / ya) ** (1.0 / expo)
             if len(pts) >= 3:  # inverse quadratic through the bracket and its nearest third point
                 third = min((p for p in pts if p not in (a, b)), key=lambda p: abs(p[1]))
                 (x1, r1), (x2, r2), (x3, r3) = a, b, third
