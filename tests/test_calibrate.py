@@ -557,10 +557,10 @@ def test_progress_plain_lines_off_a_terminal_and_a_bar_on_one():
 
 def test_k_candidate_tensile_step_on_a_small_scene_takes_fewer_rounds(tmp_path):
     """The tensile step on the tiny disc (h = 5 mm, platens at 1 m/s): the BD strength of f_t = 5 MPa as
-    the target, from 3 MPa. K = 4 candidates a round recovers f_t within 6 % in fewer rounds than the
+    the target, from 3 MPa. K = 3 candidates a round recovers f_t within 6 % in fewer rounds than the
     one-at-a-time search (the runs both searches share come from the cache)."""
     out = {}
-    for k in (1, 4):
+    for k in (1, 3):
         dk = tiny(test=dict(platen_velocity=1.0), mesh=dict(element_size=0.005),
                   calibration=dict(search_rounds=4, candidates=k))
         c = cal.Calibrator(cal.validate_targets(dk), str(tmp_path))
@@ -574,4 +574,4 @@ def test_k_candidate_tensile_step_on_a_small_scene_takes_fewer_rounds(tmp_path):
         assert abs(c.p["tensile_strength"] / 5e6 - 1) < 0.06, r.history
         assert c.step_stats["tensile"]["rounds"] == r.rounds
         out[k] = r
-    assert out[4].rounds < out[1].rounds, (out[1].history, out[4].history)
+    assert out[3].rounds < out[1].rounds, (out[1].history, out[3].history)
