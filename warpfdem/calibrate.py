@@ -1524,9 +1524,9 @@ def plan(tg: dict, device: str | None = None) -> dict:
     phi_rounds = max(3, cal["max_evaluations"] // 2) if K == 1 else cal["search_rounds"]
     rows = []
 
-    def add(step, what, runs, rounds, fixed, loop=True):
+    def add(step, what, runs, rounds, fixed, loop=True, batch=True):
         rows.append(dict(step=step, what=what, runs=runs, rounds=rounds, fixed=fixed, loop=loop,
-                         seconds_per_round=round_seconds(runs, dev_name, batched)))
+                         seconds_per_round=round_seconds(runs, dev_name, batched and batch)))
 
     bi = [b["confining_pressure"] for b in t["biaxial"]]
     add("tensile", f"search f_t: {K} BD candidate(s) a round", [run("bd")] * K, search_rounds, False)
@@ -1535,7 +1535,8 @@ def plan(tg: dict, device: str | None = None) -> dict:
     if bi:
         add("compressive", f"search phi_i: {K} candidate(s) x (UCS + {len(bi)} biaxial) a round",
             ([run("ucs")] + [run("biaxial", p) for p in bi]) * K, phi_rounds * cal["max_rounds"], False)
-    add("verify", "every target once", [run("ucs"), run("bd")] + [run("biaxial", p) for p in bi], 1, True)
+    add("verify", "every target once" + (", one by one (pictures)" if cal["verify_pictures"] else ""),
+        [run("ucs"), run("bd")] + [run("biaxial", p) for p in bi], 1, True, batch=not cal["verify_pictures"])
     if cal["convergence"]:
         sizes = list(cal["convergence_sizes"]) or [c.h / cal["convergence_ratio"]]
         add("convergence", "UCS and BD at " + ", ".join(f"h = {x * 1e3:.3g} mm" for x in sizes),
