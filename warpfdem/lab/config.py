@@ -19,6 +19,8 @@ from ..errors import ConfigError
 from ..materials import Material
 
 TEST_KINDS = ("ucs", "bd", "biaxial")
+#: test.loading: the platen speed programmes (warpfdem.lab.loading)
+LOADINGS = ("constant", "two_speed")
 
 #: material.damping of a lab test unless given: the element viscous stress (beta) that keeps
 #: the tests quasi-static over E 10-80 GPa, 20-100 mm, h 0.5-4 mm (studies/quasi_static);
@@ -51,6 +53,12 @@ class TestSpec:
     height: float = _f(0.1, number(0, lo_open=True), "m", "UCS / biaxial specimen height H")
     diameter: float = _f(0.05, number(0, lo_open=True), "m", "BD disc diameter D")
     platen_velocity: float = _f(0.0, number(0), "m/s", "speed of each platen; 0 = automatic (quasi-static)")
+    loading: str = _f("constant", choice(*LOADINGS), "",
+                      "platen speed programme: constant | two_speed (fast elastic stage, then platen_velocity)")
+    fast_factor: float = _f(4.0, number(1), "", "two_speed: the elastic stage's speed, x platen_velocity")
+    quasi_static_from: float = _f(0.6, number(0, 1, hi_open=True), "",
+                                  "two_speed: at platen_velocity from this x the estimated peak strain on "
+                                  "(or from the first cracking)")
     platen_friction_deg: float = _f(0.0, number(0, 90, hi_open=True), "deg", "platen-specimen friction")
     confining_pressure: float = _f(0.0, number(0), "Pa", "biaxial sigma_3")
     stop_after_peak: float = _f(0.7, number(0, 1, hi_open=True), "", "stop when stress < this x peak, after the peak")

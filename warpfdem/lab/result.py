@@ -105,6 +105,7 @@ class LabResult:
     quasi_static: dict = field(default_factory=dict)
     # the run
     platen_velocity: float = NAN
+    loading: dict = field(default_factory=dict)  # the speed programme (test.loading): speeds, when it slowed
     time_step: float = NAN
     steps: int = 0
     simulated_time: float = 0.0

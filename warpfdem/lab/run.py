@@ -90,7 +90,7 @@ class _Track:
         t = cfg.test
         self.spec = spec
         strain_end = min(estimated_peak_strain(cfg), t.max_axial_strain)
-        time_est = spec.load_start + spec.ramp + strain_end * spec.height / (2.0 * spec.velocity)
+        time_est = spec.load_start + spec.ramp + spec.programme.time_to_strain(strain_end)
         self.steps_est = time_est / dt
         per_row = int(round(self.steps_est / cfg.output.history_points / graph_steps))
         self.coarse = max(graph_steps, per_row * graph_steps)
@@ -108,12 +108,14 @@ class _Track:
 
     # -- checkpoint
     def state_dict(self) -> dict:
-        return dict(rows=self.rows, events=self.events, interval=self.interval, peak=self.peak, peak_row=self.peak_row)
+        return dict(rows=self.rows, events=self.events, interval=self.interval, peak=self.peak, peak_row=self.peak_row,
+                    programme=self.spec.programme.state_dict())
 
     def load_state_dict(self, d: dict, joint_state):
         self.rows, self.events = list(d["rows"]), list(d["events"])
         self.interval, self.peak, self.peak_row = int(d["interval"]), float(d["peak"]), int(d["peak_row"])
         self.prev_js = np.asarray(joint_state).copy()
+        self.spec.programme.load_state_dict(d["programme"])
 
     # -- one row
     def observe(self, row: dict, host: dict, layout) -> str | None:
@@ -312,6 +314,8 @@ class LabRun:
                 tr.end(reason, step, t, host["joint_state"])
                 if self.K > 1:
                     self._halt(i)
+            else:
+                self._follow_programme(tr, spec)
         if single:
             return self._single_row(st, host)
         if self.log:
@@ -361,6 +365,17 @@ class LabRun:
                         f"gap ({slots[i + 1][0] - slots[i][1]:.4g} m)")
         return check
 
+    def _follow_programme(self, tr, spec):
+        """The speed programme (test.loading) at a row: the platens' new speed, and rows close enough to ramp it."""
+        prog = spec.programme
+        v = prog.update(tr.rows[-1], len(spec.joints))
+        if v is not None:  # in place in the Control, as _halt
+            self.solver.control.prescribe_velocity(spec.bottom_nodes, (0.0, v))
+            self.solver.control.prescribe_velocity(spec.top_nodes, (0.0, -v))
+        cap = prog.max_interval_time()
+        if cap is not None and not tr.fixed:
+            tr.interval = max(1, min(tr.interval, int(cap / self.solver.dt)))
+
     def _halt(self, i):
         spec = self.specimens[i]
         # the Control, not the Model, holds what may change during a run; set in place, so
@@ -399,8 +414,10 @@ class LabRun:
         self.console.start(
             f"{cfg.kind} in {out_dir}{' (resumed at step ' + str(self.state.step) + ')' if self.resume else ''}: "
             f"{self.model.n_triangles} triangles, {self.model.n_joints} joints on {self.model.device} "
-            f"({self.model.precision}); dt {self.solver.dt:.3e} s; platens at {spec.velocity:.3g} m/s; "
-            f"about {tr.steps_est:.3g} steps to the estimated peak")
+            f"({self.model.precision}); dt {self.solver.dt:.3e} s; platens at {spec.velocity:.3g} m/s"
+            + (f" ({spec.programme.fast:.3g} m/s in the elastic stage: test.loading = two_speed)"
+               if spec.programme.two_speed else "")
+            + f"; about {tr.steps_est:.3g} steps to the estimated peak")
         for w in spec.sanity_warnings():
             self.console.say(f"warning: {w}", logging.WARNING)
         # until the run ends, summary.json says it is incomplete (a killed run leaves it so)
@@ -454,7 +471,7 @@ class LabRun:
     def _result(self, i: int, tr: _Track, balance: float, partial: bool = False) -> LabResult:
         spec, cfg = tr.spec, tr.spec.config
         r = LabResult(test=spec.kind, status=tr.status or "incomplete", confining_pressure=cfg.test.confining_pressure,
-                      platen_velocity=spec.velocity, time_step=self.solver.dt,
+                      platen_velocity=spec.velocity, loading=spec.programme.summary(), time_step=self.solver.dt,
                       triangles=self.model.n_triangles if self.K == 1 else spec.triangles,
                       joints=self.model.n_joints if self.K == 1 else len(spec.joints),
                       device=str(self.model.device), precision=self.model.precision, config=cfg.to_dict(),

@@ -21,6 +21,7 @@ from .. import mesh as meshmod
 from ..errors import ConfigError
 from ..model import ModelBuilder
 from .config import LabConfig, platen_velocity
+from .loading import Programme
 
 #: the largest specimen a lab driver builds [triangles]
 MAX_TRIANGLES = 2_000_000
@@ -85,7 +86,8 @@ class Specimen:
     ymax: float = 0.0
     load_start: float = 0.0  # [s] the platens start moving
     ramp: float = 0.0  # [s]
-    velocity: float = 0.0  # [m/s] of each platen
+    velocity: float = 0.0  # [m/s] of each platen: the quasi-static speed (test.platen_velocity or automatic)
+    programme: object = None  # its loading.Programme (test.loading), set by add_to
     # set by bind
     model: object = None
     top_nodes: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
@@ -172,7 +174,9 @@ class Specimen:
         body = b.add_body(self.mesh, mats)
         thick = max(2.0 * h, 0.04 * W)
         margin = platen_margin(W)
-        self.velocity = v = platen_velocity(cfg)
+        self.velocity = platen_velocity(cfg)  # the quasi-static speed (reported)
+        self.programme = Programme(self)  # test.loading: the speed over the test
+        v = self.programme.initial_velocity
         bottom = b.add_body(_platen(self.xmin - margin, self.xmax + margin, self.ymin - thick, thick, h), platen_mat,
                             rigid=True, velocity=(0.0, v), program=prog)
         top = b.add_body(_platen(self.xmin - margin, self.xmax + margin, self.ymax, thick, h), platen_mat,
