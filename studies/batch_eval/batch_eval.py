@@ -12,6 +12,11 @@ the speed-up and the largest relative peak difference.
     python studies/batch_eval/batch_eval.py --write-meshes          # here (needs gmsh)
     python studies/batch_eval/batch_eval.py --device cuda           # GPU host (meshes from files)
     python studies/batch_eval/batch_eval.py --device cpu --ks 1,2 --element-size 0.004   # small CPU run
+    python studies/batch_eval/batch_eval.py --write-meshes --element-size 0.001     # issue 20 item 4, here
+    python studies/batch_eval/batch_eval.py --device cuda --ks 1,4,16 --element-size 0.001 --no-singles
+
+--no-singles: the batches only (wall time per specimen, K = 16 without 16 single runs
+beside it); --max-steps: a step limit (a smoke test of the script on the CPU).
 
 Meshes are read from .gpu_meshes/batch/ (git-ignored; --write-meshes writes them with
 meshio), so the GPU host needs no gmsh. Results: results/<device>-<date>.json and .md.
@@ -58,7 +63,8 @@ def configs(k, args, time_step=0.0):
                       platen_friction_deg=5.0),
             mesh=dict(element_size=args.element_size, file=mesh_path(args.width, args.height, args.element_size)),
             material=dict(MAT, cohesion=20e6 * f),
-            solver=dict(device=args.device, precision=args.precision, time_step=time_step),
+            solver=dict(device=args.device, precision=args.precision, time_step=time_step,
+                        **({"max_steps": args.max_steps} if args.max_steps else {})),
             output=dict(pictures=False, progress=False, snapshots=0, history_points=100, checkpoint_every=0))))
     return out
 
@@ -83,6 +89,9 @@ def main():
     ap.add_argument("--element-size", type=float, default=0.0025)
     ap.add_argument("--velocity", type=float, default=0.1)
     ap.add_argument("--write-meshes", action="store_true")
+    ap.add_argument("--no-singles", action="store_true", help="time the batches only (no K single runs)")
+    ap.add_argument("--out", default=os.path.join(HERE, "results"))
+    ap.add_argument("--max-steps", type=int, default=0, help="solver.max_steps (0: the default)")
     args = ap.parse_args()
     if args.write_meshes:
         write_meshes(args.width, args.height, [args.element_size])
@@ -103,19 +112,24 @@ def main():
         wp.synchronize_device(dev)
         t_batch = time.perf_counter() - t
         dt = res[0].time_step
-        t = time.perf_counter()
-        singles = [lab.run_lab(c, out_dir=os.path.join(tmp, f"k{k}_{i}"), interval=interval)
-                   for i, c in enumerate(configs(k, args, time_step=dt))]
-        wp.synchronize_device(dev)
-        t_single = time.perf_counter() - t
-        diff = max(abs(r.peak_stress / s.peak_stress - 1) for r, s in zip(res, singles))
-        runs.append(dict(k=k, batch_wall_s=t_batch, singles_wall_s=t_single, speedup=t_single / t_batch,
+        t_single = diff = steps_singles = None
+        if not args.no_singles:
+            t = time.perf_counter()
+            singles = [lab.run_lab(c, out_dir=os.path.join(tmp, f"k{k}_{i}"), interval=interval)
+                       for i, c in enumerate(configs(k, args, time_step=dt))]
+            wp.synchronize_device(dev)
+            t_single = time.perf_counter() - t
+            diff = max(abs(r.peak_stress / s.peak_stress - 1) for r, s in zip(res, singles))
+            steps_singles = sum(s.steps for s in singles)
+        runs.append(dict(k=k, batch_wall_s=t_batch, batch_wall_s_per_specimen=t_batch / k, singles_wall_s=t_single,
+                         speedup=None if t_single is None else t_single / t_batch,
                          max_peak_rel_diff=diff, steps_batch=max(r.steps for r in res),
-                         steps_singles=sum(s.steps for s in singles), time_step=dt, interval=interval,
+                         steps_singles=steps_singles, time_step=dt, interval=interval,
                          triangles_per_specimen=res[0].triangles,
                          peaks_mpa=[r.peak_stress / 1e6 for r in res], status=[r.status for r in res]))
-        print(f"K={k}: batch {t_batch:.1f} s, {k} single runs {t_single:.1f} s, speed-up {t_single / t_batch:.2f}, "
-              f"max peak difference {diff:.2e}", flush=True)
+        print(f"K={k}: batch {t_batch:.1f} s ({t_batch / k:.2f} s per specimen)"
+              + ("" if t_single is None else f", {k} single runs {t_single:.1f} s, speed-up {t_single / t_batch:.2f}, "
+                 f"max peak difference {diff:.2e}"), flush=True)
     doc = dict(study="batch_eval", device=name, device_kind="cpu" if dev.is_cpu else "cuda", details=details,
                date=datetime.date.today().isoformat(), commit=benchtools.git_commit(), precision=args.precision,
                specimen=dict(width=args.width, height=args.height, element_size=args.element_size,
@@ -131,14 +145,18 @@ def main():
              f"UCS {d['specimen']['width'] * 1e3:g} x {d['specimen']['height'] * 1e3:g} mm, h = "
              f"{d['specimen']['element_size'] * 1e3:g} mm, platens {d['specimen']['platen_velocity']:g} m/s; "
              f"`{d['command']}`", "",
-             "| K | batch [s] | K single runs [s] | speed-up | max peak difference | steps (batch / singles) |",
-             "|---|---|---|---|---|---|"]
+             "| K | triangles each | batch [s] | per specimen [s] | K single runs [s] | speed-up | max peak difference | "
+             "steps (batch / singles) | status |",
+             "|---|---|---|---|---|---|---|---|---|"]
+        f = lambda x, spec: "-" if x is None else format(x, spec)  # noqa: E731
         for r in d["runs"]:
-            L.append(f"| {r['k']} | {r['batch_wall_s']:.1f} | {r['singles_wall_s']:.1f} | {r['speedup']:.2f} | "
-                     f"{r['max_peak_rel_diff']:.1e} | {r['steps_batch']} / {r['steps_singles']} |")
+            L.append(f"| {r['k']} | {r.get('triangles_per_specimen', '')} | {r['batch_wall_s']:.1f} | "
+                     f"{r['batch_wall_s'] / r['k']:.2f} | {f(r['singles_wall_s'], '.1f')} | {f(r['speedup'], '.2f')} | "
+                     f"{f(r['max_peak_rel_diff'], '.1e')} | {r['steps_batch']} / {f(r['steps_singles'], '')} | "
+                     f"{r['status'][0][:24] if r.get('status') else ''} |")
         return "\n".join(L) + "\n"
 
-    path, md = benchtools.write_results(doc, os.path.join(HERE, "results"), merge, lambda r: r["k"], markdown)
+    path, md = benchtools.write_results(doc, args.out, merge, lambda r: r["k"], markdown)
     print(md)
     print("wrote", path)
 

@@ -1,6 +1,9 @@
 #!/usr/bin/env python3
 """End-to-end timing: the lab-scale UCS (50 mm x 100 mm, element size 0.5 mm) to the post-peak.
 
+Each --loading programme (default: constant and two_speed, test.loading) is one full run;
+all of them go into one results file, each row beside the first (steps, peak, E, nu).
+
 The scene is examples/ucs.toml with mesh.element_size = 0.5 mm (about 47 000 triangles,
 71 000 joints): `warpfdem.lab.run_lab` exactly as `warpfdem run` runs it, with
 history, snapshots and the energy balance, pictures off. Reported: the wall time of the
@@ -52,6 +55,20 @@ def overrides(args):
     return over
 
 
+def programme_overrides(name):
+    """--set strings of a programme "constant" | "two_speed[:f=F][:q=Q]"."""
+    parts = name.split(":")
+    keys = dict(f="test.fast_factor", q="test.quasi_static_from")
+    return [f'test.loading="{parts[0]}"'] + [f"{keys[k]}={v}" for k, v in (p.split("=") for p in parts[1:])]
+
+
+def _rel(a, b):
+    try:
+        return a / b - 1.0
+    except (TypeError, ZeroDivisionError):
+        return float("nan")
+
+
 # every kernel key of the contact factory contains "contact_forces": that name comes last
 KERNELS = ("joint_forces", "apply_loads", "node_travel", "joint_contact", "screen_couples", "touching_couples",
            "corner_forces", "split_step", "shared_node_step", "advance_clock", "contact_forces")
@@ -84,6 +101,9 @@ def main(argv=None):
                     help="after the run, step a fresh copy of the scene this far (platens engaged) and time "
                          "each kernel of its step alone (0: skip)")
     ap.add_argument("--full-run", default=None, help="JSON of a complete run: its steps scale the rate")
+    ap.add_argument("--loading", default="constant,two_speed",
+                    help="comma list of speed programmes, each a full run, side by side in one results file: "
+                         "constant | two_speed[:f=F][:q=Q] (test.fast_factor, test.quasi_static_from)")
     ap.add_argument("--write-mesh", default=None, help="write the specimen mesh to this file and exit")
     ap.add_argument("--out", default=os.path.join(HERE, "results"))
     args = ap.parse_args(argv)
@@ -95,25 +115,39 @@ def main(argv=None):
         print(f"wrote {args.write_mesh}: {len(m.triangles)} triangles")
         return
 
-    t0 = time.perf_counter()
-    cfg = lab.load_config(CONFIG, overrides(args))
-    with tempfile.TemporaryDirectory() as d:
-        s = lab.run_lab(cfg, out_dir=d)
-        run_h5_mb = os.path.getsize(os.path.join(d, "run.h5")) / 2 ** 20
-    wall = time.perf_counter() - t0
     import warp as wp
 
-    dev = wp.get_device(s.device)
-    row = dict(benchtools.provenance(dev, argv), precision=s.precision, element_size=args.element_size,
-               mesh=os.path.basename(args.mesh) if args.mesh else "gmsh", triangles=s.triangles,
-               joints=s.joints, time_step=s.time_step, steps=s.steps, status=s.status,
-               wall_seconds=wall, run_seconds=s.wall_seconds, steps_per_second=s.steps / s.wall_seconds,
-               peak_stress=s.peak_stress, youngs_modulus=s.youngs_modulus,
-               poisson_ratio=s.poisson_ratio, broken_joints=s.broken_joints,
-               energy_balance_error=s.energy_balance_error, run_h5_MiB=round(run_h5_mb, 1),
-               phase_seconds=s.phase_seconds, loop_counters=s.loop_counters)
+    runs = []
+    for prog in args.loading.split(","):
+        t0 = time.perf_counter()
+        cfg = lab.load_config(CONFIG, overrides(args) + programme_overrides(prog))
+        with tempfile.TemporaryDirectory() as d:
+            s = lab.run_lab(cfg, out_dir=d)
+            run_h5_mb = os.path.getsize(os.path.join(d, "run.h5")) / 2 ** 20
+        wall = time.perf_counter() - t0
+        dev = wp.get_device(s.device)
+        runs.append(dict(benchtools.provenance(dev, argv), loading=prog, loading_programme=s.loading,
+                         precision=s.precision, element_size=args.element_size,
+                         mesh=os.path.basename(args.mesh) if args.mesh else "gmsh", triangles=s.triangles,
+                         joints=s.joints, time_step=s.time_step, steps=s.steps, status=s.status,
+                         wall_seconds=wall, run_seconds=s.wall_seconds, steps_per_second=s.steps / s.wall_seconds,
+                         peak_stress=s.peak_stress, youngs_modulus=s.youngs_modulus, E_tan50=s.E_tan50,
+                         poisson_ratio=s.poisson_ratio, quasi_static=s.quasi_static, broken_joints=s.broken_joints,
+                         energy_balance_error=s.energy_balance_error, run_h5_MiB=round(run_h5_mb, 1),
+                         phase_seconds=s.phase_seconds, loop_counters=s.loop_counters))
+        r = runs[-1]
+        print(f"{prog}: {r['status'][:40]}, {r['steps']} steps, {wall:.1f} s, peak {(r['peak_stress'] or 0) / 1e6:.2f} "
+              "MPa", flush=True)
+    # the JSON's top level is the first programme's run (what --full-run and earlier readers read); all in "runs"
+    row = dict(runs[0], runs=runs)
+    base = runs[0]
+    for r in runs:
+        r["vs_first"] = dict(steps=r["steps"] / base["steps"], wall=r["wall_seconds"] / base["wall_seconds"],
+                             peak=_rel(r["peak_stress"], base["peak_stress"]),
+                             E=_rel(r["youngs_modulus"], base["youngs_modulus"]),
+                             nu=_rel(r["poisson_ratio"], base["poisson_ratio"]))
     if args.breakdown_steps:
-        row["breakdown"] = step_breakdown(cfg, dev, args.breakdown_steps)
+        row["breakdown"] = step_breakdown(lab.load_config(CONFIG, overrides(args)), dev, args.breakdown_steps)
     name = row["device"]
     if args.max_steps:
         if args.full_run:
@@ -126,21 +160,29 @@ def main(argv=None):
         row.update(full_run_steps=full_steps, full_run_seconds_estimate=full_steps / row["steps_per_second"],
                    estimate_basis=basis)
     os.makedirs(args.out, exist_ok=True)
-    stem = os.path.join(args.out, f"{benchtools.slug(name) if dev.is_cuda else 'cpu'}-{row['date']}"
+    stem = os.path.join(args.out, f"{benchtools.slug(name) if dev.is_cuda else 'cpu'}-{row['date']}-{row['git_commit']}"
                         + ("-partial" if args.max_steps else "") + ("-profiled" if args.profile else ""))
     with open(stem + ".json", "w") as f:
         json.dump(row, f, indent=1)
-    peak = row["peak_stress"]
+    pct = lambda x: "" if x != x else f"{100 * x:+.2f} %"  # noqa: E731
     lines = [f"# Lab-scale UCS, {name}, {row['date']} (commit {row['git_commit']})", "",
-             "| device | precision | h [mm] | triangles | joints | steps | status | wall [s] | steps/s | "
-             "peak [MPa] | E [GPa] | nu | broken | balance error |",
-             "|---|---|---:|---:|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|",
-             f"| {name} | {row['precision']} | {1e3 * args.element_size:g} | {row['triangles']} | {row['joints']} | "
-             f"{row['steps']} | {row['status'][:40]} | {wall:.1f} | {row['steps_per_second']:.4g} | "
-             f"{(peak or 0) / 1e6:.2f} | {(row['youngs_modulus'] or 0) / 1e9:.2f} | {row['poisson_ratio'] or 0:.3f} | "
-             f"{row['broken_joints']['total']} | {row['energy_balance_error']:.2e} |"]
+             "Loading: test.loading (constant: the example's platen speed throughout; two_speed: fast_factor x it "
+             "through the elastic stage, the example's speed from quasi_static_from x the estimated peak strain). "
+             "Changes against the first row.", "",
+             "| device | precision | h [mm] | loading | triangles | joints | steps | x steps | status | wall [s] | "
+             "steps/s | peak [MPa] | change | E [GPa] | change | nu | change | KE/W | broken | balance error |",
+             "|---|---|---:|---|---:|---:|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for r in runs:
+        c = r["vs_first"]
+        lines.append(
+            f"| {name} | {r['precision']} | {1e3 * args.element_size:g} | {r['loading']} | {r['triangles']} | "
+            f"{r['joints']} | {r['steps']} | {c['steps']:.3f} | {r['status'][:40]} | {r['wall_seconds']:.1f} | "
+            f"{r['steps_per_second']:.4g} | {(r['peak_stress'] or 0) / 1e6:.2f} | {pct(c['peak'])} | "
+            f"{(r['youngs_modulus'] or 0) / 1e9:.2f} | {pct(c['E'])} | {r['poisson_ratio'] or 0:.3f} | {pct(c['nu'])} | "
+            f"{(r['quasi_static'] or {}).get('kinetic_ratio', float('nan')):.2e} | {r['broken_joints']['total']} | "
+            f"{r['energy_balance_error']:.2e} |")
     ph = row["phase_seconds"] or {}
-    lines += ["", "Host wall time per phase of the run loop [s]"
+    lines += ["", f"Host wall time per phase of the run loop [s] ({row['loading']})"
               + (" (device waited for after each phase)" if ph.get("profiled") else
                  " (not profiled: device time lands in the phase that next reads from the device)") + ": "
               + ", ".join(f"{k} {v:.2f}" for k, v in ph.items() if k != "profiled")

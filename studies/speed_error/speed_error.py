@@ -10,6 +10,10 @@ default penalties):
     safety         0.5, 0.8, 0.95 (fraction of the Gershgorin critical step)
     precision      float32, float64
     penalty        0.5, 1, 2, 4 x the default joint and contact penalties (10 E each)
+    with --loading (issue 20 item 5):
+    loading rate   0.5, 2 x the example's platen speed
+    programme      test.loading = two_speed (fast_factor 4 and 8; quasi-static from 0.6 x the
+                   estimated peak strain), against the default constant speed
 
 Errors: UCS |E/E_ref - 1| and |peak/peak_ref - 1| (the run's error is the larger);
 BD |f_t/f_t,ref - 1| (Hondros strength). Why the reference is converged: the same
@@ -28,7 +32,7 @@ only there: the GPU host has none).
 
     python3 studies/speed_error/speed_error.py --mesh-only            # here, with gmsh
     python3 studies/speed_error/speed_error.py --quick --device cpu    # a few CPU minutes
-    python3 studies/speed_error/speed_error.py --device cuda --budget-seconds 280
+    python3 studies/speed_error/speed_error.py --device cuda --budget-seconds 280 [--loading]
     python3 studies/speed_error/speed_error.py --plot studies/speed_error/results/X.json
 """
 import argparse
@@ -59,8 +63,12 @@ PRECISIONS = ("float32", "float64")
 PENALTY_FACTORS = (0.5, 1.0, 2.0, 4.0)
 QUICK_SAFETIES = (0.8, 0.95)
 QUICK_PENALTY_FACTORS = (1.0,)  # the CPU minutes go to the references
-DEFAULT = dict(safety=0.8, precision="float32", penalty=1.0)  # h: the example's (quick: the coarsest)
-REFERENCE = dict(safety=0.5, precision="float64", penalty=1.0)  # h: the finest
+#: --loading: the platen speed x the example's (studies/loading_rate), and the speed programmes
+#: (test.loading; "two_speed:f=8" sets test.fast_factor = 8)
+VELOCITY_FACTORS = (0.5, 2.0)
+PROGRAMMES = ("two_speed", "two_speed:f=8")
+DEFAULT = dict(safety=0.8, precision="float32", penalty=1.0, velocity=1.0, loading="constant")  # h: the example's
+REFERENCE = dict(safety=0.5, precision="float64", penalty=1.0, velocity=1.0, loading="constant")  # h: the finest
 #: error tolerances [-] for which the cheapest run is reported
 TOLERANCES = (0.01, 0.02, 0.05)
 #: output off: the study times the solver, not the HDF5 snapshots or pictures
@@ -70,10 +78,18 @@ QUIET = ["output.pictures=false", "output.progress=false", "output.snapshots=0",
 # ------------------------------------------------------------------------- the grid
 
 def run_key(r):
-    return (r["test"], r["h"], r["safety"], r["precision"], r["penalty"])
+    return (r["test"], r["h"], r["safety"], r["precision"], r["penalty"], r.get("velocity", 1.0),
+            r.get("loading", "constant"))
 
 
-def grid(test, quick):
+def programme_overrides(name):
+    """--set strings of a programme "constant" | "two_speed[:f=F][:q=Q]"."""
+    parts = name.split(":")
+    keys = dict(f="test.fast_factor", q="test.quasi_static_from")
+    return [f'test.loading="{parts[0]}"'] + [f"{keys[k]}={v}" for k, v in (p.split("=") for p in parts[1:])]
+
+
+def grid(test, quick, loading=False):
     """The one-factor-at-a-time runs of one test: dicts of test, h [m], safety, precision,
     penalty factor and role (the factor varied, or default / reference / reference-coarser)."""
     t = TESTS[test]
@@ -90,6 +106,9 @@ def grid(test, quick):
     runs += [dict(centre, safety=s, role="safety") for s in safeties]
     runs += [dict(centre, precision=p, role="precision") for p in precisions]
     runs += [dict(centre, penalty=f, role="penalty") for f in penalties]
+    if loading:
+        runs += [dict(centre, velocity=f, role="loading rate") for f in VELOCITY_FACTORS]
+        runs += [dict(centre, loading=p, role="programme") for p in PROGRAMMES]
     fine = sorted(sizes)
     runs.append(dict(test=test, h=fine[0], role="reference", **REFERENCE))
     runs.append(dict(test=test, h=fine[1], role="reference-coarser", **REFERENCE))
@@ -148,6 +167,9 @@ def run_config(r, device, cache):
                  f"material.contact_penalty={r['penalty'] * mat.normal_contact_penalty!r}"]
         if mat.tangential_penalty > 0:
             over.append(f"material.tangential_penalty={r['penalty'] * mat.tangential_penalty!r}")
+    if r.get("velocity", 1.0) != 1.0:  # x the example's speed (or the automatic one)
+        over.append(f"test.platen_velocity={r['velocity'] * lab.config.platen_velocity(base)!r}")
+    over += programme_overrides(r.get("loading", "constant"))
     over.append(f'mesh.file="{cached_mesh(cache, r["test"], base)}"')
     return lab.load_config(path, over)
 
@@ -174,7 +196,8 @@ def execute(r, cfg):
     row = dict(r, h_mm=r["h"] * 1e3, status=s.status, test_ended=s.test_ended, triangles=s.triangles,
                joints=s.joints, steps=s.steps, time_step=s.time_step, wall_seconds=s.wall_seconds, device=s.device,
                youngs_modulus=s.youngs_modulus, poisson_ratio=s.poisson_ratio, peak_stress=s.peak_stress,
-               tensile_strength=s.bts, broken_joints=s.broken_joints["total"])  # BD: 2 P / (pi D)
+               tensile_strength=s.bts, broken_joints=s.broken_joints["total"],  # BD: 2 P / (pi D)
+               quasi_static=s.quasi_static, loading_programme=s.loading)
     row["us_per_step"] = 1e6 * s.wall_seconds / max(s.steps, 1)
     return row
 
@@ -276,7 +299,9 @@ def cheapest_within(rows, tol):
 # ------------------------------------------------------------------------- report
 
 def label(r):
-    return f"h {r['h'] * 1e3:g} mm, s {r['safety']:g}, {r['precision']}, p x{r['penalty']:g}"
+    extra = (f", v x{r.get('velocity', 1.0):g}" if r.get("velocity", 1.0) != 1.0 else "") + (
+        f", {r['loading']}" if r.get("loading", "constant") != "constant" else "")
+    return f"h {r['h'] * 1e3:g} mm, s {r['safety']:g}, {r['precision']}, p x{r['penalty']:g}{extra}"
 
 
 def pct(x, signed=True):
@@ -307,7 +332,7 @@ def markdown(doc):
         lines += [head, "|" + "|".join(["---"] * (head.count("|") - 1)) + "|"]
         for r in sorted(rows, key=lambda r: (r["wall_seconds"])):
             e, c = r.get("error") or {}, r.get("change_vs_default") or {}
-            common = (f"| {r['role']} | {r['h'] * 1e3:g} | {r['safety']:g} | {r['precision']} | x{r['penalty']:g} | "
+            common = (f"| {r['role']}{_variant(r)} | {r['h'] * 1e3:g} | {r['safety']:g} | {r['precision']} | x{r['penalty']:g} | "
                       f"{r['triangles']} | {r['steps']} | {r['wall_seconds']:.1f} | {r['us_per_step']:.0f} | ")
             mark = "yes" if run_key(r) in front else ""
             if test == "bd":
@@ -339,6 +364,12 @@ def markdown(doc):
     return "\n".join(lines)
 
 
+def _variant(r):
+    """ (v x0.5)" / " (two_speed:f=8)" for the loading factors' runs, else ""."""
+    v, p = r.get("velocity", 1.0), r.get("loading", "constant")
+    return (f" (v x{v:g})" if v != 1.0 else "") + (f" ({p})" if p != "constant" else "")
+
+
 def _mpa(x):
     return "-" if x is None or not math.isfinite(x) else f"{x / 1e6:.3f}"
 
@@ -368,7 +399,8 @@ def plot(path):
     tests = doc["tests"]
     fig, axes = plt.subplots(1, len(tests), figsize=(6.2 * len(tests), 4.8), squeeze=False)
     colours = {"default": "k", "element size": "tab:blue", "safety": "tab:orange", "precision": "tab:green",
-               "penalty": "tab:red", "reference-coarser": "tab:purple"}
+               "penalty": "tab:red", "reference-coarser": "tab:purple", "loading rate": "tab:brown",
+               "programme": "tab:cyan"}
     floor = 1e-3  # [%] errors below this are drawn at it (log axis)
     for ax, test in zip(axes[0], tests):
         rows = [r for r in doc["runs"] if r["test"] == test and r.get("error") and r["error"]["max"] is not None
@@ -379,7 +411,10 @@ def plot(path):
                 ax.scatter([r["wall_seconds"] for r in sel], [max(100 * r["error"]["max"], floor) for r in sel],
                            c=colour, label=role, s=36, zorder=3)
         for r in rows:
-            ax.annotate(f"{r['h'] * 1e3:g}/{r['safety']:g}/{r['precision'][-2:]}/x{r['penalty']:g}",
+            ax.annotate(f"{r['h'] * 1e3:g}/{r['safety']:g}/{r['precision'][-2:]}/x{r['penalty']:g}"
+                        + (f"/v{r.get('velocity', 1.0):g}" if r.get("velocity", 1.0) != 1.0 else "")
+                        + ("/" + r["loading"].replace("two_speed", "2s") if r.get("loading", "constant") != "constant"
+                           else ""),
                         (r["wall_seconds"], max(100 * r["error"]["max"], floor)), fontsize=6,
                         xytext=(3, 3), textcoords="offset points")
         front = pareto_front(rows)
@@ -418,6 +453,9 @@ def main(argv=None):
     ap.add_argument("--tests", default="ucs,bd")
     ap.add_argument("--budget-seconds", type=float, default=0.0,
                     help="skip the runs predicted to overrun this (the most expensive first); 0 = no limit")
+    ap.add_argument("--loading", action="store_true",
+                    help="add the loading-rate (0.5, 2 x the platen speed) and programme (test.loading) factors")
+    ap.add_argument("--max-steps", type=int, default=0, help="solver.max_steps of every run (a smoke test)")
     ap.add_argument("--mesh-cache", default=DEFAULT_CACHE)
     ap.add_argument("--mesh-only", action="store_true", help="fill the mesh cache for every h of the grid, then stop")
     ap.add_argument("--out", default=DEFAULT_OUT)
@@ -453,7 +491,7 @@ def main(argv=None):
     device = str(dev)
     name, details = benchtools.device_description(dev)
     t_start = time.perf_counter()
-    runs = [r for t in tests for r in grid(t, args.quick)]
+    runs = [r for t in tests for r in grid(t, args.quick, args.loading)]
     warmup = warm_up(device, args.mesh_cache, sorted({r["precision"] for r in runs}))
     print(f"warm-up {warmup:.1f} s on {name}; {len(runs)} runs", flush=True)
 
@@ -461,6 +499,8 @@ def main(argv=None):
     plans = {}
     for r in runs:  # dt and size of every run from its scene, before any is run
         cfg = run_config(r, device, args.mesh_cache)
+        if args.max_steps:
+            cfg = cfg.replace(**{"solver.max_steps": args.max_steps})
         plans[run_key(r)] = (cfg,) + planned_time_step(cfg)
     rows, skipped = [], []
     sim_time = {}  # per test: simulated time [s] of its default run, to predict steps = sim_time / dt
@@ -468,7 +508,7 @@ def main(argv=None):
 
     def predicted(r):
         _, dt, n_tri = plans[run_key(r)]
-        return cost.predict(sim_time.get(r["test"], 0.0) / dt, n_tri)
+        return cost.predict(sim_time.get(r["test"], 0.0) / dt / r.get("velocity", 1.0), n_tri)
 
     # the defaults first (cheap, calibrate the cost model), then the references (needed for the
     # errors), then the rest from the cheapest up, so that a budget drops the most expensive
