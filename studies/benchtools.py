@@ -276,3 +276,12 @@ def write_results(doc, out_dir, merge, sort_key, markdown):
     with open(os.path.join(out_dir, base + ".md"), "w") as f:
         f.write(md)
     return path, md
+
+
+def loading_overrides(name: str) -> list:
+    """--set strings of a platen speed programme "constant" | "two_speed[:f=F][:q=Q]" (test.loading; f sets
+    test.fast_factor, q test.quasi_static_from): the spelling the lab_ucs, speed_error and loading_programme
+    studies take on their command lines."""
+    parts = name.split(":")
+    keys = dict(f="test.fast_factor", q="test.quasi_static_from")
+    return [f'test.loading="{parts[0]}"'] + [f"{keys[k]}={v}" for k, v in (p.split("=") for p in parts[1:])]

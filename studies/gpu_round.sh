@@ -8,12 +8,13 @@
 #   python3 studies/speed_error/speed_error.py --mesh-only            # .gpu_meshes/speed_error
 #   python3 studies/stability/stability.py --write-meshes             # .gpu_meshes/stability
 #   python3 studies/batch_eval/batch_eval.py --write-meshes           # .gpu_meshes/batch
+#   python3 studies/batch_eval/batch_eval.py --write-meshes --element-size 0.001   # batch20 (issue 20 item 4)
 #   rm -rf .gpu_run && mkdir .gpu_run && git archive HEAD > .gpu_run/src.tar && git rev-parse --short HEAD > .gpu_run/commit
 #   cp -r studies/gpu_round.sh .gpu_meshes/* .gpu_run/                # /.gpu_run/ in .git/info/exclude
 # Then one `run` per wheel part (carry [".gpu/pN"], `bash .gpu/pN/take.sh`), the last one as
 #   bash .gpu/p2/take.sh && bash .gpu_run/gpu_round.sh 560 [PARTS]   (carry [".gpu/p2", ".gpu_run"])
-# PARTS: a comma list of bench, bench6, disc6, frac6, split, splitin, variants, lab, notw, small, tests, batch, det, stab,
-# stab2, contact, se
+# PARTS: a comma list of bench, bench6, disc6, frac6, split, splitin, variants, lab, notw, small, tests, batch, batch20,
+# lprog, det, stab, stab2, contact, se
 # (default: all but bench6, disc6, frac6, split, splitin, variants and stab2: short forms, the float32 disc rows
 # and the contact side studies).
 # Results come back as $OUT/results.tgz (+ log.txt); unpack into the studies' results/ folders.
@@ -48,7 +49,7 @@ if want variants; then el "== compile options of the contact kernels (bench_core
 if want notw; then el "== bench_core without work accounting (what track_work costs)"
   timeout $(cap 40) python3 studies/bench_core/bench_core.py --device cuda --scene intact --sizes 1e6 --repeats 2 --no-track-work --out $R/bench_notw >>$L 2>&1; fi
 if want lab; then el "== lab ucs"
-  timeout $(cap 110) python3 studies/lab_ucs/lab_ucs.py --device cuda --mesh .gpu_meshes/ucs_lab.vtu --out $R/lab >>$L 2>&1; fi
+  timeout $(cap 170) python3 studies/lab_ucs/lab_ucs.py --device cuda --mesh .gpu_meshes/ucs_lab.vtu --loading constant,two_speed --out $R/lab >>$L 2>&1; fi
 # the CLI and pytest run from a folder without warpfdem/ in it: the source tree's copy lacks
 # warpfdem.kernels (installed from kernels/) and would shadow the installed package
 T=/tmp/t; rm -rf $T && mkdir -p $T && cp -r tests examples $T/
@@ -63,6 +64,11 @@ if want tests; then el "== tests on CUDA (block-summed work, determinism, joints
     tests/test_energy.py tests/test_determinism.py tests/test_joints.py tests/test_graphs.py) >>$L 2>&1; echo "pytest rc $?" >>$L; fi
 if want batch; then el "== batch"
   timeout $(cap 60) python3 studies/batch_eval/batch_eval.py --device cuda --ks 1,8 >>$L 2>&1; mkdir -p $R/batch; cp studies/batch_eval/results/*nvidia* $R/batch/ 2>/dev/null; fi
+if want batch20; then el "== batch, K = 1, 4, 16 UCS at h 1 mm, batches only (issue 20 item 4)"
+  timeout $(cap 150) python3 studies/batch_eval/batch_eval.py --device cuda --ks 1,4,16 --element-size 0.001 --no-singles --out $R/batch20 >>$L 2>&1; fi
+if want lprog; then el "== loading programme on the examples (constant vs two_speed)"
+  timeout $(cap 60) python3 studies/loading_programme/loading_programme.py --device cuda --mesh-ucs .gpu_meshes/speed_error/ucs-50x100mm-h2.5mm-seed1.vtu \
+    --mesh-bd .gpu_meshes/speed_error/bd-d50mm-h2mm-seed1.vtu --out $R/lprog >>$L 2>&1; fi
 if want det; then el "== determinism"
   timeout $(cap 45) python3 studies/determinism/determinism.py --device cuda --ucs-h 0.001 --out $R/det >>$L 2>&1; fi
 if want stab; then el "== stability"
@@ -72,6 +78,6 @@ if want stab2; then el "== stability, two cases (energy balance of the block-sum
 if want contact; then el "== bench_contact"
   timeout $(cap 40) python3 studies/bench_contact/bench_contact.py --device cuda --precision float32 --out $R/contact >>$L 2>&1; fi
 if want se; then el "== speed_error"
-  l=$(cap 420); [ $l -gt 40 ] && timeout $l python3 studies/speed_error/speed_error.py --device cuda --budget-seconds $(( l - 35 )) --out $R/se >>$L 2>&1; fi
+  l=$(cap 420); [ $l -gt 40 ] && timeout $l python3 studies/speed_error/speed_error.py --device cuda --budget-seconds $(( l - 35 )) --loading --out $R/se >>$L 2>&1; fi
 el "== done"
 tail -c 7000 $L

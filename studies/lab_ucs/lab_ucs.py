@@ -55,13 +55,6 @@ def overrides(args):
     return over
 
 
-def programme_overrides(name):
-    """--set strings of a programme "constant" | "two_speed[:f=F][:q=Q]"."""
-    parts = name.split(":")
-    keys = dict(f="test.fast_factor", q="test.quasi_static_from")
-    return [f'test.loading="{parts[0]}"'] + [f"{keys[k]}={v}" for k, v in (p.split("=") for p in parts[1:])]
-
-
 def _rel(a, b):
     try:
         return a / b - 1.0
@@ -120,7 +113,7 @@ def main(argv=None):
     runs = []
     for prog in args.loading.split(","):
         t0 = time.perf_counter()
-        cfg = lab.load_config(CONFIG, overrides(args) + programme_overrides(prog))
+        cfg = lab.load_config(CONFIG, overrides(args) + benchtools.loading_overrides(prog))
         with tempfile.TemporaryDirectory() as d:
             s = lab.run_lab(cfg, out_dir=d)
             run_h5_mb = os.path.getsize(os.path.join(d, "run.h5")) / 2 ** 20

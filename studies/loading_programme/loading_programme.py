@@ -27,18 +27,10 @@ import tempfile
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(os.path.dirname(HERE))
+sys.path.insert(0, os.path.dirname(HERE))
+import benchtools  # noqa: E402
+
 EXAMPLES = {"ucs": os.path.join(ROOT, "examples", "ucs.toml"), "bd": os.path.join(ROOT, "examples", "bd.toml")}
-
-
-def programme_overrides(name: str) -> dict:
-    """{"test.key": value} of a programme spec "constant" | "two_speed[:f=F][:q=Q]"."""
-    parts = name.split(":")
-    over = {"test.loading": parts[0]}
-    keys = dict(f="test.fast_factor", q="test.quasi_static_from")
-    for p in parts[1:]:
-        k, v = p.split("=")
-        over[keys[k]] = float(v)
-    return over
 
 
 def run_one(test, programme, args):
@@ -53,7 +45,7 @@ def run_one(test, programme, args):
         over.append(f"mesh.element_size={args.element_size}")
     if args.max_steps:
         over.append(f"solver.max_steps={args.max_steps}")
-    cfg = lab.load_config(EXAMPLES[test], over).replace(**programme_overrides(programme))
+    cfg = lab.load_config(EXAMPLES[test], over + benchtools.loading_overrides(programme))
     with tempfile.TemporaryDirectory() as d:
         r = lab.run_lab(cfg, out_dir=d)
     return dict(test=test, programme=programme, status=r.status, steps=r.steps, wall_seconds=r.wall_seconds,
@@ -110,7 +102,10 @@ def main(argv=None):
     commit = os.environ.get("BENCH_GIT_COMMIT") or subprocess.run(
         ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=HERE).stdout.strip() or "unknown"
     date = datetime.date.today().isoformat()
-    device = rows[0]["device"].replace(":", "")
+    import warp as wp
+
+    dev = wp.get_device(rows[0]["device"])
+    device = benchtools.device_description(dev)[0]
     for r in rows:
         base = done.get((r["test"], "constant"))
         r["vs_constant"] = None if base is None else dict(
@@ -119,7 +114,8 @@ def main(argv=None):
             nu=_rel(r["nu"], base["nu"]), wall=r["wall_seconds"] / base["wall_seconds"])
     result = dict(date=date, commit=commit, device=device, element_size=args.element_size or None,
                   max_steps=args.max_steps or None, runs=rows)
-    stem = os.path.join(args.out, f"{tag if args.device != 'cpu' else 'cpu' + tag[3:]}-{date}-{commit}"
+    name = ("cpu" if dev.is_cpu else benchtools.slug(device)) + tag[len(args.device.replace(":", "")):]
+    stem = os.path.join(args.out, f"{name}-{date}-{commit}"
                         + ("-partial" if args.max_steps else ""))
     with open(stem + ".json", "w") as f:
         json.dump(result, f, indent=1)

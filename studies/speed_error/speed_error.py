@@ -82,13 +82,6 @@ def run_key(r):
             r.get("loading", "constant"))
 
 
-def programme_overrides(name):
-    """--set strings of a programme "constant" | "two_speed[:f=F][:q=Q]"."""
-    parts = name.split(":")
-    keys = dict(f="test.fast_factor", q="test.quasi_static_from")
-    return [f'test.loading="{parts[0]}"'] + [f"{keys[k]}={v}" for k, v in (p.split("=") for p in parts[1:])]
-
-
 def grid(test, quick, loading=False):
     """The one-factor-at-a-time runs of one test: dicts of test, h [m], safety, precision,
     penalty factor and role (the factor varied, or default / reference / reference-coarser)."""
@@ -169,7 +162,7 @@ def run_config(r, device, cache):
             over.append(f"material.tangential_penalty={r['penalty'] * mat.tangential_penalty!r}")
     if r.get("velocity", 1.0) != 1.0:  # x the example's speed (or the automatic one)
         over.append(f"test.platen_velocity={r['velocity'] * lab.config.platen_velocity(base)!r}")
-    over += programme_overrides(r.get("loading", "constant"))
+    over += benchtools.loading_overrides(r.get("loading", "constant"))
     over.append(f'mesh.file="{cached_mesh(cache, r["test"], base)}"')
     return lab.load_config(path, over)
 
