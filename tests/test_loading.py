@@ -14,7 +14,7 @@ MORTAR = dict(density=2200.0, youngs_modulus=26e9, poisson_ratio=0.2, tensile_st
 
 
 def tiny_ucs(**test):
-    """A 20 x 40 mm UCS of about 90 triangles (the quickest specimen that cracks like the example)."""
+    """A 20 x 40 mm UCS, h 4 mm (158 triangles with the platens; a quick specimen that cracks like the example)."""
     return dict(test=dict(kind="ucs", width=0.02, height=0.04, platen_velocity=0.1, **test),
                 mesh=dict(element_size=0.004, seed=1), material=dict(MORTAR),
                 solver=dict(device="cpu", precision="float64"),
@@ -22,11 +22,12 @@ def tiny_ucs(**test):
 
 
 def test_two_speed_takes_fewer_steps_to_the_same_peak_and_modulus(tmp_path):
-    """The programme at its defaults (4x through the elastic stage, quasi-static from 0.6 x the estimated peak
+    """The programme at its defaults (4x through the elastic stage, quasi-static from 0.7 x the estimated peak
     strain) against the constant speed on the same tiny UCS: at most STEPS of the steps, the peak within
     PEAK, E_avg and nu within MODULI; the slow-down began at the planned strain and the platens end at the
-    quasi-static speed."""
-    STEPS, PEAK, MODULI = 0.7, 0.005, 0.01
+    quasi-static speed. Measured (CPU, float64): 0.485x the steps (9119 / 18794), peak +0.018 %, E +0.009 %,
+    nu -0.009 %."""
+    STEPS, PEAK, MODULI = 0.55, 0.005, 0.01
     a = lab.run_lab(tiny_ucs(), out_dir=str(tmp_path / "a"))
     b = lab.run_lab(tiny_ucs(loading="two_speed"), out_dir=str(tmp_path / "b"))
     assert a.complete and b.complete
@@ -84,3 +85,22 @@ def test_bad_programme_keys_exit_2_naming_the_key(tmp_path, key, value, words):
     r = subprocess.run([sys.executable, "-m", "warpfdem.cli", "run", str(tmp_path / "c.toml"), "--out",
                         str(tmp_path / "o")], capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and words in r.stderr and "Traceback" not in r.stderr, r.stderr
+
+
+def test_two_speed_run_killed_in_its_slow_down_resumes_to_the_uninterrupted_result(tmp_path):
+    """A run stopped (step limit) in the middle of the slow-down ramp resumes from its checkpoint to the
+    uninterrupted run's history, bit for bit on the CPU: the checkpoint holds the programme's state and the
+    Control's platen speeds."""
+    data = tiny_ucs(loading="two_speed")
+    data["output"]["checkpoint_every"] = 2
+    ref = lab.run_lab(data, out_dir=str(tmp_path / "ref"))
+    ld = ref.loading
+    stop = int((ld["switch_time"] + 0.5 * ld["slow_down_ramp"]) / ref.time_step)  # half-way down the ramp
+    data["solver"]["max_steps"] = stop
+    cut = lab.run_lab(data, out_dir=str(tmp_path / "run"))
+    assert cut.status.startswith("incomplete") and cut.loading["switch_time"] == ld["switch_time"]
+    data["solver"]["max_steps"] = 5_000_000
+    out = lab.run_lab(data, out_dir=str(tmp_path / "run"), resume=True)
+    assert out.complete and out.resumed_at_steps and out.resumed_at_steps[0] > ld["switch_time"] / ref.time_step
+    assert (tmp_path / "run" / "history.csv").read_text() == (tmp_path / "ref" / "history.csv").read_text()
+    assert out.peak_stress == ref.peak_stress and out.loading == ld

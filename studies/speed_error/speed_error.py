@@ -12,7 +12,7 @@ default penalties):
     penalty        0.5, 1, 2, 4 x the default joint and contact penalties (10 E each)
     with --loading (issue 20 item 5):
     loading rate   0.5, 2 x the example's platen speed
-    programme      test.loading = two_speed (fast_factor 4 and 8; quasi-static from 0.6 x the
+    programme      test.loading = two_speed (fast_factor 4 and 8; quasi-static from 0.7 x the
                    estimated peak strain), against the default constant speed
 
 Errors: UCS |E/E_ref - 1| and |peak/peak_ref - 1| (the run's error is the larger);

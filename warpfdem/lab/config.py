@@ -56,7 +56,7 @@ class TestSpec:
     loading: str = _f("constant", choice(*LOADINGS), "",
                       "platen speed programme: constant | two_speed (fast elastic stage, then platen_velocity)")
     fast_factor: float = _f(4.0, number(1), "", "two_speed: the elastic stage's speed, x platen_velocity")
-    quasi_static_from: float = _f(0.6, number(0, 1, hi_open=True), "",
+    quasi_static_from: float = _f(0.7, number(0, 1, hi_open=True), "",
                                   "two_speed: at platen_velocity from this x the estimated peak strain on "
                                   "(or from the first cracking)")
     platen_friction_deg: float = _f(0.0, number(0, 90, hi_open=True), "deg", "platen-specimen friction")

@@ -115,7 +115,8 @@ class _Track:
         self.rows, self.events = list(d["rows"]), list(d["events"])
         self.interval, self.peak, self.peak_row = int(d["interval"]), float(d["peak"]), int(d["peak_row"])
         self.prev_js = np.asarray(joint_state).copy()
-        self.spec.programme.load_state_dict(d["programme"])
+        if "programme" in d:  # (a checkpoint written before test.loading: constant speed)
+            self.spec.programme.load_state_dict(d["programme"])
 
     # -- one row
     def observe(self, row: dict, host: dict, layout) -> str | None:
