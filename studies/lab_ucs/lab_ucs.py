@@ -139,8 +139,12 @@ def main(argv=None):
                              peak=_rel(r["peak_stress"], base["peak_stress"]),
                              E=_rel(r["youngs_modulus"], base["youngs_modulus"]),
                              nu=_rel(r["poisson_ratio"], base["poisson_ratio"]))
-    if args.breakdown_steps:
-        row["breakdown"] = step_breakdown(lab.load_config(CONFIG, overrides(args)), dev, args.breakdown_steps)
+    if args.breakdown_steps:  # after the runs: a failure here must not lose them
+        try:
+            row["breakdown"] = step_breakdown(lab.load_config(CONFIG, overrides(args)), dev, args.breakdown_steps)
+        except Exception as exc:  # noqa: BLE001 (reported in the results instead)
+            row["breakdown_error"] = f"{type(exc).__name__}: {exc}"
+            print(f"breakdown failed: {row['breakdown_error']}", flush=True)
     name = row["device"]
     if args.max_steps:
         if args.full_run:

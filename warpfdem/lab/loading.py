@@ -17,8 +17,11 @@ post-peak drop runs at the quasi-static speed, so the peak is measured as at con
 The speed can only change at a history row (the Control's prescribed velocities are set in
 the interval callback), so during the slow-down rows come at least every ramp /
 RAMP_ROWS: the speed falls in RAMP_ROWS steps of at most pi/2 (fast_factor - 1) v /
-RAMP_ROWS each, whose stress waves (rho c_p dv, about peak x dv / (2 x 60 v) for the
-automatic speed) stay below a thousandth of the peak at the default factor.
+RAMP_ROWS each (0.24 v at the default factor), whose stress waves rho c_p dv are about
+0.2 % of the peak each in the UCS example (rho c_p v = 0.8 MPa), damped by the material's
+viscosity; the measured peak and E (studies/loading_programme) show no trace. A run with a
+fixed history interval (LabRun(interval=...), a batch checked against its single runs)
+keeps it: the speed then changes only at those rows.
 """
 from __future__ import annotations
 
