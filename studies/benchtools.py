@@ -164,7 +164,7 @@ def step_breakdown(solver, state, device, unit, target, repeats):
     contact_before, prologue = None, None
     if solver.contact is not None:  # contact kernels alone advance the slip histories
         saved += [solver.contact.slip, solver.contact.joint_slip]
-        contact_before, prologue = contact_hooks(solver.contact, state)
+        contact_before, prologue = contact_hooks(solver.contact, state, solver.dt)
 
     def before(key):
         if "split_step" in key:
@@ -276,3 +276,12 @@ def write_results(doc, out_dir, merge, sort_key, markdown):
     with open(os.path.join(out_dir, base + ".md"), "w") as f:
         f.write(md)
     return path, md
+
+
+def loading_overrides(name: str) -> list:
+    """--set strings of a platen speed programme "constant" | "two_speed[:f=F][:q=Q]" (test.loading; f sets
+    test.fast_factor, q test.quasi_static_from): the spelling the lab_ucs, speed_error and loading_programme
+    studies take on their command lines."""
+    parts = name.split(":")
+    keys = dict(f="test.fast_factor", q="test.quasi_static_from")
+    return [f'test.loading="{parts[0]}"'] + [f"{keys[k]}={v}" for k, v in (p.split("=") for p in parts[1:])]
