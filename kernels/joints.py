@@ -66,6 +66,34 @@ def make_joints(scalar):
     ChunkS = wp.types.vector(JOINT_CHUNK, S)  # per-joint values of one chunk, in local memory
     ChunkI = wp.types.vector(JOINT_CHUNK, wp.int32)
     ab = EM_A + EM_B
+
+    @wp.struct
+    class JointStep:
+        """What the joint law reads and writes each step: the Model's joints (reference edge
+        joint_edge [m], edge ends (i0, i2), property row and table) and the State's nodal
+        displacements u [m], damage, joint_state, mode_ratio, joint_force [N/m] and the
+        breakage flag broke."""
+        joint_edge: wp.array(dtype=V)
+        u: wp.array(dtype=V)
+        joint_ends: wp.array(dtype=wp.vec2i)
+        joint_prop: wp.array(dtype=wp.int32)
+        props: wp.array(dtype=JC)
+        damage: wp.array(dtype=V3)
+        joint_state: wp.array(dtype=wp.int32)
+        mode_ratio: wp.array(dtype=S)
+        joint_force: wp.array(dtype=V)
+        broke: wp.array(dtype=wp.int32)
+
+    @wp.struct
+    class JointViews:
+        """One-component views (the same memory) of joint_edge, u, joint_ends, the property
+        table and damage, and the joint count: what joint_forces_chunked's SIMD loop reads."""
+        joint_edge_s: wp.array(dtype=S)
+        u_s: wp.array(dtype=S)
+        joint_ends_s: wp.array(dtype=wp.int32)
+        props_s: wp.array(dtype=S)
+        damage_s: wp.array(dtype=S)
+        n_joints: int
     exp_coef = (EM_A + EM_C * EM_B) / (ab * (1.0 - ab))
     pre = (ab - 1.0) / ab
 
@@ -300,20 +328,18 @@ def make_joints(scalar):
         return joint_frame(e_ref, u0, u1, u2, u3)
 
     @wp.func
-    def update_joint(
-        j: int,
-        joint_edge: wp.array(dtype=V),
-        u: wp.array(dtype=V),
-        joint_ends: wp.array(dtype=wp.vec2i),
-        joint_prop: wp.array(dtype=wp.int32),
-        props: wp.array(dtype=JC),
-        damage: wp.array(dtype=V3),
-        joint_state: wp.array(dtype=wp.int32),
-        mode_ratio: wp.array(dtype=S),
-        joint_force: wp.array(dtype=V),
-        broke: wp.array(dtype=wp.int32),
-    ):
+    def update_joint(j: int, a: JointStep):
         """Cohesive forces, damage and breakage of intact joint j (see joint_forces)."""
+        joint_edge = a.joint_edge
+        u = a.u
+        joint_ends = a.joint_ends
+        joint_prop = a.joint_prop
+        props = a.props
+        damage = a.damage
+        joint_state = a.joint_state
+        mode_ratio = a.mode_ratio
+        joint_force = a.joint_force
+        broke = a.broke
         e_ref, u0, u1, u2, u3 = joint_nodes(joint_edge, u, joint_ends[j], j)
         ex, ey, q, inv_q, on1, sn1, onm, snm, on2, sn2 = joint_measures(
             e_ref[0], e_ref[1], u0[0], u0[1], u1[0], u1[1], u2[0], u2[1], u3[0], u3[1])
@@ -357,18 +383,7 @@ def make_joints(scalar):
         joint_force[2 * j + 1] = V(f2x, f2y)
 
     @wp.kernel(enable_backward=False, module="unique")
-    def joint_forces(
-        joint_edge: wp.array(dtype=V),
-        u: wp.array(dtype=V),
-        joint_ends: wp.array(dtype=wp.vec2i),
-        joint_prop: wp.array(dtype=wp.int32),
-        props: wp.array(dtype=JC),
-        damage: wp.array(dtype=V3),
-        joint_state: wp.array(dtype=wp.int32),
-        mode_ratio: wp.array(dtype=S),
-        joint_force: wp.array(dtype=V),
-        broke: wp.array(dtype=wp.int32),
-    ):
+    def joint_forces(a: JointStep):
         """Cohesive forces of every intact joint; breakage (one thread per joint: the CUDA form).
 
         joint_ends[j] = (i0, i2): the first node of each side's edge (model.joint_ends: 8 bytes
@@ -379,30 +394,12 @@ def make_joints(scalar):
         bytes written per joint.
         """
         j = wp.tid()
-        if joint_state[j] != JOINT_INTACT:
+        if a.joint_state[j] != JOINT_INTACT:
             return
-        update_joint(j, joint_edge, u, joint_ends, joint_prop, props, damage, joint_state, mode_ratio,
-                     joint_force, broke)
+        update_joint(j, a)
 
     @wp.kernel(enable_backward=False, module="unique")
-    def joint_forces_chunked(
-        joint_edge: wp.array(dtype=V),
-        u: wp.array(dtype=V),
-        joint_ends: wp.array(dtype=wp.vec2i),
-        joint_prop: wp.array(dtype=wp.int32),
-        props: wp.array(dtype=JC),
-        damage: wp.array(dtype=V3),
-        joint_state: wp.array(dtype=wp.int32),
-        mode_ratio: wp.array(dtype=S),
-        joint_force: wp.array(dtype=V),
-        broke: wp.array(dtype=wp.int32),
-        joint_edge_s: wp.array(dtype=S),
-        u_s: wp.array(dtype=S),
-        joint_ends_s: wp.array(dtype=wp.int32),
-        props_s: wp.array(dtype=S),
-        damage_s: wp.array(dtype=S),
-        n_joints: int,
-    ):
+    def joint_forces_chunked(a: JointStep, views: JointViews):
         """joint_forces for the CPU: one thread per JOINT_CHUNK joints, the common case in SIMD.
 
         The same results as joint_forces, bit for bit (tests/test_joints.py). Warp's CPU
@@ -416,6 +413,15 @@ def make_joints(scalar):
         stores those forces and sends every other intact joint through update_joint.
         """
         base = wp.tid() * JOINT_CHUNK
+        joint_prop = a.joint_prop
+        joint_state = a.joint_state
+        joint_force = a.joint_force
+        joint_edge_s = views.joint_edge_s
+        u_s = views.u_s
+        joint_ends_s = views.joint_ends_s
+        props_s = views.props_s
+        damage_s = views.damage_s
+        n_joints = views.n_joints
         n_intact = int(0)  # a chunk of broken joints (a fragmented region) is skipped
         for k in range(JOINT_CHUNK):
             n_intact += wp.where(joint_state[wp.min(base + k, n_joints - 1)] == JOINT_INTACT, 1, 0)
@@ -462,8 +468,7 @@ def make_joints(scalar):
                         joint_force[2 * j] = V(fx1[k], fy1[k])
                         joint_force[2 * j + 1] = V(fx2[k], fy2[k])
                     else:
-                        update_joint(j, joint_edge, u, joint_ends, joint_prop, props, damage, joint_state,
-                                     mode_ratio, joint_force, broke)
+                        update_joint(j, a)
 
     @wp.kernel(enable_backward=False, module="unique")
     def joint_energy(
@@ -493,7 +498,49 @@ def make_joints(scalar):
         e2 = stored_energy(wp.dot(d2, n), wp.dot(d2, t), h, D[2], c)
         energy[j] = wp.float64(h) * (e1 + wp.float64(4.0) * em + e2) / wp.float64(6.0)
 
+    # --- launch wrappers (the Solver's joint step) -----------------------------------------
+    def joint_step(model, state):
+        """The JointStep of a Model and one of its States (make it once per State: a captured
+        launch keeps the arrays it held)."""
+        a = JointStep()
+        a.joint_edge = model.joint_edge
+        a.u = state.u
+        a.joint_ends = model.joint_ends
+        a.joint_prop = model.joint_prop
+        a.props = model.joint_props
+        a.damage = state.damage
+        a.joint_state = state.joint_state
+        a.mode_ratio = state.mode_ratio
+        a.joint_force = state.joint_force
+        a.broke = state.joint_broke
+        return a
+
+    def joint_views(views: dict, n_joints: int):
+        """The JointViews of the one-component views `views` (by name: joint_edge, u,
+        joint_ends, joint_props, damage)."""
+        w = JointViews()
+        w.joint_edge_s = views["joint_edge"]
+        w.u_s = views["u"]
+        w.joint_ends_s = views["joint_ends"]
+        w.props_s = views["joint_props"]
+        w.damage_s = views["damage"]
+        w.n_joints = n_joints
+        return w
+
+    def launch_joint_forces(a, n_joints: int, device, views=None):
+        """joint_forces over n_joints joints (one thread each), or with views (a JointViews; the
+        CPU) joint_forces_chunked: the same results."""
+        if views is not None:
+            wp.launch(joint_forces_chunked, -(-n_joints // JOINT_CHUNK), device=device, inputs=[a, views])
+        else:
+            wp.launch(joint_forces, n_joints, device=device, inputs=[a])
+
     return types.SimpleNamespace(
+        JointStep=JointStep,
+        JointViews=JointViews,
+        joint_step=joint_step,
+        joint_views=joint_views,
+        launch_joint_forces=launch_joint_forces,
         softening=softening,
         length_constants=length_constants,
         point_traction=point_traction,

@@ -78,6 +78,70 @@ def make_step(scalar):
     ChunkS = wp.types.vector(SPLIT_CHUNK, S)  # per-triangle values of one chunk, in local memory
     ChunkI = wp.types.vector(SPLIT_CHUNK, wp.int32)
 
+    # The argument sets the step kernels share (built by the launch wrappers at the end of
+    # make_step). A captured launch keeps the arrays a struct held at capture: make them once
+    # per model / state and do not reassign their members (the Solver re-captures when the
+    # contact's generation moves; these never change).
+    @wp.struct
+    class NodeBC:
+        """Prescribed nodal velocities: the components (BC_X | BC_Y bits per node; the Model's
+        node_bc), the velocity [m/s] (the Control's node_bc_vel), scaled by the amplitude of
+        programme prog[n] of the table programs (start, ramp [s])."""
+        kind: wp.array(dtype=wp.int32)
+        vel: wp.array(dtype=V)
+        prog: wp.array(dtype=wp.int32)
+        programs: wp.array(dtype=wp.vec2d)
+
+    @wp.struct
+    class Clock:
+        """The State's clock: time t_n [s] and step n (one element each; advance_clock moves them)."""
+        time: wp.array(dtype=wp.float64)
+        step: wp.array(dtype=wp.int32)
+
+    @wp.struct
+    class StepParams:
+        """The step's uniform values: dt [s], gravity [m/s^2], nodal damping alpha [1/s],
+        whether to accumulate work and whether contact forces (f_contact) are read."""
+        dt: S
+        gravity: V
+        alpha: S
+        track_work: int
+        has_contact: int
+
+    @wp.struct
+    class StepState:
+        """The State's arrays a step reads, advances and clears."""
+        u: wp.array(dtype=V)
+        v: wp.array(dtype=V)
+        f_ext: wp.array(dtype=V)
+        f_contact: wp.array(dtype=V)
+        joint_force: wp.array(dtype=V)
+        work: wp.array(dtype=wp.vec4d)
+        reaction: wp.array(dtype=V)
+        status: wp.array(dtype=wp.int32)
+
+    @wp.struct
+    class SplitMesh:
+        """The Model's split triangles: reference coordinates [m] of their own nodes (3t..3t+2),
+        the joint slot of each edge (tri_edge_joint), material and flags (tri_info), the
+        material table, and their count."""
+        X: wp.array(dtype=V)
+        tri_edge_joint: wp.array(dtype=wp.int32)
+        tri_info: wp.array(dtype=wp.int32)
+        mat: wp.array(dtype=MR)
+        n_split: int
+
+    @wp.struct
+    class SplitViews:
+        """One-component views (the same memory) of X, u, v, f_contact, joint_force and the
+        material table: what split_step_chunked's SIMD loop reads."""
+        X_s: wp.array(dtype=S)
+        u_s: wp.array(dtype=S)
+        v_s: wp.array(dtype=S)
+        f_contact_s: wp.array(dtype=S)
+        joint_force_s: wp.array(dtype=S)
+        mat_s: wp.array(dtype=S)
+
     @wp.func
     def amplitude(prog: wp.array(dtype=wp.vec2d), p: int, t: wp.float64):
         """Smooth ramp-and-hold load programme: 0 before start, 1 after start + ramp."""
@@ -147,14 +211,11 @@ def make_step(scalar):
         return V(unx, uny), V(vnx, vny), V(rx, ry), damp
 
     @wp.func
-    def prescribed_velocity(
-        node: int, node_bc: wp.array(dtype=wp.int32), node_bc_vel: wp.array(dtype=V),
-        node_bc_prog: wp.array(dtype=wp.int32), prog: wp.array(dtype=wp.vec2d), t_half: wp.float64,
-    ):
-        bc = node_bc[node]
+    def prescribed_velocity(node: int, nbc: NodeBC, t_half: wp.float64):
+        bc = nbc.kind[node]
         vbc = V(S(0.0), S(0.0))
         if bc != 0:
-            vbc = node_bc_vel[node] * S(amplitude(prog, node_bc_prog[node], t_half))
+            vbc = nbc.vel[node] * S(amplitude(nbc.programs, nbc.prog[node], t_half))
         return bc, vbc
 
     @wp.func
@@ -267,13 +328,13 @@ def make_step(scalar):
         load_value: wp.array(dtype=V),
         load_prog: wp.array(dtype=wp.int32),
         prog: wp.array(dtype=wp.vec2d),
-        clock_time: wp.array(dtype=wp.float64),
+        clock: Clock,
         f_ext: wp.array(dtype=V),
     ):
         """Nodal forces, edge tractions and follower pressures at time t_n into f_ext."""
         i = wp.tid()
         nd = load_nodes[i]
-        amp = S(amplitude(prog, load_prog[i], clock_time[0]))
+        amp = S(amplitude(prog, load_prog[i], clock.time[0]))
         val = load_value[i] * amp
         kind = load_kind[i]
         if kind == LOAD_NODAL:
@@ -355,31 +416,7 @@ def make_step(scalar):
                 r0x, r0y, r1x, r1y, r2x, r2y, kind, we, wj, wd, wc)
 
     @wp.func
-    def split_triangle(
-        t: int, own: bool,
-        X: wp.array(dtype=V),
-        u: wp.array(dtype=V),
-        v: wp.array(dtype=V),
-        f_ext: wp.array(dtype=V),
-        f_contact: wp.array(dtype=V),
-        has_contact: int,
-        joint_force: wp.array(dtype=V),
-        tri_edge_joint: wp.array(dtype=wp.int32),
-        tri_info: wp.array(dtype=wp.int32),
-        mat: wp.array(dtype=MR),
-        node_bc: wp.array(dtype=wp.int32),
-        node_bc_vel: wp.array(dtype=V),
-        node_bc_prog: wp.array(dtype=wp.int32),
-        prog: wp.array(dtype=wp.vec2d),
-        clock_time: wp.array(dtype=wp.float64),
-        clock_step: wp.array(dtype=wp.int32),
-        dt: S,
-        gravity: V,
-        alpha: S,
-        track_work: int,
-        reaction: wp.array(dtype=V),
-        status: wp.array(dtype=wp.int32),
-    ):
+    def split_triangle(t: int, own: bool, mesh: SplitMesh, st: StepState, nbc: NodeBC, clock: Clock, p: StepParams):
         """Step split triangle t (own: store its results; False for split_step's padding lanes).
 
         Reads its nodes, material, joint forces, loads, contact forces and prescribed
@@ -387,6 +424,22 @@ def make_step(scalar):
         the forces it read and flags a blow-up. Returns the work increment (a V4; 0 unless
         own and track_work).
         """
+        X = mesh.X
+        tri_edge_joint = mesh.tri_edge_joint
+        tri_info = mesh.tri_info
+        mat = mesh.mat
+        u = st.u
+        v = st.v
+        f_ext = st.f_ext
+        f_contact = st.f_contact
+        joint_force = st.joint_force
+        reaction = st.reaction
+        status = st.status
+        dt = p.dt
+        gravity = p.gravity
+        alpha = p.alpha
+        track_work = p.track_work
+        has_contact = p.has_contact
         n0 = 3 * t
         n1 = n0 + 1
         n2 = n0 + 2
@@ -432,10 +485,10 @@ def make_step(scalar):
         vb1 = V(S(0.0), S(0.0))
         vb2 = V(S(0.0), S(0.0))
         if flags & TRI_HAS_BC:
-            t_half = clock_time[0] + wp.float64(0.5) * wp.float64(dt)
-            bc0, vb0 = prescribed_velocity(n0, node_bc, node_bc_vel, node_bc_prog, prog, t_half)
-            bc1, vb1 = prescribed_velocity(n1, node_bc, node_bc_vel, node_bc_prog, prog, t_half)
-            bc2, vb2 = prescribed_velocity(n2, node_bc, node_bc_vel, node_bc_prog, prog, t_half)
+            t_half = clock.time[0] + wp.float64(0.5) * wp.float64(dt)
+            bc0, vb0 = prescribed_velocity(n0, nbc, t_half)
+            bc1, vb1 = prescribed_velocity(n1, nbc, t_half)
+            bc2, vb2 = prescribed_velocity(n2, nbc, t_half)
         (fe0x, fe0y, fe1x, fe1y, fe2x, fe2y, fv0x, fv0y, fv1x, fv1y, fv2x, fv2y, det, l2) = \
             cst.element_forces_components(X1[0] - X0[0], X1[1] - X0[1], X2[0] - X0[0], X2[1] - X0[1],
                                           u1[0] - u0[0], u1[1] - u0[1], u2[0] - u0[0], u2[1] - u0[1],
@@ -476,36 +529,11 @@ def make_step(scalar):
                 f_contact[n1] = V(S(0.0), S(0.0))
                 f_contact[n2] = V(S(0.0), S(0.0))
             if kind != STATUS_OK:
-                flag_blowup(status, kind, clock_step[0], t)
+                flag_blowup(status, kind, clock.step[0], t)
         return V4(we, wj, wd, wc)
 
     @wp.kernel(enable_backward=False, module="unique", launch_bounds=SPLIT_BOUNDS)
-    def split_step(
-        X: wp.array(dtype=V),
-        u: wp.array(dtype=V),
-        v: wp.array(dtype=V),
-        f_ext: wp.array(dtype=V),
-        f_contact: wp.array(dtype=V),
-        has_contact: int,
-        joint_force: wp.array(dtype=V),
-        tri_edge_joint: wp.array(dtype=wp.int32),
-        tri_info: wp.array(dtype=wp.int32),
-        mat: wp.array(dtype=MR),
-        node_bc: wp.array(dtype=wp.int32),
-        node_bc_vel: wp.array(dtype=V),
-        node_bc_prog: wp.array(dtype=wp.int32),
-        prog: wp.array(dtype=wp.vec2d),
-        clock_time: wp.array(dtype=wp.float64),
-        clock_step: wp.array(dtype=wp.int32),
-        dt: S,
-        gravity: V,
-        alpha: S,
-        track_work: int,
-        work: wp.array(dtype=wp.vec4d),
-        reaction: wp.array(dtype=V),
-        status: wp.array(dtype=wp.int32),
-        n_split: int,
-    ):
+    def split_step(mesh: SplitMesh, st: StepState, nbc: NodeBC, clock: Clock, p: StepParams):
         """One step of a split triangle: CST + its joints' forces + integration of its nodes.
 
         One thread per triangle (the CUDA form; the CPU runs split_step_chunked). Launched
@@ -522,49 +550,19 @@ def make_step(scalar):
         a GPU; measured: studies/bench_core/README.md (split_step registers).
         """
         lane = wp.tid()
+        n_split = mesh.n_split
         t = wp.min(lane, n_split - 1)
-        w = split_triangle(t, lane < n_split, X, u, v, f_ext, f_contact, has_contact, joint_force, tri_edge_joint,
-                           tri_info, mat, node_bc, node_bc_vel, node_bc_prog, prog, clock_time, clock_step, dt,
-                           gravity, alpha, track_work, reaction, status)
-        if track_work != 0:  # uniform over the launch, so every lane of a block reaches the sum
+        w = split_triangle(t, lane < n_split, mesh, st, nbc, clock, p)
+        if p.track_work != 0:  # uniform over the launch, so every lane of a block reaches the sum
             block_sum = wp.tile_sum(wp.tile(w, preserve_type=True))[0]
             if lane % wp.block_dim() == 0:
                 slot = lane // SPLIT_BLOCK
+                work = st.work
                 work[slot] = work[slot] + wp.vec4d(block_sum)
 
     @wp.kernel(enable_backward=False, module="unique")
-    def split_step_chunked(
-        X: wp.array(dtype=V),
-        u: wp.array(dtype=V),
-        v: wp.array(dtype=V),
-        f_ext: wp.array(dtype=V),
-        f_contact: wp.array(dtype=V),
-        has_contact: int,
-        joint_force: wp.array(dtype=V),
-        tri_edge_joint: wp.array(dtype=wp.int32),
-        tri_info: wp.array(dtype=wp.int32),
-        mat: wp.array(dtype=MR),
-        node_bc: wp.array(dtype=wp.int32),
-        node_bc_vel: wp.array(dtype=V),
-        node_bc_prog: wp.array(dtype=wp.int32),
-        prog: wp.array(dtype=wp.vec2d),
-        clock_time: wp.array(dtype=wp.float64),
-        clock_step: wp.array(dtype=wp.int32),
-        dt: S,
-        gravity: V,
-        alpha: S,
-        track_work: int,
-        work: wp.array(dtype=wp.vec4d),
-        reaction: wp.array(dtype=V),
-        status: wp.array(dtype=wp.int32),
-        n_split: int,
-        X_s: wp.array(dtype=S),
-        u_s: wp.array(dtype=S),
-        v_s: wp.array(dtype=S),
-        f_contact_s: wp.array(dtype=S),
-        joint_force_s: wp.array(dtype=S),
-        mat_s: wp.array(dtype=S),
-    ):
+    def split_step_chunked(mesh: SplitMesh, st: StepState, nbc: NodeBC, clock: Clock, p: StepParams,
+                           views: SplitViews):
         """split_step for the CPU: one thread per SPLIT_CHUNK triangles, the common case in SIMD.
 
         The same results as split_step, bit for bit (tests/test_step_chunked.py). As in
@@ -576,6 +574,23 @@ def make_step(scalar):
         SPLIT_BLOCK in triangle order, as split_step adds them on the CPU.
         """
         base = wp.tid() * SPLIT_CHUNK
+        tri_edge_joint = mesh.tri_edge_joint
+        tri_info = mesh.tri_info
+        n_split = mesh.n_split
+        u = st.u
+        v = st.v
+        f_contact = st.f_contact
+        work = st.work
+        status = st.status
+        X_s = views.X_s
+        u_s = views.u_s
+        v_s = views.v_s
+        f_contact_s = views.f_contact_s
+        joint_force_s = views.joint_force_s
+        mat_s = views.mat_s
+        gravity = p.gravity
+        dt = p.dt
+        alpha = p.alpha
         c_un0x = ChunkS()
         c_un0y = ChunkS()
         c_un1x = ChunkS()
@@ -596,8 +611,8 @@ def make_step(scalar):
         gx = gravity[0]
         gy = gravity[1]
         ext = gx != S(0.0) or gy != S(0.0)
-        contact_on = has_contact != 0
-        tracking = track_work != 0
+        contact_on = p.has_contact != 0
+        tracking = p.track_work != 0
         zero = S(0.0)
         for k in range(SPLIT_CHUNK):
             t = wp.min(base + k, n_split - 1)  # the last chunk's tail repeats the last triangle
@@ -673,12 +688,10 @@ def make_step(scalar):
                         f_contact[n0 + 1] = V(zero, zero)
                         f_contact[n0 + 2] = V(zero, zero)
                     if c_kind[k] != STATUS_OK:
-                        flag_blowup(status, c_kind[k], clock_step[0], t)
+                        flag_blowup(status, c_kind[k], clock.step[0], t)
                     w = V4(c_we[k], c_wj[k], c_wd[k], c_wc[k])
                 else:  # a prescribed node or a load: the scalar path
-                    w = split_triangle(t, True, X, u, v, f_ext, f_contact, has_contact, joint_force,
-                                       tri_edge_joint, tri_info, mat, node_bc, node_bc_vel, node_bc_prog, prog,
-                                       clock_time, clock_step, dt, gravity, alpha, track_work, reaction, status)
+                    w = split_triangle(t, True, mesh, st, nbc, clock, p)
                 if tracking:
                     slot = t // SPLIT_BLOCK
                     work[slot] = work[slot] + wp.vec4d(w)
@@ -721,27 +734,25 @@ def make_step(scalar):
         corner_viscous: wp.array(dtype=V),
         mass: wp.array(dtype=S),
         h_node: wp.array(dtype=S),
-        u: wp.array(dtype=V),
-        v: wp.array(dtype=V),
-        f_ext: wp.array(dtype=V),
-        f_contact: wp.array(dtype=V),
-        has_contact: int,
-        node_bc: wp.array(dtype=wp.int32),
-        node_bc_vel: wp.array(dtype=V),
-        node_bc_prog: wp.array(dtype=wp.int32),
-        prog: wp.array(dtype=wp.vec2d),
-        clock_time: wp.array(dtype=wp.float64),
-        clock_step: wp.array(dtype=wp.int32),
-        dt: S,
-        gravity: V,
-        alpha: S,
-        track_work: int,
-        work: wp.array(dtype=wp.vec4d),
         work_offset: int,
-        reaction: wp.array(dtype=V),
-        status: wp.array(dtype=wp.int32),
+        st: StepState,
+        nbc: NodeBC,
+        clock: Clock,
+        p: StepParams,
     ):
-        """Gather the corner forces of a shared node and integrate it."""
+        """Gather the corner forces of a shared node and integrate it (its work into slot work_offset + i)."""
+        u = st.u
+        v = st.v
+        f_ext = st.f_ext
+        f_contact = st.f_contact
+        work = st.work
+        reaction = st.reaction
+        status = st.status
+        dt = p.dt
+        gravity = p.gravity
+        alpha = p.alpha
+        track_work = p.track_work
+        has_contact = p.has_contact
         i = wp.tid()
         n = nodes[i]
         fe = V(S(0.0), S(0.0))
@@ -755,9 +766,8 @@ def make_step(scalar):
         fc = V(S(0.0), S(0.0))
         if has_contact != 0:
             fc = f_contact[n]
-        bc, vbc = prescribed_velocity(n, node_bc, node_bc_vel, node_bc_prog, prog,
-                                      clock_time[0] + wp.float64(0.5) * wp.float64(dt))
-        step = clock_step[0]
+        bc, vbc = prescribed_velocity(n, nbc, clock.time[0] + wp.float64(0.5) * wp.float64(dt))
+        step = clock.step[0]
         h = h_node[i]
         v0 = v[n]
         un, vn, r, d = integrate_node(u[n], v0, m, fe + fv + fx + fc + g, bc, vbc, dt, alpha)
@@ -778,9 +788,11 @@ def make_step(scalar):
             flag_blowup(status, kind, step, -1 - n)
 
     @wp.kernel(enable_backward=False, module="unique")
-    def advance_clock(clock_time: wp.array(dtype=wp.float64), clock_step: wp.array(dtype=wp.int32), dt: S):
-        clock_time[0] = clock_time[0] + wp.float64(dt)
-        clock_step[0] = clock_step[0] + 1
+    def advance_clock(clock: Clock, dt: S):
+        time = clock.time
+        step = clock.step
+        time[0] = time[0] + wp.float64(dt)
+        step[0] = step[0] + 1
 
     # the same source with float atomics made order-fixed on CUDA (Warp's deterministic
     # mode: records sorted and reduced after the kernel); a few loads per node, so cheap
@@ -788,7 +800,119 @@ def make_step(scalar):
         apply_loads.func, name="apply_loads_deterministic", enable_backward=False, module="unique",
         module_options={"deterministic": wp.DeterministicMode.RUN_TO_RUN})
 
+    # --- argument structs and launch wrappers (the Solver's step) ---------------------------
+    def node_bc(model, control):
+        """The NodeBC of a Model with the prescribed velocities of its Control."""
+        a = NodeBC()
+        a.kind = model.node_bc
+        a.vel = control.node_bc_vel
+        a.prog = model.node_bc_prog
+        a.programs = model.programs
+        return a
+
+    def clock(state):
+        """The Clock of a State."""
+        a = Clock()
+        a.time = state.clock_time
+        a.step = state.clock_step
+        return a
+
+    def step_state(state):
+        """The StepState of a State."""
+        a = StepState()
+        a.u = state.u
+        a.v = state.v
+        a.f_ext = state.f_ext
+        a.f_contact = state.f_contact
+        a.joint_force = state.joint_force
+        a.work = state.work
+        a.reaction = state.reaction
+        a.status = state.status
+        return a
+
+    def step_params(dt: float, gravity, alpha: float, track_work: bool, has_contact: bool):
+        """The StepParams: dt [s], gravity (gx, gy) [m/s^2], nodal damping [1/s], flags."""
+        a = StepParams()
+        a.dt = S(dt)
+        a.gravity = V(S(gravity[0]), S(gravity[1]))
+        a.alpha = S(alpha)
+        a.track_work = int(bool(track_work))
+        a.has_contact = int(bool(has_contact))
+        return a
+
+    def split_mesh(model):
+        """The SplitMesh of a Model."""
+        a = SplitMesh()
+        a.X = model.X
+        a.tri_edge_joint = model.tri_edge_joint
+        a.tri_info = model.tri_info
+        a.mat = model.mat
+        a.n_split = model.n_split
+        return a
+
+    def split_views(views: dict):
+        """The SplitViews of the one-component views `views` (by name: X, u, v, f_contact,
+        joint_force, mat)."""
+        a = SplitViews()
+        a.X_s = views["X"]
+        a.u_s = views["u"]
+        a.v_s = views["v"]
+        a.f_contact_s = views["f_contact"]
+        a.joint_force_s = views["joint_force"]
+        a.mat_s = views["mat"]
+        return a
+
+    def launch_loads(model, state, clk, device, deterministic=False):
+        """apply_loads (its order-fixed form if deterministic) over the model's loads, at clk's time."""
+        kernel = apply_loads_deterministic if deterministic else apply_loads
+        wp.launch(kernel, model.n_loads, device=device, inputs=[
+            model.X, state.u, model.load_nodes, model.load_kind, model.load_value, model.load_prog, model.programs,
+            clk, state.f_ext])
+
+    def launch_corner_forces(model, state, corner_elastic, corner_viscous, device):
+        """corner_forces of the continuous triangles into the two corner buffers."""
+        wp.launch(corner_forces, model.n_continuous, device=device, inputs=[
+            model.X, state.u, state.v, model.cont_tri, model.cont_mat, model.mat, corner_elastic, corner_viscous])
+
+    def launch_split_step(mesh, st, nbc, clk, p, device, views=None):
+        """split_step over mesh's split triangles (whole blocks of SPLIT_BLOCK on CUDA), or with
+        views (a SplitViews; the CPU) split_step_chunked: the same results."""
+        n = mesh.n_split
+        if views is not None:
+            wp.launch(split_step_chunked, -(-n // SPLIT_CHUNK), device=device, inputs=[mesh, st, nbc, clk, p, views])
+        else:
+            block = SPLIT_BLOCK if device.is_cuda else 1  # a CPU block is one lane
+            wp.launch(split_step, -(-n // block) * block, block_dim=block, device=device,
+                      inputs=[mesh, st, nbc, clk, p])
+
+    def launch_shared_node_step(model, corner_elastic, corner_viscous, st, nbc, clk, p, device):
+        """shared_node_step over the model's shared nodes (work slots after the split ones)."""
+        wp.launch(shared_node_step, model.n_shared_nodes, device=device, inputs=[
+            model.shared_nodes, model.corner_start, model.corners, corner_elastic, corner_viscous,
+            model.shared_mass, model.shared_h, model.n_split_work_slots, st, nbc, clk, p])
+
+    def launch_clock(clk, dt: float, device):
+        """advance_clock by dt [s]."""
+        wp.launch(advance_clock, 1, device=device, inputs=[clk, S(dt)])
+
     return types.SimpleNamespace(
+        NodeBC=NodeBC,
+        Clock=Clock,
+        StepParams=StepParams,
+        StepState=StepState,
+        SplitMesh=SplitMesh,
+        SplitViews=SplitViews,
+        node_bc=node_bc,
+        clock=clock,
+        step_state=step_state,
+        step_params=step_params,
+        split_mesh=split_mesh,
+        split_views=split_views,
+        launch_loads=launch_loads,
+        launch_corner_forces=launch_corner_forces,
+        launch_split_step=launch_split_step,
+        launch_shared_node_step=launch_shared_node_step,
+        launch_clock=launch_clock,
         amplitude=amplitude,
         integrate_node=integrate_node,
         apply_loads=apply_loads,

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import math
 import time
+import types
 import weakref
 from collections import defaultdict
 
@@ -10,8 +11,7 @@ import numpy as np
 import warp as wp
 
 from warpfdem.kernels import kernels_for
-from warpfdem.kernels.joints import JOINT_CHUNK
-from warpfdem.kernels.step import SPLIT_BLOCK, SPLIT_CHUNK, STATUS_NONFINITE, STATUS_NO_STEP, W_CONTACT, W_DAMP, W_EXT, W_JOINT
+from warpfdem.kernels.step import STATUS_NONFINITE, STATUS_NO_STEP, W_CONTACT, W_DAMP, W_EXT, W_JOINT
 
 from .errors import BlowUpError, ConfigError, TimeStepError
 from .timestep import DEFAULT_SAFETY, critical_time_step
@@ -96,6 +96,10 @@ class Solver:
         self._graphs = {}
         self._graph_generation = None  # contact.generation when the graphs in _graphs were captured
         self._views = weakref.WeakKeyDictionary()  # state -> its scalar views (see _scalar_views)
+        self._per_state = weakref.WeakKeyDictionary()  # state -> its kernels' argument structs (_arguments)
+        self._params, self._params_key = None, None  # see _step_params
+        self._bc, self._bc_of = None, None  # see _node_bc
+        self._split_mesh = self.k.step.split_mesh(model)
         self.profile = bool(profile)
         self.phase_seconds = defaultdict(float)  # [s] host wall time per phase (see profile)
         # chunks, short_chunks (< graph_steps), graph_captures, graph_replays (chunks run by
@@ -123,61 +127,66 @@ class Solver:
         self.contact.launch(st, self.dt)
 
     def _launch_step(self, st):
-        m, k = self.model, self.k
-        dev = m.device
+        """One step's launches: joint law, loads, force hooks (contact), element forces and
+        integration, clock (what a captured graph replays)."""
+        m, k, dev = self.model, self.k, self.model.device
         chunked = not dev.is_cuda  # the CPU runs the chunked (SIMD) forms of the two big kernels
+        a = self._arguments(st)
         if m.n_joints:
             self._launch_joint_forces(st, chunked)
         if m.n_loads:
-            apply_loads = k.step.apply_loads_deterministic if self.deterministic else k.step.apply_loads
-            wp.launch(apply_loads, m.n_loads, device=dev, inputs=[
-                m.X, st.u, m.load_nodes, m.load_kind, m.load_value, m.load_prog, m.programs,
-                st.clock_time, st.f_ext])
+            k.step.launch_loads(m, st, a.clock, dev, self.deterministic)
         for hook in self.force_hooks:
             hook(st)
         if m.n_continuous:
-            wp.launch(k.step.corner_forces, m.n_continuous, device=dev, inputs=[
-                m.X, st.u, st.v, m.cont_tri, m.cont_mat, m.mat, self.corner_elastic, self.corner_viscous])
+            k.step.launch_corner_forces(m, st, self.corner_elastic, self.corner_viscous, dev)
         if m.n_split:
             self._launch_split_step(st, chunked)
         if m.n_shared_nodes:
-            S = m.scalar
-            wp.launch(k.step.shared_node_step, m.n_shared_nodes, device=dev, inputs=[
-                m.shared_nodes, m.corner_start, m.corners, self.corner_elastic, self.corner_viscous,
-                m.shared_mass, m.shared_h, st.u, st.v, st.f_ext, st.f_contact, int(bool(self.force_hooks)),
-                m.node_bc, self.control.node_bc_vel, m.node_bc_prog, m.programs, st.clock_time, st.clock_step,
-                S(self.dt), m.vec(*m.gravity), S(self.nodal_damping), int(self.track_work), st.work,
-                m.n_split_work_slots, st.reaction, st.status])
-        wp.launch(k.step.advance_clock, 1, device=dev, inputs=[st.clock_time, st.clock_step, m.scalar(self.dt)])
+            k.step.launch_shared_node_step(m, self.corner_elastic, self.corner_viscous, a.state, self._node_bc(),
+                                           a.clock, self._step_params(), dev)
+        k.step.launch_clock(a.clock, self.dt, dev)
 
     def _launch_joint_forces(self, st, chunked):
         """joint_forces (one thread per joint), or its chunked SIMD form (the same results)."""
-        m = self.model
-        inputs = [m.joint_edge, st.u, m.joint_ends, m.joint_prop, m.joint_props, st.damage, st.joint_state,
-                  st.mode_ratio, st.joint_force, st.joint_broke]
-        if chunked:
-            sv = self._scalar_views(st)
-            wp.launch(self.k.joints.joint_forces_chunked, -(-m.n_joints // JOINT_CHUNK), device=m.device,
-                      inputs=inputs + [sv["joint_edge"], sv["u"], sv["joint_ends"], sv["joint_props"], sv["damage"],
-                                       m.n_joints])
-        else:
-            wp.launch(self.k.joints.joint_forces, m.n_joints, device=m.device, inputs=inputs)
+        a = self._arguments(st)
+        self.k.joints.launch_joint_forces(a.joints, self.model.n_joints, self.model.device,
+                                          a.joint_views if chunked else None)
 
     def _launch_split_step(self, st, chunked):
         """split_step (one thread per triangle), or its chunked SIMD form (the same results)."""
-        m, S = self.model, self.model.scalar
-        inputs = [m.X, st.u, st.v, st.f_ext, st.f_contact, int(bool(self.force_hooks)), st.joint_force,
-                  m.tri_edge_joint, m.tri_info, m.mat, m.node_bc, self.control.node_bc_vel, m.node_bc_prog, m.programs,
-                  st.clock_time, st.clock_step, S(self.dt), m.vec(*m.gravity), S(self.nodal_damping),
-                  int(self.track_work), st.work, st.reaction, st.status, m.n_split]
-        if chunked:
-            sv = self._scalar_views(st)
-            wp.launch(self.k.step.split_step_chunked, -(-m.n_split // SPLIT_CHUNK), device=m.device,
-                      inputs=inputs + [sv["X"], sv["u"], sv["v"], sv["f_contact"], sv["joint_force"], sv["mat"]])
-        else:
-            block = SPLIT_BLOCK if m.device.is_cuda else 1  # a CPU block is one lane
-            wp.launch(self.k.step.split_step, -(-m.n_split // block) * block, block_dim=block, device=m.device,
-                      inputs=inputs)
+        a = self._arguments(st)
+        self.k.step.launch_split_step(self._split_mesh, a.state, self._node_bc(), a.clock, self._step_params(),
+                                      self.model.device, a.split_views if chunked else None)
+
+    def _step_params(self):
+        """The step kernels' StepParams, remade only when dt, damping, gravity or the flags change."""
+        m = self.model
+        key = (self.dt, self.nodal_damping, tuple(m.gravity), self.track_work, bool(self.force_hooks))
+        if self._params_key != key:
+            self._params = self.k.step.step_params(self.dt, m.gravity, self.nodal_damping, self.track_work,
+                                                   bool(self.force_hooks))
+            self._params_key = key
+        return self._params
+
+    def _node_bc(self):
+        """The NodeBC of the model and the Control's prescribed velocities (remade if the Control is another)."""
+        if self._bc_of is not self.control.node_bc_vel:
+            self._bc = self.k.step.node_bc(self.model, self.control)
+            self._bc_of = self.control.node_bc_vel
+        return self._bc
+
+    def _arguments(self, st):
+        """The argument structs of a State's step kernels (state arrays, clock, joint step and
+        the CPU's one-component views), made once per State: captured launches keep them."""
+        a = self._per_state.get(st)
+        if a is None:
+            m, k = self.model, self.k
+            views = self._scalar_views(st)
+            a = self._per_state[st] = types.SimpleNamespace(
+                state=k.step.step_state(st), clock=k.step.clock(st), joints=k.joints.joint_step(m, st),
+                split_views=k.step.split_views(views), joint_views=k.joints.joint_views(views, m.n_joints))
+        return a
 
     def _scalar_views(self, st):
         """One-component views (1-D, the same memory) of the arrays that the CPU's chunked
@@ -196,6 +205,7 @@ class Solver:
         """Forget captured graphs (after re-allocating arrays a graph refers to)."""
         self._graphs.clear()
         self._views.clear()
+        self._per_state.clear()
         self._interval_energies = None
 
     def _forget_stale_graphs(self):
