@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import functools
 import math
+import weakref
 
 import numpy as np
 import warp as wp
@@ -552,6 +553,7 @@ class Contact:
         # friction-work sum lanes: one on the CPU (the atomics' order), a block's worth on CUDA
         self.lanes = 256 if model.device.is_cuda else 1
         self._lists_stale = True
+        self._structs = weakref.WeakKeyDictionary()  # state -> its kernels' argument structs (_arguments)
         self.bp = BroadPhase(model, buffer=buffer, capacity=capacity)
         # CUDA: the fast mode's kernels with fast math (approximate division and square root in
         # float32: H100, 1e6 fractured triangles, the integrals 22 % faster); the CPU keeps IEEE
@@ -628,51 +630,37 @@ class Contact:
     def launch(self, state, dt: float):
         """Per-step work (force hook of the Solver): travel check and couple forces; dt: the time step [s]."""
         self.bp.check_travel(state)
-        if self.deterministic:
-            self._launch_fixed_order(state, dt)
-            return
-        m, lanes, dt = self.model, self._lanes, self.model.scalar(dt)
-        if not self._split:
-            wp.launch(self.k.contact_forces, lanes, device=m.device, inputs=[
-                m.X, state.u, state.v, m.tri_nodes, m.tri_material, m.tri_rigid, self.table, self.bp.couple_list,
-                self.bp.count, self.slip, self.corner_vertex, m.tri_edge_joint, state.joint_state, dt,
-                state.f_contact, self.friction_work, lanes])
-        else:
-            self._launch_split(state, lanes, dt)
-        if m.n_joints:
-            wp.launch(self.k.joint_contact, m.n_joints, device=m.device, inputs=[
-                m.X, state.u, state.v, m.tri_nodes, self.joint_edges, state.joint_state, self.joint_constants,
-                self.joint_slip, dt, state.f_contact, self.friction_work])
-
-    def _launch_split(self, state, lanes, dt):
-        """The listed couples' forces as screen_couples (which couples need integrals) then
-        touching_couples (their integrals), for long lists on CUDA (split_contact)."""
-        m = self.model
-        self.touch_count.zero_()
-        wp.launch(self.k.screen_couples, lanes, device=m.device, inputs=[
-            m.X, state.u, m.tri_nodes, self.bp.couple_list, self.bp.count, self.slip, self.corner_vertex,
-            m.tri_edge_joint, state.joint_state, self.touching, self.touch_count, lanes])
-        wp.launch(self.k.touching_couples, lanes, device=m.device, inputs=[
-            m.X, state.u, state.v, m.tri_nodes, m.tri_material, m.tri_rigid, self.table, self.bp.couple_list,
-            self.touching, self.touch_count, self.slip, dt, state.f_contact, self.friction_work, lanes])
-
-    def _launch_fixed_order(self, state, dt):
-        """Deterministic mode: forces and friction work into slots, then fixed-order sums."""
         m, k, dev = self.model, self.k, self.model.device
+        cp, jf = self._arguments(state)
         dt = m.scalar(dt)
-        cap = self.bp.capacity
-        wp.launch(k.contact_parts, cap, device=dev, inputs=[
-            m.X, state.u, state.v, m.tri_nodes, m.tri_material, m.tri_rigid, self.table, self.bp.couple_list,
-            self.bp.count, self.slip, self.corner_vertex, m.tri_edge_joint, state.joint_state, dt,
-            self.parts, self.friction_parts])
+        if self.deterministic:  # forces and friction work into slots, then fixed-order sums
+            k.launch_parts(cp, jf, self.bp.capacity, m.n_joints, dt, self.parts, self.friction_parts, dev)
+            self._launch_fixed_order_sums(state)
+            return
+        split = (self.touching, self.touch_count) if self._split else (None, None)
+        k.launch_couple_forces(cp, self._lanes, dt, state.f_contact, self.friction_work, dev, *split)
         if m.n_joints:
-            wp.launch(k.joint_parts, m.n_joints, device=dev, inputs=[
-                m.X, state.u, state.v, m.tri_nodes, self.joint_edges, state.joint_state, self.joint_constants,
-                self.joint_slip, dt, cap, self.parts, self.friction_parts])
+            k.launch_joint_contact(jf, m.n_joints, dt, state.f_contact, self.friction_work, dev)
+
+    def _arguments(self, state):
+        """(Couples, JointFaces) of a State: made again only when the couple list or the slip
+        history was re-allocated (captured launches keep the arrays a struct held)."""
+        bp = self.bp
+        cached = self._structs.get(state)
+        if cached is None or cached[0] is not bp.couple_list or cached[1] is not self.slip:
+            m = self.model
+            cp = self.k.couples_of(m, state, self.table, bp.couple_list, bp.count, self.slip, self.corner_vertex)
+            jf = self.k.joint_faces(m, state, self.joint_edges, self.joint_constants, self.joint_slip)
+            cached = self._structs[state] = (bp.couple_list, self.slip, cp, jf)
+        return cached[2], cached[3]
+
+    def _launch_fixed_order_sums(self, state):
+        """Deterministic mode: each node's force slots and the friction work summed in a fixed order."""
+        m, k, dev = self.model, self.k, self.model.device
         wp.launch(k.gather_contact, m.n_nodes, device=dev, inputs=[
             self.seg_start, self.seg_end, self.slot, self.parts, state.f_contact])
         wp.launch(k.friction_partials, self.lanes, device=dev, inputs=[
-            self.friction_parts, cap + m.n_joints, self.lanes, self.friction_work, self.friction_partial])
+            self.friction_parts, self.bp.capacity + m.n_joints, self.lanes, self.friction_work, self.friction_partial])
         wp.launch(k.friction_total, 1, device=dev, inputs=[self.friction_partial, self.lanes, self.friction_work])
 
     def _build_node_lists(self):
