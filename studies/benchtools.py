@@ -164,7 +164,7 @@ def step_breakdown(solver, state, device, unit, target, repeats):
     contact_before, prologue = None, None
     if solver.contact is not None:  # contact kernels alone advance the slip histories
         saved += [solver.contact.slip, solver.contact.joint_slip]
-        contact_before, prologue = contact_hooks(solver.contact, state)
+        contact_before, prologue = contact_hooks(solver.contact, state, solver.dt)
 
     def before(key):
         if "split_step" in key:

@@ -29,8 +29,10 @@ class Solver:
         the element viscous stress (material.damping) is the default damping.
     track_work: accumulate the work of every force group each step (energy balance).
     graph_steps: steps captured per graph launch.
-    use_graphs: capture the steps into graphs; None = on CUDA only (True also works on the
-        CPU, where Warp >= 1.19 replays captured launches; tests use it to check capture).
+    use_graphs: capture the steps into graphs and replay them (None = True: on CUDA a CUDA
+        graph; on the CPU Warp >= 1.19 records the launches once and replays them without
+        packing their arguments again, which is most of a small mesh's step there: see
+        studies/bench_core/README.md (tiny meshes)). False launches every kernel every step.
     allow_unstable_time_step: test-only override that accepts dt above the limit.
     contact: False (no contact), True, or a dict of warpfdem.contact.Contact options
         (buffer [m], capacity). Only triangles with a free edge take part.
@@ -92,7 +94,7 @@ class Solver:
         self.nodal_damping = float(nodal_damping)
         self.track_work = bool(track_work)
         self.graph_steps = int(graph_steps)
-        self.use_graphs = model.device.is_cuda if use_graphs is None else bool(use_graphs)
+        self.use_graphs = True if use_graphs is None else bool(use_graphs)
         self._graphs = {}
         self._graph_generation = None  # contact.generation when the graphs in _graphs were captured
         self._views = weakref.WeakKeyDictionary()  # state -> its scalar views (see _scalar_views)

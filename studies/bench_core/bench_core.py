@@ -188,6 +188,8 @@ def bench_size(n_target, device, precision, args, scene="intact", shape="square"
     t_start = time.perf_counter()
     S = scalar_type(precision)
     model, solver, state, info = build(n_target, device, precision, args.track_work, scene, shape)
+    if getattr(args, "graphs", "auto") != "auto":
+        solver.use_graphs = args.graphs == "on"
     nt = model.n_triangles
     cuda = device.is_cuda
     unit = solver.graph_steps if solver.use_graphs else 1
@@ -309,7 +311,7 @@ def markdown(doc):
              f"Python {doc['python']}, date {doc['date']}",
              "- scene: intact breakable 1 m x 1 m structured rectangle (split triangles, a joint on every "
              "interior edge), bottom fixed, top pulled at v_top, pre-strain 0.25 f_t/E; "
-             "`Solver.step` (CUDA graph of 50 steps on CUDA), track_work as listed",
+             "`Solver.step` (replayed graphs of 50 steps where graphs are on: graph_steps in the JSON), track_work as listed",
              "- step = joint_forces + split_step + advance_clock; ref = CST-only kernel (read X,u,v of 3 own "
              "nodes, CST force, integrate, write u,v); ratio = step time / ref time",
              "- times are medians of the repeats (spread = (max - min) / median of the step repeats), with a "
@@ -401,6 +403,8 @@ def main(argv=None):
     p.add_argument("--repeats", type=int, default=None)
     p.add_argument("--no-track-work", dest="track_work", action="store_false",
                    help="turn off the per-step work accounting (Solver default: on)")
+    p.add_argument("--graphs", default="auto", choices=("auto", "on", "off"),
+                   help="Solver.use_graphs: the Solver's default (auto), or forced on / off")
     p.add_argument("--out", default=DEFAULT_OUT)
     args = p.parse_args(argv)
 

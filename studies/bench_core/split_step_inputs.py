@@ -35,10 +35,12 @@ def main(size, out):
         call = [c for c in bt.record_launches(lambda: solver._launch_step(state)) if "split_step" in c["kernel"].key][0]
         names = [a.label for a in call["kernel"].adj.args]
         saved = bt.snapshot((state.u, state.v))
+        base = call["inputs"][names.index("p")]  # the StepParams struct
         for over in VARIANTS:
             inputs = list(call["inputs"])
-            for k, v in over.items():
-                inputs[names.index(k)] = v
+            p = solver.k.step.step_params(solver.dt, model.gravity, solver.nodal_damping,
+                                          over.get("track_work", base.track_work), over.get("has_contact", base.has_contact))
+            inputs[names.index("p")] = p
             # alone, split_step integrates against frozen forces: zero them (bounded motion)
             state.joint_force.zero_()
             state.f_contact.zero_()
