@@ -15,6 +15,7 @@ import types
 import warp as wp
 
 from .contact_geometry import make_contact_geometry
+from .structs import fill
 
 # Columns of the contact table (one row per material).
 CT_NORMAL_PENALTY = 0  # p_n [Pa]
@@ -52,15 +53,21 @@ def make_contact_forces(scalar, fast_math=False):
     # captured launch keeps the arrays a struct held: Contact makes them again when it
     # re-allocates the couple list or the slip history, which also moves its generation).
     @wp.struct
-    class Couples:
-        """The broad phase's couple list (couples[0 .. count)) with what their forces read:
-        the bodies' reference coordinates X [m], displacements u [m], velocities v [m/s],
-        triangle nodes, materials and rigid flags, the contact table, each couple's slip
-        history [m], and what arming reads (corner_vertex, tri_edge_joint, joint_state)."""
+    class Bodies:
+        """The triangles' nodes with their reference coordinates X [m], displacements u [m]
+        and velocities v [m/s]."""
         X: wp.array(dtype=V)
         u: wp.array(dtype=V)
         v: wp.array(dtype=V)
         tri_nodes: wp.array(dtype=wp.vec3i)
+
+    @wp.struct
+    class Couples:
+        """The broad phase's couple list (couples[0 .. count)) with what their forces read:
+        the bodies, the triangles' materials and rigid flags, the contact table, each
+        couple's slip history [m], and what arming reads (corner_vertex, tri_edge_joint,
+        joint_state)."""
+        bodies: Bodies
         tri_material: wp.array(dtype=wp.int32)
         tri_rigid: wp.array(dtype=wp.int32)
         table: wp.array2d(dtype=S)
@@ -75,11 +82,8 @@ def make_contact_forces(scalar, fast_math=False):
     class JointFaces:
         """The two faces of every joint (joint_edges: triangle, edge of side A, triangle, edge
         of side B) with their contact constants (p_n, p_t, mu), slip history [m], joint_state
-        and the bodies' X, u, v and triangle nodes."""
-        X: wp.array(dtype=V)
-        u: wp.array(dtype=V)
-        v: wp.array(dtype=V)
-        tri_nodes: wp.array(dtype=wp.vec3i)
+        and the bodies."""
+        bodies: Bodies
         joint_edges: wp.array(dtype=wp.vec4i)
         joint_state: wp.array(dtype=wp.int32)
         constants: wp.array(dtype=wp.types.vector(3, S))
@@ -330,7 +334,8 @@ def make_contact_forces(scalar, fast_math=False):
     @wp.func
     def listed_couple_of(cp: Couples, ij: wp.vec2i, slip: S, dt: S):
         """listed_couple of couple ij (slip [m]) of a Couples."""
-        return listed_couple(cp.X, cp.u, cp.v, cp.tri_nodes, cp.tri_material, cp.tri_rigid, cp.table, ij, slip,
+        bd = cp.bodies
+        return listed_couple(bd.X, bd.u, bd.v, bd.tri_nodes, cp.tri_material, cp.tri_rigid, cp.table, ij, slip,
                              cp.corner_vertex, cp.tri_edge_joint, cp.joint_state, dt)
 
     @wp.func
@@ -338,9 +343,10 @@ def make_contact_forces(scalar, fast_math=False):
         """(nodes of side A, of side B, couple_parts...) of the two faces of broken joint j."""
         e = jf.joint_edges[j]
         c = jf.constants[j]
-        a = jf.tri_nodes[e[0]]
-        b = jf.tri_nodes[e[2]]
-        touching, f0, f1, f2, f3, f4, f5, trial, work = couple_parts(jf.X, jf.u, jf.v, a, b, c[0], c[1], c[2],
+        bd = jf.bodies
+        a = bd.tri_nodes[e[0]]
+        b = bd.tri_nodes[e[2]]
+        touching, f0, f1, f2, f3, f4, f5, trial, work = couple_parts(bd.X, bd.u, bd.v, a, b, c[0], c[1], c[2],
                                                                      jf.slip[j], dt)
         return a, b, touching, f0, f1, f2, f3, f4, f5, trial, work
 
@@ -382,7 +388,7 @@ def make_contact_forces(scalar, fast_math=False):
         work_sum = wp.float64(0.0)
         couples = cp.couples
         slip = cp.slip
-        tri_nodes = cp.tri_nodes
+        tri_nodes = cp.bodies.tri_nodes
         for c in range(lane, wp.min(cp.count[0], couples.shape[0]), lanes):
             ij = couples[c]
             apply, f0, f1, f2, f3, f4, f5, s, work = listed_couple_of(cp, ij, slip[c], dt)
@@ -403,18 +409,12 @@ def make_contact_forces(scalar, fast_math=False):
         Launched over `lanes` threads (Contact._size_launch) that stride through the list;
         one lane keeps the list's order.
         """
-        X = cp.X
-        u = cp.u
-        tri_nodes = cp.tri_nodes
         couples = cp.couples
-        count = cp.count
         slip = cp.slip
-        corner_vertex = cp.corner_vertex
-        tri_edge_joint = cp.tri_edge_joint
-        joint_state = cp.joint_state
-        for c in range(wp.tid(), wp.min(count[0], couples.shape[0]), lanes):
-            touch, s = screen_couple(X, u, tri_nodes, couples[c], slip[c], corner_vertex, tri_edge_joint,
-                                     joint_state)
+        bd = cp.bodies
+        for c in range(wp.tid(), wp.min(cp.count[0], couples.shape[0]), lanes):
+            touch, s = screen_couple(bd.X, bd.u, bd.tri_nodes, couples[c], slip[c], cp.corner_vertex, cp.tri_edge_joint,
+                                     cp.joint_state)
             if touch != 0:
                 slot = wp.atomic_add(touch_count, 0, 1)
                 if slot < touching.shape[0]:  # always, unless replayed without the counter's reset
@@ -428,22 +428,17 @@ def make_contact_forces(scalar, fast_math=False):
         """Second half: normal and friction forces of the couples screen_couples listed, added
         into f_contact; each lane adds its couples' friction work [J/m] into its slot of
         friction_work once, at the end."""
-        X = cp.X
-        u = cp.u
-        v = cp.v
-        tri_nodes = cp.tri_nodes
-        tri_material = cp.tri_material
-        tri_rigid = cp.tri_rigid
-        table = cp.table
         couples = cp.couples
         slip = cp.slip
+        bd = cp.bodies
+        tri_nodes = bd.tri_nodes
         lane = wp.tid()
         work_sum = wp.float64(0.0)
         for i in range(lane, wp.min(touch_count[0], touching.shape[0]), lanes):
             c = touching[i]
             ij = couples[c]
             apply, f0, f1, f2, f3, f4, f5, s, work = touching_couple(
-                X, u, v, tri_nodes, tri_material, tri_rigid, table, ij, slip[c], dt)
+                bd.X, bd.u, bd.v, tri_nodes, cp.tri_material, cp.tri_rigid, cp.table, ij, slip[c], dt)
             work_sum += apply_couple(f_contact, slip, c, tri_nodes[ij[0]], tri_nodes[ij[1]], apply, f0, f1, f2, f3,
                                      f4, f5, s, work)
         add_work(friction_work, lane, work_sum)
@@ -634,36 +629,20 @@ def make_contact_forces(scalar, fast_math=False):
         slip[c] = s
 
     # --- argument structs and launch wrappers (Contact's per-step launches) ----------------
+    def bodies(model, state):
+        """The Bodies of a Model's State."""
+        return fill(Bodies, X=model.X, u=state.u, v=state.v, tri_nodes=model.tri_nodes)
+
     def couples_of(model, state, table, couple_list, count, slip, corner_vertex):
         """The Couples of a Model's State with a broad phase's list and its slip history."""
-        a = Couples()
-        a.X = model.X
-        a.u = state.u
-        a.v = state.v
-        a.tri_nodes = model.tri_nodes
-        a.tri_material = model.tri_material
-        a.tri_rigid = model.tri_rigid
-        a.table = table
-        a.couples = couple_list
-        a.count = count
-        a.slip = slip
-        a.corner_vertex = corner_vertex
-        a.tri_edge_joint = model.tri_edge_joint
-        a.joint_state = state.joint_state
-        return a
+        return fill(Couples, bodies=bodies(model, state), tri_material=model.tri_material, tri_rigid=model.tri_rigid,
+                    table=table, couples=couple_list, count=count, slip=slip, corner_vertex=corner_vertex,
+                    tri_edge_joint=model.tri_edge_joint, joint_state=state.joint_state)
 
     def joint_faces(model, state, joint_edges, constants, slip):
         """The JointFaces of a Model's State."""
-        a = JointFaces()
-        a.X = model.X
-        a.u = state.u
-        a.v = state.v
-        a.tri_nodes = model.tri_nodes
-        a.joint_edges = joint_edges
-        a.joint_state = state.joint_state
-        a.constants = constants
-        a.slip = slip
-        return a
+        return fill(JointFaces, bodies=bodies(model, state), joint_edges=joint_edges, joint_state=state.joint_state,
+                    constants=constants, slip=slip)
 
     def launch_couple_forces(cp, lanes: int, dt, f_contact, friction_work, device, touching=None, touch_count=None):
         """The listed couples' forces into f_contact over `lanes` threads: contact_forces (one
@@ -687,7 +666,7 @@ def make_contact_forces(scalar, fast_math=False):
         if n_joints:
             wp.launch(joint_parts, n_joints, device=device, inputs=[jf, dt, capacity, parts, friction_parts])
 
-    return types.SimpleNamespace(Couples=Couples, JointFaces=JointFaces, couples_of=couples_of, joint_faces=joint_faces,
+    return types.SimpleNamespace(Bodies=Bodies, Couples=Couples, JointFaces=JointFaces, couples_of=couples_of, joint_faces=joint_faces,
                                  launch_couple_forces=launch_couple_forces, launch_joint_contact=launch_joint_contact,
                                  launch_parts=launch_parts,
                                  contact_forces=contact_forces, screen_couples=screen_couples,

@@ -9,6 +9,8 @@ import types
 
 import warp as wp
 
+from .structs import fill
+
 # Columns of the joint-property table (one row per pair of materials).
 JP_TENSILE = 0  # f_t [Pa]
 JP_COHESION = 1  # c [Pa]
@@ -502,30 +504,16 @@ def make_joints(scalar):
     def joint_step(model, state):
         """The JointStep of a Model and one of its States (make it once per State: a captured
         launch keeps the arrays it held)."""
-        a = JointStep()
-        a.joint_edge = model.joint_edge
-        a.u = state.u
-        a.joint_ends = model.joint_ends
-        a.joint_prop = model.joint_prop
-        a.props = model.joint_props
-        a.damage = state.damage
-        a.joint_state = state.joint_state
-        a.mode_ratio = state.mode_ratio
-        a.joint_force = state.joint_force
-        a.broke = state.joint_broke
-        return a
+        return fill(JointStep, joint_edge=model.joint_edge, u=state.u, joint_ends=model.joint_ends,
+                    joint_prop=model.joint_prop, props=model.joint_props, damage=state.damage,
+                    joint_state=state.joint_state, mode_ratio=state.mode_ratio, joint_force=state.joint_force,
+                    broke=state.joint_broke)
 
     def joint_views(views: dict, n_joints: int):
         """The JointViews of the one-component views `views` (by name: joint_edge, u,
         joint_ends, joint_props, damage)."""
-        w = JointViews()
-        w.joint_edge_s = views["joint_edge"]
-        w.u_s = views["u"]
-        w.joint_ends_s = views["joint_ends"]
-        w.props_s = views["joint_props"]
-        w.damage_s = views["damage"]
-        w.n_joints = n_joints
-        return w
+        return fill(JointViews, joint_edge_s=views["joint_edge"], u_s=views["u"], joint_ends_s=views["joint_ends"],
+                    props_s=views["joint_props"], damage_s=views["damage"], n_joints=n_joints)
 
     def launch_joint_forces(a, n_joints: int, device, views=None):
         """joint_forces over n_joints joints (one thread each), or with views (a JointViews; the

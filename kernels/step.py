@@ -24,6 +24,7 @@ import numpy as np
 import warp as wp
 
 from .cst import MAT_COLUMNS, MAT_DENSITY, MAT_LAMBDA, MAT_MU, MAT_VISCOSITY, make_cst, material_row
+from .structs import fill
 
 # Bits of node_bc: which velocity components are prescribed.
 BC_X = 1
@@ -741,18 +742,8 @@ def make_step(scalar):
         p: StepParams,
     ):
         """Gather the corner forces of a shared node and integrate it (its work into slot work_offset + i)."""
-        u = st.u
-        v = st.v
-        f_ext = st.f_ext
-        f_contact = st.f_contact
-        work = st.work
-        reaction = st.reaction
-        status = st.status
-        dt = p.dt
-        gravity = p.gravity
-        alpha = p.alpha
-        track_work = p.track_work
-        has_contact = p.has_contact
+        u, v, f_ext, f_contact = st.u, st.v, st.f_ext, st.f_contact
+        dt, alpha, has_contact = p.dt, p.alpha, p.has_contact
         i = wp.tid()
         n = nodes[i]
         fe = V(S(0.0), S(0.0))
@@ -761,7 +752,7 @@ def make_step(scalar):
             fe += corner_elastic[corners[k]]
             fv += corner_viscous[corners[k]]
         m = mass[i]
-        g = gravity * m
+        g = p.gravity * m
         fx = f_ext[n]
         fc = V(S(0.0), S(0.0))
         if has_contact != 0:
@@ -778,14 +769,16 @@ def make_step(scalar):
         if has_contact != 0:
             f_contact[n] = V(S(0.0), S(0.0))
         if bc != 0:
+            reaction = st.reaction
             reaction[n] = r
-        if track_work != 0:
+        if p.track_work != 0:
             zero = V(S(0.0), S(0.0))
+            work = st.work
             work[work_offset + i] = work[work_offset + i] + wp.vec4d(
                 work_increment(fx + g, zero, fv, fc, r, v0, vn, dt, d, True, True, has_contact != 0))
         kind = node_status(un[0], un[1], vn[0], vn[1], dt, h * h, S(1.0))
         if kind != STATUS_OK:
-            flag_blowup(status, kind, step, -1 - n)
+            flag_blowup(st.status, kind, step, -1 - n)
 
     @wp.kernel(enable_backward=False, module="unique")
     def advance_clock(clock: Clock, dt: S):
@@ -803,64 +796,33 @@ def make_step(scalar):
     # --- argument structs and launch wrappers (the Solver's step) ---------------------------
     def node_bc(model, control):
         """The NodeBC of a Model with the prescribed velocities of its Control."""
-        a = NodeBC()
-        a.kind = model.node_bc
-        a.vel = control.node_bc_vel
-        a.prog = model.node_bc_prog
-        a.programs = model.programs
-        return a
+        return fill(NodeBC, kind=model.node_bc, vel=control.node_bc_vel, prog=model.node_bc_prog,
+                    programs=model.programs)
 
     def clock(state):
         """The Clock of a State."""
-        a = Clock()
-        a.time = state.clock_time
-        a.step = state.clock_step
-        return a
+        return fill(Clock, time=state.clock_time, step=state.clock_step)
 
     def step_state(state):
         """The StepState of a State."""
-        a = StepState()
-        a.u = state.u
-        a.v = state.v
-        a.f_ext = state.f_ext
-        a.f_contact = state.f_contact
-        a.joint_force = state.joint_force
-        a.work = state.work
-        a.reaction = state.reaction
-        a.status = state.status
-        return a
+        return fill(StepState, u=state.u, v=state.v, f_ext=state.f_ext, f_contact=state.f_contact,
+                    joint_force=state.joint_force, work=state.work, reaction=state.reaction, status=state.status)
 
     def step_params(dt: float, gravity, alpha: float, track_work: bool, has_contact: bool):
         """The StepParams: dt [s], gravity (gx, gy) [m/s^2], nodal damping [1/s], flags."""
-        a = StepParams()
-        a.dt = S(dt)
-        a.gravity = V(S(gravity[0]), S(gravity[1]))
-        a.alpha = S(alpha)
-        a.track_work = int(bool(track_work))
-        a.has_contact = int(bool(has_contact))
-        return a
+        return fill(StepParams, dt=S(dt), gravity=V(S(gravity[0]), S(gravity[1])), alpha=S(alpha),
+                    track_work=int(bool(track_work)), has_contact=int(bool(has_contact)))
 
     def split_mesh(model):
         """The SplitMesh of a Model."""
-        a = SplitMesh()
-        a.X = model.X
-        a.tri_edge_joint = model.tri_edge_joint
-        a.tri_info = model.tri_info
-        a.mat = model.mat
-        a.n_split = model.n_split
-        return a
+        return fill(SplitMesh, X=model.X, tri_edge_joint=model.tri_edge_joint, tri_info=model.tri_info,
+                    mat=model.mat, n_split=model.n_split)
 
     def split_views(views: dict):
         """The SplitViews of the one-component views `views` (by name: X, u, v, f_contact,
         joint_force, mat)."""
-        a = SplitViews()
-        a.X_s = views["X"]
-        a.u_s = views["u"]
-        a.v_s = views["v"]
-        a.f_contact_s = views["f_contact"]
-        a.joint_force_s = views["joint_force"]
-        a.mat_s = views["mat"]
-        return a
+        return fill(SplitViews, X_s=views["X"], u_s=views["u"], v_s=views["v"], f_contact_s=views["f_contact"],
+                    joint_force_s=views["joint_force"], mat_s=views["mat"])
 
     def launch_loads(model, state, clk, device, deterministic=False):
         """apply_loads (its order-fixed form if deterministic) over the model's loads, at clk's time."""
