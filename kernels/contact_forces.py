@@ -15,7 +15,6 @@ import types
 import warp as wp
 
 from .contact_geometry import make_contact_geometry
-from .structs import fill
 
 # Columns of the contact table (one row per material).
 CT_NORMAL_PENALTY = 0  # p_n [Pa]
@@ -48,46 +47,6 @@ def make_contact_forces(scalar, fast_math=False):
     V = wp.types.vector(2, S)
     geo = make_contact_geometry(S)
     fast = {"fast_math": bool(fast_math)}
-
-    # The argument sets of the couple kernels (built by the launch wrappers at the end; a
-    # captured launch keeps the arrays a struct held: Contact makes them again when it
-    # re-allocates the couple list or the slip history, which also moves its generation).
-    @wp.struct
-    class Bodies:
-        """The triangles' nodes with their reference coordinates X [m], displacements u [m]
-        and velocities v [m/s]."""
-        X: wp.array(dtype=V)
-        u: wp.array(dtype=V)
-        v: wp.array(dtype=V)
-        tri_nodes: wp.array(dtype=wp.vec3i)
-
-    @wp.struct
-    class Couples:
-        """The broad phase's couple list (couples[0 .. count)) with what their forces read:
-        the bodies, the triangles' materials and rigid flags, the contact table, each
-        couple's slip history [m], and what arming reads (corner_vertex, tri_edge_joint,
-        joint_state)."""
-        bodies: Bodies
-        tri_material: wp.array(dtype=wp.int32)
-        tri_rigid: wp.array(dtype=wp.int32)
-        table: wp.array2d(dtype=S)
-        couples: wp.array(dtype=wp.vec2i)
-        count: wp.array(dtype=wp.int32)
-        slip: wp.array(dtype=S)
-        corner_vertex: wp.array(dtype=wp.vec3i)
-        tri_edge_joint: wp.array(dtype=wp.int32)
-        joint_state: wp.array(dtype=wp.int32)
-
-    @wp.struct
-    class JointFaces:
-        """The two faces of every joint (joint_edges: triangle, edge of side A, triangle, edge
-        of side B) with their contact constants (p_n, p_t, mu), slip history [m], joint_state
-        and the bodies."""
-        bodies: Bodies
-        joint_edges: wp.array(dtype=wp.vec4i)
-        joint_state: wp.array(dtype=wp.int32)
-        constants: wp.array(dtype=wp.types.vector(3, S))
-        slip: wp.array(dtype=S)
 
     @wp.func
     def pair_constants(table: wp.array2d(dtype=S), mi: int, mj: int, rigid_i: int, rigid_j: int):
@@ -332,25 +291,6 @@ def make_contact_forces(scalar, fast_math=False):
         return touching_couple(X, u, v, tri_nodes, tri_material, tri_rigid, table, ij, s, dt)
 
     @wp.func
-    def listed_couple_of(cp: Couples, ij: wp.vec2i, slip: S, dt: S):
-        """listed_couple of couple ij (slip [m]) of a Couples."""
-        bd = cp.bodies
-        return listed_couple(bd.X, bd.u, bd.v, bd.tri_nodes, cp.tri_material, cp.tri_rigid, cp.table, ij, slip,
-                             cp.corner_vertex, cp.tri_edge_joint, cp.joint_state, dt)
-
-    @wp.func
-    def joint_faces_of(jf: JointFaces, j: int, dt: S):
-        """(nodes of side A, of side B, couple_parts...) of the two faces of broken joint j."""
-        e = jf.joint_edges[j]
-        c = jf.constants[j]
-        bd = jf.bodies
-        a = bd.tri_nodes[e[0]]
-        b = bd.tri_nodes[e[2]]
-        touching, f0, f1, f2, f3, f4, f5, trial, work = couple_parts(bd.X, bd.u, bd.v, a, b, c[0], c[1], c[2],
-                                                                     jf.slip[j], dt)
-        return a, b, touching, f0, f1, f2, f3, f4, f5, trial, work
-
-    @wp.func
     def apply_couple(f_contact: wp.array(dtype=V), slip: wp.array(dtype=S), c: int, a: wp.vec3i, b: wp.vec3i,
                      apply: int, f0: V, f1: V, f2: V, f3: V, f4: V, f5: V, s: S, work: wp.float64):
         """Store couple c's new slip [m] (a listed couple, or a broken joint's faces) and, where it
@@ -374,8 +314,25 @@ def make_contact_forces(scalar, fast_math=False):
         parts[first + 5] = f5
 
     @wp.kernel(enable_backward=False, module="unique", module_options=fast)
-    def contact_forces(cp: Couples, dt: S, f_contact: wp.array(dtype=V), friction_work: wp.array(dtype=wp.float64),
-                       lanes: int):
+    def contact_forces(
+        X: wp.array(dtype=V),
+        u: wp.array(dtype=V),
+        v: wp.array(dtype=V),
+        tri_nodes: wp.array(dtype=wp.vec3i),
+        tri_material: wp.array(dtype=wp.int32),
+        tri_rigid: wp.array(dtype=wp.int32),
+        table: wp.array2d(dtype=S),
+        couples: wp.array(dtype=wp.vec2i),
+        count: wp.array(dtype=wp.int32),
+        slip: wp.array(dtype=S),
+        corner_vertex: wp.array(dtype=wp.vec3i),
+        tri_edge_joint: wp.array(dtype=wp.int32),
+        joint_state: wp.array(dtype=wp.int32),
+        dt: S,
+        f_contact: wp.array(dtype=V),
+        friction_work: wp.array(dtype=wp.float64),
+        lanes: int,
+    ):
         """Normal and friction forces of every couple of the broad phase, added into f_contact,
         in one pass (screen_couples + touching_couples fused: fewer steps in each lane's chain of
         dependent loads, so the better choice for short lists and on the CPU).
@@ -386,19 +343,30 @@ def make_contact_forces(scalar, fast_math=False):
         """
         lane = wp.tid()
         work_sum = wp.float64(0.0)
-        couples = cp.couples
-        slip = cp.slip
-        tri_nodes = cp.bodies.tri_nodes
-        for c in range(lane, wp.min(cp.count[0], couples.shape[0]), lanes):
+        for c in range(lane, wp.min(count[0], couples.shape[0]), lanes):
             ij = couples[c]
-            apply, f0, f1, f2, f3, f4, f5, s, work = listed_couple_of(cp, ij, slip[c], dt)
+            apply, f0, f1, f2, f3, f4, f5, s, work = listed_couple(
+                X, u, v, tri_nodes, tri_material, tri_rigid, table, ij, slip[c], corner_vertex, tri_edge_joint,
+                joint_state, dt)
             work_sum += apply_couple(f_contact, slip, c, tri_nodes[ij[0]], tri_nodes[ij[1]], apply, f0, f1, f2, f3,
                                      f4, f5, s, work)
         add_work(friction_work, lane, work_sum)
 
     @wp.kernel(enable_backward=False, module="unique", module_options=fast)
-    def screen_couples(cp: Couples, touching: wp.array(dtype=wp.int32), touch_count: wp.array(dtype=wp.int32),
-                       lanes: int):
+    def screen_couples(
+        X: wp.array(dtype=V),
+        u: wp.array(dtype=V),
+        tri_nodes: wp.array(dtype=wp.vec3i),
+        couples: wp.array(dtype=wp.vec2i),
+        count: wp.array(dtype=wp.int32),
+        slip: wp.array(dtype=S),
+        corner_vertex: wp.array(dtype=wp.vec3i),
+        tri_edge_joint: wp.array(dtype=wp.int32),
+        joint_state: wp.array(dtype=wp.int32),
+        touching: wp.array(dtype=wp.int32),
+        touch_count: wp.array(dtype=wp.int32),
+        lanes: int,
+    ):
         """First half of the fast mode's couple forces: the listed couples that need their force
         integrals go to touching[0 .. touch_count) (touch_count zeroed before); the others get
         their new slip here.
@@ -409,12 +377,9 @@ def make_contact_forces(scalar, fast_math=False):
         Launched over `lanes` threads (Contact._size_launch) that stride through the list;
         one lane keeps the list's order.
         """
-        couples = cp.couples
-        slip = cp.slip
-        bd = cp.bodies
-        for c in range(wp.tid(), wp.min(cp.count[0], couples.shape[0]), lanes):
-            touch, s = screen_couple(bd.X, bd.u, bd.tri_nodes, couples[c], slip[c], cp.corner_vertex, cp.tri_edge_joint,
-                                     cp.joint_state)
+        for c in range(wp.tid(), wp.min(count[0], couples.shape[0]), lanes):
+            touch, s = screen_couple(X, u, tri_nodes, couples[c], slip[c], corner_vertex, tri_edge_joint,
+                                     joint_state)
             if touch != 0:
                 slot = wp.atomic_add(touch_count, 0, 1)
                 if slot < touching.shape[0]:  # always, unless replayed without the counter's reset
@@ -423,28 +388,51 @@ def make_contact_forces(scalar, fast_math=False):
                 slip[c] = s
 
     @wp.kernel(enable_backward=False, module="unique", module_options=fast)
-    def touching_couples(cp: Couples, touching: wp.array(dtype=wp.int32), touch_count: wp.array(dtype=wp.int32),
-                         dt: S, f_contact: wp.array(dtype=V), friction_work: wp.array(dtype=wp.float64), lanes: int):
+    def touching_couples(
+        X: wp.array(dtype=V),
+        u: wp.array(dtype=V),
+        v: wp.array(dtype=V),
+        tri_nodes: wp.array(dtype=wp.vec3i),
+        tri_material: wp.array(dtype=wp.int32),
+        tri_rigid: wp.array(dtype=wp.int32),
+        table: wp.array2d(dtype=S),
+        couples: wp.array(dtype=wp.vec2i),
+        touching: wp.array(dtype=wp.int32),
+        touch_count: wp.array(dtype=wp.int32),
+        slip: wp.array(dtype=S),
+        dt: S,
+        f_contact: wp.array(dtype=V),
+        friction_work: wp.array(dtype=wp.float64),
+        lanes: int,
+    ):
         """Second half: normal and friction forces of the couples screen_couples listed, added
         into f_contact; each lane adds its couples' friction work [J/m] into its slot of
         friction_work once, at the end."""
-        couples = cp.couples
-        slip = cp.slip
-        bd = cp.bodies
-        tri_nodes = bd.tri_nodes
         lane = wp.tid()
         work_sum = wp.float64(0.0)
         for i in range(lane, wp.min(touch_count[0], touching.shape[0]), lanes):
             c = touching[i]
             ij = couples[c]
             apply, f0, f1, f2, f3, f4, f5, s, work = touching_couple(
-                bd.X, bd.u, bd.v, tri_nodes, cp.tri_material, cp.tri_rigid, cp.table, ij, slip[c], dt)
+                X, u, v, tri_nodes, tri_material, tri_rigid, table, ij, slip[c], dt)
             work_sum += apply_couple(f_contact, slip, c, tri_nodes[ij[0]], tri_nodes[ij[1]], apply, f0, f1, f2, f3,
                                      f4, f5, s, work)
         add_work(friction_work, lane, work_sum)
 
     @wp.kernel(enable_backward=False, module="unique", module_options=fast)
-    def joint_contact(jf: JointFaces, dt: S, f_contact: wp.array(dtype=V), friction_work: wp.array(dtype=wp.float64)):
+    def joint_contact(
+        X: wp.array(dtype=V),
+        u: wp.array(dtype=V),
+        v: wp.array(dtype=V),
+        tri_nodes: wp.array(dtype=wp.vec3i),
+        joint_edges: wp.array(dtype=wp.vec4i),
+        joint_state: wp.array(dtype=wp.int32),
+        joint_constants: wp.array(dtype=wp.types.vector(3, S)),
+        slip: wp.array(dtype=S),
+        dt: S,
+        f_contact: wp.array(dtype=V),
+        friction_work: wp.array(dtype=wp.float64),
+    ):
         """Contact of the two faces of every broken joint (the broad phase leaves joint pairs out).
 
         Starts on the step the joint breaks, so compressed faces never pass through each
@@ -453,10 +441,14 @@ def make_contact_forces(scalar, fast_math=False):
         (no jump in force, so no energy is created, when a compressed joint breaks).
         """
         j = wp.tid()
-        if jf.joint_state[j] == 0:
+        if joint_state[j] == 0:
             return
-        a, b, touching, f0, f1, f2, f3, f4, f5, trial, work = joint_faces_of(jf, j, dt)
-        add_work(friction_work, j, apply_couple(f_contact, jf.slip, j, a, b, touching, f0, f1, f2, f3, f4, f5, trial,
+        e = joint_edges[j]
+        c = joint_constants[j]
+        a = tri_nodes[e[0]]
+        b = tri_nodes[e[2]]
+        touching, f0, f1, f2, f3, f4, f5, trial, work = couple_parts(X, u, v, a, b, c[0], c[1], c[2], slip[j], dt)
+        add_work(friction_work, j, apply_couple(f_contact, slip, j, a, b, touching, f0, f1, f2, f3, f4, f5, trial,
                                                 work))
 
     # --- deterministic mode: every contribution to its own slot, then fixed-order sums ----------
@@ -468,26 +460,59 @@ def make_contact_forces(scalar, fast_math=False):
     # the very sums the atomics form (threads run in order there), so results are identical.
 
     @wp.kernel(enable_backward=False, module="unique")
-    def contact_parts(cp: Couples, dt: S, parts: wp.array(dtype=V), friction_parts: wp.array(dtype=wp.float64)):
+    def contact_parts(
+        X: wp.array(dtype=V),
+        u: wp.array(dtype=V),
+        v: wp.array(dtype=V),
+        tri_nodes: wp.array(dtype=wp.vec3i),
+        tri_material: wp.array(dtype=wp.int32),
+        tri_rigid: wp.array(dtype=wp.int32),
+        table: wp.array2d(dtype=S),
+        couples: wp.array(dtype=wp.vec2i),
+        count: wp.array(dtype=wp.int32),
+        slip: wp.array(dtype=S),
+        corner_vertex: wp.array(dtype=wp.vec3i),
+        tri_edge_joint: wp.array(dtype=wp.int32),
+        joint_state: wp.array(dtype=wp.int32),
+        dt: S,
+        parts: wp.array(dtype=V),
+        friction_parts: wp.array(dtype=wp.float64),
+    ):
         """contact_forces with each couple's nodal forces [N/m] and friction work [J/m] in its own slots."""
         c = wp.tid()
-        if c >= cp.count[0]:
+        if c >= count[0]:
             friction_parts[c] = wp.float64(0.0)
             return
-        slip = cp.slip
-        apply, f0, f1, f2, f3, f4, f5, s, work = listed_couple_of(cp, cp.couples[c], slip[c], dt)
+        apply, f0, f1, f2, f3, f4, f5, s, work = listed_couple(
+            X, u, v, tri_nodes, tri_material, tri_rigid, table, couples[c], slip[c], corner_vertex, tri_edge_joint,
+            joint_state, dt)
         slip[c] = s
         store_parts(parts, 6 * c, f0, f1, f2, f3, f4, f5)
         friction_parts[c] = work
 
     @wp.kernel(enable_backward=False, module="unique")
-    def joint_parts(jf: JointFaces, dt: S, first: int, parts: wp.array(dtype=V), friction_parts: wp.array(dtype=wp.float64)):
+    def joint_parts(
+        X: wp.array(dtype=V),
+        u: wp.array(dtype=V),
+        v: wp.array(dtype=V),
+        tri_nodes: wp.array(dtype=wp.vec3i),
+        joint_edges: wp.array(dtype=wp.vec4i),
+        joint_state: wp.array(dtype=wp.int32),
+        joint_constants: wp.array(dtype=wp.types.vector(3, S)),
+        slip: wp.array(dtype=S),
+        dt: S,
+        first: int,
+        parts: wp.array(dtype=V),
+        friction_parts: wp.array(dtype=wp.float64),
+    ):
         """joint_contact into slots first + j; an intact joint leaves its slots at zero (joints never heal)."""
         j = wp.tid()
-        if jf.joint_state[j] == 0:
+        if joint_state[j] == 0:
             return
-        a, b, touching, f0, f1, f2, f3, f4, f5, trial, work = joint_faces_of(jf, j, dt)
-        slip = jf.slip
+        e = joint_edges[j]
+        c = joint_constants[j]
+        touching, f0, f1, f2, f3, f4, f5, trial, work = couple_parts(
+            X, u, v, tri_nodes[e[0]], tri_nodes[e[2]], c[0], c[1], c[2], slip[j], dt)
         slip[j] = trial
         store_parts(parts, 6 * (first + j), f0, f1, f2, f3, f4, f5)
         friction_parts[first + j] = work
@@ -628,46 +653,49 @@ def make_contact_forces(scalar, fast_math=False):
                 s = old_slip[lo]
         slip[c] = s
 
-    # --- argument structs and launch wrappers (Contact's per-step launches) ----------------
-    def bodies(model, state):
-        """The Bodies of a Model's State."""
-        return fill(Bodies, X=model.X, u=state.u, v=state.v, tri_nodes=model.tri_nodes)
-
-    def couples_of(model, state, table, couple_list, count, slip, corner_vertex):
-        """The Couples of a Model's State with a broad phase's list and its slip history."""
-        return fill(Couples, bodies=bodies(model, state), tri_material=model.tri_material, tri_rigid=model.tri_rigid,
-                    table=table, couples=couple_list, count=count, slip=slip, corner_vertex=corner_vertex,
-                    tri_edge_joint=model.tri_edge_joint, joint_state=state.joint_state)
-
-    def joint_faces(model, state, joint_edges, constants, slip):
-        """The JointFaces of a Model's State."""
-        return fill(JointFaces, bodies=bodies(model, state), joint_edges=joint_edges, joint_state=state.joint_state,
-                    constants=constants, slip=slip)
-
-    def launch_couple_forces(cp, lanes: int, dt, f_contact, friction_work, device, touching=None, touch_count=None):
-        """The listed couples' forces into f_contact over `lanes` threads: contact_forces (one
-        fused pass), or given touching and touch_count, screen_couples then touching_couples."""
-        if touching is None:
-            wp.launch(contact_forces, lanes, device=device, inputs=[cp, dt, f_contact, friction_work, lanes])
+    # --- launch wrappers (Contact's per-step launches) --------------------------------------
+    # Positional arrays, not @wp.struct groups: with the couple arrays in a struct the CPU's
+    # contact_forces ran 1.16-1.4x as long (2e4 fractured bench scene, 2-core Xeon; see
+    # studies/bench_core/README.md (launch wrappers)), so the groups stay in the step kernels.
+    def launch_couple_forces(model, state, c, lanes: int, dt, split: bool):
+        """The listed couples' forces into state.f_contact over `lanes` threads: contact_forces
+        (one fused pass), or if split, screen_couples then touching_couples. c: the Contact
+        (its table, couple list, slip history, corner vertices, touching list, friction work)."""
+        bp = c.bp
+        if not split:
+            wp.launch(contact_forces, lanes, device=model.device, inputs=[
+                model.X, state.u, state.v, model.tri_nodes, model.tri_material, model.tri_rigid, c.table,
+                bp.couple_list, bp.count, c.slip, c.corner_vertex, model.tri_edge_joint, state.joint_state, dt,
+                state.f_contact, c.friction_work, lanes])
             return
-        touch_count.zero_()
-        wp.launch(screen_couples, lanes, device=device, inputs=[cp, touching, touch_count, lanes])
-        wp.launch(touching_couples, lanes, device=device,
-                  inputs=[cp, touching, touch_count, dt, f_contact, friction_work, lanes])
+        c.touch_count.zero_()
+        wp.launch(screen_couples, lanes, device=model.device, inputs=[
+            model.X, state.u, model.tri_nodes, bp.couple_list, bp.count, c.slip, c.corner_vertex,
+            model.tri_edge_joint, state.joint_state, c.touching, c.touch_count, lanes])
+        wp.launch(touching_couples, lanes, device=model.device, inputs=[
+            model.X, state.u, state.v, model.tri_nodes, model.tri_material, model.tri_rigid, c.table, bp.couple_list,
+            c.touching, c.touch_count, c.slip, dt, state.f_contact, c.friction_work, lanes])
 
-    def launch_joint_contact(jf, n_joints: int, dt, f_contact, friction_work, device):
-        """joint_contact over n_joints joints (the broken ones' faces) into f_contact."""
-        wp.launch(joint_contact, n_joints, device=device, inputs=[jf, dt, f_contact, friction_work])
+    def launch_joint_contact(model, state, c, dt):
+        """joint_contact over the model's joints (the broken ones' faces) into state.f_contact."""
+        wp.launch(joint_contact, model.n_joints, device=model.device, inputs=[
+            model.X, state.u, state.v, model.tri_nodes, c.joint_edges, state.joint_state, c.joint_constants,
+            c.joint_slip, dt, state.f_contact, c.friction_work])
 
-    def launch_parts(cp, jf, capacity: int, n_joints: int, dt, parts, friction_parts, device):
+    def launch_parts(model, state, c, dt):
         """The deterministic mode's contributions: contact_parts over the list's capacity, then
-        joint_parts (slots from `capacity` on) over n_joints joints (none: no joints)."""
-        wp.launch(contact_parts, capacity, device=device, inputs=[cp, dt, parts, friction_parts])
-        if n_joints:
-            wp.launch(joint_parts, n_joints, device=device, inputs=[jf, dt, capacity, parts, friction_parts])
+        joint_parts (slots from the capacity on) over the model's joints."""
+        cap = c.bp.capacity
+        wp.launch(contact_parts, cap, device=model.device, inputs=[
+            model.X, state.u, state.v, model.tri_nodes, model.tri_material, model.tri_rigid, c.table,
+            c.bp.couple_list, c.bp.count, c.slip, c.corner_vertex, model.tri_edge_joint, state.joint_state, dt,
+            c.parts, c.friction_parts])
+        if model.n_joints:
+            wp.launch(joint_parts, model.n_joints, device=model.device, inputs=[
+                model.X, state.u, state.v, model.tri_nodes, c.joint_edges, state.joint_state, c.joint_constants,
+                c.joint_slip, dt, cap, c.parts, c.friction_parts])
 
-    return types.SimpleNamespace(Bodies=Bodies, Couples=Couples, JointFaces=JointFaces, couples_of=couples_of, joint_faces=joint_faces,
-                                 launch_couple_forces=launch_couple_forces, launch_joint_contact=launch_joint_contact,
+    return types.SimpleNamespace(launch_couple_forces=launch_couple_forces, launch_joint_contact=launch_joint_contact,
                                  launch_parts=launch_parts,
                                  contact_forces=contact_forces, screen_couples=screen_couples,
                                  touching_couples=touching_couples,

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import functools
 import math
-import weakref
 
 import numpy as np
 import warp as wp
@@ -553,7 +552,6 @@ class Contact:
         # friction-work sum lanes: one on the CPU (the atomics' order), a block's worth on CUDA
         self.lanes = 256 if model.device.is_cuda else 1
         self._lists_stale = True
-        self._structs = weakref.WeakKeyDictionary()  # state -> its kernels' argument structs (_arguments)
         self.bp = BroadPhase(model, buffer=buffer, capacity=capacity)
         # CUDA: the fast mode's kernels with fast math (approximate division and square root in
         # float32: H100, 1e6 fractured triangles, the integrals 22 % faster); the CPU keeps IEEE
@@ -630,29 +628,15 @@ class Contact:
     def launch(self, state, dt: float):
         """Per-step work (force hook of the Solver): travel check and couple forces; dt: the time step [s]."""
         self.bp.check_travel(state)
-        m, k, dev = self.model, self.k, self.model.device
-        cp, jf = self._arguments(state)
+        m, k = self.model, self.k
         dt = m.scalar(dt)
         if self.deterministic:  # forces and friction work into slots, then fixed-order sums
-            k.launch_parts(cp, jf, self.bp.capacity, m.n_joints, dt, self.parts, self.friction_parts, dev)
+            k.launch_parts(m, state, self, dt)
             self._launch_fixed_order_sums(state)
             return
-        split = (self.touching, self.touch_count) if self._split else (None, None)
-        k.launch_couple_forces(cp, self._lanes, dt, state.f_contact, self.friction_work, dev, *split)
+        k.launch_couple_forces(m, state, self, self._lanes, dt, self._split)
         if m.n_joints:
-            k.launch_joint_contact(jf, m.n_joints, dt, state.f_contact, self.friction_work, dev)
-
-    def _arguments(self, state):
-        """(Couples, JointFaces) of a State: made again only when the couple list or the slip
-        history was re-allocated (captured launches keep the arrays a struct held)."""
-        bp = self.bp
-        cached = self._structs.get(state)
-        if cached is None or cached[0] is not bp.couple_list or cached[1] is not self.slip:
-            m = self.model
-            cp = self.k.couples_of(m, state, self.table, bp.couple_list, bp.count, self.slip, self.corner_vertex)
-            jf = self.k.joint_faces(m, state, self.joint_edges, self.joint_constants, self.joint_slip)
-            cached = self._structs[state] = (bp.couple_list, self.slip, cp, jf)
-        return cached[2], cached[3]
+            k.launch_joint_contact(m, state, self, dt)
 
     def _launch_fixed_order_sums(self, state):
         """Deterministic mode: each node's force slots and the friction work summed in a fixed order."""

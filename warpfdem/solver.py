@@ -18,6 +18,8 @@ from .timestep import DEFAULT_SAFETY, critical_time_step
 
 #: Kinetic energy above this multiple of the energy put into the system counts as a blow-up.
 RUNAWAY_ENERGY_FACTOR = 10.0
+#: On the CPU the steps are captured and replayed by default up to this many triangles (use_graphs).
+CPU_GRAPH_TRIANGLES = 2000
 
 
 class Solver:
@@ -29,10 +31,12 @@ class Solver:
         the element viscous stress (material.damping) is the default damping.
     track_work: accumulate the work of every force group each step (energy balance).
     graph_steps: steps captured per graph launch.
-    use_graphs: capture the steps into graphs and replay them (None = True: on CUDA a CUDA
-        graph; on the CPU Warp >= 1.19 records the launches once and replays them without
-        packing their arguments again, which is most of a small mesh's step there: see
-        studies/bench_core/README.md (tiny meshes)). False launches every kernel every step.
+    use_graphs: capture the steps into graphs and replay them; None = on CUDA, and on the CPU
+        for models of at most CPU_GRAPH_TRIANGLES triangles (Warp >= 1.19 replays a CPU capture
+        without packing the launches' arguments again, which is most of a tiny mesh's step;
+        on larger meshes the replayed kernels were no faster, and slower in one fractured
+        2e4 sample: studies/bench_core/README.md (tiny meshes)). False launches every kernel
+        every step.
     allow_unstable_time_step: test-only override that accepts dt above the limit.
     contact: False (no contact), True, or a dict of warpfdem.contact.Contact options
         (buffer [m], capacity). Only triangles with a free edge take part.
@@ -94,7 +98,9 @@ class Solver:
         self.nodal_damping = float(nodal_damping)
         self.track_work = bool(track_work)
         self.graph_steps = int(graph_steps)
-        self.use_graphs = True if use_graphs is None else bool(use_graphs)
+        if use_graphs is None:
+            use_graphs = model.device.is_cuda or model.n_triangles <= CPU_GRAPH_TRIANGLES
+        self.use_graphs = bool(use_graphs)
         self._graphs = {}
         self._graph_generation = None  # contact.generation when the graphs in _graphs were captured
         self._views = weakref.WeakKeyDictionary()  # state -> its scalar views (see _scalar_views)
