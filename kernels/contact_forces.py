@@ -653,7 +653,51 @@ def make_contact_forces(scalar, fast_math=False):
                 s = old_slip[lo]
         slip[c] = s
 
-    return types.SimpleNamespace(contact_forces=contact_forces, screen_couples=screen_couples,
+    # --- launch wrappers (Contact's per-step launches) --------------------------------------
+    # Positional arrays, not @wp.struct groups: with the couple arrays in a struct the CPU's
+    # contact_forces ran 1.16-1.4x as long (2e4 fractured bench scene, 2-core Xeon; see
+    # studies/bench_core/README.md (launch wrappers)), so the groups stay in the step kernels.
+    def launch_couple_forces(model, state, c, lanes: int, dt, split: bool):
+        """The listed couples' forces into state.f_contact over `lanes` threads: contact_forces
+        (one fused pass), or if split, screen_couples then touching_couples. c: the Contact
+        (its table, couple list, slip history, corner vertices, touching list, friction work)."""
+        bp = c.bp
+        if not split:
+            wp.launch(contact_forces, lanes, device=model.device, inputs=[
+                model.X, state.u, state.v, model.tri_nodes, model.tri_material, model.tri_rigid, c.table,
+                bp.couple_list, bp.count, c.slip, c.corner_vertex, model.tri_edge_joint, state.joint_state, dt,
+                state.f_contact, c.friction_work, lanes])
+            return
+        c.touch_count.zero_()
+        wp.launch(screen_couples, lanes, device=model.device, inputs=[
+            model.X, state.u, model.tri_nodes, bp.couple_list, bp.count, c.slip, c.corner_vertex,
+            model.tri_edge_joint, state.joint_state, c.touching, c.touch_count, lanes])
+        wp.launch(touching_couples, lanes, device=model.device, inputs=[
+            model.X, state.u, state.v, model.tri_nodes, model.tri_material, model.tri_rigid, c.table, bp.couple_list,
+            c.touching, c.touch_count, c.slip, dt, state.f_contact, c.friction_work, lanes])
+
+    def launch_joint_contact(model, state, c, dt):
+        """joint_contact over the model's joints (the broken ones' faces) into state.f_contact."""
+        wp.launch(joint_contact, model.n_joints, device=model.device, inputs=[
+            model.X, state.u, state.v, model.tri_nodes, c.joint_edges, state.joint_state, c.joint_constants,
+            c.joint_slip, dt, state.f_contact, c.friction_work])
+
+    def launch_parts(model, state, c, dt):
+        """The deterministic mode's contributions: contact_parts over the list's capacity, then
+        joint_parts (slots from the capacity on) over the model's joints."""
+        cap = c.bp.capacity
+        wp.launch(contact_parts, cap, device=model.device, inputs=[
+            model.X, state.u, state.v, model.tri_nodes, model.tri_material, model.tri_rigid, c.table,
+            c.bp.couple_list, c.bp.count, c.slip, c.corner_vertex, model.tri_edge_joint, state.joint_state, dt,
+            c.parts, c.friction_parts])
+        if model.n_joints:
+            wp.launch(joint_parts, model.n_joints, device=model.device, inputs=[
+                model.X, state.u, state.v, model.tri_nodes, c.joint_edges, state.joint_state, c.joint_constants,
+                c.joint_slip, dt, cap, c.parts, c.friction_parts])
+
+    return types.SimpleNamespace(launch_couple_forces=launch_couple_forces, launch_joint_contact=launch_joint_contact,
+                                 launch_parts=launch_parts,
+                                 contact_forces=contact_forces, screen_couples=screen_couples,
                                  touching_couples=touching_couples,
                                  joint_contact=joint_contact, couple_keys=couple_keys,
                                  gather_history=gather_history, restore_history=restore_history,

@@ -628,51 +628,23 @@ class Contact:
     def launch(self, state, dt: float):
         """Per-step work (force hook of the Solver): travel check and couple forces; dt: the time step [s]."""
         self.bp.check_travel(state)
-        if self.deterministic:
-            self._launch_fixed_order(state, dt)
-            return
-        m, lanes, dt = self.model, self._lanes, self.model.scalar(dt)
-        if not self._split:
-            wp.launch(self.k.contact_forces, lanes, device=m.device, inputs=[
-                m.X, state.u, state.v, m.tri_nodes, m.tri_material, m.tri_rigid, self.table, self.bp.couple_list,
-                self.bp.count, self.slip, self.corner_vertex, m.tri_edge_joint, state.joint_state, dt,
-                state.f_contact, self.friction_work, lanes])
-        else:
-            self._launch_split(state, lanes, dt)
-        if m.n_joints:
-            wp.launch(self.k.joint_contact, m.n_joints, device=m.device, inputs=[
-                m.X, state.u, state.v, m.tri_nodes, self.joint_edges, state.joint_state, self.joint_constants,
-                self.joint_slip, dt, state.f_contact, self.friction_work])
-
-    def _launch_split(self, state, lanes, dt):
-        """The listed couples' forces as screen_couples (which couples need integrals) then
-        touching_couples (their integrals), for long lists on CUDA (split_contact)."""
-        m = self.model
-        self.touch_count.zero_()
-        wp.launch(self.k.screen_couples, lanes, device=m.device, inputs=[
-            m.X, state.u, m.tri_nodes, self.bp.couple_list, self.bp.count, self.slip, self.corner_vertex,
-            m.tri_edge_joint, state.joint_state, self.touching, self.touch_count, lanes])
-        wp.launch(self.k.touching_couples, lanes, device=m.device, inputs=[
-            m.X, state.u, state.v, m.tri_nodes, m.tri_material, m.tri_rigid, self.table, self.bp.couple_list,
-            self.touching, self.touch_count, self.slip, dt, state.f_contact, self.friction_work, lanes])
-
-    def _launch_fixed_order(self, state, dt):
-        """Deterministic mode: forces and friction work into slots, then fixed-order sums."""
-        m, k, dev = self.model, self.k, self.model.device
+        m, k = self.model, self.k
         dt = m.scalar(dt)
-        cap = self.bp.capacity
-        wp.launch(k.contact_parts, cap, device=dev, inputs=[
-            m.X, state.u, state.v, m.tri_nodes, m.tri_material, m.tri_rigid, self.table, self.bp.couple_list,
-            self.bp.count, self.slip, self.corner_vertex, m.tri_edge_joint, state.joint_state, dt,
-            self.parts, self.friction_parts])
+        if self.deterministic:  # forces and friction work into slots, then fixed-order sums
+            k.launch_parts(m, state, self, dt)
+            self._launch_fixed_order_sums(state)
+            return
+        k.launch_couple_forces(m, state, self, self._lanes, dt, self._split)
         if m.n_joints:
-            wp.launch(k.joint_parts, m.n_joints, device=dev, inputs=[
-                m.X, state.u, state.v, m.tri_nodes, self.joint_edges, state.joint_state, self.joint_constants,
-                self.joint_slip, dt, cap, self.parts, self.friction_parts])
+            k.launch_joint_contact(m, state, self, dt)
+
+    def _launch_fixed_order_sums(self, state):
+        """Deterministic mode: each node's force slots and the friction work summed in a fixed order."""
+        m, k, dev = self.model, self.k, self.model.device
         wp.launch(k.gather_contact, m.n_nodes, device=dev, inputs=[
             self.seg_start, self.seg_end, self.slot, self.parts, state.f_contact])
         wp.launch(k.friction_partials, self.lanes, device=dev, inputs=[
-            self.friction_parts, cap + m.n_joints, self.lanes, self.friction_work, self.friction_partial])
+            self.friction_parts, self.bp.capacity + m.n_joints, self.lanes, self.friction_work, self.friction_partial])
         wp.launch(k.friction_total, 1, device=dev, inputs=[self.friction_partial, self.lanes, self.friction_work])
 
     def _build_node_lists(self):
