@@ -13,7 +13,7 @@
 #   cp -r studies/gpu_round.sh .gpu_meshes/* .gpu_run/                # /.gpu_run/ in .git/info/exclude
 # Then one `run` per wheel part (carry [".gpu/pN"], `bash .gpu/pN/take.sh`), the last one as
 #   bash .gpu/p2/take.sh && bash .gpu_run/gpu_round.sh 560 [PARTS]   (carry [".gpu/p2", ".gpu_run"])
-# PARTS: a comma list of bench, bench6, disc6, frac6, split, splitin, variants, lab, notw, small, tests, batch, batch20,
+# PARTS: a comma list of daskcuda, benchab, seeds, bdload, bench, bench6, disc6, frac6, split, splitin, variants, lab, notw, small, tests, batch, batch20,
 # lprog, det, stab, stab2, contact, se
 # (default: all but bench6, disc6, frac6, split, splitin, variants and stab2: short forms, the float32 disc rows
 # and the contact side studies).
@@ -31,6 +31,18 @@ cap() { local l=$(( D - ($(date +%s) - T0) )); [ $l -gt $1 ] && l=$1; [ $l -lt 5
 want() { [[ $PARTS == *",$1,"* ]]; }
 python3 -m pip install -q --no-index --no-deps --no-build-isolation --target /tmp/site --upgrade . >>$L 2>&1
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv >>$L 2>&1
+# gmsh's output for the generated specimens (seed_scatter/run.py --fill-mesh-cache, lab meshes): no gmsh here
+export WARPFDEM_MESH_CACHE=/tmp/src/.gpu_meshes/meshcache
+if want daskcuda; then el "== dask, distributed, dask-cuda"
+  python3 -c "import dask, distributed, dask_cuda; from dask_cuda import LocalCUDACluster; print('dask', dask.__version__, 'distributed', distributed.__version__, 'dask-cuda', dask_cuda.__version__)" >>$L 2>&1; fi
+if want benchab; then el "== bench_core A/B on CUDA: the base tree (.gpu_run/base.tar, its commit in base_commit) against this one"
+  rm -rf /tmp/base && mkdir -p /tmp/base && tar -xf .gpu_meshes/base.tar -C /tmp/base
+  python3 -m pip install -q --no-index --no-deps --no-build-isolation --target /tmp/site_base /tmp/base >>$L 2>&1
+  for i in 1 2; do
+    (cd /tmp/base && PYTHONPATH=/tmp/site_base:/tmp/site BENCH_GIT_COMMIT=$(cat /tmp/src/.gpu_meshes/base_commit) timeout $(cap 75) \
+      python3 studies/bench_core/bench_core.py --device cuda --scene intact,fractured --sizes 5e4,1e6 --repeats 2 --out $R/benchab/base$i) >>$L 2>&1
+    timeout $(cap 75) python3 studies/bench_core/bench_core.py --device cuda --scene intact,fractured --sizes 5e4,1e6 --repeats 2 --out $R/benchab/head$i >>$L 2>&1
+  done; fi
 if want bench; then el "== bench_core"
   timeout $(cap 150) python3 studies/bench_core/bench_core.py --device cuda --scene intact,fractured --sizes 1e4,1e5,1e6 --repeats 3 --out $R/bench >>$L 2>&1
   timeout $(cap 60) python3 studies/bench_core/bench_core.py --device cuda --scene intact --shape square,disc --precision float64 --sizes 1e6 --repeats 3 --out $R/bench >>$L 2>&1; fi
@@ -61,7 +73,7 @@ if want small; then el "== the examples, profiled (host phases of small scenes)"
     cp /tmp/small_${t%%:*}/summary.json $R/small/${t%%:*}-summary.json 2>/dev/null; done; fi
 if want tests; then el "== tests on CUDA (block-summed work, determinism, joints; those needing gmsh fail here: no gmsh)"
   (cd $T && WARPFDEM_TEST_DEVICES=cuda:0 timeout $(cap 100) python3 -m pytest -q -rA -p no:cacheprovider \
-    tests/test_energy.py tests/test_determinism.py tests/test_joints.py tests/test_graphs.py) >>$L 2>&1; echo "pytest rc $?" >>$L; fi
+    tests/test_energy.py tests/test_determinism.py tests/test_joints.py tests/test_graphs.py tests/test_launch.py) >>$L 2>&1; echo "pytest rc $?" >>$L; fi
 if want batch; then el "== batch"
   timeout $(cap 60) python3 studies/batch_eval/batch_eval.py --device cuda --ks 1,8 >>$L 2>&1; mkdir -p $R/batch; cp studies/batch_eval/results/*nvidia* $R/batch/ 2>/dev/null; fi
 if want batch20; then el "== batch, K = 1, 4, 16 UCS at h 1 mm, batches only (issue 20 item 4)"
@@ -77,6 +89,10 @@ if want stab2; then el "== stability, two cases (energy balance of the block-sum
   timeout $(cap 40) python3 studies/stability/stability.py --device cuda --cases big,platen10 --work /tmp/stabwork --out $R/stab >>$L 2>&1; fi
 if want contact; then el "== bench_contact"
   timeout $(cap 40) python3 studies/bench_contact/bench_contact.py --device cuda --precision float32 --out $R/contact >>$L 2>&1; fi
+if want seeds; then el "== seed scatter: warpfdem sweep on Dask (one worker per GPU, batched), UCS and BD examples"
+  (cd $T && timeout $(cap 420) python3 /tmp/src/studies/seed_scatter/run.py --seeds ${SEEDS:-8} --out /tmp/seeds --results $R/seeds) >>$L 2>&1; fi
+if want bdload; then el "== BD loading geometries: crack origin and BTS (flat, jaws, cushion)"
+  (cd $T && timeout $(cap 300) python3 /tmp/src/studies/bd_loading/run.py --seeds ${BDSEEDS:-4} --out /tmp/bdl --results $R/bdload) >>$L 2>&1; fi
 if want se; then el "== speed_error"
   l=$(cap 420); [ $l -gt 40 ] && timeout $l python3 studies/speed_error/speed_error.py --device cuda --budget-seconds $(( l - 35 )) --loading --out $R/se >>$L 2>&1; fi
 el "== done"

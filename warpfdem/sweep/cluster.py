@@ -218,10 +218,12 @@ def client(cluster: dict, jobqueue: dict, want_gpu: bool = True, log=print, allo
                 lc = LocalCUDACluster(n_workers=min(n, n_gpu), **kw)
                 info.update(gpu=True, pin_gpu=False, workers=min(n, n_gpu),
                             description=f"a LocalCUDACluster ({min(n, n_gpu)} workers, one per GPU)")
-            except ImportError:  # no dask-cuda: one worker per GPU, each task pinned to cuda:<worker index>
+            except Exception as exc:  # no (working) dask-cuda: one worker per GPU, each task pinned to cuda:<index>
                 from distributed import LocalCluster
 
-                log("dask-cuda is not installed (pip install dask-cuda): one worker per GPU, pinned by index")
+                why = ("dask-cuda is not installed (pip install dask-cuda)" if isinstance(exc, ImportError)
+                       else f"dask-cuda's LocalCUDACluster failed ({type(exc).__name__}: {exc})")
+                log(f"{why}: one worker per GPU, pinned by index")
                 lc = LocalCluster(n_workers=min(n, n_gpu), processes=True, **kw)
                 info.update(gpu=True, pin_gpu=True, workers=min(n, n_gpu),
                             description=f"a LocalCluster ({min(n, n_gpu)} workers, one per GPU)")
