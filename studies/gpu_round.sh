@@ -38,7 +38,7 @@ if want daskcuda; then el "== dask, distributed, dask-cuda"
 if want benchab; then el "== bench_core A/B on CUDA: the base tree (.gpu_run/base.tar, its commit in base_commit) against this one"
   rm -rf /tmp/base && mkdir -p /tmp/base && tar -xf .gpu_meshes/base.tar -C /tmp/base
   python3 -m pip install -q --no-index --no-deps --no-build-isolation --target /tmp/site_base /tmp/base >>$L 2>&1
-  for i in 1 2; do
+  for i in $(seq ${ABROUNDS:-1}); do
     (cd /tmp/base && PYTHONPATH=/tmp/site_base:/tmp/site BENCH_GIT_COMMIT=$(cat /tmp/src/.gpu_meshes/base_commit) timeout $(cap 75) \
       python3 studies/bench_core/bench_core.py --device cuda --scene intact,fractured --sizes 5e4,1e6 --repeats 2 --out $R/benchab/base$i) >>$L 2>&1
     timeout $(cap 75) python3 studies/bench_core/bench_core.py --device cuda --scene intact,fractured --sizes 5e4,1e6 --repeats 2 --out $R/benchab/head$i >>$L 2>&1
@@ -90,9 +90,11 @@ if want stab2; then el "== stability, two cases (energy balance of the block-sum
 if want contact; then el "== bench_contact"
   timeout $(cap 40) python3 studies/bench_contact/bench_contact.py --device cuda --precision float32 --out $R/contact >>$L 2>&1; fi
 if want seeds; then el "== seed scatter: warpfdem sweep on Dask (one worker per GPU, batched), UCS and BD examples"
-  (cd $T && timeout $(cap 420) python3 /tmp/src/studies/seed_scatter/run.py --seeds ${SEEDS:-8} --out /tmp/seeds --results $R/seeds) >>$L 2>&1; fi
+  (cd $T && timeout $(cap 420) python3 /tmp/src/studies/seed_scatter/run.py --seeds ${SEEDS:-8} --out /tmp/seeds --results $R/seeds) >>$L 2>&1
+  mkdir -p $R/seeds; for t in ucs bd; do cp /tmp/seeds/$t/results.csv $R/seeds/sweep-$t.csv 2>/dev/null; done; fi
 if want bdload; then el "== BD loading geometries: crack origin and BTS (flat, jaws, cushion)"
-  (cd $T && timeout $(cap 300) python3 /tmp/src/studies/bd_loading/run.py --seeds ${BDSEEDS:-4} --out /tmp/bdl --results $R/bdload) >>$L 2>&1; fi
+  (cd $T && timeout $(cap 300) python3 /tmp/src/studies/bd_loading/run.py --seeds ${BDSEEDS:-4} --out /tmp/bdl --results $R/bdload) >>$L 2>&1
+  mkdir -p $R/bdload; cp /tmp/bdl/results.csv $R/bdload/sweep.csv 2>/dev/null; fi
 if want se; then el "== speed_error"
   l=$(cap 420); [ $l -gt 40 ] && timeout $l python3 studies/speed_error/speed_error.py --device cuda --budget-seconds $(( l - 35 )) --loading --out $R/se >>$L 2>&1; fi
 el "== done"
