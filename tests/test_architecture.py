@@ -26,8 +26,9 @@ else:  # pragma: no cover
 
 ROOT = Path(__file__).resolve().parents[1]
 
-ENGINE = {f"warpfdem.{m}" for m in ("model", "state", "solver", "contact", "contact_reference", "timestep", "linear",
-                                    "memory", "materials", "mesh", "checkpoint", "device", "errors")}
+ENGINE = {f"warpfdem.{m}" for m in ("layout", "model", "state", "solver", "contact", "broad_phase", "contact_reference",
+                                    "timestep", "linear", "memory", "materials", "mesh", "checkpoint", "device",
+                                    "errors")}
 DRIVERS = ("warpfdem.lab", "warpfdem.calibrate", "warpfdem.cli", "warpfdem.render", "warpfdem.io", "warpfdem.sweep")
 
 
@@ -220,6 +221,44 @@ def test_no_import_cycle():
         bad.append(" -> ".join(f"{a} ({known[a].relative_to(ROOT)}:{line})" for a, _, line in cycle)
                    + f" -> {cycle[0][0]}")
     assert not bad, "import cycles:\n" + "\n".join(bad)
+
+
+def reaches(edges, start: str, target: str) -> list[str] | None:
+    """The modules of one import path from `start` to `target` (any depth), or None."""
+    nxt = _next(edges)
+    seen, todo = {start: None}, [start]
+    while todo:
+        m = todo.pop()
+        for t, _ in nxt.get(m, ()):
+            if t not in seen:
+                seen[t] = m
+                todo.append(t)
+    if target not in seen:
+        return None
+    path = [target]
+    while seen[path[-1]] is not None:
+        path.append(seen[path[-1]])
+    return path[::-1]
+
+
+def test_memory_does_not_reach_the_model():
+    """The model <-> memory cycle stays broken: the estimate works on a Layout or Counts
+    (warpfdem.layout), so memory imports neither model nor anything that imports it; model may
+    import memory (finalize checks the estimate before allocating)."""
+    edges = graph()
+    for lower in ("warpfdem.memory", "warpfdem.layout"):
+        path = reaches(edges, lower, "warpfdem.model")
+        assert path is None, f"{lower} reaches warpfdem.model: {' -> '.join(path)}"
+    assert "warpfdem.layout" in {t for t, _ in edges["warpfdem.memory"]}
+    assert "warpfdem.memory" in {t for t, _ in edges["warpfdem.model"]}
+
+
+def test_broad_phase_stands_below_contact():
+    """contact.py's split: the broad phase imports no Contact; Contact uses the broad phase."""
+    edges = graph()
+    assert reaches(edges, "warpfdem.broad_phase", "warpfdem.contact") is None
+    assert reaches(edges, "warpfdem.broad_phase", "warpfdem.model") is None
+    assert "warpfdem.broad_phase" in {t for t, _ in edges["warpfdem.contact"]}
 
 
 def test_the_cycle_check_sees_function_level_imports(tmp_path):

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from warpfdem import Material, ModelBuilder, TriMesh
-from warpfdem.contact import (
+from warpfdem.broad_phase import (
     BroadPhase, active_triangles, brute_force_couples, joint_pairs, triangle_groups, triangle_vertices,
 )
 from warpfdem.mesh import structured_rectangle
@@ -146,7 +146,7 @@ def test_fractured_mesh(device):
     model = _model([(specimen, {}), (platen, dict(rigid=True, velocity=(0.0, -1.0))),
                     (block, dict(breakable=False))], device)
     n_split, nj = model.n_split, model.n_joints
-    je = model.host["joint_edges"]
+    je = model.layout.joint_edges
     state = model.state()
     buffer = 0.03
     bp = BroadPhase(model, buffer=buffer)
@@ -184,7 +184,7 @@ def test_fractured_mesh(device):
     roots = np.unique(comp)
     assert len(roots) > 5
     u = np.zeros((model.n_nodes, 2))
-    X = model.host["X"]
+    X = model.layout.X
     for rt in roots:
         tris = np.nonzero(comp == rt)[0]
         nodes = np.concatenate([3 * tris, 3 * tris + 1, 3 * tris + 2])
@@ -285,14 +285,14 @@ def test_growing_active_set_keeps_the_travel_launch_within_a_power_of_two(device
     count rounded up to a power of two (padding repeats an active node), so `generation` (graphs
     must be recaptured) moves only when that count crosses one, and the largest travel is still
     exactly the largest over the active nodes."""
-    from warpfdem.contact import bucket_lanes
+    from warpfdem.broad_phase import bucket_lanes
 
     assert [bucket_lanes(n, 1, 100) for n in (1, 2, 3, 4, 5, 64, 65, 100, 1000)] == [1, 2, 4, 4, 8, 64, 100, 100, 100]
     assert bucket_lanes(0, 1, 0) == 1 and bucket_lanes(3, 64, 1000) == 64
     rng = np.random.default_rng(4)
     model = _model([(structured_rectangle(1.0, 1.0, 12, 12), dict(breakable=True))], device)
     nj = model.n_joints
-    tri_nodes = model.host["tri_nodes"]
+    tri_nodes = model.layout.tri_nodes
     state = model.state()
     bp = BroadPhase(model, buffer=0.01)
     js = np.zeros(nj, np.int32)

@@ -33,7 +33,7 @@ def test_pressed_triangles_force_equals_integral(device):
     sol = wf.Solver(model, contact=True)
     st = model.state()
     sol.step(st, 1)
-    f = st.v.numpy() / sol.dt * model.host["mass"][:, None]
+    f = st.v.numpy() / sol.dt * model.layout.mass[:, None]
     Ac = 0.5 * 0.1 * 0.07 * s * s
     Fc = f[:3].sum(0)
     expected = -2e10 * Ac * 3.0 / s
@@ -54,7 +54,7 @@ def test_block_resting_on_rigid_platen_reaction_equals_weight(device, breakable)
     sol = wf.Solver(model, contact=True, nodal_damping=3e4)
     st = model.state()
     sol.run(st, 8000, interval=2000)
-    platen = np.nonzero(model.host["node_bc"] == 3)[0]
+    platen = np.nonzero(model.layout.node_bc == 3)[0]
     R = sol.reaction(st, platen)
     weight = RHO * G * W * H
     assert abs(R[1] / weight - 1) < 5e-3, f"reaction {R[1]:.5g} vs weight {weight:.5g}"
@@ -78,8 +78,8 @@ def _incline(device, theta_deg, phi_deg, nodal_damping=0.0):
 
 
 def _mean_along(model, arr, direction):
-    blk = model.host["node_bc"] != 3
-    m = model.host["mass"][blk]
+    blk = model.layout.node_bc != 3
+    m = model.layout.mass[blk]
     return float((m[:, None] * arr[blk]).sum(0) @ direction / m.sum())
 
 
@@ -113,7 +113,7 @@ def test_block_sticks_on_incline_below_friction_angle(device):
     x1 = _mean_along(model, st.u.numpy(), down)
     sol.run(st, 10000, interval=10000)
     x2 = _mean_along(model, st.u.numpy(), down)
-    mass = model.host["mass"][model.host["node_bc"] != 3].sum()
+    mass = model.layout.mass[model.layout.node_bc != 3].sum()
     slip_el = np.tan(np.radians(phi)) * mass * G * np.cos(np.radians(theta)) / material(phi).contact_tangential_penalty
     assert abs(x2 - x1) < slip_el, f"slipped {x2 - x1:.3e} m after settling (elastic slip {slip_el:.3e} m)"
     slide = 0.5 * G * np.sin(np.radians(theta)) * st.time ** 2
@@ -152,7 +152,7 @@ def test_screened_couples_strided_equal_one_lane():
     sol = wf.Solver(model, contact=True)
     st = model.state()
     st.joint_state.assign(np.full(model.n_joints, 2, np.int32))  # every joint broken: a fragment pile
-    X = model.host["X"]
+    X = model.layout.X
     rng = np.random.default_rng(5)
     st.set_displacement(np.stack([-2e-4 * X[:, 0], -2e-4 * X[:, 1]], 1) + rng.uniform(-2e-6, 2e-6, X.shape))
     sol.step(st, 3)  # detection, and the vertex-only couples armed where apart

@@ -33,8 +33,8 @@ E, NU, RHO = 10e9, 0.25, 2500.0
 
 def _boundary(model, mask):
     """(boundary node ids, (edge start ids, edge end ids)) of the nodes in `mask` (CCW edges)."""
-    h = model.host
-    fe, tn = h["free_edges"], h["tri_nodes"]
+    h = model.layout
+    fe, tn = h.free_edges, h.tri_nodes
     a, b = tn[fe[:, 0], fe[:, 1]], tn[fe[:, 0], (fe[:, 1] + 1) % 3]
     keep = mask[a]
     return np.unique(np.concatenate([a[keep], b[keep]])), (a[keep], b[keep])
@@ -86,7 +86,7 @@ def _disc_pair(device):
     ia = bld.add_body(a, mid, breakable=False)
     bld.add_body(b, mid, breakable=False)
     model = bld.finalize(device, "float64")
-    A = model.host["origin"][:, 0] == ia
+    A = model.layout.origin[:, 0] == ia
     return model, A, ~A, mat
 
 
@@ -149,7 +149,7 @@ def test_head_on_disc_impact(device):
       (includes the elastic flattening of the other disc; measured 1.2e-5 m).
     """
     model, A, B, mat = _disc_pair(device)
-    m = model.host["mass"]
+    m = model.layout.mass
     st = model.state()
     v0 = np.zeros((model.n_nodes, 2))
     v0[A, 0], v0[B, 0] = V_DISC, -V_DISC
@@ -284,7 +284,7 @@ def test_shattering_block_stays_stable(device, case):
     cfg = CASES[case]
     model, st = _block_on_wall(device, cfg["friction_deg"])
     sol = wf.Solver(model, contact=True)
-    m = model.host["mass"]
+    m = model.layout.mass
     ke0 = 0.5 * float((m * (st.v.numpy() ** 2).sum(1)).sum())
     worst = []
 
@@ -332,8 +332,8 @@ def test_friction_stops_sliding_block(device):
     ib = b.add_body(blk, mid, breakable=False)
     b.add_body(plat, mid, rigid=True, velocity=(0.0, 0.0))
     model = b.finalize(device, "float64")
-    B = model.host["origin"][:, 0] == ib
-    m = model.host["mass"]
+    B = model.layout.origin[:, 0] == ib
+    m = model.layout.mass
     M = m[B].sum()
     st = model.state()
     v = np.zeros((model.n_nodes, 2))
@@ -375,7 +375,7 @@ def _tip_to_tip(device, speed, gap=0.5e-3):
     ia = b.add_body(TriMesh(T + [-r - 0.5 * gap, 0.0], [[0, 1, 2]]), mid, breakable=False)
     b.add_body(TriMesh(-T + [r + 0.5 * gap, 0.0], [[0, 1, 2]]), mid, breakable=False)  # tip to -x
     model = b.finalize(device, "float64")
-    A = model.host["origin"][:, 0] == ia
+    A = model.layout.origin[:, 0] == ia
     st = model.state()
     v = np.zeros((model.n_nodes, 2))
     v[A, 0], v[~A, 0] = speed, -speed
@@ -395,14 +395,14 @@ def test_fast_approach_gains_no_energy(device, speed):
     30 m/s (nodes move < buffer/2 per chunk): measured KE 0.96 KE0, contact work +1e-3 KE0.
     """
     model, st = _tip_to_tip(device, speed)
-    m = model.host["mass"]
+    m = model.layout.mass
     ke0 = 0.5 * float((m * (st.v.numpy() ** 2).sum(1)).sum())
     # graphs on (CPU graphs replay too): the chunks the speed check shortens replay
     # power-of-two graphs (Solver.step), which must see the same physics
     sol = wf.Solver(model, contact=True, use_graphs=True)
     sol.run(st, 5000, interval=50)
     assert sol.counters["short_chunks"] > 0, "the speed check should have shortened chunks"
-    A = model.host["origin"][:, 0] == 0
+    A = model.layout.origin[:, 0] == 0
     x = st.positions()
     assert x[~A, 0].min() - x[A, 0].max() > 1e-3, "the triangles must have separated"
     e = sol.energies(st)

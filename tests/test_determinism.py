@@ -42,7 +42,7 @@ def _run(device, deterministic, precision="float32", sort_couples=None, steps=ST
     v = np.zeros((model.n_nodes, 2))
     v[: 3 * model.n_split, 0] = 30.0
     st.set_velocity(v)
-    ke0 = 0.5 * float((model.host["mass"] * (v ** 2).sum(1)).sum())
+    ke0 = 0.5 * float((model.layout.mass * (v ** 2).sum(1)).sum())
     contact = True if sort_couples is None else dict(sort_couples=sort_couples)
     sol = wf.Solver(model, contact=contact, deterministic=deterministic)
     sol.run(st, steps, interval=500)

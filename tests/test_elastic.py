@@ -35,7 +35,7 @@ def test_patch_uniform_strain_unstructured(device, plane):
     on_boundary = lambda X: (np.minimum(X[:, 0], 0.01 - X[:, 0]) < 1e-9) | (np.minimum(X[:, 1], 0.01 - X[:, 1]) < 1e-9)  # noqa: E731
     b.fix(on_boundary)
     model = b.finalize(device, "float64")
-    X = model.host["X"]
+    X = model.layout.X
     A = np.array([[2e-4, -1e-4], [0.5e-4, -1.5e-4]])
     u_exact = X @ A.T
     interior = ~on_boundary(X)
@@ -73,7 +73,7 @@ def test_rigid_rotation_90_degrees_no_stress(device):
     b = wf.ModelBuilder()
     b.add_body(m, b.add_material(mat))
     model = b.finalize(device, "float64")
-    X = model.host["X"]
+    X = model.layout.X
     omega = 400.0  # [rad/s]
     st = model.state()
     st.set_velocity(omega * np.stack([-X[:, 1], X[:, 0]], 1))
@@ -109,7 +109,7 @@ def test_p_wave_arrival_plane_strain(device):
     v0 = 0.1
     b.prescribe_velocity(lambda X: X[:, 0] < 1e-12, (v0, 0.0), "x", program=b.add_program(0.0, t_r))
     model = b.finalize(device, "float64")
-    X = model.host["X"]
+    X = model.layout.X
     probe = np.abs(X[:, 0] - Lb / 2) < 1e-9
     sol = wf.Solver(model)
     t_expect = (Lb / 2) / c_p
@@ -163,7 +163,7 @@ def test_jointed_block_stretch_matches_static_prediction(device):
     """
     sigma = 1e6
     model, W, H, ramp = _stretch_scene(device, 10.0, sigma=sigma)
-    X = model.host["X"]
+    X = model.layout.X
     fixed = linear.fixed_dofs(model)
     u_lin = linear.static_solve(model, fixed, linear.edge_load_forces(model))
     E_pred, nu_pred = _apparent_constants(X, u_lin, W, H, sigma)
@@ -189,7 +189,7 @@ def test_stiff_joints_recover_continuum_constants(device):
     model, W, H, _ = _stretch_scene(device, 1000.0)
     fixed = linear.fixed_dofs(model)
     u = linear.static_solve(model, fixed, linear.edge_load_forces(model))
-    E_app, nu_app = _apparent_constants(model.host["X"], u, W, H, 1e6)
+    E_app, nu_app = _apparent_constants(model.layout.X, u, W, H, 1e6)
     nu3 = nu_app / (1 + nu_app)
     E3 = E_app * (1 - nu3 ** 2)
     assert abs(nu3 / NU - 1) < 0.01

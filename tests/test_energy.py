@@ -14,7 +14,7 @@ def _vibrating_block(device, damping=0.0, precision="float64"):
     b = wf.ModelBuilder()
     b.add_body(m, b.add_material(mat))
     model = b.finalize(device, precision)
-    X = model.host["X"] - 0.005
+    X = model.layout.X - 0.005
     st = model.state()
     # a shear-and-stretch mode with zero net momentum: v ~ 0.05 m/s gives strains ~1e-5
     st.set_velocity(0.05 * np.stack([np.sin(np.pi * X[:, 1] / 0.01), X[:, 0] / 0.005], 1))

@@ -58,9 +58,9 @@ def test_round_trip_real_model(tmp_path):
     assert run.complete and not run.swmr
     assert run.attrs["case"] == "unit" and run.attrs["material"] == {"E": 30e9, "nu": 0.25}
     assert run.attrs["tags"] == ["a", "b"] and run.attrs["plane"] == "strain"
-    np.testing.assert_array_equal(run.mesh["points"], model.host["X"])
-    np.testing.assert_array_equal(run.mesh["triangles"], model.host["tri_nodes"])
-    np.testing.assert_array_equal(run.mesh["joint_edges"], model.host["joint_edges"])
+    np.testing.assert_array_equal(run.mesh["points"], model.layout.X)
+    np.testing.assert_array_equal(run.mesh["triangles"], model.layout.tri_nodes)
+    np.testing.assert_array_equal(run.mesh["joint_edges"], model.layout.joint_edges)
     assert run.n_snapshots == 4
     np.testing.assert_array_equal(run.history["step"], [30, 60, 90, 120])
     assert run.history["step"].dtype == np.int64 and run.history["time"].dtype == np.float64
@@ -92,7 +92,7 @@ def test_xdmf_read_by_meshio_and_vtk(tmp_path):
     with meshio.xdmf.TimeSeriesReader(str(tmp_path / "run.xdmf")) as r:
         points, cells = r.read_points_cells()
         assert r.num_steps == 3
-        np.testing.assert_array_equal(points, model.host["X"])
+        np.testing.assert_array_equal(points, model.layout.X)
         assert cells[0].type == "triangle" and len(cells[0].data) == model.n_triangles
         for k in range(3):
             t, pd, cd = r.read_data(k)

@@ -136,11 +136,11 @@ class Rig:
     def __init__(self, model, solver, state=None):
         self.model, self.solver = model, solver
         self.state = state if state is not None else model.state()
-        self.A = np.nonzero(in_A(model.host["X"]))[0]
-        self.mA = model.host["mass"][self.A]
-        jn = model.host["joint_nodes"][0]
+        self.A = np.nonzero(in_A(model.layout.X))[0]
+        self.mA = model.layout.mass[self.A]
+        jn = model.layout.joint_nodes[0]
         self.iA, self.iB = jn[0], jn[3]  # a coincident pair (end 1)
-        X = model.host["X"]
+        X = model.layout.X
         e = X[jn[1]] - X[jn[0]]
         self.h = float(np.linalg.norm(e))
         assert np.allclose(e / self.h, T_JOINT) and np.allclose(self.h, L)

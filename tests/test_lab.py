@@ -28,7 +28,7 @@ def cfg_for(kind, device, **test):
 
 def row_of(spec, st):
     """The history row the run loop would take now (without step, time and energies)."""
-    return measure.specimen_row(spec, measure.read_host(st), spec.model.host["mass"])
+    return measure.specimen_row(spec, measure.read_host(st), spec.model.layout.mass)
 
 
 def test_bd_elastic_stage_centre_stress_and_splitting(device, tmp_path):
@@ -53,9 +53,9 @@ def test_bd_elastic_stage_centre_stress_and_splitting(device, tmp_path):
             break
     P = row["platen_force"]
     stress, _ = sol.triangle_fields(st)
-    c = model.host["X"][model.host["tri_nodes"]].mean(1)
-    near = (np.hypot(c[:, 0], c[:, 1]) < 0.1 * D) & (model.host["tri_kind"] == 0)
-    w = model.host["tri_area"][near]
+    c = model.layout.X[model.layout.tri_nodes].mean(1)
+    near = (np.hypot(c[:, 0], c[:, 1]) < 0.1 * D) & (model.layout.tri_kind == 0)
+    w = model.layout.tri_area[near]
     sx = (stress[near, 0] * w).sum() / w.sum()
     sy = (stress[near, 1] * w).sum() / w.sum()
     assert abs(sx / (2 * P / (math.pi * D)) - 1) < 0.05, f"sigma_x {sx:.4g} vs {2 * P / (math.pi * D):.4g}"
@@ -84,8 +84,8 @@ def test_bd_fails_along_loaded_diameter(device):
         if row["broken"] > 0 and row["platen_force"] < 0.7 * peak:
             break
     js = st.joint_state.numpy()[: model.n_joints]
-    jn = model.host["joint_nodes"]
-    mid = 0.5 * (model.host["X"][jn[:, 0]] + model.host["X"][jn[:, 1]])
+    jn = model.layout.joint_nodes
+    mid = 0.5 * (model.layout.X[jn[:, 0]] + model.layout.X[jn[:, 1]])
     broken = js > 0
     D = cfg.test.diameter
     share = (np.abs(mid[broken, 0]) < 0.15 * D).mean()

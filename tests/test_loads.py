@@ -26,7 +26,7 @@ def test_gravity_reaction_equals_weight(device, breakable):
     b.fix(lambda X: X[:, 1] < 1e-12)
     model = b.finalize(device, "float64")
     _, st = _relax(model)
-    base = model.host["X"][:, 1] < 1e-12
+    base = model.layout.X[:, 1] < 1e-12
     reaction = st.reaction.numpy()[base].sum(0)
     weight = RHO * g * W * H
     assert abs(reaction[1] / weight - 1) < 1e-3, f"reaction {reaction[1]:.6e} vs weight {weight:.6e}"
@@ -67,12 +67,12 @@ def test_follower_pressure_follows_rotation(device):
             b.add_edge_traction(top, (0.0, -p))
         model = b.finalize(device, "float64")
         st = model.state()
-        X = model.host["X"]
+        X = model.layout.X
         if rotate:
             st.set_displacement(X @ R.T - X)
         sol = wf.Solver(model)
         sol.step(st, 1)
-        return st.v.numpy() / sol.dt * model.host["mass"][:, None]  # force on each node [N/m]
+        return st.v.numpy() / sol.dt * model.layout.mass[:, None]  # force on each node [N/m]
 
     f0 = first_step_accel(False, "pressure")
     f1 = first_step_accel(True, "pressure")
@@ -124,8 +124,8 @@ def test_rigid_body_follows_its_programme(device):
     t = st.time
     # displacement of a cosine ramp then hold: v (t - ramp/2) for t >= ramp
     expect = np.array(v) * (t - ramp / 2)
-    rigid = model.host["node_bc"] == 3
+    rigid = model.layout.node_bc == 3
     u = st.u.numpy()[rigid]
     assert np.allclose(u, expect, rtol=2e-3, atol=0), f"{u[0]} vs {expect}"
     stress, _ = sol.triangle_fields(st)
-    assert np.abs(stress[model.host["tri_kind"] == 2]).max() == 0.0
+    assert np.abs(stress[model.layout.tri_kind == 2]).max() == 0.0

@@ -66,9 +66,9 @@ def test_joint_properties_from_the_material_pair():
     hard = b.add_material(wf.Material(youngs_modulus=40e9, tensile_strength=8e6, cohesion=30e6, mode1_energy=40))
     b.add_body(m, [soft, hard])
     model = b.finalize("cpu")
-    props = model.host["joint_props"][model.host["joint_prop"]]
-    tri_mat = model.host["tri_material"]
-    ta, tb = model.host["joint_edges"][:, 0], model.host["joint_edges"][:, 2]
+    props = model.layout.joint_props[model.layout.joint_prop]
+    tri_mat = model.layout.tri_material
+    ta, tb = model.layout.joint_edges[:, 0], model.layout.joint_edges[:, 2]
     mixed = tri_mat[ta] != tri_mat[tb]
     assert mixed.sum() == 1 and (~mixed).sum() == 2
     assert props[mixed][0, 0] == 4e6 and props[mixed][0, 1] == 12e6 and props[mixed][0, 3] == 15

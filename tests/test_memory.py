@@ -60,34 +60,34 @@ def test_estimate_within_2x_of_allocated(device, precision, contact):
             real += 2 * grid_dim ** 2 * 4 + 2 * 2 * (3 * model.n_triangles // 2) * 4  # hash grid (native)
         modes = dict(contact=bool(contact), deterministic=deterministic,
                      sort_couples=bool(contact) and sol.contact.sort_couples)
-        est = memory.estimate(model, precision, **modes)
-        assert est == memory.estimate(model.host, precision, **modes)
+        est = memory.estimate(model.layout, precision, **modes)
+        assert est == memory.estimate(model.layout.counts, precision, **modes)
         assert 0.5 * real <= est <= 2.0 * real, f"estimate {est} vs allocated {real} ({model})"
         # the interval temporaries are the only part not held: the rest is close
-        held = est - memory.breakdown(model, precision, **modes)["temporaries"]
+        held = est - memory.breakdown(model.layout, precision, **modes)["temporaries"]
         assert 0.9 * real <= held <= 1.1 * real, f"held estimate {held} vs allocated {real}"
 
 
 def test_small_limit_stops_finalize_naming_estimate_and_limit():
     b = _mixed_builder()
-    need = memory.estimate(b.finalize("cpu", "float32").host, "float32")
+    need = memory.estimate(b.finalize("cpu", "float32").layout, "float32")
     with pytest.raises(DeviceMemoryError) as err:
         b.finalize("cpu", "float32", memory_limit=need - 1)
     msg = str(err.value)
     assert f"({need} bytes) on cpu" in msg and f"({need - 1} bytes) allowed" in msg and "scene needs ~" in msg
     b.finalize("cpu", "float32", memory_limit=need)  # exactly enough
     # without contact the scene needs less
-    assert memory.estimate(b.finalize("cpu").host, "float64", contact=False) < memory.estimate(
-        b.finalize("cpu").host, "float64", contact=True)
+    assert memory.estimate(b.finalize("cpu").layout, "float64", contact=False) < memory.estimate(
+        b.finalize("cpu").layout, "float64", contact=True)
 
 
 def test_scene_too_large_for_the_device_is_refused_before_allocation(device, monkeypatch):
     # counts of a scene far beyond any device's memory: the real available memory is the limit
     monkeypatch.delenv(memory.ENV_LIMIT, raising=False)
-    huge = dict(n_nodes=3 * 10 ** 10, n_triangles=10 ** 10, n_split=10 ** 10, n_joints=15 * 10 ** 9)
+    huge = memory.Counts(n_nodes=3 * 10 ** 10, n_triangles=10 ** 10, n_split=10 ** 10, n_joints=15 * 10 ** 9)
     with pytest.raises(DeviceMemoryError, match=rf"GiB \(\d+ bytes\) on {device}, .* GiB \(\d+ bytes\) available"):
         memory.check(huge, wp.get_device(device), "float32")
-    assert memory.check(dict(n_nodes=30, n_triangles=10, n_split=10, n_joints=15), wp.get_device(device)) > 0
+    assert memory.check(memory.Counts(n_nodes=30, n_triangles=10, n_split=10, n_joints=15), wp.get_device(device)) > 0
 
 
 def test_environment_limit_stops_the_cli_before_any_work(tmp_path, monkeypatch, capsys):

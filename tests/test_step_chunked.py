@@ -38,7 +38,7 @@ def test_chunked_split_step_matches_split_step(precision):
     solver = Solver(model, nodal_damping=2e4)
     solver.force_hooks.append(lambda st: None)  # contact on: split_step reads and clears f_contact
 
-    flags = model.host["tri_flags"]
+    flags = model.layout.tri_flags
     simple = np.nonzero(flags == 0)[0]
     assert (flags & TRI_HAS_BC).astype(bool).sum() >= 50 and (flags & TRI_HAS_LOAD).astype(bool).sum() >= 20
     assert len(simple) > 0.8 * model.n_split
@@ -46,7 +46,7 @@ def test_chunked_split_step_matches_split_step(precision):
     rng = np.random.default_rng(5)
     n, nj = model.n_nodes, model.n_joints
     dtype = np.float32 if precision == "float32" else np.float64
-    X = model.host["X"]
+    X = model.layout.X
     u = 1e-4 * X * [0.3, -1.0] + rng.normal(scale=1e-8, size=(n, 2))
     v = rng.normal(scale=0.05, size=(n, 2))
     runaway = simple[len(simple) // 2]

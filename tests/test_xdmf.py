@@ -82,7 +82,7 @@ def write_run(path, model, k_snapshots=len(SCHEDULE), xdmf=True, close=True):
 
 def expected_frames(model, upto=len(SCHEDULE)):
     """What each listed frame must show: {time: dict(...)}, the latest snapshot at each time."""
-    jn = model.host["joint_nodes"]
+    jn = model.layout.joint_nodes
     m = mesh_arrays(model)[0]
     out, broke = {}, {}
     for k in range(upto):
@@ -141,7 +141,7 @@ def vtk_array(data, name):
 def check_vtk_frames(path_xdmf, model, expected):
     frames = vtk_frames(path_xdmf)
     assert [t for t, _ in frames] == sorted(expected), "one time step per distinct snapshot time"
-    X = model.host["X"]
+    X = model.layout.X
     for t, blocks in frames:
         e = expected[t]
         assert set(blocks) == {"cracks", "triangles"}
@@ -155,7 +155,7 @@ def check_vtk_frames(path_xdmf, model, expected):
         np.testing.assert_allclose(vtk_array(cd, "von_mises [Pa]"), e["cf"]["von_mises"], rtol=1e-6)
         np.testing.assert_array_equal(vtk_array(cd, "max_damage"), e["cf"]["max_damage"].astype(np.float32))
         np.testing.assert_array_equal(vtk_array(cd, "broken_edges"), e["cf"]["broken_edges"])
-        np.testing.assert_array_equal(vtk_array(cd, "tri_kind"), model.host["tri_kind"])
+        np.testing.assert_array_equal(vtk_array(cd, "tri_kind"), model.layout.tri_kind)
         disp = vtk_array(pd, "displacement [m]")
         assert disp.shape == (model.n_nodes, 3) and np.all(disp[:, 2] == 0)
         np.testing.assert_array_equal(disp[:, :2], e["u"])
@@ -206,15 +206,15 @@ def test_pyvista_reads_every_frame(tmp_path, model):
             np.testing.assert_array_equal(cr.cell_data["break_time [s]"], e["break_time"])
             warped = cr.warp_by_vector("displacement [m]")  # ParaView's Warp By Vector on the cracks
             np.testing.assert_allclose(warped.points[e["lines"][:, 0], :2],
-                                       model.host["X"][e["lines"][:, 0]] + e["u"][e["lines"][:, 0]], rtol=1e-6)
+                                       model.layout.X[e["lines"][:, 0]] + e["u"][e["lines"][:, 0]], rtol=1e-6)
 
 
 def check_meshio(path_xdmf, model, expected):
     with meshio.xdmf.TimeSeriesReader(str(path_xdmf)) as r:
         points, cells = r.read_points_cells()
-        np.testing.assert_array_equal(points, model.host["X"])
+        np.testing.assert_array_equal(points, model.layout.X)
         assert [c.type for c in cells] == ["triangle"] and len(cells[0].data) == model.n_triangles
-        np.testing.assert_array_equal(cells[0].data, model.host["tri_nodes"])
+        np.testing.assert_array_equal(cells[0].data, model.layout.tri_nodes)
         assert r.num_steps == len(expected)
         for k, t_expected in enumerate(sorted(expected)):
             t, pd, cd = r.read_data(k)

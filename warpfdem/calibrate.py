@@ -407,7 +407,7 @@ def linear_elastic_constants(material: dict, width: float, height: float, h: flo
     m = mesh.rectangle(width, height, h, seed=seed)
     b.add_body(m, b.add_material(Material(**material)))
     model = b.finalize("cpu", "float64")
-    X = model.host["X"]
+    X = model.layout.X
     ymin, ymax = X[:, 1].min(), X[:, 1].max()
     xmin, xmax = X[:, 0].min(), X[:, 0].max()
     W, H = xmax - xmin, ymax - ymin
@@ -426,7 +426,7 @@ def linear_elastic_constants(material: dict, width: float, height: float, h: flo
     f = (K @ u.reshape(-1)).reshape(-1, 2)
     sigma = -f[top, 1].sum() / W
     strain = -delta / H
-    left, right = node_band(X, model.host["origin"][:, 0], 0, ymin, H, xmin, xmax, eps)
+    left, right = node_band(X, model.layout.origin[:, 0], 0, ymin, H, xmin, xmax, eps)
     widening = (u[right, 0].mean() - u[left, 0].mean()) / W
     E_app, nu_app = sigma / strain, widening / strain
     return (*to_3d(E_app, nu_app, plane), E_app, nu_app)

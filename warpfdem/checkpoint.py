@@ -91,10 +91,10 @@ def _unflatten(prefix, z, values) -> dict:
 
 def fingerprint(model) -> dict:
     """What identifies a scene for a checkpoint: counts, precision, CRC-32 of X and the connectivity."""
-    h = model.host
-    crc = zlib.crc32(np.ascontiguousarray(h["X"], np.float64).tobytes())
-    crc = zlib.crc32(np.ascontiguousarray(h["tri_nodes"], np.int64).tobytes(), crc)
-    crc = zlib.crc32(np.ascontiguousarray(h["joint_nodes"], np.int64).tobytes(), crc)
+    h = model.layout
+    crc = zlib.crc32(np.ascontiguousarray(h.X, np.float64).tobytes())
+    crc = zlib.crc32(np.ascontiguousarray(h.tri_nodes, np.int64).tobytes(), crc)
+    crc = zlib.crc32(np.ascontiguousarray(h.joint_nodes, np.int64).tobytes(), crc)
     return dict(n_nodes=model.n_nodes, n_triangles=model.n_triangles, n_joints=model.n_joints,
                 precision=model.precision, crc=int(crc))
 

@@ -187,11 +187,11 @@ def mesh_arrays(model) -> dict:
         mesh.setdefault("joint_edges", np.zeros((0, 4), np.int32))
         plane = model.get("plane", "strain")
     else:
-        h = model.host
+        h = model.layout
         nu = np.array([mat.poisson_ratio for mat in model.materials] or [0.0])
-        mesh = dict(points=h["X"], triangles=h["tri_nodes"], tri_kind=h["tri_kind"], tri_body=h["tri_body"],
-                    tri_material=h["tri_material"], tri_poisson=nu[h["tri_material"]],
-                    joint_nodes=h["joint_nodes"], joint_edges=h["joint_edges"])
+        mesh = dict(points=h.X, triangles=h.tri_nodes, tri_kind=h.tri_kind, tri_body=h.tri_body,
+                    tri_material=h.tri_material, tri_poisson=nu[h.tri_material],
+                    joint_nodes=h.joint_nodes, joint_edges=h.joint_edges)
         plane = model.plane
     dtypes = dict(points=np.float64, tri_poisson=np.float64)
     mesh = {k: np.ascontiguousarray(v, dtype=dtypes.get(k, np.int32)) for k, v in mesh.items()}

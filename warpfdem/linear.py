@@ -16,22 +16,23 @@ import scipy.sparse.linalg as spla
 
 from warpfdem.kernels.joints import JP_PENALTY
 
+from .layout import KIND_RIGID
 from .timestep import element_matrices
 
 
 def stiffness(model) -> sp.csr_matrix:
     """Linearised stiffness (2n x 2n) [N/m per m] of the model in its reference state."""
-    host = model.host
-    n = len(host["X"])
-    tri = np.nonzero(host["tri_kind"] != 2)[0]
-    K_e, _, nodes = element_matrices(host, tri)
+    layout = model.layout
+    n = len(layout.X)
+    tri = np.nonzero(layout.tri_kind != KIND_RIGID)[0]
+    K_e, _, nodes = element_matrices(layout, tri)
     dofs = np.stack([2 * nodes, 2 * nodes + 1], -1).reshape(len(nodes), 6)
     rows = np.repeat(dofs, 6, axis=1).reshape(-1)
     cols = np.tile(dofs, (1, 6)).reshape(-1)
     vals = K_e.reshape(-1)
-    jn = host["joint_nodes"]
+    jn = layout.joint_nodes
     if len(jn):
-        pf = host["joint_props"][host["joint_prop"], JP_PENALTY]
+        pf = layout.joint_props[layout.joint_prop, JP_PENALTY]
         # d = T u with d1 = u0 - u3, d2 = u1 - u2 (per component); K_j = T^T W T
         T = np.array([[1, 0, 0, -1], [0, 1, -1, 0]], float)
         W = np.array([[2, 1], [1, 2]], float) / 6.0
@@ -46,7 +47,7 @@ def stiffness(model) -> sp.csr_matrix:
 
 def mass_vector(model) -> np.ndarray:
     """Lumped mass per degree of freedom (2n,) [kg/m]."""
-    return np.repeat(model.host["mass"], 2)
+    return np.repeat(model.layout.mass, 2)
 
 
 def max_frequency(model) -> float:
@@ -61,7 +62,7 @@ def max_frequency(model) -> float:
 
 def fixed_dofs(model) -> dict[int, float]:
     """{dof: 0.0} for every velocity component the model prescribes (its supports, held still)."""
-    bc = model.host["node_bc"]
+    bc = model.layout.node_bc
     out = {}
     for n in np.nonzero(bc)[0]:
         if bc[n] & 1:
@@ -93,10 +94,10 @@ def edge_load_forces(model) -> np.ndarray:
     """Nodal forces (n, 2) [N/m] of the model's loads at full amplitude (pressures on the reference edges)."""
     from warpfdem.kernels.step import LOAD_NODAL, LOAD_TRACTION
 
-    host = model.host
-    f = np.zeros((len(host["X"]), 2))
-    X = host["X"]
-    for (a, b), kind, val in zip(host["load_nodes"], host["load_kind"], host["load_value"]):
+    layout = model.layout
+    f = np.zeros((len(layout.X), 2))
+    X = layout.X
+    for (a, b), kind, val in zip(layout.load_nodes, layout.load_kind, layout.load_value):
         if kind == LOAD_NODAL:
             f[a] += val
         elif kind == LOAD_TRACTION:

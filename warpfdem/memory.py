@@ -18,13 +18,12 @@ import math
 import os
 import re
 
-import numpy as np
-
 from warpfdem.kernels.contact_forces import FRICTION_SLOTS
 from warpfdem.kernels.joints import JP_COLUMNS
 from warpfdem.kernels.step import split_work_slots
 
 from .errors import ConfigError, DeviceMemoryError
+from .layout import Counts, Layout
 
 ENV_LIMIT = "WARPFDEM_MEMORY_LIMIT"
 #: contact couples per triangle of the broad phase's initial list (BroadPhase's default capacity)
@@ -34,29 +33,13 @@ _UNITS = {"": 1, "b": 1, "k": 1e3, "kb": 1e3, "m": 1e6, "mb": 1e6, "g": 1e9, "gb
           "kib": 2 ** 10, "mib": 2 ** 20, "gib": 2 ** 30, "tib": 2 ** 40}
 
 
-def counts_of(scene) -> dict:
-    """The counts the estimate needs, from a Model, a Model.host dict (ModelBuilder's layout) or a dict of counts."""
-    host = getattr(scene, "host", scene)
-    if "n_nodes" in host and "X" not in host:  # already counts
-        c = dict(host)
-    else:
-        tri_kind = np.asarray(host["tri_kind"])
-        c = dict(
-            n_nodes=len(host["X"]), n_triangles=len(host["tri_nodes"]), n_split=int(host["n_split"]),
-            n_continuous=len(host["cont_tri"]), n_shared_nodes=len(host["shared_nodes"]),
-            n_joints=len(host["joint_nodes"]), n_loads=len(host["load_kind"]),
-            n_materials=len(host["mat"]), n_joint_props=len(host["joint_props"]),
-            n_programs=len(host["programs"]), n_rigid=int((tri_kind == 2).sum()),
-        )
-    c.setdefault("n_split", 0)
-    c.setdefault("n_continuous", 0)
-    c.setdefault("n_shared_nodes", 0)
-    c.setdefault("n_joints", 0)
-    c.setdefault("n_loads", 0)
-    c.setdefault("n_materials", 1)
-    c.setdefault("n_joint_props", 1)
-    c.setdefault("n_programs", 1)
-    return c
+def counts_of(scene: Counts | Layout) -> Counts:
+    """The counts the estimate needs: a Counts as it is, or a Layout's (``Layout.counts``)."""
+    if isinstance(scene, Counts):
+        return scene
+    if isinstance(scene, Layout):
+        return scene.counts
+    raise TypeError(f"memory: expected a warpfdem.layout.Counts or Layout (model.layout), not {type(scene).__name__}")
 
 
 def breakdown(scene, precision: str = "float32", contact: bool = True, capacity: int | None = None,
@@ -68,8 +51,8 @@ def breakdown(scene, precision: str = "float32", contact: bool = True, capacity:
     s = 4 if precision == "float32" else 8
     v = 2 * s  # a 2-vector of the scalar type
     i4, i8 = 4, 8
-    n, m, ns = c["n_nodes"], c["n_triangles"], c["n_split"]
-    nc, nsh, nj, nl = c["n_continuous"], c["n_shared_nodes"], c["n_joints"], c["n_loads"]
+    n, m, ns = c.n_nodes, c.n_triangles, c.n_split
+    nc, nsh, nj, nl = c.n_continuous, c.n_shared_nodes, c.n_joints, c.n_loads
     one = lambda k: max(k, 1)  # noqa: E731  arrays allocated with at least one entry
     model = (n * (v + s + i4 + i4)  # X, mass, node_bc, node_bc_prog
              + m * (3 * i4 + i4 + i4)  # tri_nodes, tri_material, tri_rigid
@@ -78,7 +61,7 @@ def breakdown(scene, precision: str = "float32", contact: bool = True, capacity:
              + nc * (3 * i4 + i4 + 3 * i4)  # cont_tri, cont_mat, corners
              + nsh * (i4 + i4 + 2 * s) + i4  # shared_nodes, corner_start, shared_mass, shared_h
              + nl * (2 * i4 + i4 + v + i4)  # load_nodes, load_kind, load_value, load_prog
-             + c["n_materials"] * 8 * s + one(c["n_joint_props"]) * JP_COLUMNS * s + c["n_programs"] * 16)
+             + c.n_materials * 8 * s + one(c.n_joint_props) * JP_COLUMNS * s + c.n_programs * 16)
     state = (5 * n * v  # u, v, f_ext, f_contact, reaction
              + one(2 * nj) * v + one(nj) * (3 * s + i4 + s)  # joint_force, damage, joint_state, mode_ratio
              + one(split_work_slots(ns) + nsh) * 32 + 64)  # work (vec4d per slot), clock, status, flags
@@ -93,7 +76,7 @@ def breakdown(scene, precision: str = "float32", contact: bool = True, capacity:
                 + cap * (2 * i4 + s + 2 * i8 + 2 * i4 + s + i4)  # couples, slip, keys, order, sorted_slip, touching
                 + 2 * dim * dim * i4 + 2 * 2 * (3 * one(m) // 2) * i4  # hash grid cells, points
                 + one(nj) * (s + 4 * i4 + 3 * s)  # joint_slip, joint_edges, joint_constants
-                + c["n_materials"] * 3 * s + FRICTION_SLOTS * 8 + 64)  # friction_work
+                + c.n_materials * 3 * s + FRICTION_SLOTS * 8 + 64)  # friction_work
         if sort_couples:  # the sorted copy of the couple list (deterministic mode on CUDA)
             cont += cap * (2 * i8 + 2 * i4 + 2 * i4)  # new_keys, new_order, sorted_couples
         if deterministic:  # fixed-order sums: per-slot parts and per-node slot lists
@@ -109,7 +92,7 @@ def estimate(scene, precision: str = "float32", contact: bool = True, capacity: 
              deterministic: bool = False, sort_couples: bool = False) -> int:
     """Bytes of device memory a scene allocates (Model + State + Control + Solver + Contact + interval temporaries).
 
-    scene: a Model, a Model.host dict or a dict of counts (n_nodes, n_triangles, n_split,
+    scene: a Layout (``model.layout``) or a Counts (n_nodes, n_triangles, n_split,
     n_continuous, n_shared_nodes, n_joints, n_loads, ...); contact: whether the solver runs
     contact; capacity: its initial couple-list size (None = 4 per triangle); deterministic,
     sort_couples: the extra arrays of the Solver's deterministic mode (sorted on CUDA).
@@ -178,7 +161,7 @@ def check(scene, device, precision: str = "float32", contact: bool = True, limit
         c = counts_of(scene)
         raise DeviceMemoryError(
             f"scene needs ~{_gib(need)} ({need} bytes) on {device}, {_gib(have)} ({have} bytes) {what}: "
-            f"{c['n_triangles']} triangles, {c['n_nodes']} nodes, {c['n_joints']} joints, {precision}"
+            f"{c.n_triangles} triangles, {c.n_nodes} nodes, {c.n_joints} joints, {precision}"
             f"{', contact' if contact else ''}{', deterministic' if deterministic else ''}; "
             f"use a coarser mesh (mesh.element_size)"
             f"{', float32' if precision == 'float64' else ''} or a device with more memory")

@@ -1,9 +1,8 @@
 """ModelBuilder -> Model: the static part of a scene (topology, materials, loads) on a device.
 
-Node and triangle layout (chosen for the step kernels):
-- split triangles first: triangle t of a breakable body owns nodes 3t, 3t+1, 3t+2;
-- then the shared nodes of unbreakable (continuous) and rigid bodies;
-- one 4-node joint per interior edge of a breakable body.
+`ModelBuilder.finalize` lays the scene out on the host as a typed :class:`~warpfdem.layout.Layout`
+(numbering: warpfdem.layout), in named pieces: topology, property tables, reference geometry,
+boundary conditions, loads; the Model uploads what the kernels read and keeps the Layout.
 """
 from __future__ import annotations
 
@@ -17,6 +16,7 @@ import warp as wp
 from . import mesh as meshmod
 from .device import resolve_device, scalar_type
 from .errors import ConfigError, MeshError
+from .layout import KIND_CONTINUOUS, KIND_RIGID, KIND_SPLIT, Layout
 from .materials import PLANES, JointProperties, Material
 from .memory import check as check_memory
 from .mesh import TriMesh
@@ -33,10 +33,6 @@ from warpfdem.kernels.step import (
 )
 
 Selector = Callable[[np.ndarray], np.ndarray]
-
-KIND_SPLIT = 0
-KIND_CONTINUOUS = 1
-KIND_RIGID = 2
 
 
 @dataclass
@@ -183,13 +179,37 @@ class ModelBuilder:
         device = resolve_device(device)
         if not self._bodies:
             raise ConfigError("the scene has no bodies")
-        host = _assemble(self)
-        check_memory(host, device, precision, contact=contact, limit=memory_limit)
-        return Model(host, device=device, precision=precision, scalar=scalar)
+        layout = _assemble(self)
+        check_memory(layout, device, precision, contact=contact, limit=memory_limit)
+        return Model(layout, device=device, precision=precision, scalar=scalar)
 
 
-def _assemble(b: ModelBuilder) -> dict:
-    """Host-side (numpy) layout of the whole scene."""
+def _assemble(b: ModelBuilder) -> Layout:
+    """Host-side (numpy) layout of the whole scene, piece by piece."""
+    topo, joints = _topology(b)
+    tables = _property_tables(b, joints)
+    geometry = _reference_geometry(topo, tables["mat"])
+    bcs, bc_flags = _boundary_conditions(b, topo, joints.rigid_node_sets)
+    loads, load_flags = _loads(b, topo)
+    return Layout(plane=b.plane, gravity=b.gravity, materials=list(b.materials), programs=np.array(b._programs),
+                  **topo, **tables, **geometry, tri_flags=bc_flags | load_flags, **bcs, **loads)
+
+
+@dataclass
+class _Joints:
+    """What the topology piece hands the other pieces besides its Layout fields."""
+
+    materials: np.ndarray  # (nj, 2) int64: material ids of each joint's triangles A, B
+    rigid_node_sets: list  # (body id, node ids) of each rigid body
+    shared_bodies: list  # ids of the unbreakable (continuous and rigid) bodies
+
+
+def _cat(parts, shape, dtype):
+    return np.concatenate(parts).astype(dtype) if parts else np.zeros(shape, dtype)
+
+
+def _topology(b: ModelBuilder) -> tuple[dict, _Joints]:
+    """Nodes, triangles, joints and the shared nodes' corner lists: the Layout's topology fields."""
     split = [i for i, body in enumerate(b._bodies) if body.breakable]
     shared = [i for i, body in enumerate(b._bodies) if not body.breakable]
 
@@ -240,9 +260,7 @@ def _assemble(b: ModelBuilder) -> dict:
         node_offset += len(m.points)
     n_nodes = node_offset
 
-    def cat(parts, shape, dtype):
-        return np.concatenate(parts).astype(dtype) if parts else np.zeros(shape, dtype)
-
+    cat = _cat
     X = cat(X_parts, (0, 2), np.float64)
     origin = cat(origin_parts, (0, 2), np.int64)
     tri_mat_split = cat(tri_mat_split, (0,), np.int32)
@@ -257,7 +275,36 @@ def _assemble(b: ModelBuilder) -> dict:
     # rigid triangles keep their material: it gives their contact properties (no stress is computed)
     tri_material = np.concatenate([tri_mat_split, cont_mat, cat(rigid_mat, (0,), np.int32)]).astype(np.int32)
 
-    # materials table
+    # joints: nodes, edges, and the joint on each split triangle's edge
+    jt = cat(joints, (0, 8), np.int64)
+    joint_nodes = jt[:, :4].astype(np.int32)
+    if len(jt):
+        if not (np.allclose(X[joint_nodes[:, 0]], X[joint_nodes[:, 3]], rtol=0, atol=0)
+                and np.allclose(X[joint_nodes[:, 1]], X[joint_nodes[:, 2]], rtol=0, atol=0)):
+            raise MeshError("joint node pairs do not coincide: the mesh is not consistently oriented")
+    tri_edge_joint = np.full(n_split_nodes, -1, dtype=np.int32)
+    j = np.arange(len(jt))
+    tri_edge_joint[3 * jt[:, 4] + jt[:, 5]] = 2 * j  # side A (see step.edge_joint_force)
+    tri_edge_joint[3 * jt[:, 6] + jt[:, 7]] = 2 * j + 1  # side B
+
+    # shared nodes: corner CSR of the continuous triangles
+    shared_nodes = np.arange(n_split_nodes, n_nodes, dtype=np.int32)
+    corner_node = cont_tri.reshape(-1).astype(np.int64) - n_split_nodes
+    order = np.argsort(corner_node, kind="stable")
+    counts = np.bincount(corner_node, minlength=len(shared_nodes)) if len(corner_node) else np.zeros(len(shared_nodes), np.int64)
+    corner_start = np.concatenate([[0], np.cumsum(counts)]).astype(np.int32)
+
+    free = _free_edges(n_split, tri_edge_joint, b, shared)
+    topo = dict(X=X, origin=origin, n_split=n_split, tri_nodes=tri_nodes, tri_kind=tri_kind, tri_body=tri_body,
+                tri_material=tri_material, tri_edge_joint=tri_edge_joint, joint_nodes=joint_nodes,
+                joint_edges=jt[:, 4:8].astype(np.int32), joint_edge=X[joint_nodes[:, 1]] - X[joint_nodes[:, 0]],
+                cont_tri=cont_tri, cont_mat=cont_mat, shared_nodes=shared_nodes, corner_start=corner_start,
+                corners=order.astype(np.int32), free_edges=free)
+    return topo, _Joints(cat(joint_pairs, (0, 2), np.int64), rigid_node_sets, shared)
+
+
+def _property_tables(b: ModelBuilder, joints: _Joints) -> dict:
+    """The material table and the joint property table (one row per material pair that meets)."""
     mat = np.zeros((len(b.materials), MAT_COLUMNS))
     for i, m in enumerate(b.materials):
         lam, mu = m.lame(b.plane)
@@ -266,11 +313,10 @@ def _assemble(b: ModelBuilder) -> dict:
         mat[i, MAT_MU] = mu
         mat[i, MAT_VISCOSITY] = m.viscosity_coefficient
 
-    # joints and their property table
-    jt = cat(joints, (0, 8), np.int64)
-    jpairs = cat(joint_pairs, (0, 2), np.int64)
+    jpairs = joints.materials
     pair_keys = np.sort(jpairs, axis=1)
-    uniq, joint_prop = (np.unique(pair_keys, axis=0, return_inverse=True) if len(jt) else (np.zeros((0, 2), np.int64), np.zeros(0, np.int64)))
+    uniq, joint_prop = (np.unique(pair_keys, axis=0, return_inverse=True) if len(jpairs)
+                        else (np.zeros((0, 2), np.int64), np.zeros(0, np.int64)))
     jp = np.zeros((len(uniq), JP_COLUMNS))
     for k, (ma, mb) in enumerate(uniq):
         p = b._interfaces.get((int(ma), int(mb))) or JointProperties.between(b.materials[ma], b.materials[mb])
@@ -283,17 +329,13 @@ def _assemble(b: ModelBuilder) -> dict:
         jp[k, JP_PENALTY] = p.penalty
         jp[k, JP_SOFTENING] = p.softening_factor
         derived_joint_columns(jp[k])
-    joint_nodes = jt[:, :4].astype(np.int32)
-    if len(jt):
-        if not (np.allclose(X[joint_nodes[:, 0]], X[joint_nodes[:, 3]], rtol=0, atol=0)
-                and np.allclose(X[joint_nodes[:, 1]], X[joint_nodes[:, 2]], rtol=0, atol=0)):
-            raise MeshError("joint node pairs do not coincide: the mesh is not consistently oriented")
-    tri_edge_joint = np.full(n_split_nodes, -1, dtype=np.int32)
-    j = np.arange(len(jt))
-    tri_edge_joint[3 * jt[:, 4] + jt[:, 5]] = 2 * j  # side A (see step.edge_joint_force)
-    tri_edge_joint[3 * jt[:, 6] + jt[:, 7]] = 2 * j + 1  # side B
+    return dict(mat=mat, joint_prop=joint_prop.reshape(-1).astype(np.int32), joint_props=jp)
 
-    # reference geometry
+
+def _reference_geometry(topo: dict, mat: np.ndarray) -> dict:
+    """Areas, smallest altitudes and lumped masses of the reference configuration."""
+    X, tri_nodes, tri_kind = topo["X"], topo["tri_nodes"], topo["tri_kind"]
+    n_nodes = len(X)
     P = X[tri_nodes]
     d1 = P[:, 1] - P[:, 0]
     d2 = P[:, 2] - P[:, 0]
@@ -301,7 +343,7 @@ def _assemble(b: ModelBuilder) -> dict:
     lmax = np.sqrt(np.max(np.stack([(d1 ** 2).sum(1), (d2 ** 2).sum(1), ((d2 - d1) ** 2).sum(1)]), axis=0))
     h_min = 2.0 * area / lmax
 
-    rho_tri = mat[tri_material, MAT_DENSITY]
+    rho_tri = mat[topo["tri_material"], MAT_DENSITY]
     mass = np.zeros(n_nodes)
     deformable = tri_kind != KIND_RIGID
     np.add.at(mass, tri_nodes[deformable].reshape(-1), np.repeat((rho_tri * area / 3.0)[deformable], 3))
@@ -309,27 +351,27 @@ def _assemble(b: ModelBuilder) -> dict:
     # the contact force on them (what a load cell reads), free of inertia and weight
     h_node = np.full(n_nodes, np.inf)
     np.minimum.at(h_node, tri_nodes.reshape(-1), np.repeat(h_min, 3))
+    return dict(tri_area=area, tri_h_min=h_min, mass=mass, h_node=h_node)
 
-    # shared nodes: corner CSR of the continuous triangles
-    shared_nodes = np.arange(n_split_nodes, n_nodes, dtype=np.int32)
-    corner_node = cont_tri.reshape(-1).astype(np.int64) - n_split_nodes
-    order = np.argsort(corner_node, kind="stable")
-    counts = np.bincount(corner_node, minlength=len(shared_nodes)) if len(corner_node) else np.zeros(len(shared_nodes), np.int64)
-    corner_start = np.concatenate([[0], np.cumsum(counts)]).astype(np.int32)
 
-    # boundary conditions
+def _select(where, body, pts, bodies):
+    """Ids of the points (of the bodies `bodies`) that `where` selects, within `body` if given."""
+    mask = np.ones(len(pts), bool) if where is None else np.asarray(where(pts), bool).reshape(-1)
+    if mask.shape != (len(pts),):
+        raise ConfigError("a selection function must return one boolean per point")
+    if body is not None:
+        mask &= bodies == body
+    return np.nonzero(mask)[0]
+
+
+def _boundary_conditions(b: ModelBuilder, topo: dict, rigid_node_sets) -> tuple[dict, np.ndarray]:
+    """Prescribed velocities (rigid bodies and prescribe_velocity) and the split triangles they touch."""
+    X, origin, n_split = topo["X"], topo["origin"], topo["n_split"]
+    n_nodes = len(X)
     node_bc = np.zeros(n_nodes, np.int32)
     node_bc_vel = np.zeros((n_nodes, 2))
     node_bc_prog = np.zeros(n_nodes, np.int32)
     node_body = origin[:, 0]
-
-    def select(where, body, pts, bodies):
-        mask = np.ones(len(pts), bool) if where is None else np.asarray(where(pts), bool).reshape(-1)
-        if mask.shape != (len(pts),):
-            raise ConfigError("a selection function must return one boolean per point")
-        if body is not None:
-            mask &= bodies == body
-        return np.nonzero(mask)[0]
 
     def set_bc(ids, vel, comps, prog):
         if comps & BC_X:
@@ -343,18 +385,24 @@ def _assemble(b: ModelBuilder) -> dict:
         body = b._bodies[bi]
         set_bc(ids, body.velocity, BC_X | BC_Y, body.program)
     for spec in b._velocity_specs:
-        ids = select(spec.where, spec.body, X, node_body)
+        ids = _select(spec.where, spec.body, X, node_body)
         if len(ids) == 0:
             raise ConfigError("prescribe_velocity selected no nodes")
         set_bc(ids, spec.value, spec.components, spec.program)
     tri_flags = np.zeros(n_split, np.int32)
     if n_split:
-        tri_flags[(node_bc[:n_split_nodes].reshape(-1, 3) != 0).any(1)] |= TRI_HAS_BC
+        tri_flags[(node_bc[:3 * n_split].reshape(-1, 3) != 0).any(1)] |= TRI_HAS_BC
+    return dict(node_bc=node_bc, node_bc_vel=node_bc_vel, node_bc_prog=node_bc_prog), tri_flags
 
-    # loads
+
+def _loads(b: ModelBuilder, topo: dict) -> tuple[dict, np.ndarray]:
+    """Point forces and edge loads, and the split triangles they load."""
+    X, origin, n_split = topo["X"], topo["origin"], topo["n_split"]
+    tri_nodes, free = topo["tri_nodes"], topo["free_edges"]
+    node_body = origin[:, 0]
     load_nodes, load_kind, load_value, load_prog = [], [], [], []
     for spec in b._force_specs:
-        ids = select(spec.where, spec.body, X, node_body)
+        ids = _select(spec.where, spec.body, X, node_body)
         if len(ids) == 0:
             raise ConfigError("add_point_force selected no nodes")
         _, inv, cnt = np.unique(origin[ids], axis=0, return_inverse=True, return_counts=True)
@@ -364,13 +412,12 @@ def _assemble(b: ModelBuilder) -> dict:
             load_kind.append(LOAD_NODAL)
             load_value.append((spec.value[0] * s, spec.value[1] * s))
             load_prog.append(spec.program)
-    free = _free_edges(n_split, tri_edge_joint, tri_nodes, tri_kind, b, shared, n_split_nodes)
     if b._edge_specs:
         ea = tri_nodes[free[:, 0], free[:, 1]]
         eb = tri_nodes[free[:, 0], (free[:, 1] + 1) % 3]
         mid = 0.5 * (X[ea] + X[eb])
         for spec in b._edge_specs:
-            ids = select(spec.where, spec.body, mid, tri_body[free[:, 0]])
+            ids = _select(spec.where, spec.body, mid, topo["tri_body"][free[:, 0]])
             if len(ids) == 0:
                 raise ConfigError("edge load selected no free edges")
             for i in ids:
@@ -381,26 +428,15 @@ def _assemble(b: ModelBuilder) -> dict:
 
     load_nodes = np.array(load_nodes, np.int32).reshape(-1, 2)
     loaded = np.unique(load_nodes[load_nodes >= 0])
-    loaded = loaded[loaded < n_split_nodes]
+    loaded = loaded[loaded < 3 * n_split]
+    tri_flags = np.zeros(n_split, np.int32)
     tri_flags[loaded // 3] |= TRI_HAS_LOAD
-
-    return dict(
-        plane=b.plane, gravity=b.gravity, materials=list(b.materials), programs=np.array(b._programs),
-        X=X, origin=origin, mass=mass, h_node=h_node,
-        n_split=n_split, tri_nodes=tri_nodes, tri_kind=tri_kind, tri_body=tri_body, tri_material=tri_material,
-        tri_area=area, tri_h_min=h_min, tri_flags=tri_flags, tri_edge_joint=tri_edge_joint,
-        mat=mat, joint_nodes=joint_nodes, joint_edge=X[joint_nodes[:, 1]] - X[joint_nodes[:, 0]], joint_edges=jt[:, 4:8].astype(np.int32),
-        joint_prop=joint_prop.reshape(-1).astype(np.int32), joint_props=jp,
-        cont_tri=cont_tri, cont_mat=cont_mat, shared_nodes=shared_nodes,
-        corner_start=corner_start, corners=order.astype(np.int32),
-        node_bc=node_bc, node_bc_vel=node_bc_vel, node_bc_prog=node_bc_prog,
-        load_nodes=load_nodes, load_kind=np.array(load_kind, np.int32),
-        load_value=np.array(load_value, np.float64).reshape(-1, 2), load_prog=np.array(load_prog, np.int32),
-        free_edges=free,
-    )
+    return dict(load_nodes=load_nodes, load_kind=np.array(load_kind, np.int32),
+                load_value=np.array(load_value, np.float64).reshape(-1, 2),
+                load_prog=np.array(load_prog, np.int32)), tri_flags
 
 
-def _free_edges(n_split, tri_edge_joint, tri_nodes, tri_kind, b, shared, n_split_nodes):
+def _free_edges(n_split, tri_edge_joint, b, shared):
     """(triangle, local edge) of every edge without a joint: mesh boundaries of all bodies."""
     free = []
     if n_split:
@@ -420,74 +456,81 @@ def _free_edges(n_split, tri_edge_joint, tri_nodes, tri_kind, b, shared, n_split
 
 
 class Model:
-    """The frozen scene on a device. Host copies of every array are kept in `host`.
+    """The frozen scene on a device; its host arrays are the typed `layout` (a Layout).
 
     What a driver may change during a run (the prescribed velocities) is in a Control
     (:meth:`control`), what the steps change in a State (:meth:`state`).
     """
 
-    def __init__(self, host: dict, device, precision: str, scalar):
-        self.host = host
+    def __init__(self, layout: Layout, device, precision: str, scalar):
+        if not isinstance(layout, Layout):
+            raise TypeError(f"Model expects a warpfdem.layout.Layout (ModelBuilder.finalize makes one), not {type(layout).__name__}")
+        L = self.layout = layout
         self.device = device
         self.precision = precision
         self.scalar = scalar
         self.vec = wp.types.vector(2, scalar)
-        self.plane = host["plane"]
-        self.gravity = host["gravity"]
-        self.materials = host["materials"]
-        self.n_nodes = len(host["X"])
-        self.n_triangles = len(host["tri_nodes"])
-        self.n_split = host["n_split"]
-        self.n_continuous = len(host["cont_tri"])
-        self.n_shared_nodes = len(host["shared_nodes"])
-        self.n_joints = len(host["joint_nodes"])
-        self.n_loads = len(host["load_kind"])
+        self.plane = L.plane
+        self.gravity = L.gravity
+        self.materials = L.materials
+        self.n_nodes = L.n_nodes
+        self.n_triangles = L.n_triangles
+        self.n_split = L.n_split
+        self.n_continuous = L.n_continuous
+        self.n_shared_nodes = L.n_shared_nodes
+        self.n_joints = L.n_joints
+        self.n_loads = L.n_loads
         # work slots: one per SPLIT_BLOCK split triangles, then one per shared node
         self.n_split_work_slots = split_work_slots(self.n_split)
         self.n_work_slots = self.n_split_work_slots + self.n_shared_nodes
         V, S = self.vec, scalar
         a = lambda x, dt: wp.array(np.ascontiguousarray(x), dtype=dt, device=device)  # noqa: E731
         with wp.ScopedDevice(device):
-            self.X = a(host["X"], V)
-            self.mass = a(host["mass"], S)
-            self.tri_nodes = a(host["tri_nodes"], wp.vec3i)
-            self.tri_material = a(host["tri_material"], wp.int32)
-            self.tri_rigid = a((host["tri_kind"] == KIND_RIGID).astype(np.int32), wp.int32)
+            self.X = a(L.X, V)
+            self.mass = a(L.mass, S)
+            self.tri_nodes = a(L.tri_nodes, wp.vec3i)
+            self.tri_material = a(L.tri_material, wp.int32)
+            self.tri_rigid = a((L.tri_kind == KIND_RIGID).astype(np.int32), wp.int32)
             # split_step's material and flags in one int32 (kernels.step.TRI_MATERIAL_SHIFT)
-            self.tri_info = a(host["tri_flags"] | (host["tri_material"][: self.n_split] << TRI_MATERIAL_SHIFT), wp.int32)
-            self.tri_edge_joint = a(host["tri_edge_joint"], wp.int32)
-            self.mat = a(host["mat"], material_row(S))
+            self.tri_info = a(L.tri_flags | (L.tri_material[: self.n_split] << TRI_MATERIAL_SHIFT), wp.int32)
+            self.tri_edge_joint = a(L.tri_edge_joint, wp.int32)
+            self.mat = a(L.mat, material_row(S))
             # (i0, i2) of each joint: i1, i3 are the next nodes round triangles A, B (split layout)
-            self.joint_ends = a(np.ascontiguousarray(host["joint_nodes"][:, [0, 2]]), wp.vec2i)
-            self.joint_edge = a(host["joint_edge"].reshape(-1, 2), V)  # reference edge X1 - X0 [m]
-            self.joint_prop = a(host["joint_prop"], wp.int32)
-            self.joint_props = a(host["joint_props"].reshape(-1, JP_COLUMNS) if len(host["joint_props"]) else np.zeros((1, JP_COLUMNS)),
+            self.joint_ends = a(np.ascontiguousarray(L.joint_nodes[:, [0, 2]]), wp.vec2i)
+            self.joint_edge = a(L.joint_edge.reshape(-1, 2), V)  # reference edge X1 - X0 [m]
+            self.joint_prop = a(L.joint_prop, wp.int32)
+            self.joint_props = a(L.joint_props.reshape(-1, JP_COLUMNS) if len(L.joint_props) else np.zeros((1, JP_COLUMNS)),
                                  joint_row(S))
-            self.cont_tri = a(host["cont_tri"], wp.vec3i)
-            self.cont_mat = a(host["cont_mat"], wp.int32)
-            self.shared_nodes = a(host["shared_nodes"], wp.int32)
-            self.corner_start = a(host["corner_start"], wp.int32)
-            self.corners = a(host["corners"], wp.int32)
-            self.shared_mass = a(host["mass"][self.n_split * 3:], S)
-            self.shared_h = a(host["h_node"][self.n_split * 3:], S)
-            self.node_bc = a(host["node_bc"], wp.int32)
+            self.cont_tri = a(L.cont_tri, wp.vec3i)
+            self.cont_mat = a(L.cont_mat, wp.int32)
+            self.shared_nodes = a(L.shared_nodes, wp.int32)
+            self.corner_start = a(L.corner_start, wp.int32)
+            self.corners = a(L.corners, wp.int32)
+            self.shared_mass = a(L.mass[self.n_split * 3:], S)
+            self.shared_h = a(L.h_node[self.n_split * 3:], S)
+            self.node_bc = a(L.node_bc, wp.int32)
             # node_bc_vel (the prescribed velocities) is not here: it may change during a run, so
             # it lives in a Control (Model.control(); the Solver holds one)
-            self.node_bc_prog = a(host["node_bc_prog"], wp.int32)
-            self.programs = a(host["programs"], wp.vec2d)
-            self.load_nodes = a(host["load_nodes"], wp.vec2i)
-            self.load_kind = a(host["load_kind"], wp.int32)
-            self.load_value = a(host["load_value"], V)
-            self.load_prog = a(host["load_prog"], wp.int32)
-        self.deformable_triangles = np.nonzero(host["tri_kind"] != KIND_RIGID)[0]
+            self.node_bc_prog = a(L.node_bc_prog, wp.int32)
+            self.programs = a(L.programs, wp.vec2d)
+            self.load_nodes = a(L.load_nodes, wp.vec2i)
+            self.load_kind = a(L.load_kind, wp.int32)
+            self.load_value = a(L.load_value, V)
+            self.load_prog = a(L.load_prog, wp.int32)
+        self.deformable_triangles = L.deformable_triangles
 
     def state(self) -> State:
         """A fresh State at rest in the reference configuration."""
         return State(self)
 
     def control(self) -> Control:
-        """A fresh Control holding the prescribed velocities as built (host["node_bc_vel"])."""
+        """A fresh Control holding the prescribed velocities as built (layout.node_bc_vel)."""
         return Control(self)
+
+    @property
+    def host(self):
+        raise AttributeError("Model.host (a dict of host arrays) is gone: read the typed Model.layout "
+                             "(warpfdem.layout.Layout), e.g. model.layout.X for model.host['X']")
 
     @property
     def node_bc_vel(self):

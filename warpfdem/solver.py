@@ -69,7 +69,7 @@ class Solver:
             # its fixed-order sums need per-slot buffers that finalize() did not count
             from .memory import check as check_memory
 
-            check_memory(model.host, model.device, model.precision, contact=True, deterministic=True)
+            check_memory(model.layout, model.device, model.precision, contact=True, deterministic=True)
         if contact:
             from .contact import Contact
 
@@ -77,7 +77,7 @@ class Solver:
                                    **(contact if isinstance(contact, dict) else {}))
             self.force_hooks.append(self._contact_forces)
         p_n = self.contact.max_normal_penalty if self.contact else 0.0
-        self.dt_critical, self.limiting_node = critical_time_step(model.host, contact_penalty=p_n)
+        self.dt_critical, self.limiting_node = critical_time_step(model.layout, contact_penalty=p_n)
         self.safety = safety
         if time_step:
             if not (time_step > 0 and math.isfinite(time_step)):
@@ -273,7 +273,7 @@ class Solver:
             return
         step, where = int(s[1]), int(s[2])
         t = step * self.dt
-        X = self.model.host["X"]
+        X = self.model.layout.X
         if where >= 0:
             place = f"triangle {where} near ({X[3 * where][0]:.4g}, {X[3 * where][1]:.4g}) m"
         else:

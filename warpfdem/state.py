@@ -111,7 +111,7 @@ class State:
 
     def positions(self) -> np.ndarray:
         """Current coordinates X + u [m] (host copy, float64)."""
-        return self.model.host["X"] + self.u.numpy().astype(np.float64)
+        return self.model.layout.X + self.u.numpy().astype(np.float64)
 
 
 class Control:
@@ -125,7 +125,7 @@ class Control:
     def __init__(self, model):
         self.model = model
         with wp.ScopedDevice(model.device):
-            self.node_bc_vel = wp.array(np.ascontiguousarray(model.host["node_bc_vel"]), dtype=model.vec)
+            self.node_bc_vel = wp.array(np.ascontiguousarray(model.layout.node_bc_vel), dtype=model.vec)
 
     def prescribe_velocity(self, nodes, velocity):
         """Set the prescribed velocity [m/s] of the given nodes (e.g. 0 to stop a platen)."""

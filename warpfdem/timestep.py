@@ -18,6 +18,8 @@ import numpy as np
 from warpfdem.kernels.cst import MAT_LAMBDA, MAT_MU, MAT_VISCOSITY
 from warpfdem.kernels.joints import JP_PENALTY
 
+from .layout import KIND_RIGID, Layout
+
 #: Default fraction of the critical step (see tests/test_stability.py for how it was chosen).
 DEFAULT_SAFETY = 0.8
 
@@ -36,11 +38,11 @@ def strain_displacement(P: np.ndarray):
     return B, area
 
 
-def element_matrices(host: dict, tri: np.ndarray):
+def element_matrices(layout: Layout, tri: np.ndarray):
     """Linear CST stiffness K_e and viscous C_e (m, 6, 6) of the given triangles."""
-    X = host["X"]
-    nodes = host["tri_nodes"][tri]
-    mat = host["mat"][host["tri_material"][tri]]
+    X = layout.X
+    nodes = layout.tri_nodes[tri]
+    mat = layout.mat[layout.tri_material[tri]]
     B, area = strain_displacement(X[nodes])
     lam, mu = mat[:, MAT_LAMBDA], mat[:, MAT_MU]
     D = np.zeros((len(tri), 3, 3))
@@ -48,7 +50,7 @@ def element_matrices(host: dict, tri: np.ndarray):
     D[:, 0, 1] = D[:, 1, 0] = lam
     D[:, 2, 2] = mu
     K = area[:, None, None] * np.einsum("mki,mkl,mlj->mij", B, D, B)
-    eta = mat[:, MAT_VISCOSITY] * host["tri_h_min"][tri]
+    eta = mat[:, MAT_VISCOSITY] * layout.tri_h_min[tri]
     Dv = np.zeros_like(D)
     Dv[:, 0, 0] = Dv[:, 1, 1] = 1.0
     Dv[:, 2, 2] = 0.5
@@ -56,20 +58,20 @@ def element_matrices(host: dict, tri: np.ndarray):
     return K, C, nodes
 
 
-def critical_time_step(host: dict, contact_penalty: float = 0.0, chunk: int = 200_000):
+def critical_time_step(layout: Layout, contact_penalty: float = 0.0, chunk: int = 200_000):
     """(dt_crit [s], index of the limiting node) of the linearised system."""
-    n = len(host["X"])
+    n = len(layout.X)
     rk = np.zeros(2 * n)
     rc = np.zeros(2 * n)
-    tri = np.nonzero(host["tri_kind"] != 2)[0]  # rigid triangles carry no stiffness
+    tri = np.nonzero(layout.tri_kind != KIND_RIGID)[0]  # rigid triangles carry no stiffness
     for s in range(0, len(tri), chunk):
-        K, C, nodes = element_matrices(host, tri[s:s + chunk])
+        K, C, nodes = element_matrices(layout, tri[s:s + chunk])
         dofs = np.stack([2 * nodes, 2 * nodes + 1], -1).reshape(len(nodes), 6)
         np.add.at(rk, dofs.reshape(-1), np.abs(K).sum(2).reshape(-1))
         np.add.at(rc, dofs.reshape(-1), np.abs(C).sum(2).reshape(-1))
-    jn = host["joint_nodes"]
+    jn = layout.joint_nodes
     if len(jn):
-        pf = host["joint_props"][host["joint_prop"], JP_PENALTY]
+        pf = layout.joint_props[layout.joint_prop, JP_PENALTY]
         for k in range(4):
             np.add.at(rk, 2 * jn[:, k], pf)
             np.add.at(rk, 2 * jn[:, k] + 1, pf)
@@ -78,18 +80,18 @@ def critical_time_step(host: dict, contact_penalty: float = 0.0, chunk: int = 20
         # a spring of 3 p_n L / h, shared by the edge's two nodes (h: the smaller altitude
         # at either end, the stiffest partner it can meet being of its own size)
         # every edge that is or may become free: mesh boundaries and both faces of each joint
-        je = host["joint_edges"]
-        fe = np.concatenate([host["free_edges"], je[:, 0:2], je[:, 2:4]])
-        tn = host["tri_nodes"]
+        je = layout.joint_edges
+        fe = np.concatenate([layout.free_edges, je[:, 0:2], je[:, 2:4]])
+        tn = layout.tri_nodes
         a = tn[fe[:, 0], fe[:, 1]]
         b = tn[fe[:, 0], (fe[:, 1] + 1) % 3]
-        L = np.linalg.norm(host["X"][b] - host["X"][a], axis=1)
-        h = np.minimum(host["h_node"][a], host["h_node"][b])
+        L = np.linalg.norm(layout.X[b] - layout.X[a], axis=1)
+        h = np.minimum(layout.h_node[a], layout.h_node[b])
         k_edge = 3.0 * contact_penalty * L / h
         for nd in (a, b):
             np.add.at(rk, 2 * nd, k_edge)
             np.add.at(rk, 2 * nd + 1, k_edge)
-    m = np.repeat(host["mass"], 2)
+    m = np.repeat(layout.mass, 2)
     m = np.where(m > 0, m, np.inf)  # massless (rigid, prescribed) nodes do not integrate
     w2 = rk / m
     c = 0.5 * rc / m

@@ -165,7 +165,7 @@ def build(n_target, device, precision, track_work, scene="intact", shape="square
     state = model.state()
     if scene == "fractured":
         state.joint_state.assign(np.full(model.n_joints, 2, np.int32))  # every joint broken (Mode II)
-    X = model.host["X"]
+    X = model.layout.X
     eps0 = sign * PRESTRAIN_FRACTION * eps_t
     state.set_displacement(np.stack([np.zeros(len(X)), eps0 * X[:, 1]], 1))
     state.set_velocity(np.stack([np.zeros(len(X)), sign * v_top * X[:, 1] / HEIGHT], 1))

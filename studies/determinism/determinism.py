@@ -101,7 +101,7 @@ def run_ucs(device, precision, cfg, deterministic, steps=None):
     """UCS to 0.9 x peak after the peak (steps None) or exactly `steps` steps (after one warm-up chunk)."""
     spec = lab.build_specimen(cfg, device)
     sol = make_solver(cfg.replace(**{"solver.deterministic": deterministic}).solver, spec.model)
-    mass = spec.model.host["mass"]
+    mass = spec.model.layout.mass
     state = spec.model.state()
     sol.step(state, sol.graph_steps)
     sync(device)

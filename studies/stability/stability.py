@@ -98,7 +98,7 @@ def state_arrays(st):
 
 def fragments(model, joint_state, triangles=None):
     """Number of fragments: connected components of the split triangles linked by intact joints."""
-    jn = model.host["joint_nodes"]
+    jn = model.layout.joint_nodes
     intact = joint_state[: len(jn)] == 0
     root = meshmod._union_find(model.n_split, jn[intact, 0] // 3, jn[intact, 2] // 3)
     if triangles is not None:
@@ -276,7 +276,7 @@ def case_shatter(device, quick, work):
     v = np.zeros((model.n_nodes, 2))
     v[: 3 * model.n_split, 0] = V
     st.set_velocity(v)
-    ke0 = 0.5 * float((model.host["mass"] * v[:, 0] ** 2).sum())
+    ke0 = 0.5 * float((model.layout.mass * v[:, 0] ** 2).sum())
     ke_max = [0.0]
     smp.probe = lambda s, e: ke_max.__setitem__(0, max(ke_max[0], e["kinetic"] / ke0))
     c_p = math.sqrt(mat.p_wave_modulus() / RHO)
@@ -306,8 +306,8 @@ def case_spin(device, quick, work):
     ia = b.add_body(sq, b.add_material(strong))
     b.add_body(plate, b.add_material(weak))
     model = b.finalize(device, "float64")
-    X, mass = model.host["X"], model.host["mass"]
-    tri_body = model.host["origin"][0: 3 * model.n_split: 3, 0]
+    X, mass = model.layout.X, model.layout.mass
+    tri_body = model.layout.origin[0: 3 * model.n_split: 3, 0]
     A_tri = np.nonzero(tri_body == ia)[0]
     B_tri = np.nonzero(tri_body != ia)[0]
     A = np.zeros(model.n_nodes, bool)
@@ -350,7 +350,7 @@ def case_spin(device, quick, work):
 
 
 def _joints_of(model, tris):
-    jn = model.host["joint_nodes"]
+    jn = model.layout.joint_nodes
     mask = np.zeros(model.n_split, bool)
     mask[tris] = True
     return mask[jn[:, 0] // 3]

@@ -233,9 +233,9 @@ class LabRun:
         self.solver = make_solver(cfgs[0].solver, self.model)
         self.state = self.model.state()
         self.tracks = [_Track(s, self.solver.dt, self.solver.graph_steps, interval) for s in self.specimens]
-        h = self.model.host
-        self.layout = dict(X=h["X"], joint_nodes=h["joint_nodes"], joint_props_of_joint=h["joint_props"][h["joint_prop"]])
-        self.mass = np.asarray(h["mass"], np.float64)  # [kg/m] per node
+        h = self.model.layout
+        self.layout = dict(X=h.X, joint_nodes=h.joint_nodes, joint_props_of_joint=h.joint_props_of_joint)
+        self.mass = np.asarray(h.mass, np.float64)  # [kg/m] per node
         self.writer = None
         self.resumed_at = []
 
@@ -340,15 +340,15 @@ class LabRun:
     def _separation_check(self):
         if self.K == 1:
             return lambda u: None
-        h = self.model.host
-        body = h["origin"][:, 0]
+        h = self.model.layout
+        body = h.origin[:, 0]
         slot_nodes = [np.nonzero(np.isin(body, s.bodies))[0] for s in self.specimens]
         # a couple needs centroids within r_a + r_b + buffer (r: centroid-vertex radius), so node
         # extents farther apart than 2 r_max + buffer cannot touch
-        P = h["X"][h["tri_nodes"]]
+        P = h.X[h.tri_nodes]
         r_max = float(np.linalg.norm(P - P.mean(1, keepdims=True), axis=2).max())
         reach = 2.0 * r_max + (self.solver.contact.bp.buffer if self.solver.contact else 0.0)
-        X, slots = h["X"], self.slots
+        X, slots = h.X, self.slots
 
         def check(u):
             x = X[:, 0] + u[:, 0]
@@ -464,8 +464,8 @@ class LabRun:
             return r
         measure_rows(r, tr.rows, spec, cfg.solver.plane)
         js = tr.final_js
-        jn = self.model.host["joint_nodes"][spec.joints]
-        X = self.model.host["X"]
+        jn = self.model.layout.joint_nodes[spec.joints]
+        X = self.model.layout.X
         r.broken_joints = measure.fracture_counts(js)
         r.crack_length = measure.crack_length(X, jn, js)
         r.patterns = measure.fracture_patterns(X, jn, js, spec.kind, diameter=spec.width, center_x=spec.center[0])

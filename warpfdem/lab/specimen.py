@@ -187,16 +187,16 @@ class Specimen:
 
     def bind(self, model) -> "Specimen":
         """The specimen's node and joint sets in a finalized model."""
-        X = model.host["X"]
-        body = model.host["origin"][:, 0]
+        X = model.layout.X
+        body = model.layout.origin[:, 0]
         spec, bottom, top = self.bodies
         self.model = model
         self.top_nodes = np.nonzero(body == top)[0]
         self.bottom_nodes = np.nonzero(body == bottom)[0]
         self.specimen_nodes = np.nonzero(body == spec)[0]
-        jn = model.host["joint_nodes"]
+        jn = model.layout.joint_nodes
         self.joints = np.nonzero(body[jn[:, 0]] == spec)[0] if len(jn) else np.zeros(0, int)
-        self.triangles = int(np.isin(model.host["tri_body"], self.bodies).sum())
+        self.triangles = int(np.isin(model.layout.tri_body, self.bodies).sum())
         if self.kind != "bd":
             self.left_nodes, self.right_nodes = node_band(X, body, spec, self.ymin, self.height, self.xmin,
                                                           self.xmax, 1e-6 * self.width)
