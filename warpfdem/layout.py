@@ -15,7 +15,7 @@ Also here, the tables derived from a Layout that contact reads (:func:`contact_t
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 
@@ -44,14 +44,20 @@ class Counts:
     n_rigid: int = 0  # rigid triangles
 
 
+def _count(field: str, what: str) -> property:
+    """A read-only count: the length of the array `field`."""
+    return property(lambda self: len(getattr(self, field)), doc=f"Number of {what} (len({field})).")
+
+
 @dataclass(frozen=True, eq=False)
 class Layout:
     """The whole scene on the host, as laid out by ModelBuilder (numbering: the module docstring).
 
     n: nodes, m: triangles, ns: split triangles, nc: continuous triangles, nsh: shared
     nodes, nj: joints, nl: loads. Units in brackets; [-] dimensionless, [id] an index.
-    Frozen: the fields are not reassigned (the arrays are the Model's reference copies:
-    do not change them in place either; what may change during a run is in a Control).
+    Frozen: the fields are not reassigned and the arrays are read-only (they are the Model's
+    reference copies; what may change during a run is in a Control, what the steps change in a
+    State).
     """
 
     # --- scene-wide
@@ -97,50 +103,32 @@ class Layout:
     load_value: np.ndarray  # (nl, 2) float64: force [N/m], traction [Pa] or (pressure [Pa], 0)
     load_prog: np.ndarray  # (nl,) int32: load programme [id]
 
-    # --- counts
-    @property
-    def n_nodes(self) -> int:
-        return len(self.X)
+    def __post_init__(self):
+        for f in fields(self):  # the arrays are read-only too: a change in place raises ValueError
+            v = getattr(self, f.name)
+            if isinstance(v, np.ndarray):
+                v.flags.writeable = False
+
+    # --- counts (properties: the lengths of the arrays above)
+    n_nodes = _count("X", "nodes")
+    n_triangles = _count("tri_nodes", "triangles (split, then continuous, then rigid)")
+    n_continuous = _count("cont_tri", "continuous (unbreakable) triangles")
+    n_shared_nodes = _count("shared_nodes", "nodes of the continuous and rigid bodies")
+    n_joints = _count("joint_nodes", "joints")
+    n_loads = _count("load_kind", "point forces and edge loads")
+    n_materials = _count("mat", "materials")
+    n_joint_props = _count("joint_props", "rows of the joint property table")
+    n_programs = _count("programs", "load programmes")
 
     @property
     def n_split_nodes(self) -> int:
+        """Nodes of the split triangles (the first 3 n_split nodes)."""
         return 3 * self.n_split
 
     @property
-    def n_triangles(self) -> int:
-        return len(self.tri_nodes)
-
-    @property
-    def n_continuous(self) -> int:
-        return len(self.cont_tri)
-
-    @property
     def n_rigid(self) -> int:
+        """Rigid triangles (the last ones)."""
         return int((self.tri_kind == KIND_RIGID).sum())
-
-    @property
-    def n_shared_nodes(self) -> int:
-        return len(self.shared_nodes)
-
-    @property
-    def n_joints(self) -> int:
-        return len(self.joint_nodes)
-
-    @property
-    def n_loads(self) -> int:
-        return len(self.load_kind)
-
-    @property
-    def n_materials(self) -> int:
-        return len(self.mat)
-
-    @property
-    def n_joint_props(self) -> int:
-        return len(self.joint_props)
-
-    @property
-    def n_programs(self) -> int:
-        return len(self.programs)
 
     @property
     def counts(self) -> Counts:
