@@ -186,29 +186,28 @@ class ModelBuilder:
 
 def _assemble(b: ModelBuilder) -> Layout:
     """Host-side (numpy) layout of the whole scene, piece by piece."""
-    topo, joints = _topology(b)
-    tables = _property_tables(b, joints)
+    topo, extras = _topology(b)
+    tables = _property_tables(b, extras.joint_materials)
     geometry = _reference_geometry(topo, tables["mat"])
-    bcs, bc_flags = _boundary_conditions(b, topo, joints.rigid_node_sets)
+    bcs, bc_flags = _boundary_conditions(b, topo, extras.rigid_node_sets)
     loads, load_flags = _loads(b, topo)
     return Layout(plane=b.plane, gravity=b.gravity, materials=list(b.materials), programs=np.array(b._programs),
                   **topo, **tables, **geometry, tri_flags=bc_flags | load_flags, **bcs, **loads)
 
 
 @dataclass
-class _Joints:
+class _TopologyExtras:
     """What the topology piece hands the other pieces besides its Layout fields."""
 
-    materials: np.ndarray  # (nj, 2) int64: material ids of each joint's triangles A, B
+    joint_materials: np.ndarray  # (nj, 2) int64: material ids of each joint's triangles A, B
     rigid_node_sets: list  # (body id, node ids) of each rigid body
-    shared_bodies: list  # ids of the unbreakable (continuous and rigid) bodies
 
 
 def _cat(parts, shape, dtype):
     return np.concatenate(parts).astype(dtype) if parts else np.zeros(shape, dtype)
 
 
-def _topology(b: ModelBuilder) -> tuple[dict, _Joints]:
+def _topology(b: ModelBuilder) -> tuple[dict, _TopologyExtras]:
     """Nodes, triangles, joints and the shared nodes' corner lists: the Layout's topology fields."""
     split = [i for i, body in enumerate(b._bodies) if body.breakable]
     shared = [i for i, body in enumerate(b._bodies) if not body.breakable]
@@ -300,11 +299,12 @@ def _topology(b: ModelBuilder) -> tuple[dict, _Joints]:
                 joint_edges=jt[:, 4:8].astype(np.int32), joint_edge=X[joint_nodes[:, 1]] - X[joint_nodes[:, 0]],
                 cont_tri=cont_tri, cont_mat=cont_mat, shared_nodes=shared_nodes, corner_start=corner_start,
                 corners=order.astype(np.int32), free_edges=free)
-    return topo, _Joints(cat(joint_pairs, (0, 2), np.int64), rigid_node_sets, shared)
+    return topo, _TopologyExtras(cat(joint_pairs, (0, 2), np.int64), rigid_node_sets)
 
 
-def _property_tables(b: ModelBuilder, joints: _Joints) -> dict:
-    """The material table and the joint property table (one row per material pair that meets)."""
+def _property_tables(b: ModelBuilder, jpairs: np.ndarray) -> dict:
+    """The material table and the joint property table (one row per material pair that meets);
+    jpairs: (nj, 2) the material ids of each joint's two triangles."""
     mat = np.zeros((len(b.materials), MAT_COLUMNS))
     for i, m in enumerate(b.materials):
         lam, mu = m.lame(b.plane)
@@ -313,7 +313,6 @@ def _property_tables(b: ModelBuilder, joints: _Joints) -> dict:
         mat[i, MAT_MU] = mu
         mat[i, MAT_VISCOSITY] = m.viscosity_coefficient
 
-    jpairs = joints.materials
     pair_keys = np.sort(jpairs, axis=1)
     uniq, joint_prop = (np.unique(pair_keys, axis=0, return_inverse=True) if len(jpairs)
                         else (np.zeros((0, 2), np.int64), np.zeros(0, np.int64)))
