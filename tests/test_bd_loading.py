@@ -29,8 +29,8 @@ def _cfg(**test):
 def _built(**test):
     s = Specimen.from_config(_cfg(**test))
     model, _ = build_model([s])
-    X = model.host["X"]
-    body = model.host["origin"][:, 0]
+    X = model.layout.X
+    body = model.layout.origin[:, 0]
     return s, X, body
 
 
@@ -75,7 +75,7 @@ def test_cushion_strips_lie_between_the_platens_and_the_disc():
     assert np.isclose(X[body == top][:, 1].min(), 0.5 * D + tc)
     assert np.isclose(X[body == bottom][:, 1].max(), -0.5 * D - tc)
     # the strips deform but never break: no joint belongs to them; the disc's joints are its own
-    jn = np.asarray(s.model.host["joint_nodes"])
+    jn = np.asarray(s.model.layout.joint_nodes)
     assert not np.isin(body[jn[:, 0]], (c_bot, c_top)).any()
     assert len(s.joints) > 0
 
