@@ -1,7 +1,7 @@
 """Contact broad phase: spatial hash of triangle centroids with a Verlet buffer (spec section 5).
 
 Kernels only, generic over the float type through :func:`make_broad_phase`; the host
-side (active set, couple-list capacity, Verlet bookkeeping) is ``warpfdem.contact``.
+side (active set, couple-list capacity, Verlet bookkeeping) is ``warpfdem.broad_phase`` (BroadPhase).
 
 Pair criterion
 --------------
