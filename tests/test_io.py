@@ -87,7 +87,7 @@ def test_xdmf_read_by_meshio_and_vtk(tmp_path):
         for _ in range(3):
             solver.step(state, 40)
             w.append_history(dict(t=state.time))
-            w.write_state(state, solver)
+            w.write_state(state, solver.triangle_fields(state)[0])
     run = read_run(path)
     with meshio.xdmf.TimeSeriesReader(str(tmp_path / "run.xdmf")) as r:
         points, cells = r.read_points_cells()

@@ -593,12 +593,9 @@ class RunWriter:
                 raise
         return i
 
-    def write_state(self, state, solver=None, stress=None):
-        """Snapshot of a warpfdem State (stress from solver.triangle_fields unless given)."""
-        if stress is None:
-            if solver is None:
-                raise ValueError("write_state needs the solver (for the stress) or the stress array")
-            stress = solver.triangle_fields(state)[0]
+    def write_state(self, state, stress):
+        """Snapshot of a warpfdem State with its triangles' stress (e.g. Solver.triangle_fields(state)[0]):
+        the writer takes arrays, never a Solver."""
         return self.write_snapshot(state.step, state.time, state.u, stress, state.damage, state.joint_state,
                                    state.mode_ratio)
 

@@ -456,7 +456,7 @@ class LabRun:
                     sign_convention=SIGN_CONVENTION, history_sign_convention=HISTORY_SIGN_CONVENTION)
 
     def _snapshot(self, st):
-        self.writer.write_state(st, self.solver)
+        self.writer.write_state(st, self.solver.triangle_fields(st)[0])
         self._last_snapshot_step = st.step
 
     def _close_files(self, result: LabResult):
