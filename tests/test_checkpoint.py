@@ -417,7 +417,9 @@ def test_ctrl_c_ends_with_one_line_and_a_resumable_run(tmp_path):
     """SIGINT (Ctrl-C) after the first checkpoint: exit 130, one line naming --resume, no traceback; the
     run's summary says incomplete and `--resume` finishes it."""
     cfg_path = tmp_path / "ucs.toml"
-    cfg_path.write_text(_toml(ucs_data()))
+    # ten times the rows: the first checkpoint comes 1 % into the run, so the signal lands inside it
+    # (with 40 rows the tiny run could finish between the checkpoint's appearance and the signal)
+    cfg_path.write_text(_toml(ucs_data(history_points=400)))
     run_dir = tmp_path / "run"
     p = subprocess.Popen([sys.executable, "-m", "warpfdem.cli", "run", str(cfg_path), "--out", str(run_dir)],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
