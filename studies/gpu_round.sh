@@ -11,6 +11,13 @@
 #   python3 studies/batch_eval/batch_eval.py --write-meshes --element-size 0.001   # batch20 (issue 20 item 4)
 #   rm -rf .gpu_run && mkdir .gpu_run && git archive HEAD > .gpu_run/src.tar && git rev-parse --short HEAD > .gpu_run/commit
 #   cp -r studies/gpu_round.sh .gpu_meshes/* .gpu_run/                # /.gpu_run/ in .git/info/exclude
+# and for the parts added in session 9 (the dask wheels: add dask==2026.8.0 distributed==2026.8.0
+# dask-jobqueue==0.9.0 partd locket tornado zict tblib dask-cuda==26.10.0 rapids-dask-dependency==26.10.0
+# to the stage-wheels line; the image has pandas, pyarrow, cuda-core):
+#   python3 studies/seed_scatter/run.py --seeds 8 --fill-mesh-cache .gpu_run/meshcache    # seeds, bdload (10 MB)
+#   git archive f9456d9 > .gpu_run/base.tar && echo f9456d9 > .gpu_run/base_commit         # benchab's base
+# The upload limit is 64 MiB a call (tree + carried paths): a 56 MiB wheel part leaves ~4 MiB, so
+# .gpu_run travels with the smallest part.
 # Then one `run` per wheel part (carry [".gpu/pN"], `bash .gpu/pN/take.sh`), the last one as
 #   bash .gpu/p2/take.sh && bash .gpu_run/gpu_round.sh 560 [PARTS]   (carry [".gpu/p2", ".gpu_run"])
 # PARTS: a comma list of daskcuda, benchab, seeds, bdload, bench, bench6, disc6, frac6, split, splitin, variants, lab, notw, small, tests, batch, batch20,
