@@ -9,7 +9,7 @@ that they are at the quasi-static speed from test.quasi_static_from x the estima
 strain on. The slow-down starts at the row where the axial strain reaches the strain that
 puts the end of the ramp there (known in advance: the platen gap is what the test
 controls, and the peak-strain estimate is fitted in strain), or earlier, at the first row
-where the specimen cracks (a joint broken, or SOFTENING_ALERT of its joints softening: the
+where the specimen cracks (a joint broken, or measure.SOFTENING_ALERT of its joints softening: the
 history refinement's trigger), whichever comes first: a specimen weaker than estimated is
 slowed by its damage, not by the estimate. Everything from the damage onset to the
 post-peak drop runs at the quasi-static speed, so the peak is measured as at constant speed.
@@ -28,13 +28,12 @@ from __future__ import annotations
 import math
 
 from .config import estimated_peak_strain, platen_velocity
+from .measure import cracking
 
 #: the slow-down ramp [P-wave transits of the loaded height]
 SLOW_DOWN_TRANSITS = 5.0
 #: rows (speed updates) over the slow-down ramp, at least
 RAMP_ROWS = 20
-#: the share of a specimen's joints softening that counts as cracking (as run.SOFTENING_ALERT)
-SOFTENING_ALERT = 0.01
 
 
 class Programme:
@@ -86,7 +85,7 @@ class Programme:
         if not self.two_speed or self.current == self.slow:
             return None
         if self.switch_time is None:
-            cracked = row["broken"] > 0 or row["softening"] >= SOFTENING_ALERT * max(n_joints, 1)
+            cracked = cracking(row, n_joints)
             if row["axial_strain"] >= self.switch_strain:
                 self.switch_reason = "strain"
             elif cracked:

@@ -56,6 +56,16 @@ EVENT_COLUMNS = {
 }
 
 
+#: the share of a specimen's joints softening (D > 0, intact) that counts as cracking: a few joints
+#: under a BD platen soften from a fifth of the peak on, the UCS's body from about 90 % of it
+SOFTENING_ALERT = 0.01
+
+
+def cracking(row: dict, n_joints: int) -> bool:
+    """A history row of a specimen that cracks: a joint broken, or SOFTENING_ALERT of its joints softening
+    (the trigger of the history refinement and of the two_speed slow-down)."""
+    return row["broken"] > 0 or row["softening"] >= SOFTENING_ALERT * max(n_joints, 1)
+
 def read_host(state) -> dict:
     """The arrays the measurements read, copied to the host once per row."""
     nj = state.model.n_joints

@@ -53,9 +53,6 @@ COARSE_FRACTION = 1.0 / 8.0
 #: past this many times the estimated peak strain the coarse history spacing follows the steps run
 #: so far (the estimate missed: e.g. a BD on cushion strips ran to 6x it, with rows every 6 steps)
 ESTIMATE_MISSED = 1.5
-#: the share of a specimen's joints softening (D > 0, intact) that counts as cracking: a few joints
-#: under a BD platen soften from a fifth of the peak on, the UCS's body from about 90 % of it
-SOFTENING_ALERT = 0.01
 #: an event snapshot when the broken joints grew by this share since the last snapshot (or
 #: EVENT_SNAPSHOT_JOINTS of the specimen's joints, whichever is more)
 EVENT_SNAPSHOT_GROWTH = 0.1
@@ -151,7 +148,7 @@ class _Track:
         return None
 
     def _next_interval(self) -> int:
-        """The steps to the next row: coarse in the elastic stage; once a joint breaks or SOFTENING_ALERT of
+        """The steps to the next row: coarse in the elastic stage; once a joint breaks or measure.SOFTENING_ALERT of
         them soften, at most COARSE_FRACTION of coarse near the peak (or while the damage grows) and cut
         (by up to 16x per row) so that the stress changes by about (1 - stop_after_peak) x peak /
         POST_PEAK_ROWS per row; never below `finest`."""
@@ -161,7 +158,7 @@ class _Track:
         if len(rows) < 2:
             return self.interval
         r, prev = rows[-1], rows[-2]
-        if not (r["broken"] or r["softening"] >= SOFTENING_ALERT * max(len(self.spec.joints), 1)):
+        if not measure.cracking(r, len(self.spec.joints)):
             return min(self.coarse, 2 * self.interval)
         grew = r["broken"] > prev["broken"] or r["softening"] > prev["softening"]
         near = r["axial_stress"] >= NEAR_PEAK * self.peak
