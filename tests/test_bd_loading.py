@@ -35,8 +35,7 @@ def _built(**test):
 
 
 def _rim(s):
-    be, tri = meshmod.boundary_edges(s.mesh), s.mesh.triangles
-    return s.mesh.points[np.unique(tri[be[:, 0], be[:, 1]])]
+    return s.mesh.points[meshmod.boundary_nodes(s.mesh)]
 
 
 @pytest.mark.parametrize("ratio", [None, 2.0])

@@ -33,11 +33,6 @@ def euler(mesh):
     return mesh.n_nodes - e + mesh.n_triangles
 
 
-def boundary_nodes(mesh):
-    b = M.boundary_edges(mesh)
-    return np.unique(mesh.triangles[b[:, 0], b[:, 1]])
-
-
 def brute_force_edges(mesh):
     """Reference edge table with Python dicts: {sorted node pair: [(tri, local), ...]}."""
     table = {}
@@ -80,7 +75,7 @@ def test_rectangle_area_orientation_perimeter(rect):
 
 
 def test_rectangle_boundary_nodes_on_sides(rect):
-    p = rect.points[boundary_nodes(rect)]
+    p = rect.points[M.boundary_nodes(rect)]
     d = np.min(np.abs(np.stack([p[:, 0] - 0.01, p[:, 0] - 0.06,
                                 p[:, 1] + 0.02, p[:, 1] - 0.08])), axis=0)
     assert d.max() <= 1e-15
@@ -180,7 +175,7 @@ def test_disc_boundary_on_circle_and_area_bound(bd):
     assert_valid(bd)
     R = D / 2
     c = np.array([0.1, 0.2])
-    nodes = boundary_nodes(bd)
+    nodes = M.boundary_nodes(bd)
     r = np.hypot(*(bd.points[nodes] - c).T)
     assert np.max(np.abs(r - R)) <= 1e-15  # on the circle to round-off (ulp(0.2) = 2.8e-17)
     # inscribed polygon through the N boundary nodes, exactly, from their angles

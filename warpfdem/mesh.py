@@ -16,7 +16,7 @@ load(path, material_tags=None)
 check_and_repair(mesh, tol) -> (mesh, repairs)
     validity checks; repairs what can be repaired unambiguously.
 mesh_quality(mesh) -> MeshQuality(aspect_ratio, min_altitude)
-interior_edges(mesh), boundary_edges(mesh), connected_components(mesh)
+interior_edges(mesh), boundary_edges(mesh), boundary_nodes(mesh), connected_components(mesh)
     vectorised edge topology (sort + run detection, O(m log m)).
 to_meshio(mesh) -> meshio.Mesh
 
@@ -214,6 +214,12 @@ def boundary_edges(mesh: TriMesh) -> np.ndarray:
     """
     _, _, _, _, e = _pairs(mesh)
     return np.stack([e // 3, e % 3], axis=1).astype(np.int64)
+
+
+def boundary_nodes(mesh: TriMesh) -> np.ndarray:
+    """Sorted indices of the nodes on the boundary (each is the first node of a boundary edge)."""
+    b = boundary_edges(mesh)
+    return np.unique(mesh.triangles[b[:, 0], b[:, 1]])
 
 
 def _union_find(n: int, ia: np.ndarray, ib: np.ndarray) -> np.ndarray:
@@ -760,8 +766,7 @@ def disc(diameter, element_size, seed=0, center=(0.0, 0.0), material=0, body=0) 
 
     pts, tri = _mesh_outline("disc", what, outline, h, seed, {"diameter": dia})
     m, _ = check_and_repair(TriMesh(pts, tri))  # drops the unused centre node
-    bnd = boundary_edges(m)
-    on = np.unique(m.triangles[bnd[:, 0], bnd[:, 1]])
+    on = boundary_nodes(m)
     r = np.hypot(m.points[on, 0], m.points[on, 1])
     if np.any(np.abs(r - R) > 1e-6 * R):
         raise MeshError(f"gmsh boundary node off the circle in the {what}")

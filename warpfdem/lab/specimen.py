@@ -163,8 +163,7 @@ class Specimen:
         return x0 - margin, x1 + margin
 
     def shifted(self, dx: float) -> "Specimen":
-        m = self.mesh
-        return replace(self, mesh=meshmod.TriMesh(m.points + np.array([dx, 0.0]), m.triangles, m.material, m.body))
+        return replace(self, mesh=_shift(self.mesh, dx, 0.0))
 
     def transit_time(self) -> float:
         """[s] a P-wave's transit of the loaded height."""
@@ -224,8 +223,7 @@ class Specimen:
             R = 0.5 * W
             Rj = t.jaw_radius or ISRM_JAW_RADIUS_RATIO * R
             cx, cy = self.center
-            be, tri = meshmod.boundary_edges(self.mesh), self.mesh.triangles
-            rim = self.mesh.points[np.unique(tri[be[:, 0], be[:, 1]])] - np.array([cx, cy])
+            rim = self.mesh.points[meshmod.boundary_nodes(self.mesh)] - np.array([cx, cy])
             jaw = lambda top: _shift(_jaw(R, Rj, JAW_HALF_WIDTH * R, thick, h, top, rim), cx, cy)  # noqa: E731
             bottom = b.add_body(jaw(False), platen_mat, rigid=True, velocity=(0.0, v), program=prog)
             top = b.add_body(jaw(True), platen_mat, rigid=True, velocity=(0.0, -v), program=prog)
