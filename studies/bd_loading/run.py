@@ -10,17 +10,14 @@ Mode I break lies within BD_ORIGIN_MAX x D of the centre, the mean distance) and
 from __future__ import annotations
 
 import argparse
-import datetime
-import json
 import os
-import platform
 import sys
 import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(os.path.dirname(HERE))
 sys.path.insert(0, os.path.join(ROOT, "studies", "seed_scatter"))
-from run import cpu_name, git_commit  # noqa: E402  (seed_scatter's provenance helpers)
+from run import results_folder, write_rows_and_provenance  # noqa: E402  (seed_scatter's results helpers)
 
 
 def origin_table(df):
@@ -74,14 +71,11 @@ def main(argv=None):
     res = sweep.run_sweep(s, args.out)
     df = sweep.read_table(args.out)
     wall = time.perf_counter() - t0
-    devices = sorted(set(df["device"].dropna().astype(str)))
-    slug = "cpu" if devices == ["cpu"] else "-".join(d.replace(":", "") for d in devices)
-    date = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d")
-    commit = git_commit()
-    out = args.results or os.path.join(HERE, "results", f"{slug}-{date}-{commit}")
-    os.makedirs(out, exist_ok=True)
-    keep = [c for c in df.columns if c not in ("config", "warnings", "worker", "host", "run_dir")]
-    df[keep].to_csv(os.path.join(out, "results.csv"), index=False)
+    out, devices, date, commit = results_folder(df, HERE)
+    out = args.results or out
+    write_rows_and_provenance(out, df, dict(study="bd_loading", date=date, git_commit=commit, devices=devices,
+                                            wall_seconds=wall, runs=len(df),
+                                            sweep={k: v for k, v in res.items() if k != "stats"}), argv)
     tab = origin_table(df)
     tab.to_csv(os.path.join(out, "origin.csv"), index=False)
     with open(os.path.join(out, "origin.md"), "w") as f:
@@ -93,12 +87,6 @@ def main(argv=None):
         except ImportError:  # pandas' markdown needs tabulate
             f.write("```\n" + tab.to_string(index=False) + "\n```")
         f.write("\n")
-    prov = dict(study="bd_loading", date=date, git_commit=commit, devices=devices, cpu=cpu_name(),
-                python=platform.python_version(), wall_seconds=wall, runs=len(df),
-                sweep={k: v for k, v in res.items() if k != "stats"},
-                command=" ".join([os.path.relpath(sys.argv[0], ROOT)] + (argv or sys.argv[1:])))
-    with open(os.path.join(out, "provenance.json"), "w") as f:
-        json.dump(prov, f, indent=2, default=str)
     print(tab.to_string(index=False), flush=True)
     print(f"results in {os.path.relpath(out, ROOT)}; {wall:.0f} s", flush=True)
     return 0

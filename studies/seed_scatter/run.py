@@ -56,6 +56,27 @@ def cpu_name() -> str:
     return platform.processor() or "cpu"
 
 
+def results_folder(df, here, suffix=""):
+    """Where a sweep study's results go and what they ran on: (folder, devices, date, commit), the folder
+    results/<device>-<date>-<commit><suffix> beside the study (device "cpu" or the CUDA names)."""
+    devices = sorted(set(df["device"].dropna().astype(str)))
+    slug = "cpu" if devices == ["cpu"] else "-".join(d.replace(":", "") for d in devices)
+    date = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d")
+    commit = git_commit()
+    return os.path.join(here, "results", f"{slug}-{date}-{commit}{suffix}"), devices, date, commit
+
+
+def write_rows_and_provenance(folder, df, prov, argv):
+    """results.csv (every run's row, less the long columns) and provenance.json (prov + python, cpu, command)."""
+    os.makedirs(folder, exist_ok=True)
+    keep = [c for c in df.columns if c not in ("config", "warnings", "worker", "host", "run_dir")]
+    df[keep].to_csv(os.path.join(folder, "results.csv"), index=False)
+    prov = dict(prov, cpu=cpu_name(), python=platform.python_version(),
+                command=" ".join([os.path.relpath(sys.argv[0], ROOT)] + (argv or sys.argv[1:])))
+    with open(os.path.join(folder, "provenance.json"), "w") as f:
+        json.dump(prov, f, indent=2, default=str)
+
+
 def fill_mesh_cache(s, folder):
     """Mesh the specimen of every run of sweep s with gmsh into the mesh cache folder."""
     from warpfdem import mesh
@@ -115,24 +136,13 @@ def main(argv=None):
     import pandas as pd
 
     df = pd.concat(frames, ignore_index=True)
-    devices = sorted(set(df["device"].dropna().astype(str)))
-    device_name = cpu_name() if devices == ["cpu"] else ",".join(devices)
-    slug = "cpu" if devices == ["cpu"] else "-".join(d.replace(":", "") for d in devices)
-    date = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d")
-    commit = git_commit()
-    res_dir = args.results or os.path.join(HERE, "results", f"{slug}-{date}-{commit}" + ("-reduced" if args.reduced
-                                                                                        else ""))
-    os.makedirs(res_dir, exist_ok=True)
-    keep = [c for c in df.columns if c not in ("config", "warnings", "worker", "host", "run_dir")]
-    df[keep].to_csv(os.path.join(res_dir, "results.csv"), index=False)
+    res_dir, devices, date, commit = results_folder(df, HERE, "-reduced" if args.reduced else "")
+    res_dir = args.results or res_dir
     st = sweep.write_statistics(res_dir, df, factors, title="Seed scatter of the UCS and BD examples")
-    prov = dict(study="seed_scatter", reduced=args.reduced, date=date, git_commit=commit, devices=devices,
-                device=device_name, cpu=cpu_name(), cores=os.cpu_count(), python=platform.python_version(),
-                command=" ".join([os.path.relpath(sys.argv[0], ROOT)] + (argv or sys.argv[1:])),
-                wall_seconds=wall, runs=len(df), sweeps=summaries,
-                run_wall_seconds_total=float(df["wall_seconds"].fillna(0).sum()))
-    with open(os.path.join(res_dir, "provenance.json"), "w") as f:
-        json.dump(prov, f, indent=2, default=str)
+    write_rows_and_provenance(res_dir, df, dict(
+        study="seed_scatter", reduced=args.reduced, date=date, git_commit=commit, devices=devices,
+        device=cpu_name() if devices == ["cpu"] else ",".join(devices), cores=os.cpu_count(), wall_seconds=wall,
+        runs=len(df), sweeps=summaries, run_wall_seconds_total=float(df["wall_seconds"].fillna(0).sum())), argv)
     for name in ("sweep.json",):
         for test in args.tests.split(","):
             src = os.path.join(out, test, name)
