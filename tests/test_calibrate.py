@@ -575,3 +575,26 @@ def test_k_candidate_tensile_step_on_a_small_scene_takes_fewer_rounds(tmp_path):
         assert c.step_stats["tensile"]["rounds"] == r.rounds
         out[k] = r
     assert out[3].rounds < out[1].rounds, (out[1].history, out[3].history)
+
+
+def test_lab_loading_geometry_and_programme_reach_the_runs():
+    """[test] bd_loading (+ its jaw / cushion keys) goes to the BD runs only, the speed programme to every run;
+    each run config is a valid lab config, its cache key follows the geometry, and a bad value names its key."""
+    from warpfdem.lab import validate_config
+
+    flat = cal.Calibrator(cal.validate_targets(tiny()), "", dry_run=True)
+    c = cal.Calibrator(cal.validate_targets(tiny(test=dict(bd_loading="cushion", cushion_youngs_modulus=2e9,
+                                                          loading="two_speed"))), "", dry_run=True)
+    bd, ucs = c.config_data("bd", c.material(), 0.0), c.config_data("ucs", c.material(), 0.0)
+    assert bd["test"]["bd_loading"] == "cushion" and bd["test"]["cushion_youngs_modulus"] == 2e9
+    assert "bd_loading" not in ucs["test"] and ucs["test"]["loading"] == bd["test"]["loading"] == "two_speed"
+    t = validate_config(bd).test
+    assert (t.bd_loading, t.cushion_youngs_modulus, t.loading) == ("cushion", 2e9, "two_speed")
+    validate_config(ucs)
+    bd_flat = flat.config_data("bd", flat.material(), 0.0)
+    assert cal.sim_key(bd) != cal.sim_key(bd_flat)
+    # the cushion strips' compression is in the steps estimate (the platens travel farther to the peak)
+    assert cal.estimate_run(bd)["steps"] > 1.02 * cal.estimate_run(dict(bd_flat, test=dict(
+        bd_flat["test"], loading="two_speed")))["steps"]
+    with pytest.raises(ConfigError, match="test.bd_loading"):
+        cal.validate_targets(tiny(test=dict(bd_loading="vise")))

@@ -3,7 +3,9 @@ after Tatone & Grasselli 2015): `warpfdem calibrate TARGETS.toml --out DIR`.
 
 The steps, in the paper's order:
 
-0. element size and loading rate are inputs of the targets file ([mesh], [test]). The mesh
+0. element size and loading rate are inputs of the targets file ([mesh], [test]; [test] also
+   takes the lab driver's test.loading programme and the BD loading geometry, test.bd_loading
+   with its jaw / cushion keys, so the simulated BD test is the one the laboratory ran). The mesh
    convergence is checked after the search (calibration.convergence, default on): the final
    material's UCS and BD strengths at h and at h / convergence_ratio (or a ladder,
    convergence_sizes); a change above convergence_tolerance (5 %) makes the status
@@ -89,6 +91,9 @@ from .lab.measure import BD_ORIGIN_MAX
 from .sweep import cluster as clustermod
 
 REQUIRED = configmod.REQUIRED
+#: [test] keys passed through to every lab run (the speed programme) and to the BD runs (how the disc is loaded)
+LOADING_KEYS = ("loading", "fast_factor", "quasi_static_from")
+BD_LOADING_KEYS = ("bd_loading", "jaw_radius", "cushion_thickness", "cushion_width", "cushion_youngs_modulus")
 _num = configmod.number
 _int = configmod.integer
 _bool = configmod.bool_check
@@ -166,6 +171,8 @@ TARGETS_SCHEMA = {
         "stop_after_peak": (0.7, _num(0, 1, hi_open=True)),
         "max_axial_strain": (0.02, _num(0, 1, lo_open=True)),
         "confining_time": (0.0, _num(0)),  # [s] biaxial confinement ramp (and hold); 0 = automatic
+        # the lab driver's speed programme (every test) and BD loading geometry (the BD runs), as in a run file
+        **{k: LAB_SCHEMA["test"][k] for k in LOADING_KEYS + BD_LOADING_KEYS},
     },
     "mesh": {
         "element_size": (0.0, _num(0)),  # [m] 0 = min(W, D) / 20
@@ -826,6 +833,9 @@ class Calibrator:
         test = dict(kind=kind, width=sp["ucs_width"], height=sp["ucs_height"], diameter=sp["bd_diameter"],
                     platen_velocity=v * velocity_factor, platen_friction_deg=te["platen_friction_deg"],
                     stop_after_peak=te["stop_after_peak"], max_axial_strain=te["max_axial_strain"])
+        test.update({k: te[k] for k in LOADING_KEYS})
+        if kind == "bd":
+            test.update({k: te[k] for k in BD_LOADING_KEYS})
         if kind == "biaxial":
             test.update(confining_pressure=confinement, confining_time=te["confining_time"])
         return dict(test=test, mesh=dict(element_size=h or self.h, seed=self.seed), material=dict(material),
