@@ -16,12 +16,13 @@
 # to the stage-wheels line; the image has pandas, pyarrow, cuda-core):
 #   python3 studies/seed_scatter/run.py --seeds 8 --fill-mesh-cache .gpu_run/meshcache    # seeds, bdload (10 MB)
 #   git archive f9456d9 > .gpu_run/base.tar && echo f9456d9 > .gpu_run/base_commit         # benchab's base
+#   python3 studies/calibration_lab/run.py mortar --fill-mesh-cache .gpu_run/meshcache       # calib (and granite)
 # The upload limit is 64 MiB a call (tree + carried paths): a 56 MiB wheel part leaves ~4 MiB, so
 # .gpu_run travels with the smallest part.
 # Then one `run` per wheel part (carry [".gpu/pN"], `bash .gpu/pN/take.sh`), the last one as
 #   bash .gpu/p2/take.sh && bash .gpu_run/gpu_round.sh 560 [PARTS]   (carry [".gpu/p2", ".gpu_run"])
 # PARTS: a comma list of daskcuda, benchab, seeds, bdload, bench, bench6, disc6, frac6, split, splitin, variants, lab, notw, small, tests, batch, batch20,
-# lprog, det, stab, stab2, contact, se
+# lprog, det, stab, stab2, contact, se, calib
 # (default: all but bench6, disc6, frac6, split, splitin, variants and stab2: short forms, the float32 disc rows
 # and the contact side studies).
 # Results come back as $OUT/results.tgz (+ log.txt); unpack into the studies' results/ folders.
@@ -102,6 +103,11 @@ if want seeds; then el "== seed scatter: warpfdem sweep on Dask (one worker per 
 if want bdload; then el "== BD loading geometries: crack origin and BTS (flat, jaws, cushion)"
   (cd $T && timeout $(cap 300) python3 /tmp/src/studies/bd_loading/run.py --seeds ${BDSEEDS:-4} --out /tmp/bdl --results $R/bdload) >>$L 2>&1
   mkdir -p $R/bdload; cp /tmp/bdl/results.csv $R/bdload/sweep.csv 2>/dev/null; fi
+if want calib; then el "== calibrations at lab resolution (studies/calibration_lab: CALIB = mortar,granite; resumed from .gpu_run/calib/<m>)"
+  for m in $(echo ${CALIB:-mortar} | tr , ' '); do
+    mkdir -p $R/calib; [ -d .gpu_meshes/calib/$m ] && cp -r .gpu_meshes/calib/$m $R/calib/
+    (cd $T && timeout $(cap 540) python3 /tmp/src/studies/calibration_lab/run.py $m --device cuda --out $R/calib/$m) >>$L 2>&1
+    echo "calibration $m rc $?" >>$L; rm -rf $R/calib/$m/sims/*/run.h5 $R/calib/$m/sims/*/*.xdmf; done; fi
 if want se; then el "== speed_error"
   l=$(cap 420); [ $l -gt 40 ] && timeout $l python3 studies/speed_error/speed_error.py --device cuda --budget-seconds $(( l - 35 )) --loading --out $R/se >>$L 2>&1; fi
 el "== done"
