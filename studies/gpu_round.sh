@@ -47,9 +47,9 @@ if want benchab; then el "== bench_core A/B on CUDA: the base tree (.gpu_run/bas
   rm -rf /tmp/base && mkdir -p /tmp/base && tar -xf .gpu_meshes/base.tar -C /tmp/base
   python3 -m pip install -q --no-index --no-deps --no-build-isolation --target /tmp/site_base /tmp/base >>$L 2>&1
   for i in $(seq ${ABROUNDS:-1}); do
-    (cd /tmp/base && PYTHONPATH=/tmp/site_base:/tmp/site BENCH_GIT_COMMIT=$(cat /tmp/src/.gpu_meshes/base_commit) timeout $(cap 75) \
-      python3 studies/bench_core/bench_core.py --device cuda --scene intact,fractured --sizes 5e4,1e6 --repeats 2 --out $R/benchab/base$i) >>$L 2>&1
-    timeout $(cap 75) python3 studies/bench_core/bench_core.py --device cuda --scene intact,fractured --sizes 5e4,1e6 --repeats 2 --out $R/benchab/head$i >>$L 2>&1
+    (cd /tmp/base && PYTHONPATH=/tmp/site_base:/tmp/site BENCH_GIT_COMMIT=$(cat /tmp/src/.gpu_meshes/base_commit) timeout $(cap ${ABCAP:-75}) \
+      python3 studies/bench_core/bench_core.py --device cuda --scene ${ABSCENES:-intact,fractured} --sizes ${ABSIZES:-5e4,1e6} --repeats 2 --out $R/benchab/base$i) >>$L 2>&1
+    timeout $(cap ${ABCAP:-75}) python3 studies/bench_core/bench_core.py --device cuda --scene ${ABSCENES:-intact,fractured} --sizes ${ABSIZES:-5e4,1e6} --repeats 2 --out $R/benchab/head$i >>$L 2>&1
   done; fi
 if want bench; then el "== bench_core"
   timeout $(cap 150) python3 studies/bench_core/bench_core.py --device cuda --scene intact,fractured --sizes 1e4,1e5,1e6 --repeats 3 --out $R/bench >>$L 2>&1
