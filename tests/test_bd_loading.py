@@ -4,6 +4,8 @@ Geometry against its definition (the jaw face is the arc of radius 1.5 R touchin
 its poles, no disc node inside a jaw, the cushions where the strips are), on a gmsh disc whose
 discrete rim is not the circle the jaw was drawn for.
 """
+import math
+
 import numpy as np
 import pytest
 
@@ -88,3 +90,31 @@ def test_bd_loading_keys_are_validated():
     data["test"] = dict(kind="ucs", bd_loading="cushion")
     with pytest.raises(ConfigError, match="test.bd_loading"):
         labconfig.validate(data)
+
+
+@pytest.mark.parametrize("depth_over_w2_8R", [0.2, 0.9, 1.0, 1.7, 6.0])
+def test_cushion_indentation_inverts_the_winkler_load(depth_over_w2_8R):
+    """cushion_indentation(P) against the load of a Winkler strip under a parabolic disc, integrated
+    numerically at a given depth (contact over part of the strip below w^2 / (8 R), all of it above)."""
+    from warpfdem.lab.config import cushion_indentation
+
+    R, t, w, E = 0.025, 0.002, 0.01, 1.1e9
+    depth = depth_over_w2_8R * w * w / (8.0 * R)
+    a = min(math.sqrt(2.0 * R * depth), 0.5 * w)
+    x = np.linspace(-a, a, 20001)
+    P = np.trapezoid(E / t * np.maximum(depth - x * x / (2.0 * R), 0.0), x)
+    assert cushion_indentation(P, R, t, w, E) == pytest.approx(depth, rel=1e-6)
+
+
+def test_cushion_estimate_adds_both_strips_indentation():
+    """The BD peak-strain estimate on cushions: the flat one + 2 x the indentation under P = pi D f_t / 2 / D,
+    with the strips' plane-strain modulus; deeper than the strips' mean compression P t / (E w)."""
+    config = labconfig
+    flat, cush = _cfg(bd_loading="flat"), _cfg(bd_loading="cushion", cushion_youngs_modulus=1e9)
+    t, m = cush.test, cush.material
+    P, E = 0.5 * math.pi * t.diameter * m.tensile_strength, 1e9 / (1 - config.CUSHION_POISSON ** 2)
+    tc, wc = config.CUSHION_THICKNESS * t.diameter, config.CUSHION_WIDTH * t.diameter
+    extra = config.estimated_peak_strain(cush) - config.estimated_peak_strain(flat)
+    assert extra == pytest.approx(2 * config.cushion_indentation(P, 0.5 * t.diameter, tc, wc, E) / t.diameter,
+                                  rel=1e-12)
+    assert extra > 1.5 * 2 * P * tc / (E * wc) / t.diameter

@@ -24,8 +24,8 @@ TEST_KINDS = ("ucs", "bd", "biaxial")
 BD_LOADINGS = ("flat", "jaws", "cushion")
 #: ISRM suggested method: the jaws' radius of curvature over the disc's radius
 ISRM_JAW_RADIUS_RATIO = 1.5
-#: BD cushion strips (test.cushion_thickness / cushion_width = 0): fractions of D
-CUSHION_THICKNESS, CUSHION_WIDTH = 0.04, 0.2
+#: BD cushion strips (test.cushion_thickness / cushion_width = 0): fractions of D; their Poisson's ratio
+CUSHION_THICKNESS, CUSHION_WIDTH, CUSHION_POISSON = 0.04, 0.2, 0.3
 #: test.loading: the platen speed programmes (warpfdem.lab.loading)
 LOADINGS = ("constant", "two_speed")
 
@@ -247,19 +247,33 @@ def estimated_peak_strain(cfg: LabConfig) -> float:
 
     UCS/biaxial: (4 c + sigma_3) / E x 1.2 (the joints' compliance); BD: f_t / E x 7.5 (the
     platen gap closes far more than the centre strains). Fitted to the examples (UCS peak
-    strain 3.7e-3, estimate 4.1e-3; BD 1.7e-3, estimate 1.7e-3).
+    strain 3.7e-3, estimate 4.1e-3; BD 1.7e-3, estimate 1.7e-3). On cushion strips the disc's
+    indentation of both strips under the peak load P = pi D f_t / 2 is added (cushion_indentation).
     """
     mat, t = cfg.material, cfg.test
     if t.kind == "bd":
         eps = mat.tensile_strength / mat.youngs_modulus * 7.5
         if t.bd_loading == "cushion":
-            # + both strips' compression under the peak load P = pi D f_t / 2 spread over their width:
-            # a lower bound (the disc indents the strip more than it compresses on average)
-            tc = t.cushion_thickness or CUSHION_THICKNESS * t.diameter
-            wc = t.cushion_width or CUSHION_WIDTH * t.diameter
-            eps += math.pi * mat.tensile_strength * tc / (wc * t.cushion_youngs_modulus)
+            E = t.cushion_youngs_modulus / (1.0 - CUSHION_POISSON ** 2 if cfg.solver.plane == "strain" else 1.0)
+            eps += 2.0 * cushion_indentation(0.5 * math.pi * t.diameter * mat.tensile_strength, 0.5 * t.diameter,
+                                             t.cushion_thickness or CUSHION_THICKNESS * t.diameter,
+                                             t.cushion_width or CUSHION_WIDTH * t.diameter, E) / t.diameter
         return eps
     return (4.0 * mat.cohesion + t.confining_pressure) / mat.youngs_modulus * 1.2
+
+
+def cushion_indentation(P: float, R: float, thickness: float, width: float, modulus: float) -> float:
+    """[m] how far a disc of radius R [m] sinks into a thin elastic strip on a rigid platen under the load
+    P [N/m]: the strip as a Winkler layer (pressure = modulus / thickness x the local closure) under a
+    parabolic disc, so the contact half-width a = (3 P t R / (2 E))^(1/3) and the depth a^2 / (2 R) while
+    a < width / 2, and P t / (E w) + w^2 / (24 R) once the whole width is in contact (the two meet at
+    a = w / 2). The disc presses in deeper than the strip compresses on average (P t / (E w)): the BD
+    example on cushions at h = 1 mm (seed 2, CPU) peaked at an axial strain of 1.075e-2; with the mean
+    compression the estimate was 5.5e-3, with the indentation 9.8e-3 (studies/bd_loading)."""
+    a = (1.5 * P * thickness * R / modulus) ** (1.0 / 3.0)
+    if a <= 0.5 * width:
+        return a * a / (2.0 * R)
+    return P * thickness / (modulus * width) + width * width / (24.0 * R)
 
 
 def loaded_height(cfg: LabConfig) -> float:
