@@ -97,6 +97,8 @@ def main(argv=None):
     ap.add_argument("--reduced", action="store_true", help=f"h = {REDUCED_H} m, {REDUCED_SEEDS} seeds (a CPU)")
     ap.add_argument("--seeds", type=int, default=None, help="seeds per element size (default: the files' 16, "
                                                              f"reduced {REDUCED_SEEDS})")
+    ap.add_argument("--sizes", default=None, help="element sizes [m], a comma list, instead of the files' (the "
+                                                  "results folder gets -h<sizes in mm>)")
     ap.add_argument("--tests", default="ucs,bd", help="ucs,bd (default both)")
     ap.add_argument("--scheduler", default=None, help="local (default) | ADDRESS | slurm | pbs | lsf")
     ap.add_argument("--workers", type=int, default=None, help="local worker processes")
@@ -119,6 +121,9 @@ def main(argv=None):
             data["sweep"]["name"] += "_reduced"
         if args.seeds:
             data["sweep"]["seeds"] = args.seeds
+        if args.sizes:
+            data["grid"]["mesh.element_size"] = [float(x) for x in args.sizes.split(",")]
+            data["sweep"]["name"] += "_h" + "_".join(f"{float(x) * 1e3:g}" for x in args.sizes.split(","))
         s = sweep.load(path, data=data, scheduler=args.scheduler, workers=args.workers)
         if args.fill_mesh_cache:
             fill_mesh_cache(s, args.fill_mesh_cache)
@@ -136,7 +141,9 @@ def main(argv=None):
     import pandas as pd
 
     df = pd.concat(frames, ignore_index=True)
-    res_dir, devices, date, commit = results_folder(df, HERE, "-reduced" if args.reduced else "")
+    suffix = ("-reduced" if args.reduced else "") + ("-h" + "-".join(f"{float(x) * 1e3:g}" for x in
+                                                                    args.sizes.split(",")) if args.sizes else "")
+    res_dir, devices, date, commit = results_folder(df, HERE, suffix)
     res_dir = args.results or res_dir
     st = sweep.write_statistics(res_dir, df, factors, title="Seed scatter of the UCS and BD examples")
     write_rows_and_provenance(res_dir, df, dict(
