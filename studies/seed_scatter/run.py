@@ -145,11 +145,11 @@ def main(argv=None):
                                                                     args.sizes.split(",")) if args.sizes else "")
     res_dir, devices, date, commit = results_folder(df, HERE, suffix)
     res_dir = args.results or res_dir
-    st = sweep.write_statistics(res_dir, df, factors, title="Seed scatter of the UCS and BD examples")
     write_rows_and_provenance(res_dir, df, dict(
         study="seed_scatter", reduced=args.reduced, date=date, git_commit=commit, devices=devices,
         device=cpu_name() if devices == ["cpu"] else ",".join(devices), cores=os.cpu_count(), wall_seconds=wall,
         runs=len(df), sweeps=summaries, run_wall_seconds_total=float(df["wall_seconds"].fillna(0).sum())), argv)
+    st = sweep.write_statistics(res_dir, df, factors, title="Seed scatter of the UCS and BD examples")
     for name in ("sweep.json",):
         for test in args.tests.split(","):
             src = os.path.join(out, test, name)
