@@ -233,7 +233,8 @@ class Specimen:
                 # a soft strip (elastic, never breaks) between each flat platen and the disc
                 tc = t.cushion_thickness or CUSHION_THICKNESS * W
                 wc = t.cushion_width or CUSHION_WIDTH * W
-                cushion_mat = b.add_material(replace(mat, youngs_modulus=t.cushion_youngs_modulus, poisson_ratio=CUSHION_POISSON,
+                cushion_mat = b.add_material(replace(mat, youngs_modulus=t.cushion_youngs_modulus,
+                                                     poisson_ratio=CUSHION_POISSON,
                                                      fracture_friction_deg=t.platen_friction_deg))
                 cx = self.center[0]
                 nx = max(4, int(math.ceil(wc / h - 1e-9)))
