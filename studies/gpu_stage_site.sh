@@ -8,7 +8,7 @@
 set -euo pipefail
 root=$(git rev-parse --show-toplevel); cd "$root"
 work=$(mktemp -d); trap 'rm -rf "$work"' EXIT
-cat $(ls .gpu/p*/part.* | sort -t. -k2 -n) | tar -C "$work" -xf -
+cat $(ls .gpu/p*/part.* | sort -t. -k3 -n) | tar -C "$work" -xf -  # .gpu/pN/part.N: by N
 python3 -m pip install -q --no-index --no-deps --no-compile --target "$work/site" "$work"/wheels/*.whl
 rm -rf "$work/site/warp/examples" "$work/site/warp/tests" "$work/site/bin"  # nothing imports them
 tar -C "$work/site" -cf - . | xz -T2 -9 > "$work/site.tar.xz"

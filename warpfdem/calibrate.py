@@ -1194,6 +1194,11 @@ class Calibrator:
                     central_share=share, bd_origin=origin, patterns=patterns, dissimilar=dissimilar)
 
     # -- step 0 (checked after the search): mesh convergence
+    def finer_sizes(self) -> list[float]:
+        """[m] the convergence step's finer element sizes: calibration.convergence_sizes, or h / convergence_ratio."""
+        cal = self.tg["calibration"]
+        return list(cal["convergence_sizes"]) or [self.h / cal["convergence_ratio"]]
+
     def convergence_step(self, ver: dict | None = None) -> dict:
         """The UCS and BD strengths at the calibration's h and at finer sizes (calibration.convergence_sizes,
         or h / convergence_ratio), the relative change of each from h to the next finer size, and
@@ -1201,7 +1206,7 @@ class Calibrator:
         verification's (ver) when given. The coarsest size within the tolerance of its next finer one
         is named (`coarsest_converged`) when the ladder has one."""
         cal = self.tg["calibration"]
-        sizes = list(cal["convergence_sizes"]) or [self.h / cal["convergence_ratio"]]
+        sizes = self.finer_sizes()
         mat = self.material()
         if ver is not None:
             base = [ver["ucs"], ver["bd"]]
@@ -1548,7 +1553,7 @@ def plan(tg: dict, device: str | None = None) -> dict:
     add("verify", "every target once" + (", one by one (pictures)" if cal["verify_pictures"] else ""),
         [run("ucs"), run("bd")] + [run("biaxial", p) for p in bi], 1, True, batch=not cal["verify_pictures"])
     if cal["convergence"]:
-        sizes = list(cal["convergence_sizes"]) or [c.h / cal["convergence_ratio"]]
+        sizes = c.finer_sizes()
         add("convergence", "UCS and BD at " + ", ".join(f"h = {x * 1e3:.3g} mm" for x in sizes),
             [run(k, h=x) for x in sizes for k in ("ucs", "bd")], 1, True, loop=False)
     if cal["quasi_static_check"]:

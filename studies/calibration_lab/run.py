@@ -24,8 +24,7 @@ def fill_mesh_cache(path, folder):
 
     tg = calibrate.load_targets(path)
     c = calibrate.Calibrator(tg, "", dry_run=True)
-    sizes = [c.h] + list(tg["calibration"]["convergence_sizes"] or [c.h / tg["calibration"]["convergence_ratio"]])
-    for h in sizes:
+    for h in [c.h] + c.finer_sizes():
         for kind, conf in [("ucs", 0.0), ("bd", 0.0)] + [("biaxial", b["confining_pressure"])
                                                         for b in tg["targets"]["biaxial"][:1]]:
             t0 = time.perf_counter()

@@ -109,6 +109,8 @@ def main(argv=None):
                          "a GPU host without gmsh then runs the study with WARPFDEM_MESH_CACHE=DIR")
     args = ap.parse_args(argv)
 
+    sizes = [float(x) for x in args.sizes.split(",")] if args.sizes else None
+    sizes_mm = [f"{x * 1e3:g}" for x in sizes or []]
     out = args.out or os.path.join(ROOT, "runs", "seed_scatter" + ("_reduced" if args.reduced else ""))
     frames, summaries, factors = [], {}, ["mesh.element_size", "mesh.seed"]
     t0 = time.perf_counter()
@@ -121,9 +123,9 @@ def main(argv=None):
             data["sweep"]["name"] += "_reduced"
         if args.seeds:
             data["sweep"]["seeds"] = args.seeds
-        if args.sizes:
-            data["grid"]["mesh.element_size"] = [float(x) for x in args.sizes.split(",")]
-            data["sweep"]["name"] += "_h" + "_".join(f"{float(x) * 1e3:g}" for x in args.sizes.split(","))
+        if sizes:
+            data["grid"]["mesh.element_size"] = sizes
+            data["sweep"]["name"] += "_h" + "_".join(sizes_mm)
         s = sweep.load(path, data=data, scheduler=args.scheduler, workers=args.workers)
         if args.fill_mesh_cache:
             fill_mesh_cache(s, args.fill_mesh_cache)
@@ -141,8 +143,7 @@ def main(argv=None):
     import pandas as pd
 
     df = pd.concat(frames, ignore_index=True)
-    suffix = ("-reduced" if args.reduced else "") + ("-h" + "-".join(f"{float(x) * 1e3:g}" for x in
-                                                                    args.sizes.split(",")) if args.sizes else "")
+    suffix = ("-reduced" if args.reduced else "") + ("-h" + "-".join(sizes_mm) if sizes else "")
     res_dir, devices, date, commit = results_folder(df, HERE, suffix)
     res_dir = args.results or res_dir
     write_rows_and_provenance(res_dir, df, dict(

@@ -66,6 +66,7 @@ def cracking(row: dict, n_joints: int) -> bool:
     (the trigger of the history refinement and of the two_speed slow-down)."""
     return row["broken"] > 0 or row["softening"] >= SOFTENING_ALERT * max(n_joints, 1)
 
+
 def read_host(state) -> dict:
     """The arrays the measurements read, copied to the host once per row."""
     nj = state.model.n_joints
