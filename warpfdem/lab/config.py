@@ -254,7 +254,8 @@ def estimated_peak_strain(cfg: LabConfig) -> float:
     if t.kind == "bd":
         eps = mat.tensile_strength / mat.youngs_modulus * 7.5
         if t.bd_loading == "cushion":
-            E = t.cushion_youngs_modulus / (1.0 - CUSHION_POISSON ** 2 if cfg.solver.plane == "strain" else 1.0)
+            # the strips' plane-strain modulus E / (1 - nu^2) (plane stress: E)
+            E = t.cushion_youngs_modulus / ((1.0 - CUSHION_POISSON ** 2) if cfg.solver.plane == "strain" else 1.0)
             eps += 2.0 * cushion_indentation(0.5 * math.pi * t.diameter * mat.tensile_strength, 0.5 * t.diameter,
                                              t.cushion_thickness or CUSHION_THICKNESS * t.diameter,
                                              t.cushion_width or CUSHION_WIDTH * t.diameter, E) / t.diameter
