@@ -100,6 +100,8 @@ def main(argv=None):
     ap.add_argument("--sizes", default=None, help="element sizes [m], a comma list, instead of the files' (the "
                                                   "results folder gets -h<sizes in mm>)")
     ap.add_argument("--tests", default="ucs,bd", help="ucs,bd (default both)")
+    ap.add_argument("--loading", default=None, help="test.loading for every run (e.g. two_speed: ~0.47x the UCS "
+                                                    "steps, studies/loading_programme; the folder gets -<loading>)")
     ap.add_argument("--scheduler", default=None, help="local (default) | ADDRESS | slurm | pbs | lsf")
     ap.add_argument("--workers", type=int, default=None, help="local worker processes")
     ap.add_argument("--out", default=None, help="sweep directories (default runs/seed_scatter[_reduced])")
@@ -126,6 +128,9 @@ def main(argv=None):
         if sizes:
             data["grid"]["mesh.element_size"] = sizes
             data["sweep"]["name"] += "_h" + "_".join(sizes_mm)
+        if args.loading:
+            data.setdefault("base", {}).setdefault("test", {})["loading"] = args.loading
+            data["sweep"]["name"] += "_" + args.loading
         s = sweep.load(path, data=data, scheduler=args.scheduler, workers=args.workers)
         if args.fill_mesh_cache:
             fill_mesh_cache(s, args.fill_mesh_cache)
@@ -143,11 +148,13 @@ def main(argv=None):
     import pandas as pd
 
     df = pd.concat(frames, ignore_index=True)
-    suffix = ("-reduced" if args.reduced else "") + ("-h" + "-".join(sizes_mm) if sizes else "")
+    suffix = (("-reduced" if args.reduced else "") + ("-h" + "-".join(sizes_mm) if sizes else "")
+              + (f"-{args.loading}" if args.loading else ""))
     res_dir, devices, date, commit = results_folder(df, HERE, suffix)
     res_dir = args.results or res_dir
     write_rows_and_provenance(res_dir, df, dict(
-        study="seed_scatter", reduced=args.reduced, date=date, git_commit=commit, devices=devices,
+        study="seed_scatter", reduced=args.reduced, loading=args.loading or "constant", date=date,
+        git_commit=commit, devices=devices,
         device=cpu_name() if devices == ["cpu"] else ",".join(devices), cores=os.cpu_count(), wall_seconds=wall,
         runs=len(df), sweeps=summaries, run_wall_seconds_total=float(df["wall_seconds"].fillna(0).sum())), argv)
     st = sweep.write_statistics(res_dir, df, factors, title="Seed scatter of the UCS and BD examples")
