@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from warpfdem import calibrate as cal
+from warpfdem import calibrate as cal, lab
 from warpfdem.errors import ConfigError
 
 TINY = dict(
@@ -356,6 +356,27 @@ def test_killed_calibration_resumes_from_its_cache(tmp_path, monkeypatch):
     c = cal.Calibrator(cal.validate_targets(dict(d, mesh=dict(element_size=0.004, seed=2))), str(tmp_path))
     c.simulate("probe", [("bd", c.material(), 0.0)])
     assert len(calls) == 1 and c.runs_done == 1 and c.runs_cached == 0
+
+
+def test_a_calibration_run_killed_after_its_checkpoint_continues_from_it(tmp_path):
+    """A calibration simulation stopped after a checkpoint (here by a step limit, result-neutral: what a kill
+    leaves) is continued from that checkpoint when the calibrator runs it again, to the uninterrupted run's
+    history bit for bit on the CPU; a checkpoint of another config in the directory is not resumed."""
+    c = cal.Calibrator(cal.validate_targets(tiny(test=dict(platen_velocity=1.0))), str(tmp_path))
+    data = c.config_data("ucs", c.material(), 0.0)
+    data["output"]["checkpoint_every"] = 5
+    ref = cal._run_one(data, str(tmp_path / "ref"), keep=True)
+    assert ref.complete and ref.resumed_at_steps == []
+    cut = dict(data, solver=dict(data["solver"], max_steps=ref.steps // 2))
+    assert lab.run_lab(cut, out_dir=str(tmp_path / "run")).status.startswith("incomplete")
+    out = cal._run_one(data, str(tmp_path / "run"), keep=True)
+    assert out.complete and len(out.resumed_at_steps) == 1 and 0 < out.resumed_at_steps[0] <= ref.steps // 2
+    assert (tmp_path / "run" / "history.csv").read_text() == (tmp_path / "ref" / "history.csv").read_text()
+    assert out.peak_stress == ref.peak_stress and out.steps == ref.steps
+    other = dict(cut, mesh=dict(cut["mesh"], seed=2))
+    lab.run_lab(other, out_dir=str(tmp_path / "seed2"))
+    fresh = cal._run_one(data, str(tmp_path / "seed2"), keep=True)
+    assert fresh.resumed_at_steps == [] and fresh.peak_stress == ref.peak_stress
 
 
 # ------------------------------------------------------------------ issue 21: mesh-aware calibration

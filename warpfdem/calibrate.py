@@ -599,15 +599,19 @@ def _drop_bulk(run_dir):
 
 def _run_one(data: dict, out_dir: str, keep: bool, pin_gpu: bool = False):
     """One lab test from a raw config table (picklable: runs in a worker process too); its LabResult.
-    pin_gpu: on a Dask worker that shares its host's GPUs (no dask-cuda), the GPU of its index."""
-    from .lab import run_lab
+    A run killed after a checkpoint (its directory holds one of this config) continues from it, to the
+    result of a run never interrupted. pin_gpu: on a Dask worker that shares its host's GPUs (no dask-cuda),
+    the GPU of its index."""
+    from .lab import run_lab, validate_config
+    from .lab.run import resumable
 
     device = None
     if pin_gpu:
         from .sweep.tasks import _pinned_device, _worker
 
         device = _pinned_device(data.get("solver", {}).get("device", "auto"), _worker()[1])
-    r = run_lab(data, out_dir=out_dir, device=device)
+    cfg = validate_config(copy.deepcopy(data))
+    r = run_lab(cfg, out_dir=out_dir, device=device, resume=resumable(out_dir, cfg))
     if not keep:
         _drop_bulk(out_dir)
     return r

@@ -67,6 +67,29 @@ class BatchError(WarpFDEMError):
     """Specimens of a batch came within contact range of each other (the spacing was too small)."""
 
 
+def _checkpoint_changes(out_dir, cfg: LabConfig) -> tuple[dict, dict, list[str]]:
+    """(saved, now, changed): the result-affecting keys of out_dir's checkpoint and of cfg, and those whose
+    values differ (sorted). A damaged checkpoint raises ConfigError."""
+    extra = checkpoint.read_extra(os.path.join(out_dir, files.CHECKPOINT_FILE))
+    saved = extra.get("config")
+    if saved is None:
+        saved = validate(files.saved_config(out_dir)).result_keys()
+    now = cfg.result_keys()
+    return saved, now, sorted(k for k in set(saved) | set(now) if saved.get(k) != now.get(k))
+
+
+def resumable(out_dir, cfg: LabConfig) -> bool:
+    """out_dir holds a readable checkpoint of a run of cfg (the same result-affecting keys): `resume=True`
+    continues it to the result of a run never interrupted. What a caller that reruns killed runs by itself
+    (warpfdem calibrate) asks before it starts one again from step 0."""
+    if not os.path.isfile(os.path.join(out_dir, files.CHECKPOINT_FILE)):
+        return False
+    try:
+        return not _checkpoint_changes(out_dir, cfg)[2]
+    except ConfigError:  # damaged, or its config.json unreadable: start again
+        return False
+
+
 def make_solver(sc, model) -> Solver:
     """The Solver of a lab model from a [solver] section (contact on: platens, fragments)."""
     return Solver(model, time_step=sc.time_step, safety=sc.time_step_safety, nodal_damping=sc.nodal_damping,
@@ -433,12 +456,7 @@ class LabRun:
 
     def _check_resumed_config(self, out_dir, cfg: LabConfig):
         """Refuse a resume whose result-affecting config differs from the checkpoint's (naming the keys)."""
-        extra = checkpoint.read_extra(self._ckpt_path)
-        saved = extra.get("config")
-        if saved is None:
-            saved = validate(files.saved_config(out_dir)).result_keys()
-        now = cfg.result_keys()
-        changed = sorted(k for k in set(saved) | set(now) if saved.get(k) != now.get(k))
+        saved, now, changed = _checkpoint_changes(out_dir, cfg)
         if changed:
             k = changed[0]
             more = f" (and {', '.join(changed[1:])})" if len(changed) > 1 else ""
