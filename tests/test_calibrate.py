@@ -405,6 +405,59 @@ def test_convergence_step_flags_a_coarse_mesh(tmp_path):
         assert not conv2["mesh_dependent"] and conv2["message"] == ""
 
 
+def _strength_law(h):
+    """A mesh dependence with a known answer: the UCS and BD strengths of a mesh of element size h [m] grow
+    as 1 + 40 h (the change from 5 to 3.3 mm is 6.0 %, from 3.3 to 2.5 mm 2.9 %, 2.5 to 2 mm 1.9 %)."""
+    return lab.LabResult(test="ucs", peak_stress=80e6 * (1 + 40 * h), bts=6e6 * (1 + 40 * h))
+
+
+@pytest.mark.parametrize("tolerance, visited, status", [
+    (0.05, [0.005, 0.0033], "converged"),  # 5 mm fails; 3.3 mm is the coarsest within 5 % of its finer one
+    (0.01, [0.005, 0.0033, 0.0025, 0.002], "mesh-dependent"),  # none within 1 %: down to the last checkable size
+])
+def test_pick_element_size_calibrates_again_down_the_ladder(tmp_path, monkeypatch, tolerance, visited, status):
+    """calibration.pick_element_size: mesh-dependent at h, the procedure calibrates again at the coarsest size
+    of the ladder within the tolerance of its next finer one (else the next finer size), until a size passes
+    or none is left with a finer one to check it against; calibrated.toml and report.md name the size it
+    ended at. The searches are replaced by a known mesh dependence (_strength_law); the judgement, the
+    convergence step and the loop are the procedure's own."""
+    d = tiny(mesh=dict(element_size=0.005),
+             calibration=dict(convergence=True, convergence_sizes=[0.0033, 0.0025, 0.002, 0.0015],
+                              convergence_tolerance=tolerance, pick_element_size=True))
+    c = cal.Calibrator(cal.validate_targets(d), str(tmp_path))
+    searched = []
+
+    def search_and_verify():
+        searched.append(c.h)
+        ver = dict(ucs=_strength_law(c.h), bd=_strength_law(c.h), biaxial=[], table=[], dissimilar=[], patterns=[],
+                   central_share=1.0, pattern_ok=True, sims=[], bd_origin=dict(max_distance=0.25, found=False))
+        return "converged", "", ver
+
+    monkeypatch.setattr(c, "_search_and_verify", search_and_verify)
+    monkeypatch.setattr(c, "simulate", lambda step, jobs, **k: [_strength_law(j[3]) for j in jobs])
+    res = c.run()
+    assert searched == visited and res["status"] == status and res["element_size"] == visited[-1]
+    assert [p["h"] for p in res["element_size_picks"]] == visited[:-1]
+    assert [p["next"] for p in res["element_size_picks"]] == visited[1:]
+    for p in res["element_size_picks"]:
+        assert abs(p["ucs_change"]) > tolerance
+    final = res["convergence"]
+    assert final["ladder"][0]["h"] == visited[-1] and [r["h"] for r in final["ladder"][1:]] == [
+        x for x in d["calibration"]["convergence_sizes"] if x < visited[-1]]
+    assert final["mesh_dependent"] == (status == "mesh-dependent")
+    assert lab.load_config(str(tmp_path / "calibrated.toml")).mesh.element_size == visited[-1]
+    report = (tmp_path / "report.md").read_text()
+    assert "## Element size picked" in report and f"| {visited[-2] * 1e3:g} |" in report
+
+
+def test_pick_element_size_needs_a_ladder():
+    for calib in (dict(pick_element_size=True, convergence=True), dict(
+            pick_element_size=True, convergence=True, convergence_sizes=[0.002]), dict(
+            pick_element_size=True, convergence=False, convergence_sizes=[0.003, 0.002])):
+        with pytest.raises(ConfigError, match="calibration.pick_element_size"):
+            cal.validate_targets(tiny(calibration=calib))
+
+
 def test_calibrated_toml_stores_element_size_and_run_warns_at_another(tmp_path):
     from warpfdem import lab
     from warpfdem.lab.specimen import Specimen

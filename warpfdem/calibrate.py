@@ -9,7 +9,10 @@ The steps, in the paper's order:
    convergence is checked after the search (calibration.convergence, default on): the final
    material's UCS and BD strengths at h and at h / convergence_ratio (or a ladder,
    convergence_sizes); a change above convergence_tolerance (5 %) makes the status
-   "mesh-dependent" at that h, by how much in the message. calibrated.toml records h as
+   "mesh-dependent" at that h, by how much in the message; with calibration.pick_element_size
+   the procedure then calibrates again down the ladder, at its coarsest size within the
+   tolerance of the next finer one (Calibrator.next_element_size), from the material found,
+   until a size passes or the ladder has no size left to check. calibrated.toml records h as
    material.calibrated_element_size; `warpfdem run` warns at another element size. The
    quasi-static check is optional (calibration.quasi_static_check runs the final UCS again at
    half the platen velocity and reports the change of the peak).
@@ -200,6 +203,8 @@ TARGETS_SCHEMA = {
         "convergence_ratio": (1.5, _num(1, lo_open=True)),  # the finer size is h / ratio ...
         "convergence_sizes": ([], _sizes_option),  # ... or this ladder of finer sizes [m]
         "convergence_tolerance": (0.05, _num(0, 1, lo_open=True)),  # relative change above: mesh-dependent
+        # mesh-dependent at h: calibrate again down the convergence_sizes ladder (Calibrator.next_element_size)
+        "pick_element_size": (False, _bool),
         "cache": (True, _bool),  # reuse finished simulations (DIR/cache, keyed by their config's hash)
     },
     "cluster": dict(clustermod.CLUSTER_SCHEMA),  # calibration.executor = "dask": where the runs go
@@ -323,6 +328,11 @@ def _check_conflicts(tg: dict):
     for x in tg["calibration"]["convergence_sizes"]:
         if not x < h:
             raise ConfigError(f"calibration.convergence_sizes: {x:g} m is not finer than mesh.element_size = {h:g} m")
+    c = tg["calibration"]
+    if c["pick_element_size"] and (not c["convergence"] or len(c["convergence_sizes"]) < 2):
+        raise ConfigError("calibration.pick_element_size = true needs calibration.convergence = true and "
+                          "calibration.convergence_sizes with at least two finer sizes (it calibrates at one and "
+                          f"checks it against the next; given {list(c['convergence_sizes'])})")
 
 
 def envelope_slope(ucs: float, biaxial: list[dict]) -> float:
@@ -1199,9 +1209,12 @@ class Calibrator:
 
     # -- step 0 (checked after the search): mesh convergence
     def finer_sizes(self) -> list[float]:
-        """[m] the convergence step's finer element sizes: calibration.convergence_sizes, or h / convergence_ratio."""
+        """[m] the convergence step's finer element sizes: those of calibration.convergence_sizes below h (all of
+        them until pick_element_size moves h down the ladder), or h / convergence_ratio."""
         cal = self.tg["calibration"]
-        return list(cal["convergence_sizes"]) or [self.h / cal["convergence_ratio"]]
+        if cal["convergence_sizes"]:
+            return [x for x in cal["convergence_sizes"] if x < self.h]
+        return [self.h / cal["convergence_ratio"]]
 
     def convergence_step(self, ver: dict | None = None) -> dict:
         """The UCS and BD strengths at the calibration's h and at finer sizes (calibration.convergence_sizes,
@@ -1238,8 +1251,13 @@ class Calibrator:
                  f"h = {self.h * 1e3:g} to {sizes[0] * 1e3:g} mm (tolerance {tol * 100:g} %)")
         return out
 
-    # -- the procedure
-    def run(self) -> dict:
+    def _calibrate_at_h(self) -> tuple:
+        """The steps at the element size self.h, from the current material, and their judgement: (status,
+        message, warnings, verification, convergence)."""
+        return self._judge(*self._search_and_verify())
+
+    def _search_and_verify(self) -> tuple:
+        """Steps 2-5 at self.h: (status "converged" | "not converged" | "conflict", message, verification)."""
         cal = self.tg["calibration"]
         status, message, ver = "not converged", "", None
         try:
@@ -1264,7 +1282,6 @@ class Calibrator:
                 if bad & {"youngs_modulus", "poisson_ratio"}:
                     # the dynamic E, nu (40-60 % of the peak) differ slightly from the linear ones:
                     # correct the linear targets by the measured ratio and solve again
-                    E3, nu3 = self.last_linear
                     self.elastic_targets[0] *= self.tg["targets"]["youngs_modulus"] / ver["ucs"].youngs_modulus
                     self.elastic_targets[1] *= self.tg["targets"]["poisson_ratio"] / ver["ucs"].poisson_ratio
                     self.elastic_step()
@@ -1274,6 +1291,12 @@ class Calibrator:
                     self.compressive_step()
         except CalibrationError as exc:
             status, message = "conflict", str(exc)
+        return status, message, ver
+
+    def _judge(self, status: str, message: str, ver: dict | None) -> tuple:
+        """Fracture similitude and mesh convergence of a search's verification: (status, message, warnings,
+        verification, convergence); a converged search becomes "mesh-dependent" or "not similar"."""
+        cal = self.tg["calibration"]
         warnings, conv = [], None
         if ver is not None and status != "conflict":
             # fracture similitude: a BD crack started at a platen (or a pattern target missed) is not the test
@@ -1291,6 +1314,33 @@ class Calibrator:
                     status = "not similar"
             if warnings:
                 message = "; ".join(([message] if message else []) + warnings)
+        return status, message, warnings, ver, conv
+
+    def next_element_size(self, conv: dict) -> float | None:
+        """[m] where calibration.pick_element_size calibrates next after a mesh-dependent result at self.h:
+        the coarsest size of the ladder within the tolerance of its next finer one (measured with this
+        material), else the next finer size; only a size with a finer one left to check it against
+        (None when the ladder has none)."""
+        checkable = [row["h"] for row in conv["ladder"][1:] if "within" in row]
+        if not checkable:
+            return None
+        c = conv["coarsest_converged"]
+        return c if c in checkable else checkable[0]
+
+    # -- the procedure
+    def run(self) -> dict:
+        cal = self.tg["calibration"]
+        picks = []  # calibration.pick_element_size: the sizes left, and why
+        while True:
+            status, message, warnings, ver, conv = self._calibrate_at_h()
+            nxt = self.next_element_size(conv) if cal["pick_element_size"] and status == "mesh-dependent" else None
+            if nxt is None:
+                break
+            picks.append(dict(h=self.h, ucs_change=conv["ucs_change"], bd_change=conv["bd_change"],
+                              finer=conv["finer"], next=nxt))
+            self.log(f"pick_element_size: mesh-dependent at h = {self.h * 1e3:g} mm; calibrating again at "
+                     f"h = {nxt * 1e3:g} mm from the material found here")
+            self.h = nxt
         if cal["quasi_static_check"] and ver is not None:
             half = self.simulate("verify", [("ucs", self.material(), 0.0)], tag="_halfrate", velocity_factor=0.5)[0]
             qs = _rel(half.peak_stress, ver["ucs"].peak_stress)
@@ -1301,7 +1351,8 @@ class Calibrator:
                       simulations_cached=self.runs_cached, linear_solves=self.linear_solves,
                       linear_solves_cached=self.linear_cached, wall_seconds=wall,
                       steps=self.step_stats, candidates=self.candidates(),
-                      history=self.history, element_size=self.h, characteristic_length=self.l_ch)
+                      history=self.history, element_size=self.h, element_size_picks=picks,
+                      characteristic_length=self.l_ch)
         write_calibrated_toml(os.path.join(self.out, "calibrated.toml"), self)
         write_report(os.path.join(self.out, "report.md"), self, result)
         with open(os.path.join(self.out, "calibration.json"), "w") as f:
@@ -1369,6 +1420,17 @@ def write_report(path: str, cal: Calibrator, res: dict):
         L.append(f"| {step} | {what} | {st['runs']} | {st['cached']} | {st['wall']:.1f} |")
     L += ["", "A round is one batch of simulations (the K candidates of a search step and their tests, or a "
           "step's fixed runs); cached runs were read back from `cache/` (a rerun of a killed calibration).", ""]
+    picks = res.get("element_size_picks") or []
+    if picks:
+        L += ["## Element size picked (calibration.pick_element_size)", "",
+              "| calibrated at h [mm] | UCS change | BD change | at the next finer h [mm] | calibrated again at h [mm] |",
+              "|---|---|---|---|---|"]
+        for p in picks:
+            L.append(f"| {p['h'] * 1e3:g} | {p['ucs_change'] * 100:+.2f} % | {p['bd_change'] * 100:+.2f} % | "
+                     f"{p['finer'] * 1e3:g} | {p['next'] * 1e3:g} |")
+        L += ["", f"Each size was mesh-dependent beyond the tolerance with the material calibrated there; the "
+              f"calibration below is the one at h = {cal.h * 1e3:g} mm, started from the material of the previous "
+              "size.", ""]
     conv = res.get("convergence")
     if conv:
         L += ["## Mesh convergence", "",
@@ -1568,9 +1630,18 @@ def plan(tg: dict, device: str | None = None) -> dict:
     most = sum(len(r["runs"]) * r["rounds"] * (loops if r["loop"] else 1) for r in rows)
     most_s = sum(r["seconds_per_round"] * r["rounds"] * (loops if r["loop"] else 1) for r in rows)
     n_lin = 2 * cal["max_rounds"] * (2 * cal["max_evaluations"] + 1)
+    picks = []  # pick_element_size: one more pass at each size it may move to (each with a finer one)
+    if cal["pick_element_size"]:
+        for x in c.finer_sizes()[:-1]:
+            sub = copy.deepcopy(tg)
+            sub["mesh"]["element_size"] = x
+            sub["calibration"].update(pick_element_size=False,
+                                      convergence_sizes=[y for y in cal["convergence_sizes"] if y < x])
+            q = plan(sub, device)
+            picks.append(dict(element_size=x, simulations=q["simulations_one_pass"], seconds=q["seconds_one_pass"]))
     return dict(device=str(dev), device_kind=dev_name, batched=batched, candidates=K, element_size=c.h, rounds=rows,
                 simulations_one_pass=one, seconds_one_pass=one_s, simulations_max=most, seconds_max=most_s,
-                verification_loops=loops, linear_solves_max=n_lin, rate=DEVICE_RATES[dev_name])
+                verification_loops=loops, linear_solves_max=n_lin, rate=DEVICE_RATES[dev_name], picks=picks)
 
 
 def format_plan(p: dict) -> str:
@@ -1593,6 +1664,11 @@ def format_plan(p: dict) -> str:
     L.append(f"one pass: at most {p['simulations_one_pass']} simulations, estimated {p['seconds_one_pass']:.0f} s; with "
              f"{p['verification_loops']} verification rounds (calibration.max_rounds) at most {p['simulations_max']} "
              f"simulations, estimated {p['seconds_max']:.0f} s.")
+    if p["picks"]:
+        L.append("calibration.pick_element_size: where mesh-dependent, one more pass at "
+                 + ", ".join(f"h = {x['element_size'] * 1e3:.3g} mm ({x['simulations']} simulations, estimated "
+                             f"{x['seconds']:.0f} s)" for x in p["picks"])
+                 + f"; all of them: {sum(x['seconds'] for x in p['picks']):.0f} s more.")
     L.append(f"These times are an estimate, not a measurement: triangles x steps / {p['rate']['rate']:.3g} "
              f"triangle-steps/s, at least {p['rate']['floor'] * 1e6:.0f} us a step, on {p['device_kind']} "
              f"({p['rate']['source']}); cached simulations (DIR/cache) take none.")
