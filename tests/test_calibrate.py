@@ -117,6 +117,48 @@ def test_tensile_step_recovers_ft(tmp_path):
     assert abs(c.p["tensile_strength"] / 5e6 - 1) < 0.06, r.history
 
 
+def test_seeds_calibrate_the_mean_of_the_realisations(tmp_path, monkeypatch):
+    """mesh.seeds = 3: every simulation runs on seeds 1, 2, 3 and reads their mean (the same numbers as
+    three single runs of those seeds, to the bit: the mean of the same floats); the tensile step then
+    meets the BD target with the mean, from the per-seed runs in the cache; each realisation's run has its
+    own directory and the verification checks each one's BD crack origin."""
+    d = tiny(test=dict(platen_velocity=1.0), mesh=dict(element_size=0.005, seeds=3))
+    c = cal.Calibrator(cal.validate_targets(d), str(tmp_path / "cal"))
+    mat = c.material(tensile_strength=5e6)
+    singles = [cal._run_one(c.config_data("bd", mat, 0.0, seed=s), str(tmp_path / f"s{s}"), keep=False)
+               for s in (1, 2, 3)]
+    mean = c.simulate("probe", [("bd", mat, 0.0)])[0]
+    assert mean.bts == float(np.mean([r.bts for r in singles])) and mean.bts != singles[0].bts
+    assert c.runs_done == 3 and [x["seed"] for x in c.sims[-1]["seeds"]] == [1, 2, 3]
+    assert len({x["dir"] for x in c.sims[-1]["seeds"]}) == 3
+    c.tg["targets"]["bd_tensile_strength"] = mean.bts
+    c.p["tensile_strength"] = 3e6
+    r = c.tensile_step()
+    assert r.converged and abs(r.value / mean.bts - 1) <= c.tg["tolerances"]["bd_tensile_strength"] / 2
+    assert c.step_stats["tensile"]["runs"] + c.step_stats["tensile"]["cached"] == 3 * len(r.history)
+    plan1 = cal.plan(cal.validate_targets(dict(d, mesh=dict(element_size=0.005))), "cpu")
+    plan3 = cal.plan(cal.validate_targets(d), "cpu")
+    assert plan3["simulations_one_pass"] == 3 * plan1["simulations_one_pass"]
+    # the verification: the targets' values are the means; every realisation's BD origin is checked (seed 3's
+    # is made to start at a platen: a later realisation than the first, whose origin the mean carries)
+    real = cal.bd_origin
+
+    def seed3_at_the_platen(result):
+        o = real(result)
+        return dict(o, found=True, valid=False, distance=0.45) if result.config["mesh"]["seed"] == 3 else o
+
+    monkeypatch.setattr(cal, "bd_origin", seed3_at_the_platen)
+    ver = c.verify(0, final_pictures=False)
+    ucs_sim, bd_sim = c.sims[-2], c.sims[-1]
+    row = {r["key"]: r for r in ver["table"]}
+    assert row["ucs"]["simulated"] == float(np.mean([x["result"].peak_stress for x in ucs_sim["seeds"]]))
+    assert row["bd_tensile_strength"]["simulated"] == float(np.mean([x["result"].bts for x in bd_sim["seeds"]]))
+    invalid = [x["dir"] for x in bd_sim["seeds"] if not cal.bd_origin(x["result"])["valid"]]
+    named = [x["dir"] for x in bd_sim["seeds"] if any(f"{x['dir']} " in ln for ln in ver["dissimilar"])]
+    assert bd_sim["seeds"][2]["dir"] in invalid and named == invalid and len(ver["dissimilar"]) == len(invalid)
+    assert "mean of 3 mesh realisations" in cal.seed_scatter_line(c, ver["sims"])
+
+
 def test_compressive_step_recovers_cohesion(tmp_path):
     c = cal.Calibrator(cal.validate_targets(tiny()), str(tmp_path))
     c.p["internal_friction_deg"] = 35.0

@@ -3,7 +3,8 @@ after Tatone & Grasselli 2015): `warpfdem calibrate TARGETS.toml --out DIR`.
 
 The steps, in the paper's order:
 
-0. element size and loading rate are inputs of the targets file ([mesh], [test]; [test] also
+0. element size, mesh realisations and loading rate are inputs of the targets file ([mesh],
+   [test]; mesh.seeds = N > 1 runs every test on N realisations and reads their seed_mean; [test] also
    takes the lab driver's test.loading programme and the BD loading geometry, test.bd_loading
    with its jaw / cushion keys, so the simulated BD test is the one the laboratory ran). The mesh
    convergence is checked after the search (calibration.convergence, default on): the final
@@ -180,6 +181,10 @@ TARGETS_SCHEMA = {
     "mesh": {
         "element_size": (0.0, _num(0)),  # [m] 0 = min(W, D) / 20
         "seed": (1, _int(0)),
+        # every simulation runs on the realisations seed, seed + 1, ..., seed + seeds - 1 and the calibration
+        # reads the mean of their strengths and moduli (one realisation's UCS scatters by 5-7 %:
+        # studies/seed_scatter)
+        "seeds": (1, _int(1)),
     },
     "solver": dict(LAB_SCHEMA["solver"]),
     "start": {k: (None, None) for k in MATERIAL_KEYS},  # optional starting material values
@@ -763,6 +768,35 @@ def _rel(sim, target):
     return (sim - target) / target if (sim is not None and math.isfinite(sim)) else float("nan")
 
 
+#: the LabResult numbers a calibration reads (targets, convergence, [targets.patterns]): averaged over the
+#: mesh.seeds realisations of a test
+SEED_MEAN_FIELDS = ("peak_stress", "peak_strain", "ucs", "bts", "peak_load_per_thickness", "youngs_modulus",
+                    "poisson_ratio", "apparent_youngs_modulus", "apparent_poisson_ratio", "E_avg", "E_tan50",
+                    "E_sec50")
+
+
+def seed_mean(results: list):
+    """One test on several mesh realisations as one LabResult: the mean of SEED_MEAN_FIELDS and of the
+    patterns' shares; the rest (the BD crack origin, the run's bookkeeping) is the first realisation's,
+    the wall time their sum, the status the first one that is not complete (else complete)."""
+    if len(results) == 1:
+        return results[0]
+    first = results[0]
+    over = {}
+    for f in SEED_MEAN_FIELDS:
+        xs = [getattr(r, f) for r in results]
+        if all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in xs):
+            over[f] = float(np.mean(xs))
+    pat = dict(first.patterns)
+    for k, v in first.patterns.items():
+        xs = [r.patterns.get(k) for r in results]
+        if isinstance(v, float) and all(isinstance(x, float) for x in xs):
+            pat[k] = float(np.mean(xs))
+    status = next((r.status for r in results if not r.complete), first.status)
+    return dataclasses.replace(first, **over, patterns=pat, status=status,
+                               wall_seconds=float(sum(r.wall_seconds for r in results)))
+
+
 class Calibrator:
     """The calibration procedure on a validated targets table; `run()` returns the result dict."""
 
@@ -841,7 +875,7 @@ class Calibrator:
         return m
 
     def config_data(self, kind: str, material: dict, confinement: float = 0.0, pictures: bool = False,
-                    velocity_factor: float = 1.0, h: float | None = None) -> dict:
+                    velocity_factor: float = 1.0, h: float | None = None, seed: int | None = None) -> dict:
         sp, te = self.tg["specimens"], self.tg["test"]
         v = te["platen_velocity_bd"] if (kind == "bd" and te["platen_velocity_bd"] > 0) else te["platen_velocity"]
         test = dict(kind=kind, width=sp["ucs_width"], height=sp["ucs_height"], diameter=sp["bd_diameter"],
@@ -852,7 +886,8 @@ class Calibrator:
             test.update({k: te[k] for k in BD_LOADING_KEYS})
         if kind == "biaxial":
             test.update(confining_pressure=confinement, confining_time=te["confining_time"])
-        return dict(test=test, mesh=dict(element_size=h or self.h, seed=self.seed), material=dict(material),
+        return dict(test=test, mesh=dict(element_size=h or self.h, seed=self.seed if seed is None else seed),
+                    material=dict(material),
                     solver=dict(self.solver),
                     output=dict(pictures=pictures, progress=False, snapshots=10 if pictures else 0,
                                 history_points=self.tg["calibration"]["history_points"]))
@@ -860,21 +895,24 @@ class Calibrator:
     # -- simulations
     def simulate(self, step: str, jobs: list[tuple], keep=False, pictures=False, tag="",
                  velocity_factor=1.0) -> list:
-        """Run lab tests [(kind, material, confinement[, element size])], one round: the cached ones
-        (calibration.cache: DIR/cache/<sim_key>.json) are read back, the others run batched
-        (self.batched()), in worker processes (calibration.workers > 1), on Dask or one after the
-        other, each stored in the cache as soon as it (its batch) finishes."""
+        """Run lab tests [(kind, material, confinement[, element size])], one round, each on the mesh.seeds
+        realisations (the result of a test is their seed_mean): the cached runs (calibration.cache:
+        DIR/cache/<sim_key>.json) are read back, the others run batched (self.batched()), in worker
+        processes (calibration.workers > 1), on Dask or one after the other, each stored in the cache as
+        soon as it (its batch) finishes."""
         t_round = time.perf_counter()
         items = []
-        for job in jobs:
+        n_seeds = self.tg["mesh"]["seeds"]
+        for g, job in enumerate(jobs):
             kind, mat, conf = job[:3]
             h = job[3] if len(job) > 3 else self.h
-            n = len(self.sims) + len(items)
-            name = (f"{n:03d}_{step}_{kind}" + (f"_{conf / 1e6:g}MPa" if kind == "biaxial" else "")
+            name = (f"{len(self.sims) + g:03d}_{step}_{kind}" + (f"_{conf / 1e6:g}MPa" if kind == "biaxial" else "")
                     + (f"_h{h * 1e3:g}mm" if h != self.h else "") + tag)
-            d = os.path.join(self.out, "sims", name)
-            data = self.config_data(kind, mat, conf, pictures, velocity_factor, h=h)
-            items.append(dict(kind=kind, mat=mat, conf=conf, h=h, dir=d, data=data, key=sim_key(data)))
+            for seed in range(self.seed, self.seed + n_seeds):
+                d = os.path.join(self.out, "sims", name + (f"_seed{seed}" if n_seeds > 1 else ""))
+                data = self.config_data(kind, mat, conf, pictures, velocity_factor, h=h, seed=seed)
+                items.append(dict(kind=kind, mat=mat, conf=conf, h=h, seed=seed, dir=d, data=data,
+                                  key=sim_key(data)))
         use_cache = self.tg["calibration"]["cache"]
         cache_dir = os.path.join(self.out, CACHE_DIR)
         results = [None] * len(items)
@@ -914,17 +952,25 @@ class Calibrator:
             else:
                 self.runs_cached += 1
                 self._progress(step, it, results[i], cached=True)
-        for it, r in zip(items, results):
-            self.sims.append(dict(step=step, kind=it["kind"], confinement=it["conf"], element_size=it["h"],
-                                  dir=os.path.relpath(it["dir"], self.out), material=it["mat"], result=r,
-                                  wall=r.wall_seconds, cached=bool(it.get("cached")), key=it["key"]))
+        means = []
+        for g in range(len(jobs)):
+            grp, rs = items[g * n_seeds:(g + 1) * n_seeds], results[g * n_seeds:(g + 1) * n_seeds]
+            it, r = grp[0], seed_mean(rs)
+            means.append(r)
+            sim = dict(step=step, kind=it["kind"], confinement=it["conf"], element_size=it["h"],
+                       dir=os.path.relpath(it["dir"], self.out), material=it["mat"], result=r,
+                       wall=sum(x.wall_seconds for x in rs), cached=all(x.get("cached") for x in grp), key=it["key"])
+            if n_seeds > 1:
+                sim["seeds"] = [dict(seed=x["seed"], dir=os.path.relpath(x["dir"], self.out), result=y)
+                                for x, y in zip(grp, rs)]
+            self.sims.append(sim)
         st = self.step_stats.setdefault(step, dict(rounds=0, runs=0, cached=0, wall=0.0))
         st["rounds"] += 1
         n_cached = sum(1 for it in items if it.get("cached"))
         st["runs"] += len(items) - n_cached
         st["cached"] += n_cached
         st["wall"] += time.perf_counter() - t_round
-        return results
+        return means
 
     def _finished(self, step, it, r):
         """A simulation that ran: into the cache (once its test ended), counted, shown; returns r."""
@@ -1204,6 +1250,8 @@ class Calibrator:
         origin = bd_origin(bdr)
         patterns = pattern_rows(t["patterns"], tol["patterns"], u, res[2:])
         dissimilar = dissimilarities(origin, sims[1]["dir"], patterns)
+        for x in sims[1].get("seeds", [])[1:]:  # every realisation's BD must be a valid Brazilian test
+            dissimilar += dissimilarities(bd_origin(x["result"]), x["dir"], [])
         return dict(table=table, ucs=u, bd=bdr, biaxial=res[2:], sims=sims, pattern_ok=pattern_ok,
                     central_share=share, bd_origin=origin, patterns=patterns, dissimilar=dissimilar)
 
@@ -1388,6 +1436,10 @@ def write_calibrated_toml(path: str, cal: Calibrator):
              f"# Calibrated at mesh.element_size = {cal.h:g} m (gmsh, mesh.seed = {cal.seed}; "
              "material.calibrated_element_size): the",
              "# strengths are mesh-dependent, so another element size needs its own calibration (see report.md)."]
+    n = cal.tg["mesh"]["seeds"]
+    if n > 1:
+        lines.append(f"# The targets were met by the mean of {n} mesh realisations (mesh.seed = {cal.seed} to "
+                     f"{cal.seed + n - 1}); one realisation's strengths scatter about it (report.md).")
     for section in ("test", "mesh", "material", "solver", "output"):
         lines.append(f"\n[{section}]")
         for k, v in data[section].items():
@@ -1464,6 +1516,8 @@ def write_report(path: str, cal: Calibrator, res: dict):
         for row in ver["patterns"]:
             L.append(f"| pattern: {row['label']} | {row['target']:.2f} | {row['simulated']:.2f} | "
                      f"{row['simulated'] - row['target']:+.2f} | +-{row['tolerance']:.2f} | {'yes' if row['ok'] else 'NO'} |")
+        if cal.tg["mesh"]["seeds"] > 1:
+            L += ["", seed_scatter_line(cal, ver["sims"])]
         L += ["", "Fracture similitude: " + ("; ".join(ver["dissimilar"]) + " (not similar)." if ver["dissimilar"] else
               "the BD crack starts in the central region" + (" and the pattern targets are met." if ver["patterns"]
                                                              else ".")), ""]
@@ -1512,6 +1566,26 @@ def write_report(path: str, cal: Calibrator, res: dict):
                    f"{s['result'].peak_stress / 1e6:.3f} | `{s['dir']}` |")
     with open(path, "w") as f:
         f.write("\n".join(L) + "\n")
+
+
+def seed_scatter_line(cal: Calibrator, sims: list) -> str:
+    """report.md: what a mean over mesh.seeds realisations is and how much the realisations scatter (the
+    standard deviation, n - 1, of each target's simulated value)."""
+    n = cal.tg["mesh"]["seeds"]
+    parts = []
+    for sim in sims:
+        field_, label = {"ucs": ("peak_stress", "UCS"), "bd": ("bts", "BD"),
+                         "biaxial": ("peak_stress", f"biaxial {sim['confinement'] / 1e6:g} MPa")}[sim["kind"]]
+        xs = [getattr(x["result"], field_) for x in sim.get("seeds", [])]
+        if len(xs) > 1 and all(isinstance(x, float) for x in xs):
+            sd = float(np.std(xs, ddof=1))
+            parts.append(f"{label} {sd / 1e6:.3f} MPa ({sd / abs(np.mean(xs)) * 100:.1f} %)")
+        if sim["kind"] == "ucs" and sim.get("seeds"):
+            es = [x["result"].youngs_modulus for x in sim["seeds"]]
+            parts.append(f"E {float(np.std(es, ddof=1)) / 1e9:.3f} GPa")
+    return (f"Simulated values: the mean of {n} mesh realisations (mesh.seed = {cal.seed} to {cal.seed + n - 1}, "
+            "`mesh.seeds`); the realisations' standard deviation: " + ", ".join(parts) + ". Every realisation's BD "
+            "crack must start in the central region.")
 
 
 def _fmt(v):
@@ -1606,6 +1680,7 @@ def plan(tg: dict, device: str | None = None) -> dict:
     rows = []
 
     def add(step, what, runs, rounds, fixed, loop=True, batch=True):
+        runs = [x for x in runs for _ in range(tg["mesh"]["seeds"])]  # each test on every realisation
         rows.append(dict(step=step, what=what, runs=runs, rounds=rounds, fixed=fixed, loop=loop,
                          seconds_per_round=round_seconds(runs, dev_name, batched and batch)))
 
