@@ -421,8 +421,11 @@ def test_ctrl_c_ends_with_one_line_and_a_resumable_run(tmp_path):
     # (with 40 rows the tiny run could finish between the checkpoint's appearance and the signal)
     cfg_path.write_text(_toml(ucs_data(history_points=400)))
     run_dir = tmp_path / "run"
+    # SIGINT back to its default in the child: a suite started as a background job (`.ci/run &`, no job
+    # control) inherits SIGINT ignored, and Python then installs no KeyboardInterrupt handler
     p = subprocess.Popen([sys.executable, "-m", "warpfdem.cli", "run", str(cfg_path), "--out", str(run_dir)],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     t_end = time.time() + 120
     while not (run_dir / files.CHECKPOINT_FILE).exists():
         assert p.poll() is None and time.time() < t_end, "no checkpoint"
