@@ -1065,7 +1065,6 @@ class Calibrator:
             E3, nu3 = lin(self.p["youngs_modulus"], self.p["poisson_ratio"])
             if abs(E3 / E_t - 1) <= tol["youngs_modulus"] / 4 and abs(nu3 / nu_t - 1) <= tol["poisson_ratio"] / 4:
                 break
-        self.last_linear = (E3, nu3)
         self.log(f"elastic: input E {self.p['youngs_modulus'] / 1e9:.3f} GPa, nu {self.p['poisson_ratio']:.4f}"
                  f" -> linear E {E3 / 1e9:.3f} GPa, nu {nu3:.4f}")
 
