@@ -257,10 +257,15 @@ def estimated_peak_strain(cfg: LabConfig) -> float:
             # the strips' plane-strain modulus E / (1 - nu^2) (plane stress: E)
             E = t.cushion_youngs_modulus / ((1.0 - CUSHION_POISSON ** 2) if cfg.solver.plane == "strain" else 1.0)
             eps += 2.0 * cushion_indentation(0.5 * math.pi * t.diameter * mat.tensile_strength, 0.5 * t.diameter,
-                                             t.cushion_thickness or CUSHION_THICKNESS * t.diameter,
-                                             t.cushion_width or CUSHION_WIDTH * t.diameter, E) / t.diameter
+                                             *cushion_strips(t, t.diameter), E) / t.diameter
         return eps
     return (4.0 * mat.cohesion + t.confining_pressure) / mat.youngs_modulus * 1.2
+
+
+def cushion_strips(t, D: float) -> tuple[float, float]:
+    """[m] (thickness, width) of the BD cushion strips of [test] t on a disc of diameter D [m]:
+    test.cushion_thickness / cushion_width, or CUSHION_THICKNESS / CUSHION_WIDTH x D."""
+    return t.cushion_thickness or CUSHION_THICKNESS * D, t.cushion_width or CUSHION_WIDTH * D
 
 
 def cushion_indentation(P: float, R: float, thickness: float, width: float, modulus: float) -> float:

@@ -20,7 +20,7 @@ import numpy as np
 from .. import mesh as meshmod
 from ..errors import ConfigError
 from ..model import ModelBuilder
-from .config import CUSHION_POISSON, CUSHION_THICKNESS, CUSHION_WIDTH, ISRM_JAW_RADIUS_RATIO, LabConfig, platen_velocity
+from .config import CUSHION_POISSON, ISRM_JAW_RADIUS_RATIO, LabConfig, cushion_strips, platen_velocity
 from .loading import Programme
 
 #: the largest specimen a lab driver builds [triangles]
@@ -231,8 +231,7 @@ class Specimen:
             y0, y1 = self.ymin, self.ymax
             if loading == "cushion":
                 # a soft strip (elastic, never breaks) between each flat platen and the disc
-                tc = t.cushion_thickness or CUSHION_THICKNESS * W
-                wc = t.cushion_width or CUSHION_WIDTH * W
+                tc, wc = cushion_strips(t, W)
                 cushion_mat = b.add_material(replace(mat, youngs_modulus=t.cushion_youngs_modulus,
                                                      poisson_ratio=CUSHION_POISSON,
                                                      fracture_friction_deg=t.platen_friction_deg))
