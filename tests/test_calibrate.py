@@ -344,6 +344,49 @@ def test_dry_run_lists_plan_runs_nothing(tmp_path, capsys, monkeypatch):
     assert gpu["batched"] and gpu["candidates"] == 8 and gpu["seconds_one_pass"] < pl["seconds_one_pass"]
 
 
+def test_line_fit_recovers_a_line_and_keeps_both_terms_nonnegative():
+    x = np.array([100.0, 2000.0, 12000.0])
+    assert np.allclose(cal._line_fit(x, 3e-4 + 2.5e-7 * x), (3e-4, 2.5e-7), rtol=1e-9)
+    off, slope = cal._line_fit(x, -1e-3 + 1e-6 * x)  # a negative offset: through 0 instead
+    assert off == 0.0 and slope == pytest.approx(np.dot(x, -1e-3 + 1e-6 * x) / np.dot(x, x))
+    assert cal._line_fit(x, np.array([3.0, 2.0, 1.0])) == (2.0, 0.0)  # falling: the mean, flat
+    assert cal._line_fit(np.array([50.0]), np.array([1e-4])) == (0.0, 2e-6)  # one size: proportional
+
+
+def test_dry_run_measure_times_the_planned_meshes_on_this_device(tmp_path, capsys):
+    """--dry-run --measure: the plan's times come from the planned meshes sampled on the device (their
+    real triangle counts, every size of the convergence ladder), not from the committed rates."""
+    from warpfdem import cli
+    from warpfdem.lab import validate_config
+    from warpfdem.lab.specimen import Specimen
+
+    d = tiny(calibration=dict(convergence=True))
+    tg = cal.validate_targets(d)
+    r = cal.measure_rate(tg, "cpu", steps=20)
+    c = cal.Calibrator(tg, "", dry_run=True)
+    assert [(x["kind"], x["element_size"]) for x in r["samples"]] == [
+        (k, h) for h in [c.h] + c.finer_sizes() for k in ("ucs", "bd")]
+    for x in r["samples"]:
+        spec = Specimen.from_config(validate_config(c.config_data(x["kind"], c.material(), 0.0, h=x["element_size"])))
+        assert x["triangles"] == len(spec.mesh.triangles)
+        assert x["step_seconds"] > 0.0 and x["setup_seconds"] > 0.0
+    assert r["rate"] > 0.0 and r["offset"] >= 0.0 and min(r["setup"]) >= 0.0
+    pl = cal.plan(tg, "cpu", r)
+    assert pl["rate"] is r
+    for row in pl["rounds"]:  # one run at a time on the CPU: each run set up, then stepped
+        want = sum(r["setup"][0] + r["setup"][1] * x["triangles"]
+                   + x["steps"] * (r["offset"] + x["triangles"] / r["rate"]) for x in row["runs"])
+        assert row["seconds_per_round"] == pytest.approx(want, rel=1e-12)
+    p = tmp_path / "targets.toml"
+    p.write_text(_toml(d))
+    assert cli.main(["calibrate", str(p), "--dry-run", "--measure", "12"]) == 0
+    assert "sampled step times: ucs h=4 mm" in capsys.readouterr().out
+    for argv, key in ((["--dry-run", "--measure", "5"], "--measure = 5"), (["--measure", "50"], "--dry-run")):
+        assert cli.main(["calibrate", str(p), "--out", str(tmp_path / "o"), *argv]) == 2
+        assert key in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
+
+
 def test_estimate_run_close_to_a_tiny_run_steps():
     """The dry run's steps estimate against the tiny scene's runs (UCS 17 220 steps, BD 9 330 at f9456d9,
     CPU float32): within 25 %; the triangles within 15 % of the mesh's."""

@@ -1643,29 +1643,108 @@ def estimate_run(data: dict) -> dict:
     return dict(triangles=int(round(tri)), steps=int(round(STEPS_FACTOR[t.kind] * t_end / dt)))
 
 
-def round_seconds(runs: list[dict], device: str, batched: bool) -> float:
-    """[s] of one round of runs [{triangles, steps}] on a device kind: side by side in one model
+def step_seconds(triangles: float, r: dict) -> float:
+    """[s] of one step of a model of `triangles` at a rate entry (DEVICE_RATES, or measure_rate's):
+    offset + triangles / rate, at least floor."""
+    return max(r.get("offset", 0.0) + triangles / r["rate"], r["floor"])
+
+
+def run_seconds(triangles: float, steps: float, r: dict) -> float:
+    """[s] of one model of `triangles` run `steps` steps at rate entry r: its setup (meshing, assembly:
+    measure_rate's setup = (offset [s], per triangle [s]); none in DEVICE_RATES) and its steps."""
+    a, b = r.get("setup", (0.0, 0.0))
+    return a + b * triangles + steps * step_seconds(triangles, r)
+
+
+def round_seconds(runs: list[dict], r: dict, batched: bool) -> float:
+    """[s] of one round of runs [{triangles, steps}] at rate entry r: side by side in one model
     (the longest run's steps at the summed triangles) or one after the other."""
-    r = DEVICE_RATES["cuda" if device.startswith("cuda") else "cpu"]
     if batched and len(runs) > 1:
-        return max(x["steps"] for x in runs) * max(sum(x["triangles"] for x in runs) / r["rate"], r["floor"])
-    return sum(x["steps"] * max(x["triangles"] / r["rate"], r["floor"]) for x in runs)
+        return run_seconds(sum(x["triangles"] for x in runs), max(x["steps"] for x in runs), r)
+    return sum(run_seconds(x["triangles"], x["steps"], r) for x in runs)
 
 
-def plan(tg: dict, device: str | None = None) -> dict:
-    """The simulations a calibration plans, without running any: a list of rounds (step, its tests, the
-    largest number of rounds the step may take, whether that number is fixed), each with its estimated
-    time on the device, and the totals of one pass and of the most the procedure may run."""
+def _line_fit(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
+    """(offset, slope) of y = offset + slope x, least squares with both >= 0 (through 0 where the
+    offset would come out negative; a flat line where the slope would)."""
+    if len(set(x.tolist())) > 1:
+        slope, offset = np.polyfit(x, y, 1)
+        if offset >= 0.0 and slope > 0.0:
+            return float(offset), float(slope)
+        if slope <= 0.0:
+            return float(np.mean(y)), 0.0
+    return 0.0, float(np.dot(x, y) / np.dot(x, x))
+
+
+def _planned_device(c: Calibrator) -> tuple[str, bool]:
+    """(device, is CUDA) a calibration plans for: a CUDA name is taken as given (a dry run may plan for a
+    GPU this host does not have), anything else resolved here."""
     from .device import resolve_device
 
-    c = Calibrator(tg, "", device=device, dry_run=True)
     name = str(c.solver["device"])
-    if name.startswith("cuda"):  # planned for a GPU (this host need not have one)
-        dev, c.is_cuda = name, True
-    else:
-        dev = resolve_device(name)
-        c.is_cuda = bool(dev.is_cuda)
+    if name.startswith("cuda"):
+        return name, True
+    dev = resolve_device(name)
+    return str(dev), bool(dev.is_cuda)
+
+
+def measure_rate(tg: dict, device: str | None = None, steps: int = 200) -> dict:
+    """A rate entry for the dry run measured on this host's device instead of DEVICE_RATES' (measured on
+    other machines): the step time of every mesh the plan runs (UCS and BD, at the element size and the
+    convergence ladder's), `steps` steps each after a warm-up of two graph launches, fitted as
+    offset + triangles / rate, and the time to set each up (mesh, model, solver) fitted the same way
+    (_line_fit).
+
+    The sample is the intact specimen at the start of its loading with no output: the history rows, the
+    checks and the contact work after fracture of a whole run are not in it, so it reads low by what they
+    cost (README.md, calibrate: 10 % of a 12 000-triangle UCS run on the CPU, a third of a 134-triangle one)."""
+    import warp as wp
+
+    from .lab import validate_config
+    from .lab.run import LabRun
+
+    if steps < 10:
+        raise ConfigError(f"--measure = {steps}: sample at least 10 steps a mesh")
+    c = Calibrator(tg, "", device=device, dry_run=True)
+    name, _ = _planned_device(c)
+    sizes = [c.h] + (c.finer_sizes() if tg["calibration"]["convergence"] else [])
+    LabRun(validate_config(c.config_data("bd", c.material(), 0.0, h=sizes[0])), device=name, out_dirs=[])  # loads
+    # the kernels, which the first timed setup would otherwise count
+    samples = []
+    for h in sizes:
+        for kind in ("ucs", "bd"):
+            d = c.config_data(kind, c.material(), 0.0, h=h)
+            d["solver"]["device"] = name
+            t0 = time.perf_counter()
+            lr = LabRun(validate_config(d), device=name, out_dirs=[])
+            setup = time.perf_counter() - t0
+            solver, state = lr.solver, lr.state
+            solver.step(state, 2 * solver.graph_steps)  # compiles, captures the graphs
+            wp.synchronize_device(lr.model.device)
+            t0 = time.perf_counter()
+            solver.step(state, steps)
+            wp.synchronize_device(lr.model.device)
+            # the specimen's triangles (what estimate_run counts; the platens' ride along in the time)
+            samples.append(dict(kind=kind, element_size=h, triangles=len(lr.specimens[0].mesh.triangles),
+                                step_seconds=(time.perf_counter() - t0) / steps, setup_seconds=setup))
+    tri = np.array([x["triangles"] for x in samples], float)
+    offset, slope = _line_fit(tri, np.array([x["step_seconds"] for x in samples]))
+    setup = _line_fit(tri, np.array([x["setup_seconds"] for x in samples]))
+    return dict(rate=1.0 / slope if slope > 0.0 else math.inf, floor=0.0, offset=offset, setup=setup,
+                measured=True, samples=samples,
+                source=f"measured here on {name}: {steps} steps of each of {len(samples)} meshes, intact, no output "
+                       f"(history rows, checks and contact after fracture come on top)")
+
+
+def plan(tg: dict, device: str | None = None, rate: dict | None = None) -> dict:
+    """The simulations a calibration plans, without running any: a list of rounds (step, its tests, the
+    largest number of rounds the step may take, whether that number is fixed), each with its estimated
+    time on the device (at rate: measure_rate's entry, default DEVICE_RATES of the device kind), and the
+    totals of one pass and of the most the procedure may run."""
+    c = Calibrator(tg, "", device=device, dry_run=True)
+    dev, c.is_cuda = _planned_device(c)
     dev_name = "cuda" if c.is_cuda else "cpu"
+    rate = rate or DEVICE_RATES[dev_name]
     batched, K = c.batched(), c.candidates()
     cal, t = tg["calibration"], tg["targets"]
     mat = c.material()
@@ -1681,7 +1760,7 @@ def plan(tg: dict, device: str | None = None) -> dict:
     def add(step, what, runs, rounds, fixed, loop=True, batch=True):
         runs = [x for x in runs for _ in range(tg["mesh"]["seeds"])]  # each test on every realisation
         rows.append(dict(step=step, what=what, runs=runs, rounds=rounds, fixed=fixed, loop=loop,
-                         seconds_per_round=round_seconds(runs, dev_name, batched and batch)))
+                         seconds_per_round=round_seconds(runs, rate, batched and batch)))
 
     bi = [b["confining_pressure"] for b in t["biaxial"]]
     add("tensile", f"search f_t: {K} BD candidate(s) a round", [run("bd")] * K, search_rounds, False)
@@ -1711,11 +1790,11 @@ def plan(tg: dict, device: str | None = None) -> dict:
             sub["mesh"]["element_size"] = x
             sub["calibration"].update(pick_element_size=False,
                                       convergence_sizes=[y for y in cal["convergence_sizes"] if y < x])
-            q = plan(sub, device)
+            q = plan(sub, device, rate)
             picks.append(dict(element_size=x, simulations=q["simulations_one_pass"], seconds=q["seconds_one_pass"]))
     return dict(device=str(dev), device_kind=dev_name, batched=batched, candidates=K, element_size=c.h, rounds=rows,
                 simulations_one_pass=one, seconds_one_pass=one_s, simulations_max=most, seconds_max=most_s,
-                verification_loops=loops, linear_solves_max=n_lin, rate=DEVICE_RATES[dev_name], picks=picks)
+                verification_loops=loops, linear_solves_max=n_lin, rate=rate, picks=picks)
 
 
 def format_plan(p: dict) -> str:
@@ -1743,9 +1822,21 @@ def format_plan(p: dict) -> str:
                  + ", ".join(f"h = {x['element_size'] * 1e3:.3g} mm ({x['simulations']} simulations, estimated "
                              f"{x['seconds']:.0f} s)" for x in p["picks"])
                  + f"; all of them: {sum(x['seconds'] for x in p['picks']):.0f} s more.")
-    L.append(f"These times are an estimate, not a measurement: triangles x steps / {p['rate']['rate']:.3g} "
-             f"triangle-steps/s, at least {p['rate']['floor'] * 1e6:.0f} us a step, on {p['device_kind']} "
-             f"({p['rate']['source']}); cached simulations (DIR/cache) take none.")
+    r = p["rate"]
+    if r.get("measured"):
+        L.append("sampled step times: " + ", ".join(
+            f"{x['kind']} h={x['element_size'] * 1e3:.3g} mm ({x['triangles']} triangles) {x['step_seconds'] * 1e3:.3g} ms "
+            f"(setup {x['setup_seconds']:.2g} s)"
+            for x in r["samples"]))
+        L.append(f"These times are an estimate from that sample: each model {r['setup'][0]:.2g} s + "
+                 f"{r['setup'][1] * 1e6:.3g} us a triangle to set up, then steps x ({r['offset'] * 1e6:.0f} us + "
+                 f"triangles / {r['rate']:.3g} triangle-steps/s) ({r['source']}); cached simulations (DIR/cache) "
+                 "take none.")
+    else:
+        L.append(f"These times are an estimate, not a measurement: triangles x steps / {r['rate']:.3g} "
+                 f"triangle-steps/s, at least {r['floor'] * 1e6:.0f} us a step, on {p['device_kind']} "
+                 f"({r['source']}); cached simulations (DIR/cache) take none (--measure samples this host's "
+                 "device instead).")
     return "\n".join(L)
 
 
@@ -1785,15 +1876,18 @@ class Progress:
 
 
 def calibrate(targets_path: str, out_dir: str, device: str | None = None, log=None, data: dict | None = None,
-              dry_run: bool = False, progress: Progress | None = None) -> dict:
+              dry_run: bool = False, progress: Progress | None = None, measure: int | None = None) -> dict:
     """`warpfdem calibrate`: read the targets, run the procedure, write calibrated.toml and report.md.
 
     A rerun into the same out_dir reads every simulation it finished back from out_dir/cache
     (calibration.cache), so a killed calibration resumes where it stopped. dry_run: the plan
-    (`plan`), nothing runs and nothing is written."""
+    (`plan`), nothing runs and nothing is written; measure = N: its times from N steps of each mesh on the
+    device (`measure_rate`) instead of the committed rates."""
     tg = load_targets(targets_path, data)
     if dry_run:
-        return plan(tg, device)
+        return plan(tg, device, measure_rate(tg, device, measure) if measure is not None else None)
+    if measure is not None:
+        raise ConfigError("--measure samples the step time for a dry run: give it with --dry-run")
     cal = Calibrator(tg, out_dir, device=device, log=log, progress=progress)
     try:
         return cal.run()

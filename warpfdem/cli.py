@@ -92,8 +92,11 @@ def _render(args):
 def _calibrate(args):
     from . import calibrate
 
+    if args.measure is not None and not args.dry_run:
+        raise ConfigError("--measure samples the step time for a dry run: give it with --dry-run")
     if args.dry_run:
-        print(calibrate.format_plan(calibrate.calibrate(args.targets, args.out, device=args.device, dry_run=True)))
+        print(calibrate.format_plan(calibrate.calibrate(args.targets, args.out, device=args.device, dry_run=True,
+                                                        measure=args.measure)))
         return 0
     if not args.out:
         raise ConfigError("give --out DIR (a rerun into the same DIR resumes from its cache)")
@@ -182,6 +185,9 @@ def parser() -> argparse.ArgumentParser:
     cal.add_argument("--device", default=None, help="cpu | cuda (default: solver.device of the targets file)")
     cal.add_argument("--dry-run", action="store_true",
                      help="validate, list the planned simulations with an estimated time on the device; run nothing")
+    cal.add_argument("--measure", type=int, nargs="?", const=200, default=None, metavar="STEPS",
+                     help="with --dry-run: time STEPS steps (default 200) of each planned mesh on the device and "
+                          "estimate from them instead of the committed rates")
     cal.set_defaults(func=_calibrate)
 
     swp = sub.add_parser("sweep", help="a parameter sweep / mesh-seed repeats of a lab test on Dask (results table, statistics)")
