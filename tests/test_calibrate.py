@@ -353,6 +353,18 @@ def test_line_fit_recovers_a_line_and_keeps_both_terms_nonnegative():
     assert cal._line_fit(np.array([50.0]), np.array([1e-4])) == (0.0, 2e-6)  # one size: proportional
 
 
+def test_round_seconds_spreads_runs_over_the_worker_processes():
+    r = dict(rate=1e6, floor=0.0)  # 1 s = 1e6 triangle-steps
+    runs = [dict(triangles=1000, steps=s) for s in (2000, 3000, 2000)]  # 2, 3 and 2 s
+    assert cal.round_seconds(runs, r, False, 1) == pytest.approx(7.0)
+    assert cal.round_seconds(runs, r, False, 2) == pytest.approx(4.0)  # 3 | 2 + 2
+    assert cal.round_seconds(runs, r, False, 8) == pytest.approx(3.0)
+    assert cal.round_seconds(runs, r, True, 2) == pytest.approx(9.0)  # one model: 3000 steps of 3000 triangles
+    d = tiny(calibration=dict(workers=2))
+    two, one = cal.plan(cal.validate_targets(d), "cpu"), cal.plan(cal.validate_targets(tiny()), "cpu")
+    assert two["seconds_one_pass"] < one["seconds_one_pass"]
+
+
 def test_dry_run_measure_times_the_planned_meshes_on_this_device(tmp_path, capsys):
     """--dry-run --measure: the plan's times come from the planned meshes sampled on the device (their
     real triangle counts, every size of the convergence ladder), not from the committed rates."""

@@ -1656,12 +1656,16 @@ def run_seconds(triangles: float, steps: float, r: dict) -> float:
     return a + b * triangles + steps * step_seconds(triangles, r)
 
 
-def round_seconds(runs: list[dict], r: dict, batched: bool) -> float:
+def round_seconds(runs: list[dict], r: dict, batched: bool, workers: int = 1) -> float:
     """[s] of one round of runs [{triangles, steps}] at rate entry r: side by side in one model
-    (the longest run's steps at the summed triangles) or one after the other."""
+    (the longest run's steps at the summed triangles), or each run by itself, spread over `workers`
+    processes (calibration.workers; the longest first, each to the process free first)."""
     if batched and len(runs) > 1:
         return run_seconds(sum(x["triangles"] for x in runs), max(x["steps"] for x in runs), r)
-    return sum(run_seconds(x["triangles"], x["steps"], r) for x in runs)
+    loads = [0.0] * max(1, min(workers, len(runs)))
+    for t in sorted((run_seconds(x["triangles"], x["steps"], r) for x in runs), reverse=True):
+        loads[loads.index(min(loads))] += t
+    return max(loads)
 
 
 def _line_fit(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
@@ -1760,7 +1764,7 @@ def plan(tg: dict, device: str | None = None, rate: dict | None = None) -> dict:
     def add(step, what, runs, rounds, fixed, loop=True, batch=True):
         runs = [x for x in runs for _ in range(tg["mesh"]["seeds"])]  # each test on every realisation
         rows.append(dict(step=step, what=what, runs=runs, rounds=rounds, fixed=fixed, loop=loop,
-                         seconds_per_round=round_seconds(runs, rate, batched and batch)))
+                         seconds_per_round=round_seconds(runs, rate, batched and batch, cal["workers"])))
 
     bi = [b["confining_pressure"] for b in t["biaxial"]]
     add("tensile", f"search f_t: {K} BD candidate(s) a round", [run("bd")] * K, search_rounds, False)
@@ -1792,14 +1796,16 @@ def plan(tg: dict, device: str | None = None, rate: dict | None = None) -> dict:
                                       convergence_sizes=[y for y in cal["convergence_sizes"] if y < x])
             q = plan(sub, device, rate)
             picks.append(dict(element_size=x, simulations=q["simulations_one_pass"], seconds=q["seconds_one_pass"]))
-    return dict(device=str(dev), device_kind=dev_name, batched=batched, candidates=K, element_size=c.h, rounds=rows,
+    return dict(device=str(dev), device_kind=dev_name, batched=batched, workers=cal["workers"], candidates=K,
+                element_size=c.h, rounds=rows,
                 simulations_one_pass=one, seconds_one_pass=one_s, simulations_max=most, seconds_max=most_s,
                 verification_loops=loops, linear_solves_max=n_lin, rate=rate, picks=picks)
 
 
 def format_plan(p: dict) -> str:
     """The dry run's listing (warpfdem calibrate --dry-run)."""
-    L = [f"dry run: nothing runs. Device {p['device']} ({'batched' if p['batched'] else 'one run at a time'}), "
+    how = "batched" if p["batched"] else (f"runs in {p['workers']} processes" if p["workers"] > 1 else "one run at a time")
+    L = [f"dry run: nothing runs. Device {p['device']} ({how}), "
          f"{p['candidates']} candidate(s) per search round, element size {p['element_size'] * 1e3:g} mm.",
          f"{'step':<12s} {'rounds':<12s} {'runs/round':>10s}  {'est. s/round':>12s}  tests",
          f"{'elastic':<12s} {'<= ' + str(p['linear_solves_max']):<12s} {'-':>10s}  {'-':>12s}  "
