@@ -24,7 +24,7 @@
 # Then one `run` per wheel part (carry [".gpu/pN"], `bash .gpu/pN/take.sh`), the last one as
 #   bash .gpu/p2/take.sh && bash .gpu_run/gpu_round.sh 560 [PARTS]   (carry [".gpu/p2", ".gpu_run"])
 # PARTS: a comma list of daskcuda, benchab, seeds, bdload, bench, bench6, disc6, frac6, split, splitin, variants, lab, notw, small, tests, batch, batch20,
-# lprog, det, stab, stab2, contact, se, calib
+# lprog, det, stab, stab2, contact, se, calplan, calib
 # (default: all but bench6, disc6, frac6, split, splitin, variants and stab2: short forms, the float32 disc rows
 # and the contact side studies).
 # Results come back as $OUT/results.tgz (+ log.txt); unpack into the studies' results/ folders.
@@ -84,6 +84,10 @@ if want small; then el "== the examples, profiled (host phases of small scenes)"
 if want tests; then el "== tests on CUDA (block-summed work, determinism, joints; those needing gmsh fail here: no gmsh)"
   (cd $T && WARPFDEM_TEST_DEVICES=cuda:0 timeout $(cap 100) python3 -m pytest -q -rA -p no:cacheprovider \
     tests/test_energy.py tests/test_determinism.py tests/test_joints.py tests/test_graphs.py tests/test_launch.py) >>$L 2>&1; echo "pytest rc $?" >>$L; fi
+if want calplan; then el "== the lab calibrations' dry runs timed on this GPU (calibrate --dry-run --measure)"
+  mkdir -p $R/calplan; for m in mortar granite; do
+    (cd $T && timeout $(cap 60) python3 -m warpfdem.cli calibrate /tmp/src/studies/calibration_lab/$m.toml --dry-run --device cuda \
+      --measure 500 > $R/calplan/$m.txt) >>$L 2>&1; done; fi
 if want batch; then el "== batch"
   timeout $(cap 60) python3 studies/batch_eval/batch_eval.py --device cuda --ks 1,8 >>$L 2>&1; mkdir -p $R/batch; cp studies/batch_eval/results/*nvidia* $R/batch/ 2>/dev/null; fi
 if want batch20; then el "== batch, K = 1, 4, 16 UCS at h 1 mm, batches only (issue 20 item 4)"
