@@ -488,8 +488,8 @@ def test_convergence_step_flags_a_coarse_mesh(tmp_path):
     assert c.runs_done == 4
     coarse = {s["kind"]: s["result"] for s in c.sims if s["element_size"] == 0.005}
     fine = {s["kind"]: s["result"] for s in c.sims if s["element_size"] == 0.0025}
-    ucs_change = coarse["ucs"].peak_stress / fine["ucs"].peak_stress - 1
-    bd_change = coarse["bd"].bts / fine["bd"].bts - 1
+    ucs_change = 1 - coarse["ucs"].peak_stress / fine["ucs"].peak_stress  # from h to the finer size, of the finer
+    bd_change = 1 - coarse["bd"].bts / fine["bd"].bts
     assert conv["ucs_change"] == pytest.approx(ucs_change) and conv["bd_change"] == pytest.approx(bd_change)
     assert max(abs(ucs_change), abs(bd_change)) > 0.05
     assert conv["mesh_dependent"] and "mesh-dependent at h = 5 mm" in conv["message"] and "2.5 mm" in conv["message"]

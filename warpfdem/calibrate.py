@@ -1281,9 +1281,9 @@ class Calibrator:
         for i, hh in enumerate(sizes):
             ladder.append(dict(h=hh, ucs=res[2 * i].peak_stress, bd=res[2 * i + 1].bts))
         tol = cal["convergence_tolerance"]
-        for a, b in zip(ladder, ladder[1:]):  # the change from a to the next finer b, relative to b
-            a["ucs_change"] = _rel(a["ucs"], b["ucs"])
-            a["bd_change"] = _rel(a["bd"], b["bd"])
+        for a, b in zip(ladder, ladder[1:]):  # the change from a to the next finer b, (b - a) / b: + = b higher
+            a["ucs_change"] = -_rel(a["ucs"], b["ucs"])
+            a["bd_change"] = -_rel(a["bd"], b["bd"])
             a["within"] = bool(all(math.isfinite(a[k]) and abs(a[k]) <= tol for k in ("ucs_change", "bd_change")))
         first = ladder[0]
         coarsest = next((row["h"] for row in ladder[:-1] if row["within"]), None)
@@ -1291,7 +1291,7 @@ class Calibrator:
                    bd_change=first["bd_change"], finer=sizes[0], coarsest_converged=coarsest)
         worst = max(("ucs_change", "bd_change"), key=lambda k: abs(first[k]) if math.isfinite(first[k]) else math.inf)
         out["message"] = (f"mesh-dependent at h = {self.h * 1e3:g} mm: the {'UCS' if worst == 'ucs_change' else 'BD strength'} "
-                          f"changes by {first[worst] * 100:+.1f} % at h = {sizes[0] * 1e3:g} mm (tolerance "
+                          f"changes by {first[worst] * 100:+.1f} % from it to h = {sizes[0] * 1e3:g} mm (tolerance "
                           f"{tol * 100:g} %; UCS {first['ucs_change'] * 100:+.1f} %, BD {first['bd_change'] * 100:+.1f} %)"
                           if out["mesh_dependent"] else "")
         self.log(f"convergence: UCS {first['ucs_change'] * 100:+.2f} %, BD {first['bd_change'] * 100:+.2f} % from "
