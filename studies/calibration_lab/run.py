@@ -34,7 +34,7 @@ def fill_mesh_cache(path, folder):
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("material", choices=("mortar", "granite"))
+    ap.add_argument("material", choices=("mortar", "granite", "mortar_cpu", "granite_cpu"))
     ap.add_argument("--device", default=None)
     ap.add_argument("--out", default=None, help="calibration folder (default runs/calibration_lab/<material>)")
     ap.add_argument("--fill-mesh-cache", default=None, metavar="DIR")
