@@ -701,7 +701,8 @@ def test_procedure_status_needs_similar_fracture_and_converged_mesh(tmp_path, mo
     report = (tmp_path / "report.md").read_text()
     assert "## Mesh convergence" in report and f"Status: **{status}**" in report
     if change > 0.05:
-        assert "mesh-dependent at h = 4 mm" in res["message"] and f"{change * 100:+.1f} %" in res["message"]
+        # the finer mesh's UCS is below h's: the change from h to it is negative
+        assert "mesh-dependent at h = 4 mm" in res["message"] and f"{-change * 100:+.1f} %" in res["message"]
     if not origin_valid:
         assert "001_verify_bd_r0" in res["message"] and "not central" in res["message"] and "(not similar)" in report
     else:

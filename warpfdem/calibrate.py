@@ -1881,6 +1881,9 @@ class Progress:
             self._bar.stop()
 
 
+MEASURE_WITHOUT_DRY_RUN = "--measure samples the step time for a dry run: give it with --dry-run"
+
+
 def calibrate(targets_path: str, out_dir: str, device: str | None = None, log=None, data: dict | None = None,
               dry_run: bool = False, progress: Progress | None = None, measure: int | None = None) -> dict:
     """`warpfdem calibrate`: read the targets, run the procedure, write calibrated.toml and report.md.
@@ -1893,7 +1896,7 @@ def calibrate(targets_path: str, out_dir: str, device: str | None = None, log=No
     if dry_run:
         return plan(tg, device, measure_rate(tg, device, measure) if measure is not None else None)
     if measure is not None:
-        raise ConfigError("--measure samples the step time for a dry run: give it with --dry-run")
+        raise ConfigError(MEASURE_WITHOUT_DRY_RUN)
     cal = Calibrator(tg, out_dir, device=device, log=log, progress=progress)
     try:
         return cal.run()

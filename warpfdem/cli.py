@@ -93,7 +93,7 @@ def _calibrate(args):
     from . import calibrate
 
     if args.measure is not None and not args.dry_run:
-        raise ConfigError("--measure samples the step time for a dry run: give it with --dry-run")
+        raise ConfigError(calibrate.MEASURE_WITHOUT_DRY_RUN)  # before the progress display starts
     if args.dry_run:
         print(calibrate.format_plan(calibrate.calibrate(args.targets, args.out, device=args.device, dry_run=True,
                                                         measure=args.measure)))
