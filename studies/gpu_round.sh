@@ -19,7 +19,8 @@
 #   python3 studies/calibration_lab/run.py mortar --fill-mesh-cache .gpu_run/meshcache       # calib (and granite)
 # The upload limit is 64 MiB a call (tree + carried paths): a 56 MiB wheel part leaves ~4 MiB, so
 # .gpu_run travels with the smallest part. Fewer calls: `bash studies/gpu_stage_site.sh` repacks the
-# parts as an xz'd site in two (.gpu2/q0 60 MB, q1 41 MB + .gpu_run up to ~20 MB); then
+# parts as an xz'd site in two (.gpu2/q0 55 MB, q1 46 MB + .gpu_run: with the 8 MB tree that leaves ~13 MB, so
+# the meshes of the long parts (meshcache, batch, ucs_lab.vtu: ~12 MB) wait for a third call, carry [".gpu_run"] alone); then
 #   bash .gpu2/q0/take.sh  (carry [".gpu2/q0"]),  bash .gpu2/q1/take.sh && bash .gpu_run/gpu_round.sh ...
 # Then one `run` per wheel part (carry [".gpu/pN"], `bash .gpu/pN/take.sh`), the last one as
 #   bash .gpu/p2/take.sh && bash .gpu_run/gpu_round.sh 560 [PARTS]   (carry [".gpu/p2", ".gpu_run"])

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Repack the wheel bundle of ../shared/gpu/stage-wheels.sh (.gpu/p0..pN) as one xz tarball of the
-# installed site, split in 60 MB parts under .gpu2/qN: warp-lang 1.19.0 + meshio + the dask wheels are
+# installed site, split in 55 MB parts under .gpu2/qN (a part travels with the ~8 MB tree: 64 MiB a call): warp-lang 1.19.0 + meshio + the dask wheels are
 # 148 MiB of wheels (three uploads of at most 64 MiB) but 101 MB as xz (two), and a call that delivers
 # a part costs a machine start's worth of risk. On the device: one call per part with carry
 # [".gpu2/qN"] and `bash .gpu2/qN/take.sh`; the call with the last part unpacks into /tmp/site.
@@ -14,7 +14,7 @@ rm -rf "$work/site/warp/examples" "$work/site/warp/tests" "$work/site/bin"  # no
 tar -C "$work/site" -cf - . | xz -T2 -9 > "$work/site.tar.xz"
 sum=$(sha256sum "$work/site.tar.xz" | cut -c1-16)
 rm -rf .gpu2 && mkdir -p .gpu2
-split -b 60000000 -d -a 1 "$work/site.tar.xz" "$work/gs.part."
+split -b 55000000 -d -a 1 "$work/site.tar.xz" "$work/gs.part."
 n=$(ls "$work"/gs.part.* | wc -l)
 for p in "$work"/gs.part.*; do
   i=${p##*.}; mkdir -p .gpu2/q$i; mv "$p" .gpu2/q$i/
