@@ -316,12 +316,18 @@ def make_joints(scalar):
         return ex, ey, q, S(1.0) / q, on1, sn1, onm, snm, on2, sn2
 
     @wp.func
-    def joint_nodes(joint_edge: wp.array(dtype=V), u: wp.array(dtype=V), ends: wp.vec2i, j: int):
-        """Reference edge of joint j and the displacements of its nodes i0, i1, i2, i3 [m], from its
-        ends (i0, i2): i1 and i3 follow them round their triangles."""
+    def joint_u(u: wp.array(dtype=V), ends: wp.vec2i):
+        """The displacements of a joint's nodes i0, i1, i2, i3 [m], from its ends (i0, i2): i1 and
+        i3 follow them round their triangles."""
         i0 = ends[0]
         i2 = ends[1]
-        return joint_edge[j], u[i0], u[next_corner(i0)], u[i2], u[next_corner(i2)]
+        return u[i0], u[next_corner(i0)], u[i2], u[next_corner(i2)]
+
+    @wp.func
+    def joint_nodes(joint_edge: wp.array(dtype=V), u: wp.array(dtype=V), ends: wp.vec2i, j: int):
+        """Reference edge of joint j and the displacements of its nodes (joint_u)."""
+        u0, u1, u2, u3 = joint_u(u, ends)
+        return joint_edge[j], u0, u1, u2, u3
 
     @wp.func
     def joint_kinematics(joint_edge: wp.array(dtype=V), u: wp.array(dtype=V), ends: wp.vec2i, j: int):
@@ -330,28 +336,21 @@ def make_joints(scalar):
         return joint_frame(e_ref, u0, u1, u2, u3)
 
     @wp.func
-    def update_joint(j: int, a: JointStep):
-        """Cohesive forces, damage and breakage of intact joint j (see joint_forces)."""
-        joint_edge = a.joint_edge
-        u = a.u
-        joint_ends = a.joint_ends
-        joint_prop = a.joint_prop
-        props = a.props
-        damage = a.damage
-        joint_state = a.joint_state
-        mode_ratio = a.mode_ratio
-        joint_force = a.joint_force
-        broke = a.broke
-        e_ref, u0, u1, u2, u3 = joint_nodes(joint_edge, u, joint_ends[j], j)
+    def joint_law(j: int, a: JointStep, u0: V, u1: V, u2: V, u3: V, Dp: V3):
+        """The law of intact joint j from its nodes' displacements u0..u3 [m] and its damage Dp.
+
+        Returns (f1x, f1y, f2x, f2y: the forces [N/m] on nodes i0, i1 of side A, zero if the
+        joint breaks; D1, Dm, D2: its new damage; nbroken, amax, bmax: what break_joint
+        records). A pure function of its inputs: joint_forces and the fused step
+        (kernels/fused.py), which evaluates it on both sides of a joint, get the same bits.
+        """
+        e_ref = a.joint_edge[j]
         ex, ey, q, inv_q, on1, sn1, onm, snm, on2, sn2 = joint_measures(
             e_ref[0], e_ref[1], u0[0], u0[1], u1[0], u1[1], u2[0], u2[1], u3[0], u3[1])
-        c = props[joint_prop[j]]
-        Dp = damage[j]
+        c = a.props[a.joint_prop[j]]
         sg1, ta1, D1, a1, b1 = scaled_point_traction(on1, sn1, Dp[0], c, q, inv_q)
         sgm, tam, Dm, am, bm = scaled_point_traction(onm, snm, Dp[1], c, q, inv_q)
         sg2, ta2, D2, a2, b2 = scaled_point_traction(on2, sn2, Dp[2], c, q, inv_q)
-        if D1 != Dp[0] or Dm != Dp[1] or D2 != Dp[2]:  # most joints are undamaged: skip the store
-            damage[j] = V3(D1, Dm, D2)
         nbroken = int(0)
         amax = S(0.0)
         bmax = S(0.0)
@@ -367,21 +366,43 @@ def make_joints(scalar):
             nbroken += 1
             amax = wp.max(amax, a2)
             bmax = wp.max(bmax, b2)
-        if nbroken >= 2:
-            mode = JOINT_MIXED
-            if amax >= S(1.0) and amax >= bmax:
-                mode = JOINT_MODE_I
-            elif bmax >= S(1.0):
-                mode = JOINT_MODE_II
-            joint_state[j] = mode
-            mode_ratio[j] = amax * amax / (amax * amax + bmax * bmax)
-            broke[0] = 1  # tells the host (at the next output interval) that free surface appeared
-            joint_force[2 * j] = V(S(0.0), S(0.0))
-            joint_force[2 * j + 1] = V(S(0.0), S(0.0))
-            return
-        f1x, f1y = end_force(sg1, ta1, sgm, tam, ex, ey)
-        f2x, f2y = end_force(sg2, ta2, sgm, tam, ex, ey)
-        joint_force[2 * j] = V(f1x, f1y)
+        f1x = S(0.0)
+        f1y = S(0.0)
+        f2x = S(0.0)
+        f2y = S(0.0)
+        if nbroken < 2:
+            f1x, f1y = end_force(sg1, ta1, sgm, tam, ex, ey)
+            f2x, f2y = end_force(sg2, ta2, sgm, tam, ex, ey)
+        return f1x, f1y, f2x, f2y, D1, Dm, D2, nbroken, amax, bmax
+
+    @wp.func
+    def break_joint(j: int, a: JointStep, nbroken: int, amax: S, bmax: S):
+        """Record joint j as broken (its mode from the Mode I / II components amax, bmax) if
+        two of its three points are (nbroken >= 2); returns whether it broke."""
+        if nbroken < 2:
+            return False
+        mode = JOINT_MIXED
+        if amax >= S(1.0) and amax >= bmax:
+            mode = JOINT_MODE_I
+        elif bmax >= S(1.0):
+            mode = JOINT_MODE_II
+        a.joint_state[j] = mode
+        a.mode_ratio[j] = amax * amax / (amax * amax + bmax * bmax)
+        a.broke[0] = 1  # tells the host (at the next output interval) that free surface appeared
+        return True
+
+    @wp.func
+    def update_joint(j: int, a: JointStep):
+        """Cohesive forces, damage and breakage of intact joint j (see joint_forces)."""
+        damage = a.damage
+        joint_force = a.joint_force
+        u0, u1, u2, u3 = joint_u(a.u, a.joint_ends[j])
+        Dp = damage[j]
+        f1x, f1y, f2x, f2y, D1, Dm, D2, nbroken, amax, bmax = joint_law(j, a, u0, u1, u2, u3, Dp)
+        if D1 != Dp[0] or Dm != Dp[1] or D2 != Dp[2]:  # most joints are undamaged: skip the store
+            damage[j] = V3(D1, Dm, D2)
+        break_joint(j, a, nbroken, amax, bmax)
+        joint_force[2 * j] = V(f1x, f1y)  # zero where it broke
         joint_force[2 * j + 1] = V(f2x, f2y)
 
     @wp.kernel(enable_backward=False, module="unique")
@@ -529,6 +550,10 @@ def make_joints(scalar):
         joint_step=joint_step,
         joint_views=joint_views,
         launch_joint_forces=launch_joint_forces,
+        joint_law=joint_law,
+        joint_u=joint_u,
+        break_joint=break_joint,
+        next_corner=next_corner,
         softening=softening,
         length_constants=length_constants,
         point_traction=point_traction,

@@ -417,23 +417,24 @@ def make_step(scalar):
                 r0x, r0y, r1x, r1y, r2x, r2y, kind, we, wj, wd, wc)
 
     @wp.func
-    def split_triangle(t: int, own: bool, mesh: SplitMesh, st: StepState, nbc: NodeBC, clock: Clock, p: StepParams):
-        """Step split triangle t (own: store its results; False for split_step's padding lanes).
+    def split_triangle_with(t: int, own: bool, u_in: wp.array(dtype=V), fj0: V, fj1: V, fj2: V, mesh: SplitMesh,
+                            st: StepState, nbc: NodeBC, clock: Clock, p: StepParams):
+        """Step split triangle t (own: store its results; False for split_step's padding lanes)
+        with the forces fj0, fj1, fj2 [N/m] of its joints on its nodes.
 
-        Reads its nodes, material, joint forces, loads, contact forces and prescribed
-        velocities, runs triangle_update, stores u, v (reactions where prescribed), clears
-        the forces it read and flags a blow-up. Returns the work increment (a V4; 0 unless
-        own and track_work).
+        Reads its nodes' u from u_in (st.u in split_step; the fused step's other buffer),
+        their v, its material, loads, contact forces and prescribed velocities, runs
+        triangle_update, stores u (into st.u), v (reactions where prescribed), clears the
+        forces it read and flags a blow-up. Returns the work increment (a V4; 0 unless own
+        and track_work).
         """
         X = mesh.X
-        tri_edge_joint = mesh.tri_edge_joint
         tri_info = mesh.tri_info
         mat = mesh.mat
         u = st.u
         v = st.v
         f_ext = st.f_ext
         f_contact = st.f_contact
-        joint_force = st.joint_force
         reaction = st.reaction
         status = st.status
         dt = p.dt
@@ -447,21 +448,14 @@ def make_step(scalar):
         X0 = X[n0]
         X1 = X[n1]
         X2 = X[n2]
-        u0 = u[n0]
-        u1 = u[n1]
-        u2 = u[n2]
+        u0 = u_in[n0]
+        u1 = u_in[n1]
+        u2 = u_in[n2]
         v0 = v[n0]
         v1 = v[n1]
         v2 = v[n2]
         info = tri_info[t]
         props = mat[info >> TRI_MATERIAL_SHIFT]
-        # forces of the joints on this triangle's edges (edge k runs from node k to k+1)
-        fj0, fj1 = edge_joint_force(joint_force, tri_edge_joint[n0])
-        fj1b, fj2 = edge_joint_force(joint_force, tri_edge_joint[n1])
-        fj2b, fj0b = edge_joint_force(joint_force, tri_edge_joint[n2])
-        fj0 += fj0b
-        fj1 += fj1b
-        fj2 += fj2b
         fx0 = V(S(0.0), S(0.0))
         fx1 = V(S(0.0), S(0.0))
         fx2 = V(S(0.0), S(0.0))
@@ -533,6 +527,37 @@ def make_step(scalar):
                 flag_blowup(status, kind, clock.step[0], t)
         return V4(we, wj, wd, wc)
 
+    @wp.func
+    def triangle_joint_forces(joint_force: wp.array(dtype=V), tri_edge_joint: wp.array(dtype=wp.int32), n0: int):
+        """The forces [N/m] of the joints on the edges of the split triangle with nodes n0, n0 + 1,
+        n0 + 2 on those nodes (edge k runs from node k to k + 1), from joint_force."""
+        fj0, fj1 = edge_joint_force(joint_force, tri_edge_joint[n0])
+        fj1b, fj2 = edge_joint_force(joint_force, tri_edge_joint[n0 + 1])
+        fj2b, fj0b = edge_joint_force(joint_force, tri_edge_joint[n0 + 2])
+        return fj0 + fj0b, fj1 + fj1b, fj2 + fj2b
+
+    @wp.func
+    def split_triangle(t: int, own: bool, mesh: SplitMesh, st: StepState, nbc: NodeBC, clock: Clock, p: StepParams):
+        """Step split triangle t (own: store its results; False for split_step's padding lanes).
+
+        Its joints' forces come from st.joint_force (joint_forces' output); the rest is
+        split_triangle_with, which reads and writes st.u.
+        """
+        fj0, fj1, fj2 = triangle_joint_forces(st.joint_force, mesh.tri_edge_joint, 3 * t)
+        return split_triangle_with(t, own, st.u, fj0, fj1, fj2, mesh, st, nbc, clock, p)
+
+    @wp.func
+    def add_block_work(w: V4, lane: int, st: StepState, p: StepParams):
+        """Add the work increments w of a block's lanes (one per triangle) to its slot of st.work.
+
+        Every lane of the block must call it: the sum is a tile reduction over the block."""
+        if p.track_work != 0:  # uniform over the launch, so every lane of a block reaches the sum
+            block_sum = wp.tile_sum(wp.tile(w, preserve_type=True))[0]
+            if lane % wp.block_dim() == 0:
+                slot = lane // SPLIT_BLOCK
+                work = st.work
+                work[slot] = work[slot] + wp.vec4d(block_sum)
+
     @wp.kernel(enable_backward=False, module="unique", launch_bounds=SPLIT_BOUNDS)
     def split_step(mesh: SplitMesh, st: StepState, nbc: NodeBC, clock: Clock, p: StepParams):
         """One step of a split triangle: CST + its joints' forces + integration of its nodes.
@@ -554,12 +579,7 @@ def make_step(scalar):
         n_split = mesh.n_split
         t = wp.min(lane, n_split - 1)
         w = split_triangle(t, lane < n_split, mesh, st, nbc, clock, p)
-        if p.track_work != 0:  # uniform over the launch, so every lane of a block reaches the sum
-            block_sum = wp.tile_sum(wp.tile(w, preserve_type=True))[0]
-            if lane % wp.block_dim() == 0:
-                slot = lane // SPLIT_BLOCK
-                work = st.work
-                work[slot] = work[slot] + wp.vec4d(block_sum)
+        add_block_work(w, lane, st, p)
 
     @wp.kernel(enable_backward=False, module="unique")
     def split_step_chunked(mesh: SplitMesh, st: StepState, nbc: NodeBC, clock: Clock, p: StepParams,
@@ -876,6 +896,9 @@ def make_step(scalar):
         launch_shared_node_step=launch_shared_node_step,
         launch_clock=launch_clock,
         amplitude=amplitude,
+        split_triangle_with=split_triangle_with,
+        add_block_work=add_block_work,
+        SPLIT_BOUNDS=SPLIT_BOUNDS,
         integrate_node=integrate_node,
         apply_loads=apply_loads,
         apply_loads_deterministic=apply_loads_deterministic,

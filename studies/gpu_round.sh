@@ -24,7 +24,7 @@
 #   bash .gpu2/q0/take.sh  (carry [".gpu2/q0"]),  bash .gpu2/q1/take.sh && bash .gpu_run/gpu_round.sh ...
 # Then one `run` per wheel part (carry [".gpu/pN"], `bash .gpu/pN/take.sh`), the last one as
 #   bash .gpu/p2/take.sh && bash .gpu_run/gpu_round.sh 560 [PARTS]   (carry [".gpu/p2", ".gpu_run"])
-# PARTS: a comma list of daskcuda, benchab, seeds, bdload, bench, bench6, disc6, frac6, split, splitin, variants, lab, notw, small, tests, batch, batch20,
+# PARTS: a comma list of daskcuda, benchab, fused, seeds, bdload, bench, bench6, disc6, frac6, split, splitin, variants, lab, notw, small, tests, batch, batch20,
 # lprog, det, stab, stab2, contact, se, calplan, calib
 # (default: all but bench6, disc6, frac6, split, splitin, variants and stab2: short forms, the float32 disc rows
 # and the contact side studies).
@@ -54,6 +54,8 @@ if want benchab; then el "== bench_core A/B on CUDA: the base tree (.gpu_run/bas
       python3 studies/bench_core/bench_core.py --device cuda --scene ${ABSCENES:-intact,fractured} --sizes ${ABSIZES:-5e4,1e6} --repeats 2 --out $R/benchab/base$i) >>$L 2>&1
     timeout $(cap ${ABCAP:-75}) python3 studies/bench_core/bench_core.py --device cuda --scene ${ABSCENES:-intact,fractured} --sizes ${ABSIZES:-5e4,1e6} --repeats 2 --out $R/benchab/head$i >>$L 2>&1
   done; fi
+if want fused; then el "== the fused split step against the Solver's two-kernel step (bench_core/fused_step.py)"
+  timeout $(cap ${FUSEDCAP:-120}) python3 studies/bench_core/fused_step.py --device cuda --sizes 5e4,1e6 --out $R/fused >>$L 2>&1; fi
 if want bench; then el "== bench_core"
   timeout $(cap 150) python3 studies/bench_core/bench_core.py --device cuda --scene intact,fractured --sizes 1e4,1e5,1e6 --repeats 3 --out $R/bench >>$L 2>&1
   timeout $(cap 60) python3 studies/bench_core/bench_core.py --device cuda --scene intact --shape square,disc --precision float64 --sizes 1e6 --repeats 3 --out $R/bench >>$L 2>&1; fi

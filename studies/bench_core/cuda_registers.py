@@ -22,7 +22,8 @@ import tempfile
 
 EIATTR_FRAME_SIZE = 0x11
 EIATTR_REGCOUNT = 0x2F
-KERNELS = ("split_step", "joint_forces")
+KERNELS = ("split_step", "joint_forces", "fused_step", "fused_step_unbounded", "fused_step_loop",
+           "fused_step_loop_unbounded")  # fused: kernels/fused.py
 
 
 def _sections(data):
@@ -74,12 +75,15 @@ def main(argv=None):
     wp.config.quiet = True
     wp.init()
     from warpfdem.kernels import kernels_for  # the installed package (the source tree has no warpfdem/kernels)
+    from warpfdem.kernels.fused import make_fused
 
     with tempfile.TemporaryDirectory() as tmp:
         for precision in args.precision.split(","):
-            k = kernels_for(wp.float32 if precision == "float32" else wp.float64)
+            scalar = wp.float32 if precision == "float32" else wp.float64
+            k = kernels_for(scalar)
+            where = dict(split_step=k.step, joint_forces=k.joints)
             for name in KERNELS:
-                kernel = getattr(k.step if name == "split_step" else k.joints, name)
+                kernel = getattr(where[name], name) if name in where else make_fused(scalar).variants[name]
                 paths = wp.compile_aot_module(kernel.module, arch=args.arch, module_dir=os.path.join(tmp, precision + name),
                                               use_ptx=False)
                 for path in paths:
