@@ -366,13 +366,13 @@ def make_joints(scalar):
             nbroken += 1
             amax = wp.max(amax, a2)
             bmax = wp.max(bmax, b2)
-        f1x = S(0.0)
-        f1y = S(0.0)
-        f2x = S(0.0)
-        f2y = S(0.0)
-        if nbroken < 2:
-            f1x, f1y = end_force(sg1, ta1, sgm, tam, ex, ey)
-            f2x, f2y = end_force(sg2, ta2, sgm, tam, ex, ey)
+        f1x, f1y = end_force(sg1, ta1, sgm, tam, ex, ey)
+        f2x, f2y = end_force(sg2, ta2, sgm, tam, ex, ey)
+        if nbroken >= 2:
+            f1x = S(0.0)
+            f1y = S(0.0)
+            f2x = S(0.0)
+            f2y = S(0.0)
         return f1x, f1y, f2x, f2y, D1, Dm, D2, nbroken, amax, bmax
 
     @wp.func
