@@ -69,7 +69,7 @@ def bench(n_target, device, precision, variants, steps, repeats):
         wp.copy(st.u, start.u), wp.copy(st.v, start.v), wp.copy(st.damage, start.damage)
         wp.copy(st.clock_time, start.clock_time), wp.copy(st.clock_step, start.clock_step)
         wp.copy(st.work, start.work), wp.copy(st.reaction, start.reaction)
-        f.settle()
+        wp.copy(f.damage_other, start.damage), f.stale.zero_()  # both damage buffers back to the start
         samples = [time_once(lambda: f.step(steps, graph_pairs=pairs), device) / steps for _ in range(repeats)]
         f.settle()
         same = dict(u=bool(np.array_equal(_bits(st.u), _bits(ref.u))), v=bool(np.array_equal(_bits(st.v), _bits(ref.v))),
