@@ -553,7 +553,6 @@ def make_joints(scalar):
         joint_law=joint_law,
         joint_u=joint_u,
         break_joint=break_joint,
-        next_corner=next_corner,
         softening=softening,
         length_constants=length_constants,
         point_traction=point_traction,
