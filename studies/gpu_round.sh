@@ -55,7 +55,8 @@ if want benchab; then el "== bench_core A/B on CUDA: the base tree (.gpu_run/bas
     timeout $(cap ${ABCAP:-75}) python3 studies/bench_core/bench_core.py --device cuda --scene ${ABSCENES:-intact,fractured} --sizes ${ABSIZES:-5e4,1e6} --repeats 2 --out $R/benchab/head$i >>$L 2>&1
   done; fi
 if want fused; then el "== the fused split step against the Solver's two-kernel step (bench_core/fused_step.py)"
-  timeout $(cap ${FUSEDCAP:-120}) python3 studies/bench_core/fused_step.py --device cuda --sizes 5e4,1e6 --out $R/fused >>$L 2>&1; fi
+  timeout $(cap ${FUSEDCAP:-120}) python3 studies/bench_core/fused_step.py --device cuda --sizes ${FUSEDSIZES:-5e4,1e6} \
+    ${FUSEDVARIANTS:+--variants $FUSEDVARIANTS} --out $R/fused >>$L 2>&1; fi
 if want bench; then el "== bench_core"
   timeout $(cap 150) python3 studies/bench_core/bench_core.py --device cuda --scene intact,fractured --sizes 1e4,1e5,1e6 --repeats 3 --out $R/bench >>$L 2>&1
   timeout $(cap 60) python3 studies/bench_core/bench_core.py --device cuda --scene intact --shape square,disc --precision float64 --sizes 1e6 --repeats 3 --out $R/bench >>$L 2>&1; fi
