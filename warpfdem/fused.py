@@ -54,8 +54,10 @@ class FusedStepper:
             a.u, a.damage = bufs_u[p], bufs_d[p]
             self._args.append((st, a, self.fused.fused_joints(bufs_d[1 - p], self.stale)))
         self._graph = None
+        self._launched = False
 
     def _launch(self, p):
+        self._launched = True
         st, a, fj = self._args[p]
         self.fused.launch_fused_step(self.mesh, st, a, fj, self.nbc, self.clk, self.params, self.model.device,
                                      self.variant)
@@ -72,7 +74,10 @@ class FusedStepper:
         dev = self.model.device
         pairs, odd = divmod(int(n), 2)
         if graph_pairs and dev.is_cuda:
-            if self._graph is None or self._graph[0] != graph_pairs:
+            if not self._launched and pairs:
+                self._pair()  # outside the capture: loads the kernels' modules (a capture may not)
+                pairs -= 1
+            if pairs >= graph_pairs and (self._graph is None or self._graph[0] != graph_pairs):
                 with wp.ScopedCapture(device=dev, force_module_load=False) as cap:
                     for _ in range(graph_pairs):
                         self._pair()

@@ -52,6 +52,10 @@ def bench(n_target, device, precision, variants, steps, repeats):
     model, solver, state, info = bench_core.build(n_target, device, precision, True)
     unit = solver.graph_steps if solver.use_graphs else 1
     steps = max(unit, steps // unit * unit)
+    if solver.use_graphs:  # one step outside capture loads the step's modules (as bench_core)
+        solver.use_graphs = False
+        solver.step(state, 1)
+        solver.use_graphs = True
     solver.step(state, unit)  # warm-up: compiles, captures
     start = _copy_state(model, state)
     rows = []
@@ -65,7 +69,7 @@ def bench(n_target, device, precision, variants, steps, repeats):
         st = _copy_state(model, start)
         f = FusedStepper(solver, st, v)
         pairs = GRAPH_PAIRS if device.is_cuda else 0
-        f.step(2 * (pairs or 1), graph_pairs=pairs)  # compile, capture (the graph replays from here)
+        f.step(2 * (pairs + 1), graph_pairs=pairs)  # compile (one pair outside capture), capture, replay once
         wp.copy(st.u, start.u), wp.copy(st.v, start.v), wp.copy(st.damage, start.damage)
         wp.copy(st.clock_time, start.clock_time), wp.copy(st.clock_step, start.clock_step)
         wp.copy(st.work, start.work), wp.copy(st.reaction, start.reaction)
@@ -99,6 +103,7 @@ def main(argv=None):
     args = p.parse_args(argv)
     device = resolve_device(args.device)
     wp.init()
+    wp.config.enable_graph_capture_module_load_by_default = False  # captures load only what they launch
     doc = dict(study="fused_step", device=device_description(device), warp=wp.config.version,
                commit=os.environ.get("BENCH_GIT_COMMIT", ""), date=time.strftime("%Y-%m-%d"), runs=[])
     os.makedirs(args.out, exist_ok=True)
