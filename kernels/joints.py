@@ -378,9 +378,9 @@ def make_joints(scalar):
     @wp.func
     def break_joint(j: int, a: JointStep, nbroken: int, amax: S, bmax: S):
         """Record joint j as broken (its mode from the Mode I / II components amax, bmax) if
-        two of its three points are (nbroken >= 2); returns whether it broke."""
+        two of its three points are (nbroken >= 2)."""
         if nbroken < 2:
-            return False
+            return
         mode = JOINT_MIXED
         if amax >= S(1.0) and amax >= bmax:
             mode = JOINT_MODE_I
@@ -389,7 +389,6 @@ def make_joints(scalar):
         a.joint_state[j] = mode
         a.mode_ratio[j] = amax * amax / (amax * amax + bmax * bmax)
         a.broke[0] = 1  # tells the host (at the next output interval) that free surface appeared
-        return True
 
     @wp.func
     def update_joint(j: int, a: JointStep):
