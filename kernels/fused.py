@@ -136,12 +136,8 @@ def make_fused(scalar):
         return fill(FusedJoints, damage_out=damage_out, stale=stale)
 
     def launch_fused_step(mesh, st, a, fj, nbc, clk, p, device, variant="fused_step"):
-        """A fused_step variant over mesh's split triangles (whole blocks of SPLIT_BLOCK on CUDA,
-        one lane a block on the CPU, as split_step)."""
-        block = step.SPLIT_BLOCK if device.is_cuda else 1
-        kernel = variants[variant]
-        wp.launch(kernel, -(-mesh.n_split // block) * block, block_dim=block, device=device,
-                  inputs=[mesh, st, a, fj, nbc, clk, p])
+        """A fused_step variant over mesh's split triangles (in blocks, as split_step)."""
+        step.launch_split_blocks(variants[variant], mesh.n_split, [mesh, st, a, fj, nbc, clk, p], device)
 
     return types.SimpleNamespace(FusedJoints=FusedJoints, fused_joints=fused_joints, launch_fused_step=launch_fused_step,
                                  variants=variants, edge_law=edge_law)

@@ -863,9 +863,13 @@ def make_step(scalar):
         if views is not None:
             wp.launch(split_step_chunked, -(-n // SPLIT_CHUNK), device=device, inputs=[mesh, st, nbc, clk, p, views])
         else:
-            block = SPLIT_BLOCK if device.is_cuda else 1  # a CPU block is one lane
-            wp.launch(split_step, -(-n // block) * block, block_dim=block, device=device,
-                      inputs=[mesh, st, nbc, clk, p])
+            launch_split_blocks(split_step, n, [mesh, st, nbc, clk, p], device)
+
+    def launch_split_blocks(kernel, n_split: int, inputs, device):
+        """A one-thread-per-split-triangle kernel (split_step's form, with add_block_work) over
+        n_split rounded up to whole blocks of SPLIT_BLOCK on CUDA; on the CPU a block is one lane."""
+        block = SPLIT_BLOCK if device.is_cuda else 1
+        wp.launch(kernel, -(-n_split // block) * block, block_dim=block, device=device, inputs=inputs)
 
     def launch_shared_node_step(model, corner_elastic, corner_viscous, st, nbc, clk, p, device):
         """shared_node_step over the model's shared nodes (work slots after the split ones)."""
@@ -893,6 +897,7 @@ def make_step(scalar):
         launch_loads=launch_loads,
         launch_corner_forces=launch_corner_forces,
         launch_split_step=launch_split_step,
+        launch_split_blocks=launch_split_blocks,
         launch_shared_node_step=launch_shared_node_step,
         launch_clock=launch_clock,
         amplitude=amplitude,

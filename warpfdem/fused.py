@@ -27,7 +27,7 @@ class FusedStepper:
 
     def __init__(self, solver, state, variant: str = "fused_step"):
         m = solver.model
-        if m.n_continuous or m.n_shared_nodes or m.n_loads or solver.contact is not None or solver.force_hooks:
+        if m.n_continuous or m.n_shared_nodes or m.n_loads or solver.force_hooks:  # contact is a force hook
             raise ConfigError("the fused step covers split triangles without loads, contact or shared nodes only")
         self.model, self.solver, self.state = m, solver, state
         k = solver.k

@@ -34,12 +34,20 @@ wp.config.log_level = wp.LOG_WARNING
 GRAPH_PAIRS = 25  # step pairs per captured graph (the Solver captures 50 steps)
 
 
+DYNAMIC = ("u", "v", "damage", "joint_state", "mode_ratio", "clock_time", "clock_step", "work", "reaction")
+
+
+def _assign_state(dst, src):
+    """Copy src's dynamic arrays (clock, u, v, damage, joint state, work, reactions) into dst."""
+    for name in DYNAMIC:
+        wp.copy(getattr(dst, name), getattr(src, name))
+    dst.initial_energy = src.initial_energy
+
+
 def _copy_state(model, state):
-    """A second State with the same dynamic arrays (clock, u, v, damage, joint state)."""
+    """A second State with the same dynamic arrays."""
     s = model.state()
-    for name in ("u", "v", "damage", "joint_state", "mode_ratio", "clock_time", "clock_step", "work", "reaction"):
-        wp.copy(getattr(s, name), getattr(state, name))
-    s.initial_energy = state.initial_energy
+    _assign_state(s, state)
     return s
 
 
@@ -70,9 +78,7 @@ def bench(n_target, device, precision, variants, steps, repeats):
         f = FusedStepper(solver, st, v)
         pairs = GRAPH_PAIRS if device.is_cuda else 0
         f.step(2 * (pairs + 1), graph_pairs=pairs)  # compile (one pair outside capture), capture, replay once
-        wp.copy(st.u, start.u), wp.copy(st.v, start.v), wp.copy(st.damage, start.damage)
-        wp.copy(st.clock_time, start.clock_time), wp.copy(st.clock_step, start.clock_step)
-        wp.copy(st.work, start.work), wp.copy(st.reaction, start.reaction)
+        _assign_state(st, start)
         wp.copy(f.damage_other, start.damage), f.stale.zero_()  # both damage buffers back to the start
         samples = [time_once(lambda: f.step(steps, graph_pairs=pairs), device) / steps for _ in range(repeats)]
         f.settle()
