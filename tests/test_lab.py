@@ -161,6 +161,40 @@ def test_examples_start_cleanly(example):
     assert np.isfinite(st.u.numpy()).all()
 
 
+def test_specimen_row_reads_its_node_and_joint_ranges_as_the_gathers_did():
+    """A row read through slices (a specimen's nodes and joints are one run each) equals the row read
+    through the index arrays (a shuffled copy, which as_range keeps as a gather), and its kinetic energy
+    is 0.5 sum m |v|^2 over the specimen's nodes, summed exactly (math.fsum)."""
+    spec = lab.build_specimen(cfg_for("ucs", "cpu"))
+    st = spec.model.state()
+    rng = np.random.default_rng(7)
+    st.v.assign(rng.standard_normal(st.v.shape))
+    st.u.assign(1e-6 * rng.standard_normal(st.u.shape))
+    js = st.joint_state.numpy()
+    js[spec.joints[::5]] = 1 + rng.integers(0, 3, len(spec.joints[::5]))
+    st.joint_state.assign(js)
+    d = st.damage.numpy()
+    d[:] = np.where(rng.random(d.shape) < 0.2, rng.random(d.shape), 0.0)  # either side's damage counts
+    st.damage.assign(d)
+    assert isinstance(measure.as_range(spec.specimen_nodes), slice) and isinstance(measure.as_range(spec.joints), slice)
+    host, mass = measure.read_host(st), spec.model.layout.mass
+    row = measure.specimen_row(spec, host, mass)
+    shuffled = dataclasses.replace(spec, specimen_nodes=rng.permutation(spec.specimen_nodes),
+                                   joints=rng.permutation(spec.joints))
+    assert isinstance(measure.as_range(shuffled.specimen_nodes), np.ndarray)
+    other = measure.specimen_row(shuffled, host, mass)
+    assert set(row) == set(other)
+    for k in row:
+        assert row[k] == pytest.approx(other[k], rel=1e-13, abs=0.0), k
+    v = host["v"]
+    exact = 0.5 * math.fsum(float(mass[n]) * (float(v[n, 0]) ** 2 + float(v[n, 1]) ** 2) for n in spec.specimen_nodes)
+    assert row["kinetic_specimen"] == pytest.approx(exact, rel=1e-12)
+    assert row["broken"] == int((js[spec.joints] > 0).sum()) > 0
+    assert row["softening"] == sum(1 for j in spec.joints if js[j] == 0 and max(d[j]) > 0) > 0
+    assert measure.as_range(np.array([3, 4, 6])).tolist() == [3, 4, 6]  # a gap: kept as indices
+    assert measure.as_range(np.array([5])) == slice(5, 6)
+
+
 def test_elastic_window_fit_quality_flags_a_ringing_curve():
     # a straight pre-peak curve of slope 20 GPa: slope recovered, R^2 = 1, no warning;
     # the same curve ringing by +-8 % of the peak stress: R^2 well below 0.98 and a warning

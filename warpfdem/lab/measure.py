@@ -73,7 +73,15 @@ def read_host(state) -> dict:
     damage = state.damage.numpy()[:nj]
     return dict(u=state.u.numpy(), v=state.v.numpy(), reaction=state.reaction.numpy(),
                 joint_state=state.joint_state.numpy()[:nj].copy(), mode_ratio=state.mode_ratio.numpy()[:nj].copy(),
-                damage=damage.max(axis=1) if damage.ndim > 1 else damage.copy())
+                damage=_column_max(damage) if damage.ndim > 1 else damage.copy())
+
+
+def _column_max(a: np.ndarray) -> np.ndarray:
+    """a.max(axis=1), column by column: numpy's reduction over a short last axis took ~35x as long."""
+    out = a[:, 0].copy()
+    for j in range(1, a.shape[1]):
+        np.maximum(out, a[:, j], out=out)
+    return out
 
 
 def fracture_counts(js) -> dict:
@@ -102,14 +110,24 @@ def specimen_row(spec, host: dict, mass: np.ndarray) -> dict:
         row["lateral_strain"] = -widening / spec.width
         row["volumetric_strain"] = row["axial_strain"] + row["lateral_strain"]
     # counts: broken joints by mode, and softening ones (intact, past their peak traction: D > 0)
-    nodes = spec.specimen_nodes
-    v = np.asarray(host["v"], np.float64)[nodes]
-    row["kinetic_specimen"] = 0.5 * float((mass[nodes] * (v * v).sum(1)).sum())
-    js = host["joint_state"][spec.joints]
+    nodes, joints = as_range(spec.specimen_nodes), as_range(spec.joints)
+    v = np.asarray(host["v"][nodes], np.float64)
+    row["kinetic_specimen"] = 0.5 * float(mass[nodes] @ (v[:, 0] * v[:, 0] + v[:, 1] * v[:, 1]))
+    js = host["joint_state"][joints]
     counts = fracture_counts(js)
     row.update(broken=counts["total"], mode1=counts["mode1"], mode2=counts["mode2"], mixed=counts["mixed"],
-               softening=int(((host["damage"][spec.joints] > 0) & (js == 0)).sum()))
+               softening=int(((host["damage"][joints] > 0) & (js == 0)).sum()))
     return row
+
+
+def as_range(idx: np.ndarray):
+    """idx as a slice where it is one ascending run of consecutive indices (a specimen's nodes and
+    joints are, in the models build_model makes), else idx itself: the same elements, read without
+    the gather, which took most of a lab-scale history row's host time (studies/lab_ucs/README.md)."""
+    idx = np.asarray(idx)
+    if len(idx) and int(idx[-1]) - int(idx[0]) == len(idx) - 1 and (len(idx) < 2 or bool(np.all(np.diff(idx) == 1))):
+        return slice(int(idx[0]), int(idx[-1]) + 1)
+    return idx
 
 
 def window_fit(x, y, peak_index, lo=0.4, hi=0.6, ref=None):
