@@ -78,7 +78,7 @@ import numpy as np
 from .h5safe import (FLAG_SWMR_WRITE, LIBVER, RESERVE_MARGIN, RunFileError, WriteSession, _reason, recover,
                      release_lock, status_flags, take_lock, write_atomic, writer_alive)
 from . import xdmf as _xdmf
-from .xdmf import XdmfSeries, cell_fields, joint_fields_per_triangle, von_mises
+from .xdmf import XdmfSeries, cell_fields, joint_damage, joint_fields_per_triangle, von_mises
 
 FORMAT = "warpfdem-run"
 FORMAT_VERSION = 1
@@ -541,7 +541,7 @@ class RunWriter:
         u = _numpy(u)[:n].reshape(n, 2)
         stress = _numpy(stress)[:m].reshape(m, 3)
         damage = _numpy(damage)[:nj]
-        damage = damage.reshape(nj, -1).max(1) if nj and damage.ndim > 1 else damage.reshape(nj)
+        damage = joint_damage(damage, nj)
         joint_state = _numpy(joint_state)[:nj].reshape(nj)
         mode_ratio = _numpy(mode_ratio)[:nj].reshape(nj)
         i = self.n_snapshots

@@ -31,6 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import io as runio
+from .xdmf import joint_damage
 
 log = logging.getLogger("warpfdem.render")
 
@@ -177,7 +178,7 @@ class _ArrayRun:
                  damage=get("damage", np.zeros(nj)), joint_state=get("joint_state", np.zeros(nj, np.int8)),
                  mode_ratio=get("mode_ratio", np.zeros(nj)), time=float(self.times[i]), step=int(self.steps[i]), index=i)
         d = np.asarray(s["damage"])
-        s["damage"] = d.reshape(nj, -1).max(1) if nj and d.ndim > 1 else d.reshape(nj)
+        s["damage"] = joint_damage(d, nj)
         return s
 
 

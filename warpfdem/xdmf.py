@@ -109,6 +109,20 @@ CRACK_ATTRIBUTES = (
 
 
 # --------------------------------------------------------------------- derived fields
+def joint_damage(damage, nj: int) -> np.ndarray:
+    """(nj,) the damage of each joint: the larger of its per-side values where damage holds
+    several a joint ((nj, k) or flat nj k), else damage itself. Column against column:
+    numpy's max over a short last axis took ~35x as long (studies/lab_ucs/README.md)."""
+    d = np.asarray(damage)
+    if not nj:
+        return np.zeros(0, d.dtype)
+    d = d.reshape(nj, -1)
+    out = d[:, 0].copy()
+    for j in range(1, d.shape[1]):
+        np.maximum(out, d[:, j], out=out)
+    return out
+
+
 def von_mises(stress, poisson=None, plane="strain") -> np.ndarray:
     """Von Mises stress [Pa] of in-plane stresses (m, 3) = xx, yy, xy.
 
@@ -128,7 +142,7 @@ def joint_fields_per_triangle(mesh, damage, joint_state):
     dmax = np.zeros(m)
     broken = np.zeros(m, np.int32)
     if len(je):
-        d = np.asarray(damage, dtype=np.float64).reshape(len(je), -1).max(1)
+        d = joint_damage(np.asarray(damage, dtype=np.float64), len(je))
         b = (np.asarray(joint_state).reshape(-1) > 0).astype(np.int32)
         for col in (0, 2):
             np.maximum.at(dmax, je[:, col], d)
@@ -165,7 +179,7 @@ def crack_cells(mesh, damage, joint_state, break_time) -> dict:
     jn = mesh["joint_nodes"]
     nj = len(jn)
     d = np.asarray(damage)
-    d = d.reshape(nj, -1).max(1) if nj else d.reshape(0)
+    d = joint_damage(d, nj)
     js = np.asarray(joint_state).reshape(nj)
     idx = np.nonzero((js > 0) | (d > 0))[0]
     return dict(crack_nodes=np.ascontiguousarray(jn[idx, :2], dtype=np.int32), crack_mode=js[idx].astype(np.int8),

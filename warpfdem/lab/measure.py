@@ -22,6 +22,8 @@ import math
 
 import numpy as np
 
+from ..xdmf import joint_damage
+
 #: below this coefficient of determination the elastic window is reported as noisy
 ELASTIC_FIT_MIN_R2 = 0.98
 #: the E_avg window [fraction of the peak]
@@ -73,15 +75,8 @@ def read_host(state) -> dict:
     damage = state.damage.numpy()[:nj]
     return dict(u=state.u.numpy(), v=state.v.numpy(), reaction=state.reaction.numpy(),
                 joint_state=state.joint_state.numpy()[:nj].copy(), mode_ratio=state.mode_ratio.numpy()[:nj].copy(),
-                damage=_column_max(damage) if damage.ndim > 1 else damage.copy())
+                damage=joint_damage(damage, nj))
 
-
-def _column_max(a: np.ndarray) -> np.ndarray:
-    """a.max(axis=1), column by column: numpy's reduction over a short last axis took ~35x as long."""
-    out = a[:, 0].copy()
-    for j in range(1, a.shape[1]):
-        np.maximum(out, a[:, j], out=out)
-    return out
 
 
 def fracture_counts(js) -> dict:
