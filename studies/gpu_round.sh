@@ -15,7 +15,7 @@
 # dask-jobqueue==0.9.0 partd locket tornado zict tblib dask-cuda==26.10.0 rapids-dask-dependency==26.10.0
 # to the stage-wheels line; the image has pandas, pyarrow, cuda-core):
 #   python3 studies/seed_scatter/run.py --seeds 8 --fill-mesh-cache .gpu_run/meshcache    # seeds, bdload (10 MB)
-#   git archive f9456d9 > .gpu_run/base.tar && echo f9456d9 > .gpu_run/base_commit         # benchab's base
+#   bash studies/gpu_stage_base.sh                # benchab's base (f9456d9 + its harness fix), labab's (e803269)
 #   python3 studies/calibration_lab/run.py mortar --fill-mesh-cache .gpu_run/meshcache       # calib (and granite)
 # The upload limit is 64 MiB a call (tree + carried paths): a 56 MiB wheel part leaves ~4 MiB, so
 # .gpu_run travels with the smallest part. Fewer calls: `bash studies/gpu_stage_site.sh` repacks the
@@ -24,7 +24,13 @@
 #   bash .gpu2/q0/take.sh  (carry [".gpu2/q0"]),  bash .gpu2/q1/take.sh && bash .gpu_run/gpu_round.sh ...
 # Then one `run` per wheel part (carry [".gpu/pN"], `bash .gpu/pN/take.sh`), the last one as
 #   bash .gpu/p2/take.sh && bash .gpu_run/gpu_round.sh 560 [PARTS]   (carry [".gpu/p2", ".gpu_run"])
-# PARTS: a comma list of daskcuda, benchab, fused, seeds, bdload, bench, bench6, disc6, frac6, split, splitin, variants, lab, notw, small, tests, batch, batch20,
+# Calls that finished (session 14, one H200): q0 (0.2 s), q1 + daskcuda,benchab,tests (116 s), fused,lab (92 s),
+# fused,calplan,batch20 (138 s); the next, calib alone with a 575 s cap, was taken back before it finished, as
+# the two ~470 s rounds of sessions 12 and 13 were. So keep every call short (< ~250 s: D and the parts' caps
+# below it) and let calib resume across calls (its simulation cache comes back in results.tgz: copy
+# $R/calib/<m> back into .gpu_run/calib/<m> before the next call). benchab's base is f9456d9 with its harness's
+# contact_hooks call given dt (8669366's one-line fix; the engine as it was): `bash studies/gpu_stage_base.sh`.
+# PARTS: a comma list of daskcuda, benchab, labab, fused, seeds, bdload, bench, bench6, disc6, frac6, split, splitin, variants, lab, notw, small, tests, batch, batch20,
 # lprog, det, stab, stab2, contact, se, calplan, calib
 # (default: all but bench6, disc6, frac6, split, splitin, variants and stab2: short forms, the float32 disc rows
 # and the contact side studies).
@@ -54,6 +60,11 @@ if want benchab; then el "== bench_core A/B on CUDA: the base tree (.gpu_run/bas
       python3 studies/bench_core/bench_core.py --device cuda --scene ${ABSCENES:-intact,fractured} --sizes ${ABSIZES:-5e4,1e6} --repeats 2 --out $R/benchab/base$i) >>$L 2>&1
     timeout $(cap ${ABCAP:-75}) python3 studies/bench_core/bench_core.py --device cuda --scene ${ABSCENES:-intact,fractured} --sizes ${ABSIZES:-5e4,1e6} --repeats 2 --out $R/benchab/head$i >>$L 2>&1
   done; fi
+if want labab; then el "== lab ucs at the lab A/B base (.gpu_run/labbase.tar, its commit in labbase_commit): run beside part lab"
+  rm -rf /tmp/labbase && mkdir -p /tmp/labbase && tar -xf .gpu_meshes/labbase.tar -C /tmp/labbase
+  python3 -m pip install -q --no-index --no-deps --no-build-isolation --target /tmp/site_labbase /tmp/labbase >>$L 2>&1
+  (cd /tmp/labbase && PYTHONPATH=/tmp/site_labbase:/tmp/site BENCH_GIT_COMMIT=$(cat /tmp/src/.gpu_meshes/labbase_commit) timeout $(cap 170) \
+    python3 studies/lab_ucs/lab_ucs.py --device cuda --mesh /tmp/src/.gpu_meshes/ucs_lab.vtu --loading ${LABLOADING:-constant,two_speed} --out $R/labbase) >>$L 2>&1; fi
 if want fused; then el "== the fused split step against the Solver's two-kernel step (bench_core/fused_step.py)"
   timeout $(cap ${FUSEDCAP:-120}) python3 studies/bench_core/fused_step.py --device cuda --sizes ${FUSEDSIZES:-5e4,1e6} \
     ${FUSEDVARIANTS:+--variants $FUSEDVARIANTS} --out $R/fused >>$L 2>&1; fi
@@ -75,7 +86,7 @@ if want variants; then el "== compile options of the contact kernels (bench_core
 if want notw; then el "== bench_core without work accounting (what track_work costs)"
   timeout $(cap 40) python3 studies/bench_core/bench_core.py --device cuda --scene intact --sizes 1e6 --repeats 2 --no-track-work --out $R/bench_notw >>$L 2>&1; fi
 if want lab; then el "== lab ucs"
-  timeout $(cap 170) python3 studies/lab_ucs/lab_ucs.py --device cuda --mesh .gpu_meshes/ucs_lab.vtu --loading constant,two_speed --out $R/lab >>$L 2>&1; fi
+  timeout $(cap 170) python3 studies/lab_ucs/lab_ucs.py --device cuda --mesh .gpu_meshes/ucs_lab.vtu --loading ${LABLOADING:-constant,two_speed} --out $R/lab >>$L 2>&1; fi
 # the CLI and pytest run from a folder without warpfdem/ in it: the source tree's copy lacks
 # warpfdem.kernels (installed from kernels/) and would shadow the installed package
 T=/tmp/t; rm -rf $T && mkdir -p $T && cp -r tests examples $T/
