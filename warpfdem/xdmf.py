@@ -110,9 +110,9 @@ CRACK_ATTRIBUTES = (
 
 # --------------------------------------------------------------------- derived fields
 def joint_damage(damage, nj: int) -> np.ndarray:
-    """(nj,) the damage of each joint: the larger of its per-side values where damage holds
-    several a joint ((nj, k) or flat nj k), else damage itself. Column against column:
-    numpy's max over a short last axis took ~35x as long (studies/lab_ucs/README.md)."""
+    """(nj,) the damage of each joint: the largest of its values where damage holds several per
+    joint ((nj, k), or nj k flat), else a copy of damage. Column against column: numpy's max
+    over a short last axis is far slower (studies/lab_ucs/README.md has the numbers)."""
     d = np.asarray(damage)
     if not nj:
         return np.zeros(0, d.dtype)

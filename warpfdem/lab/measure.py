@@ -78,7 +78,6 @@ def read_host(state) -> dict:
                 damage=joint_damage(damage, nj))
 
 
-
 def fracture_counts(js) -> dict:
     js = np.asarray(js)
     return dict(total=int((js > 0).sum()), mode1=int((js == 1).sum()), mode2=int((js == 2).sum()),
@@ -120,7 +119,7 @@ def as_range(idx: np.ndarray):
     joints are, in the models build_model makes), else idx itself: the same elements, read without
     the gather, which took most of a lab-scale history row's host time (studies/lab_ucs/README.md)."""
     idx = np.asarray(idx)
-    if len(idx) and int(idx[-1]) - int(idx[0]) == len(idx) - 1 and (len(idx) < 2 or bool(np.all(np.diff(idx) == 1))):
+    if len(idx) and int(idx[-1]) - int(idx[0]) == len(idx) - 1 and bool(np.all(np.diff(idx) == 1)):
         return slice(int(idx[0]), int(idx[-1]) + 1)
     return idx
 
