@@ -86,7 +86,7 @@ if want variants; then el "== compile options of the contact kernels (bench_core
 if want notw; then el "== bench_core without work accounting (what track_work costs)"
   timeout $(cap 40) python3 studies/bench_core/bench_core.py --device cuda --scene intact --sizes 1e6 --repeats 2 --no-track-work --out $R/bench_notw >>$L 2>&1; fi
 if want lab; then el "== lab ucs"
-  timeout $(cap 170) python3 studies/lab_ucs/lab_ucs.py --device cuda --mesh .gpu_meshes/ucs_lab.vtu --loading ${LABLOADING:-constant,two_speed} --out $R/lab >>$L 2>&1; fi
+  timeout $(cap 170) python3 studies/lab_ucs/lab_ucs.py --device cuda --mesh .gpu_meshes/ucs_lab.vtu --loading ${LABLOADING:-constant,two_speed} ${LABDET:+--deterministic} --out $R/lab$LABDET >>$L 2>&1; fi
 # the CLI and pytest run from a folder without warpfdem/ in it: the source tree's copy lacks
 # warpfdem.kernels (installed from kernels/) and would shadow the installed package
 T=/tmp/t; rm -rf $T && mkdir -p $T && cp -r tests examples $T/

@@ -52,6 +52,8 @@ def overrides(args):
         over.append(f"solver.max_steps={args.max_steps}")
     if args.profile:
         over.append("solver.profile=true")
+    if args.deterministic:  # reruns bit-identical: a programme's effect on the peak apart from the atomics' scatter
+        over.append("solver.deterministic=true")
     return over
 
 
@@ -88,6 +90,7 @@ def main(argv=None):
     ap.add_argument("--element-size", type=float, default=ELEMENT_SIZE, help="[m]")
     ap.add_argument("--mesh", default=None, help="specimen mesh file (instead of gmsh)")
     ap.add_argument("--max-steps", type=int, default=0, help="stop after this many steps (rate only)")
+    ap.add_argument("--deterministic", action="store_true", help="solver.deterministic = true (fixed-order sums)")
     ap.add_argument("--profile", action="store_true",
                     help="wait for the device after each phase, so phase_seconds attributes device time")
     ap.add_argument("--breakdown-steps", type=int, default=20000,
