@@ -30,6 +30,8 @@
 # below it) and let calib resume across calls (its simulation cache comes back in results.tgz: copy
 # $R/calib/<m> back into .gpu_run/calib/<m> before the next call). benchab's base is f9456d9 with its harness's
 # contact_hooks call given dt (8669366's one-line fix; the engine as it was): `bash studies/gpu_stage_base.sh`.
+# Part tests needs the mesh cache (.gpu_run_extra/meshcache has test_energy's and test_graphs' meshes since
+# session 14; without it those four tests fail for want of gmsh), so run it in a call that carries the extras.
 # PARTS: a comma list of daskcuda, benchab, labab, fused, seeds, bdload, bench, bench6, disc6, frac6, split, splitin, variants, lab, notw, small, tests, batch, batch20,
 # lprog, det, stab, stab2, contact, se, calplan, calib
 # (default: all but bench6, disc6, frac6, split, splitin, variants and stab2: short forms, the float32 disc rows
