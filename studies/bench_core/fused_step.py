@@ -79,7 +79,8 @@ def bench(n_target, device, precision, variants, steps, repeats):
         pairs = GRAPH_PAIRS if device.is_cuda else 0
         f.step(2 * (pairs + 1), graph_pairs=pairs)  # compile (one pair outside capture), capture, replay once
         _assign_state(st, start)
-        wp.copy(f.damage_other, start.damage), f.stale.zero_()  # both damage buffers back to the start
+        wp.copy(f.damage_other, start.damage)  # both damage buffers back to the start
+        f.stale.zero_()
         samples = [time_once(lambda: f.step(steps, graph_pairs=pairs), device) / steps for _ in range(repeats)]
         f.settle()
         same = dict(u=bool(np.array_equal(_bits(st.u), _bits(ref.u))), v=bool(np.array_equal(_bits(st.v), _bits(ref.v))),
