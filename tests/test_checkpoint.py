@@ -413,6 +413,32 @@ def test_a_finished_run_is_not_overwritten_without_asking(reference, tmp_path, c
     assert json.loads((out / "summary.json").read_text())["status"] == "complete"
 
 
+def test_ctrl_c_dropped_in_a_weakref_callback_still_stops_the_run(tmp_path, monkeypatch):
+    """A SIGINT whose KeyboardInterrupt Python drops (raised inside a weakref callback) still stops
+    the run, at its first history row: an incomplete run, not a finished one, and no "Exception
+    ignored" traceback for it. Without the guard the run goes on to its end (what the subprocess
+    test below once saw)."""
+    import weakref
+
+    from warpfdem.lab import interrupt
+
+    class Body:
+        pass
+
+    reported = []  # what Python reports of exceptions it drops (the guard's hook passes the rest on)
+    monkeypatch.setattr(sys, "unraisablehook", reported.append)
+    with interrupt.guard():
+        body = Body()
+        ref = weakref.ref(body, lambda _: interrupt._on_sigint(signal.SIGINT, None))  # noqa: F841
+        del body  # the callback runs now and its KeyboardInterrupt is dropped
+        with pytest.raises(KeyboardInterrupt):
+            lab.run_lab(ucs_data(), out_dir=str(tmp_path))
+    run = read_run(tmp_path / "run.h5")
+    assert not run.complete and len(run.history.get("step", [])) == 0  # stopped at its first row, unwritten
+    assert reported == []
+    interrupt.raise_pending()  # nothing left pending after the guard
+
+
 def test_ctrl_c_ends_with_one_line_and_a_resumable_run(tmp_path):
     """SIGINT (Ctrl-C) after the first checkpoint: exit 130, one line naming --resume, no traceback; the
     run's summary says incomplete and `--resume` finishes it."""

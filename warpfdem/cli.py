@@ -203,8 +203,11 @@ def parser() -> argparse.ArgumentParser:
 
 def main(argv=None):
     args = parser().parse_args(argv)
+    from .lab.interrupt import guard
+
     try:
-        return args.func(args)
+        with guard():
+            return args.func(args)
     except (WarpFDEMError, OSError) as err:  # RunFileError is an OSError: a file that cannot be written
         for line in str(err).splitlines() or [type(err).__name__]:
             print(f"warpfdem: error: {line}", file=sys.stderr)

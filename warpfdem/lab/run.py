@@ -33,7 +33,7 @@ from .. import checkpoint
 from ..errors import BlowUpError, ConfigError, WarpFDEMError
 from ..io import RunWriter
 from ..solver import Solver
-from . import files, measure
+from . import files, interrupt, measure
 from .config import LabConfig, estimated_peak_strain, validate
 from .console import Console
 from .result import HISTORY_SIGN_CONVENTION, SIGN_CONVENTION, LabResult
@@ -328,6 +328,7 @@ class LabRun:
         return results
 
     def _on_interval(self, st, single, apart):
+        interrupt.raise_pending()  # a Ctrl-C Python dropped (it landed in a weakref callback) stops the run here
         host = measure.read_host(st)
         apart(host["u"])
         step, t = st.step, st.time
