@@ -63,7 +63,7 @@ def configs(k, args, time_step=0.0):
                       platen_friction_deg=5.0),
             mesh=dict(element_size=args.element_size, file=mesh_path(args.width, args.height, args.element_size)),
             material=dict(MAT, cohesion=20e6 * f),
-            solver=dict(device=args.device, precision=args.precision, time_step=time_step,
+            solver=dict(device=args.device, precision=args.precision, time_step=time_step, profile=args.profile,
                         **({"max_steps": args.max_steps} if args.max_steps else {})),
             output=dict(pictures=False, progress=False, snapshots=0, history_points=100, checkpoint_every=0))))
     return out
@@ -92,6 +92,8 @@ def main():
     ap.add_argument("--no-singles", action="store_true", help="time the batches only (no K single runs)")
     ap.add_argument("--out", default=os.path.join(HERE, "results"))
     ap.add_argument("--max-steps", type=int, default=0, help="solver.max_steps (0: the default)")
+    ap.add_argument("--profile", action="store_true",
+                    help="solver.profile: wait for the device after each phase, so phase_seconds splits the step")
     args = ap.parse_args()
     if args.write_meshes:
         write_meshes(args.width, args.height, [args.element_size])
@@ -126,7 +128,10 @@ def main():
                          max_peak_rel_diff=diff, steps_batch=max(r.steps for r in res),
                          steps_singles=steps_singles, time_step=dt, interval=interval,
                          triangles_per_specimen=res[0].triangles,
-                         peaks_mpa=[r.peak_stress / 1e6 for r in res], status=[r.status for r in res]))
+                         peaks_mpa=[r.peak_stress / 1e6 for r in res], status=[r.status for r in res],
+                         # where the batch's wall time went: host phases (device time too with --profile),
+                         # chunks, graph replays and contact re-detections (the same for every specimen)
+                         phase_seconds=res[0].phase_seconds, loop_counters=res[0].loop_counters))
         print(f"K={k}: batch {t_batch:.1f} s ({t_batch / k:.2f} s per specimen)"
               + ("" if t_single is None else f", {k} single runs {t_single:.1f} s, speed-up {t_single / t_batch:.2f}, "
                  f"max peak difference {diff:.2e}"), flush=True)
