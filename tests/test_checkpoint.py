@@ -346,7 +346,8 @@ def test_two_runs_are_identical_and_checkpoints_do_not_perturb(reference, tmp_pa
 
 def test_profiled_run_times_its_phases_and_changes_nothing(reference, tmp_path):
     """solver.profile = true only waits for the device: same history bit for bit; the summary's
-    phase_seconds cover the run loop and its counters count the chunks and detections."""
+    phase_seconds cover the run loop, the contact's parts ("contact/...") lie inside its phase,
+    and its counters count the chunks and detections."""
     ref_dir, ref = reference
     data = ucs_data()
     data["solver"]["profile"] = True
@@ -355,7 +356,10 @@ def test_profiled_run_times_its_phases_and_changes_nothing(reference, tmp_path):
     ph, n = prof["phase_seconds"], prof["loop_counters"]
     assert ph["profiled"] and not ref["phase_seconds"]["profiled"]
     assert ph["steps"] > 0 and ph["contact"] > 0 and ph["callback"] > 0
-    assert sum(v for k, v in ph.items() if k != "profiled") <= prof["wall_seconds"]
+    assert sum(v for k, v in ph.items() if k != "profiled" and "/" not in k) <= prof["wall_seconds"]
+    parts = {k: v for k, v in ph.items() if k.startswith("contact/")}
+    assert set(parts) == {"contact/flags", "contact/active", "contact/detect"}, parts
+    assert all(v > 0 for v in parts.values()) and sum(parts.values()) <= ph["contact"]
     assert n["chunks"] * 50 >= prof["steps"] and n["detections"] >= 1
 
 

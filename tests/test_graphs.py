@@ -10,7 +10,10 @@ def test_captured_steps_equal_direct_launches(device):
     states after graph replay (chunks of graph_steps captured once) equal direct launches exactly.
 
     Capture records no host reads or allocations, so this is what CUDA replays; Warp 1.19
-    also replays graphs on the CPU, which lets CI check it.
+    also replays graphs on the CPU, which lets CI check it. Deterministic mode: on CUDA the fast
+    mode's float atomics make two direct runs differ already (H100, 2026-12-25: this test without
+    it failed on CUDA), so only fixed-order sums can tell a capture's fault; the CPU is the same in
+    both modes.
     """
     cfg = lab.load_config(None, data={
         "test": dict(kind="ucs", width=0.02, height=0.04, platen_velocity=0.5),
@@ -22,7 +25,7 @@ def test_captured_steps_equal_direct_launches(device):
     out = []
     for graphs in (False, True):
         scene = lab.build_specimen(cfg)
-        sol = wf.Solver(scene.model, contact=True, use_graphs=graphs)
+        sol = wf.Solver(scene.model, contact=True, use_graphs=graphs, deterministic=True)
         st = scene.model.state()
         sol.run(st, 9000, interval=1000)
         out.append([st.u.numpy(), st.v.numpy(), st.damage.numpy(), st.joint_state.numpy()])

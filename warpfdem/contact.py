@@ -8,12 +8,14 @@ per-material contact tables it uploads come from the Layout (warpfdem.layout).
 from __future__ import annotations
 
 import functools
+import time
 
 import warp as wp
 
 from warpfdem.kernels.contact_forces import FRICTION_SLOTS
 
 from .broad_phase import BroadPhase, bucket_lanes
+from .device import PhaseTimer
 from .layout import contact_table, corner_vertices, joint_face_constants
 from .state import restore_array, same_total
 
@@ -73,6 +75,9 @@ class Contact:
     broad phase's atomic slot counter leaves it in launch order). The CPU gives the same
     results in both modes (there the sums are formed in the order the atomics form them).
     sort_couples: sort the couple list after detection (None = deterministic on CUDA).
+    timer: where :meth:`plan_chunk` times its parts (the Solver's PhaseTimer; default its own):
+    "contact/flags" (travel check and the flags' read, which waits for the chunk before),
+    "contact/active" (the active set after breakage, on the host), "contact/detect" (re-detection).
 
     The time step is the caller's (the Solver's): :meth:`launch` and :meth:`plan_chunk` take
     it. ``generation`` counts the changes after which a captured step must be recaptured
@@ -85,8 +90,11 @@ class Contact:
     ARRAYS = ("slip", "joint_slip", "friction_work")
 
     def __init__(self, model, buffer: float | None = None, capacity: int | None = None,
-                 deterministic: bool = False, sort_couples: bool | None = None):
+                 deterministic: bool = False, sort_couples: bool | None = None, timer: PhaseTimer | None = None):
         self.model = model
+        # the parts of a chunk's contact work ("contact/flags", "/active", "/detect"): the Solver's
+        # timer, so they sit beside its "contact" phase that holds them
+        self.timer = PhaseTimer(model.device) if timer is None else timer
         self._generation = 0  # this object's part of `generation`
         self.deterministic = bool(deterministic)
         self.sort_couples = self.deterministic and model.device.is_cuda if sort_couples is None else bool(sort_couples)
@@ -231,14 +239,18 @@ class Contact:
         outrunning the Verlet buffer (BroadPhase.steps_for), with one host read."""
         if self.bp._active_mask is None:
             self.refresh(state)  # the first chunk: the active set (whose nodes the travel check reads)
+        t = time.perf_counter()
         self.bp.check_travel(state)  # the current speeds count (a body launched fast is seen now)
         broke, redetect, travel, speed = self._read_flags(state)
         self.bp.max_speed.zero_()
+        self.timer.end("contact/flags", t)
         _, travel = self._refresh(state, broke, redetect, travel)
         if broke:  # the active set may have grown: the new nodes' speeds count too (a second read)
+            t = time.perf_counter()
             self.bp.check_travel(state)
             speed = max(speed, self._read_flags(state)[3])
             self.bp.max_speed.zero_()
+            self.timer.end("contact/flags", t)
         return self.bp.steps_for(travel, speed, dt, limit)
 
     def _read_flags(self, state):
@@ -257,10 +269,14 @@ class Contact:
         """Act on the flags: (re-detected, the travel since the current detection [m])."""
         first = self.bp._active_mask is None
         if first or broke:
+            t = time.perf_counter()
             state.joint_broke.zero_()
             redetect = self.bp.update_active(state) or redetect
+            self.timer.end("contact/active", t)
         if first or redetect:
+            t = time.perf_counter()
             self._redetect(state)
+            self.timer.end("contact/detect", t)
             return True, 0.0
         if self.deterministic and self._lists_stale:
             self._build_node_lists()

@@ -97,3 +97,29 @@ def resolve_device(device=None):
         return wp.get_device(name)
     except Exception as exc:  # warp raises a bare RuntimeError for unknown names
         raise ConfigError(f"solver.device = {name!r}: {exc}") from None
+
+
+class PhaseTimer:
+    """Host wall time per named phase [s] (`seconds`), shared by the Solver and its Contact.
+
+    profile: wait for the device at the end of every phase, so device work is attributed to
+    the phase that launched it (else it lands in whichever phase next reads from the device).
+    Names with a "/" are parts of the phase before it ("contact/detect" lies inside "contact").
+    """
+
+    def __init__(self, device, profile: bool = False):
+        from collections import defaultdict
+
+        self.device = device
+        self.profile = bool(profile)
+        self.seconds = defaultdict(float)
+
+    def end(self, phase: str, t0: float) -> float:
+        """Add the time since t0 [s, perf_counter] to `phase`; returns now."""
+        import time
+
+        if self.profile:
+            wp.synchronize_device(self.device)
+        t = time.perf_counter()
+        self.seconds[phase] += t - t0
+        return t

@@ -13,6 +13,7 @@ import warp as wp
 from warpfdem.kernels import kernels_for
 from warpfdem.kernels.step import STATUS_NONFINITE, STATUS_NO_STEP, W_CONTACT, W_DAMP, W_EXT, W_JOINT
 
+from .device import PhaseTimer
 from .errors import BlowUpError, ConfigError, TimeStepError
 from .timestep import DEFAULT_SAFETY, critical_time_step
 
@@ -68,6 +69,7 @@ class Solver:
             raise ConfigError("this Control belongs to another Model")
         self.control = model.control() if control is None else control
         self.k = kernels_for(model.scalar)
+        self.timer = PhaseTimer(model.device, profile)  # shared with the contact (its parts of "contact")
         self.force_hooks = []  # callables(state) that launch kernels adding into state.f_contact
         self.contact = None
         self.deterministic = bool(deterministic)
@@ -79,7 +81,7 @@ class Solver:
         if contact:
             from .contact import Contact
 
-            self.contact = Contact(model, deterministic=self.deterministic,
+            self.contact = Contact(model, deterministic=self.deterministic, timer=self.timer,
                                    **(contact if isinstance(contact, dict) else {}))
             self.force_hooks.append(self._contact_forces)
         p_n = self.contact.max_normal_penalty if self.contact else 0.0
@@ -108,8 +110,8 @@ class Solver:
         self._params, self._params_key = None, None  # see _step_params
         self._bc, self._bc_of = None, None  # see _node_bc
         self._split_mesh = self.k.step.split_mesh(model)
-        self.profile = bool(profile)
-        self.phase_seconds = defaultdict(float)  # [s] host wall time per phase (see profile)
+        self.profile = self.timer.profile
+        self.phase_seconds = self.timer.seconds  # [s] host wall time per phase (see profile)
         # chunks, short_chunks (< graph_steps), graph_captures, graph_replays (chunks run by
         # replaying a captured graph)
         self.counters = defaultdict(int)
@@ -124,11 +126,7 @@ class Solver:
 
     def _phase_end(self, phase, t0):
         """Add the time since t0 to `phase` (after waiting for the device when profiling); returns now."""
-        if self.profile:
-            wp.synchronize_device(self.model.device)
-        t = time.perf_counter()
-        self.phase_seconds[phase] += t - t0
-        return t
+        return self.timer.end(phase, t0)
 
     # --- the step -------------------------------------------------------------------------
     def _contact_forces(self, st):
