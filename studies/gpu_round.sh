@@ -30,6 +30,11 @@
 # below it) and let calib resume across calls (its simulation cache comes back in results.tgz: copy
 # $R/calib/<m> back into .gpu_run/calib/<m> before the next call). benchab's base is f9456d9 with its harness's
 # contact_hooks call given dt (8669366's one-line fix; the engine as it was): `bash studies/gpu_stage_base.sh`.
+# Session 15 (one H100, started first try): q0; q1 + daskcuda,benchab (125 s); seeds,tests with the extras
+# (235 s: UCS done, BD cut); calib twice (236 s each: the tensile search, then one compressive round of
+# 183 s); batch20,lab (BATCHPROFILE=1 BATCHKS=1,8; 139 s); labab,lab LABDET=1 (the deterministic constant
+# run does not fit after labab); lab LABDET=1 LABLOADING=two_speed (120 s), then =constant (176 s; LABCAP
+# ~220 lets its breakdown finish). LABPROFILE=1 runs lab_ucs --profile (the contact/... parts of a chunk).
 # Part tests needs the mesh cache (.gpu_run_extra/meshcache has test_energy's and test_graphs' meshes since
 # session 14; without it those four tests fail for want of gmsh), so run it in a call that carries the extras.
 # PARTS: a comma list of daskcuda, benchab, labab, fused, seeds, bdload, bench, bench6, disc6, frac6, split, splitin, variants, lab, notw, small, tests, batch, batch20,
@@ -88,7 +93,8 @@ if want variants; then el "== compile options of the contact kernels (bench_core
 if want notw; then el "== bench_core without work accounting (what track_work costs)"
   timeout $(cap 40) python3 studies/bench_core/bench_core.py --device cuda --scene intact --sizes 1e6 --repeats 2 --no-track-work --out $R/bench_notw >>$L 2>&1; fi
 if want lab; then el "== lab ucs"
-  timeout $(cap 170) python3 studies/lab_ucs/lab_ucs.py --device cuda --mesh .gpu_meshes/ucs_lab.vtu --loading ${LABLOADING:-constant,two_speed} ${LABDET:+--deterministic} --out $R/lab$LABDET >>$L 2>&1; fi
+  timeout $(cap ${LABCAP:-170}) python3 studies/lab_ucs/lab_ucs.py --device cuda --mesh .gpu_meshes/ucs_lab.vtu --loading ${LABLOADING:-constant,two_speed} \
+    ${LABDET:+--deterministic} ${LABPROFILE:+--profile} --out $R/lab${LABDET:-}${LABPROFILE:-} >>$L 2>&1; fi
 # the CLI and pytest run from a folder without warpfdem/ in it: the source tree's copy lacks
 # warpfdem.kernels (installed from kernels/) and would shadow the installed package
 T=/tmp/t; rm -rf $T && mkdir -p $T && cp -r tests examples $T/
