@@ -280,8 +280,8 @@ def write_results(doc, out_dir, merge, sort_key, markdown):
 
 def loading_overrides(name: str) -> list:
     """--set strings of a platen speed programme "constant" | "two_speed[:f=F][:q=Q]" (test.loading; f sets
-    test.fast_factor, q test.quasi_static_from): the spelling the lab_ucs, speed_error and loading_programme
-    studies take on their command lines."""
+    test.fast_factor, q test.quasi_static_from), either with ":b=N" (solver.contact_breakage_chunks): the
+    spelling the lab_ucs, speed_error and loading_programme studies take on their command lines."""
     parts = name.split(":")
-    keys = dict(f="test.fast_factor", q="test.quasi_static_from")
+    keys = dict(f="test.fast_factor", q="test.quasi_static_from", b="solver.contact_breakage_chunks")
     return [f'test.loading="{parts[0]}"'] + [f"{keys[k]}={v}" for k, v in (p.split("=") for p in parts[1:])]

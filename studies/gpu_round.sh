@@ -114,7 +114,7 @@ if want calplan; then el "== the lab calibrations' dry runs timed on this GPU (c
 if want batch; then el "== batch"
   timeout $(cap 60) python3 studies/batch_eval/batch_eval.py --device cuda --ks 1,8 >>$L 2>&1; mkdir -p $R/batch; cp studies/batch_eval/results/*nvidia* $R/batch/ 2>/dev/null; fi
 if want batch20; then el "== batch, K = 1, 4, 16 UCS at h 1 mm, batches only (issue 20 item 4)"
-  timeout $(cap 150) python3 studies/batch_eval/batch_eval.py --device cuda --ks ${BATCHKS:-1,4,16} --element-size 0.001 --no-singles ${BATCHPROFILE:+--profile} --out $R/batch20 >>$L 2>&1; fi
+  timeout $(cap 150) python3 studies/batch_eval/batch_eval.py --device cuda --ks ${BATCHKS:-1,4,16} --element-size 0.001 --no-singles ${BATCHPROFILE:+--profile} ${BATCHBREAK:+--breakage-chunks $BATCHBREAK} --out $R/batch20${BATCHBREAK:-} >>$L 2>&1; fi
 if want lprog; then el "== loading programme on the examples (constant vs two_speed)"
   timeout $(cap 60) python3 studies/loading_programme/loading_programme.py --device cuda --mesh-ucs .gpu_meshes/speed_error/ucs-50x100mm-h2.5mm-seed1.vtu \
     --mesh-bd .gpu_meshes/speed_error/bd-d50mm-h2mm-seed1.vtu --out $R/lprog >>$L 2>&1; fi

@@ -471,3 +471,57 @@ def test_ctrl_c_ends_with_one_line_and_a_resumable_run(tmp_path):
     r = subprocess.run([sys.executable, "-m", "warpfdem.cli", "run", "--resume", str(run_dir)],
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0 and json.loads(r.stdout)["status"] == "complete", r.stderr
+
+
+def test_breakage_waits_at_most_its_chunks_and_resumes_bit_identically(tmp_path):
+    """contact breakage_chunks = N: a breakage joins the contact at most N - 1 chunks late (or at
+    once when the buffer is used up), so breakage re-detects less; the wait's counter is in the
+    checkpoint, so a resume equals the uninterrupted run bit for bit; N = 1 is the default."""
+    cfg = lab.validate_config(ucs_data(velocity=0.4))
+    N = 4
+
+    def logged(sol):
+        log, inner = [], sol.contact._refresh
+
+        def refresh(state, broke, redetect, travel):
+            out = inner(state, broke, redetect, travel)
+            log.append((broke, out[2], out[0]))  # broke, joined, re-detected
+            return out
+
+        sol.contact._refresh = refresh
+        return log
+
+    runs = {}
+    for n in (1, N):
+        _, sol, st = _scene(cfg, contact=dict(breakage_chunks=n))
+        log = logged(sol)
+        sol.run(st, 7000, interval=500)
+        runs[n] = (sol, st, log)
+    waits, longest = 0, 0
+    for broke, joined, _ in runs[N][2]:
+        waits = waits + 1 if broke and not joined else 0
+        longest = max(longest, waits)
+    assert longest >= 1, "no breakage waited: the test would not exercise breakage_chunks"
+    assert longest <= N - 1, f"a breakage waited {longest} chunks (at most {N - 1})"
+    assert all(joined for broke, joined, _ in runs[1][2] if broke), "with N = 1 every breakage joins at once"
+    detections = {n: r[0].contact.bp.detections for n, r in runs.items()}
+    assert detections[N] < detections[1], detections
+    js1, jsN = runs[1][1].joint_state.numpy(), runs[N][1].joint_state.numpy()
+    b1, bN = int((js1 > 0).sum()), int((jsN > 0).sum())
+    assert bN >= 20 and abs(bN - b1) <= 0.1 * b1, (b1, bN)  # the same cracking, joined later (47 and 49 here)
+
+    # resume in the middle of a wait: the counter comes back with the checkpoint
+    _, sol, st = _scene(cfg, contact=dict(breakage_chunks=N))
+    log = logged(sol)
+    sol.run(st, 5500, interval=500)
+    pending = sol.contact._chunks_since_detection
+    path = checkpoint.save(tmp_path / "ck.npz", sol, st)
+    sol.run(st, 1500, interval=500)
+    A = dynamic_arrays(sol, st)
+    _, sol2, st2 = _scene(cfg, contact=dict(breakage_chunks=N))
+    checkpoint.load(path, sol2, st2)
+    assert sol2.contact._chunks_since_detection == pending
+    sol2.run(st2, 1500, interval=500)
+    assert_same(A, dynamic_arrays(sol2, st2), exact=True)
+    with pytest.raises(ConfigError, match="breakage_chunks"):
+        _scene(cfg, contact=dict(breakage_chunks=0))

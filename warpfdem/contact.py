@@ -16,6 +16,7 @@ from warpfdem.kernels.contact_forces import FRICTION_SLOTS
 
 from .broad_phase import BroadPhase, bucket_lanes
 from .device import PhaseTimer
+from .errors import ConfigError
 from .layout import contact_table, corner_vertices, joint_face_constants
 from .state import restore_array, same_total
 
@@ -75,6 +76,13 @@ class Contact:
     broad phase's atomic slot counter leaves it in launch order). The CPU gives the same
     results in both modes (there the sums are formed in the order the atomics form them).
     sort_couples: sort the couple list after detection (None = deterministic on CUDA).
+    breakage_chunks: chunks a breakage may wait for its triangles to join the contact (>= 1;
+    1 = at the next chunk, as spec section 5 reads). Post-peak a joint breaks in nearly every
+    chunk, and each join re-detects the whole model; with N > 1 the joins of up to N chunks
+    are taken in one re-detection (at most N - 1 chunks late, or at once when the Verlet
+    buffer is used up). What waits is only the new triangles' couples with triangles they
+    share no joint with: a broken joint's own two faces touch through joint_contact from the
+    step it breaks. Measured on the peaks in studies/lab_ucs/README.md.
     timer: where :meth:`plan_chunk` times its parts (the Solver's PhaseTimer; default its own):
     "contact/flags" (travel check and the flags' read, which waits for the chunk before),
     "contact/active" (the active set after breakage, on the host), "contact/detect" (re-detection).
@@ -90,8 +98,13 @@ class Contact:
     ARRAYS = ("slip", "joint_slip", "friction_work")
 
     def __init__(self, model, buffer: float | None = None, capacity: int | None = None,
-                 deterministic: bool = False, sort_couples: bool | None = None, timer: PhaseTimer | None = None):
+                 deterministic: bool = False, sort_couples: bool | None = None, timer: PhaseTimer | None = None,
+                 breakage_chunks: int = 1):
         self.model = model
+        if isinstance(breakage_chunks, bool) or not isinstance(breakage_chunks, int) or breakage_chunks < 1:
+            raise ConfigError(f"contact breakage_chunks = {breakage_chunks!r}: must be an integer >= 1 [chunks]")
+        self.breakage_chunks = breakage_chunks
+        self._chunks_since_detection = 0  # chunks planned since the last re-detection
         # the parts of a chunk's contact work ("contact/flags", "/active", "/detect"): the Solver's
         # timer, so they sit beside its "contact" phase that holds them
         self.timer = PhaseTimer(model.device) if timer is None else timer
@@ -132,6 +145,7 @@ class Contact:
         """Host copies of the slip histories and the friction work, with the broad phase's state_dict."""
         d = {k: getattr(self, k).numpy().copy() for k in self.ARRAYS}
         d["broad_phase"] = self.bp.state_dict()
+        d["chunks_since_detection"] = self._chunks_since_detection  # where a waiting breakage stands
         return d
 
     def load_state_dict(self, d: dict):
@@ -144,6 +158,7 @@ class Contact:
             if k == "friction_work" and values.shape != self.friction_work.shape:  # an older slot count
                 values = same_total(values, self.friction_work.shape[0])
             restore_array(getattr(self, k), values, f"contact {k}")
+        self._chunks_since_detection = int(d.get("chunks_since_detection", 0))  # 0: a checkpoint before it
         self.invalidate()
         self._size_launch()  # the couple-force launches, from the restored count
         self._generation += 1
@@ -244,8 +259,8 @@ class Contact:
         broke, redetect, travel, speed = self._read_flags(state)
         self.bp.max_speed.zero_()
         self.timer.end("contact/flags", t)
-        _, travel = self._refresh(state, broke, redetect, travel)
-        if broke:  # the active set may have grown: the new nodes' speeds count too (a second read)
+        _, travel, joined = self._refresh(state, broke, redetect, travel)
+        if joined:  # the active set may have grown: the new nodes' speeds count too (a second read)
             t = time.perf_counter()
             self.bp.check_travel(state)
             speed = max(speed, self._read_flags(state)[3])
@@ -266,9 +281,13 @@ class Contact:
         return broke != 0, redetect != 0, travel, speed
 
     def _refresh(self, state, broke: bool, redetect: bool, travel: float):
-        """Act on the flags: (re-detected, the travel since the current detection [m])."""
+        """Act on the flags: (re-detected, the travel since the current detection [m], the active
+        set recomputed). A breakage waits while fewer than breakage_chunks chunks have passed since
+        the last detection and the buffer holds (state.joint_broke stays raised meanwhile)."""
         first = self.bp._active_mask is None
-        if first or broke:
+        self._chunks_since_detection += 1
+        joined = first or (broke and (redetect or self._chunks_since_detection >= self.breakage_chunks))
+        if joined:
             t = time.perf_counter()
             state.joint_broke.zero_()
             redetect = self.bp.update_active(state) or redetect
@@ -276,11 +295,12 @@ class Contact:
         if first or redetect:
             t = time.perf_counter()
             self._redetect(state)
+            self._chunks_since_detection = 0
             self.timer.end("contact/detect", t)
-            return True, 0.0
+            return True, 0.0, joined
         if self.deterministic and self._lists_stale:
             self._build_node_lists()
-        return False, travel
+        return False, travel, joined
 
     def _redetect(self, state):
         k, dev = self.k, self.model.device

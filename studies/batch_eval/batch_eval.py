@@ -64,6 +64,7 @@ def configs(k, args, time_step=0.0):
             mesh=dict(element_size=args.element_size, file=mesh_path(args.width, args.height, args.element_size)),
             material=dict(MAT, cohesion=20e6 * f),
             solver=dict(device=args.device, precision=args.precision, time_step=time_step, profile=args.profile,
+                        contact_breakage_chunks=args.breakage_chunks,
                         **({"max_steps": args.max_steps} if args.max_steps else {})),
             output=dict(pictures=False, progress=False, snapshots=0, history_points=100, checkpoint_every=0))))
     return out
@@ -92,6 +93,8 @@ def main():
     ap.add_argument("--no-singles", action="store_true", help="time the batches only (no K single runs)")
     ap.add_argument("--out", default=os.path.join(HERE, "results"))
     ap.add_argument("--max-steps", type=int, default=0, help="solver.max_steps (0: the default)")
+    ap.add_argument("--breakage-chunks", type=int, default=1,
+                    help="solver.contact_breakage_chunks (1: every breakage re-detects at the next chunk)")
     ap.add_argument("--profile", action="store_true",
                     help="solver.profile: wait for the device after each phase, so phase_seconds splits the step")
     args = ap.parse_args()
@@ -137,6 +140,7 @@ def main():
                  f"max peak difference {diff:.2e}"), flush=True)
     doc = dict(study="batch_eval", device=name, device_kind="cpu" if dev.is_cpu else "cuda", details=details,
                date=datetime.date.today().isoformat(), commit=benchtools.git_commit(), precision=args.precision,
+               contact_breakage_chunks=args.breakage_chunks,
                specimen=dict(width=args.width, height=args.height, element_size=args.element_size,
                              platen_velocity=args.velocity), runs=runs,
                command=" ".join(sys.argv))

@@ -134,20 +134,29 @@ def main(argv=None):
         r = runs[-1]
         print(f"{prog}: {r['status'][:40]}, {r['steps']} steps, {wall:.1f} s, peak {(r['peak_stress'] or 0) / 1e6:.2f} "
               "MPa", flush=True)
+        stem = report(args, argv, runs, dev)  # each finished run is on disk before the next starts
+    extra = {}
+    if args.breakdown_steps:  # after the runs: a failure here must not lose them
+        try:
+            extra["breakdown"] = step_breakdown(lab.load_config(CONFIG, overrides(args)), dev, args.breakdown_steps)
+        except Exception as exc:  # noqa: BLE001 (reported in the results instead)
+            extra["breakdown_error"] = f"{type(exc).__name__}: {exc}"
+            print(f"breakdown failed: {extra['breakdown_error']}", flush=True)
+        stem = report(args, argv, runs, dev, extra)
+    with open(stem + ".md") as f:
+        print(f.read())
+
+
+def report(args, argv, runs, dev, extra=None):
+    """Write the results (JSON + md) of the runs so far: after every run, so a call cut short keeps them."""
     # the JSON's top level is the first programme's run (what --full-run and earlier readers read); all in "runs"
-    row = dict(runs[0], runs=runs)
+    row = dict(runs[0], runs=runs, **(extra or {}))
     base = runs[0]
     for r in runs:
         r["vs_first"] = dict(steps=r["steps"] / base["steps"], wall=r["wall_seconds"] / base["wall_seconds"],
                              peak=_rel(r["peak_stress"], base["peak_stress"]),
                              E=_rel(r["youngs_modulus"], base["youngs_modulus"]),
                              nu=_rel(r["poisson_ratio"], base["poisson_ratio"]))
-    if args.breakdown_steps:  # after the runs: a failure here must not lose them
-        try:
-            row["breakdown"] = step_breakdown(lab.load_config(CONFIG, overrides(args)), dev, args.breakdown_steps)
-        except Exception as exc:  # noqa: BLE001 (reported in the results instead)
-            row["breakdown_error"] = f"{type(exc).__name__}: {exc}"
-            print(f"breakdown failed: {row['breakdown_error']}", flush=True)
     name = row["device"]
     if args.max_steps:
         if args.full_run:
@@ -181,12 +190,13 @@ def main(argv=None):
             f"{(r['youngs_modulus'] or 0) / 1e9:.2f} | {pct(c['E'])} | {r['poisson_ratio'] or 0:.3f} | {pct(c['nu'])} | "
             f"{(r['quasi_static'] or {}).get('kinetic_ratio', float('nan')):.2e} | {r['broken_joints']['total']} | "
             f"{r['energy_balance_error']:.2e} |")
-    ph = row["phase_seconds"] or {}
-    lines += ["", f"Host wall time per phase of the run loop [s] ({row['loading']})"
-              + (" (device waited for after each phase)" if ph.get("profiled") else
-                 " (not profiled: device time lands in the phase that next reads from the device)") + ": "
-              + ", ".join(f"{k} {v:.2f}" for k, v in ph.items() if k != "profiled")
-              + "; " + ", ".join(f"{k} {v}" for k, v in (row["loop_counters"] or {}).items())]
+    for r in runs:  # "contact/..." are the parts of "contact" (a chunk's flags, active set, re-detection)
+        ph = r["phase_seconds"] or {}
+        lines += ["", f"Host wall time per phase of the run loop [s] ({r['loading']})"
+                  + (" (device waited for after each phase)" if ph.get("profiled") else
+                     " (not profiled: device time lands in the phase that next reads from the device)") + ": "
+                  + ", ".join(f"{k} {v:.2f}" for k, v in ph.items() if k != "profiled")
+                  + "; " + ", ".join(f"{k} {v}" for k, v in (r["loop_counters"] or {}).items())]
     if row.get("breakdown"):
         b = row["breakdown"]
         lines += ["", f"Kernels of one step after {b['steps']} steps of a fresh copy (each alone, "
@@ -201,7 +211,7 @@ def main(argv=None):
     lines += ["", f"Command: `{row['command']}`"]
     with open(stem + ".md", "w") as f:
         f.write("\n".join(lines) + "\n")
-    print("\n".join(lines))
+    return stem
 
 
 if __name__ == "__main__":

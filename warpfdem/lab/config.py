@@ -104,6 +104,8 @@ class SolverSpec:
     max_steps: int = _f(5_000_000, integer(1), "", "the run stops (incomplete) after this many steps")
     deterministic: bool = _f(False, bool_check, "", "bit-identical reruns on CUDA (fixed-order sums; slower)")
     profile: bool = _f(False, bool_check, "", "wait for the device after each phase (phase_seconds)")
+    contact_breakage_chunks: int = _f(1, integer(1), "chunks", "chunks a breakage may wait for its triangles to "
+                                      "join the contact (1 = the next; N: one re-detection for N chunks' breaks)")
 
 
 @dataclass(frozen=True)
@@ -151,6 +153,8 @@ SCHEMA = {
 RESULT_NEUTRAL_KEYS = {("solver", "device"), ("solver", "profile"), ("solver", "max_steps"), ("output", "dir"),
                        ("output", "pictures"), ("output", "progress"), ("output", "checkpoint_every"),
                        ("material", "calibrated_element_size")}
+#: result-affecting keys added later, with the default that gives the results from before them
+LATER_KEYS = {("solver", "contact_breakage_chunks"): 1}
 
 
 @dataclass(frozen=True)
@@ -183,9 +187,12 @@ class LabConfig:
         return validate(data)
 
     def result_keys(self) -> dict:
-        """The {"section.key": value} that determine the result (what a resume must not change)."""
+        """The {"section.key": value} that determine the result (what a resume must not change).
+
+        A key added after results were cached (LATER_KEYS) counts only when set to other than its
+        default, which reproduces the results from before it: earlier caches and checkpoints stay valid."""
         return {f"{s}.{k}": v for s, sec in self.to_dict().items() for k, v in sec.items()
-                if (s, k) not in RESULT_NEUTRAL_KEYS}
+                if (s, k) not in RESULT_NEUTRAL_KEYS and not ((s, k) in LATER_KEYS and v == LATER_KEYS[(s, k)])}
 
 
 def load(path: str | None = None, overrides=(), data: dict | None = None) -> LabConfig:

@@ -60,7 +60,7 @@ EVENT_SNAPSHOT_JOINTS = 0.002
 
 #: solver keys every specimen of a batch must share (one model, one solver)
 SHARED_SOLVER_KEYS = ("device", "precision", "plane", "time_step", "time_step_safety", "nodal_damping",
-                      "graph_steps", "max_steps", "deterministic")
+                      "graph_steps", "max_steps", "deterministic", "contact_breakage_chunks")
 
 
 class BatchError(WarpFDEMError):
@@ -93,7 +93,8 @@ def resumable(out_dir, cfg: LabConfig) -> bool:
 def make_solver(sc, model) -> Solver:
     """The Solver of a lab model from a [solver] section (contact on: platens, fragments)."""
     return Solver(model, time_step=sc.time_step, safety=sc.time_step_safety, nodal_damping=sc.nodal_damping,
-                  graph_steps=sc.graph_steps, contact=True, deterministic=sc.deterministic, profile=sc.profile)
+                  graph_steps=sc.graph_steps, contact=dict(breakage_chunks=sc.contact_breakage_chunks),
+                  deterministic=sc.deterministic, profile=sc.profile)
 
 
 def _check_shared_solver(cfgs):
