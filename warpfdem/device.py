@@ -1,6 +1,9 @@
 """Device and precision selection: CPU always works, CUDA is used when present."""
 from __future__ import annotations
 
+import time
+from collections import defaultdict
+
 import warp as wp
 
 from .errors import ConfigError
@@ -108,16 +111,12 @@ class PhaseTimer:
     """
 
     def __init__(self, device, profile: bool = False):
-        from collections import defaultdict
-
         self.device = device
         self.profile = bool(profile)
         self.seconds = defaultdict(float)
 
     def end(self, phase: str, t0: float) -> float:
         """Add the time since t0 [s, perf_counter] to `phase`; returns now."""
-        import time
-
         if self.profile:
             wp.synchronize_device(self.device)
         t = time.perf_counter()
