@@ -360,6 +360,9 @@ def test_profiled_run_times_its_phases_and_changes_nothing(reference, tmp_path):
     parts = {k: v for k, v in ph.items() if k.startswith("contact/")}
     assert set(parts) == {"contact/flags", "contact/active", "contact/detect"}, parts
     assert all(v > 0 for v in parts.values()) and sum(parts.values()) <= ph["contact"]
+    parts = {k: v for k, v in ph.items() if k.startswith("callback/")}
+    assert set(parts) == {"callback/read", "callback/energies", "callback/measure", "callback/files"}, parts
+    assert all(v > 0 for v in parts.values()) and sum(parts.values()) <= ph["callback"]
     assert n["chunks"] * 50 >= prof["steps"] and n["detections"] >= 1
 
 
@@ -512,9 +515,9 @@ def test_breakage_waits_at_most_its_chunks_and_resumes_bit_identically(tmp_path)
 
     # resume in the middle of a wait: the counter comes back with the checkpoint
     _, sol, st = _scene(cfg, contact=dict(breakage_chunks=N))
-    log = logged(sol)
     sol.run(st, 5500, interval=500)
     pending = sol.contact._chunks_since_detection
+    assert pending > 0 and st.joint_broke.numpy()[0] == 1, "the checkpoint must fall in a wait"
     path = checkpoint.save(tmp_path / "ck.npz", sol, st)
     sol.run(st, 1500, interval=500)
     A = dynamic_arrays(sol, st)

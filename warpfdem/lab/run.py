@@ -330,10 +330,14 @@ class LabRun:
 
     def _on_interval(self, st, single, apart):
         interrupt.raise_pending()  # a Ctrl-C Python dropped (it landed in a weakref callback) stops the run here
+        timer = self.solver.timer  # the parts of the solver's "callback" phase: callback/read, /energies, ...
+        t0 = time.perf_counter()
         host = measure.read_host(st)
         apart(host["u"])
         step, t = st.step, st.time
+        t0 = timer.end("callback/read", t0)
         energies = self.solver.latest_energies(st) if single else None
+        t0 = timer.end("callback/energies", t0)
         for i, (tr, spec) in enumerate(zip(self.tracks, self.specimens)):
             if tr.status is not None:
                 continue
@@ -348,8 +352,12 @@ class LabRun:
                     self._halt(i)
             else:
                 self._follow_programme(tr, spec)
+        t0 = timer.end("callback/measure", t0)
         if single:
-            return self._single_row(st, host)
+            try:
+                return self._single_row(st, host)
+            finally:
+                timer.end("callback/files", t0)  # history file, snapshots, console, checkpoints
         if self.log:
             self.log(f"batch: step {step}, {sum(tr.status is not None for tr in self.tracks)}/{self.K} specimens done")
         running = [tr.interval for tr in self.tracks if tr.status is None]
