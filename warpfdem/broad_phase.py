@@ -255,8 +255,10 @@ class BroadPhase:
         """Recompute the active set from state.joint_state (one host read); True if a re-detection is due.
 
         Call at output intervals (joints break during the run). Any newly broken joint
-        sets the re-detection flag (its two triangles are no longer excluded, even when
-        both were active already). A change of the active set resets the grid cell width to
+        sets the re-detection flag, also when both its triangles were active already: then
+        the detection finds the same couples (find_couples never lists a pair that shares a
+        joint, intact or broken: joint_contact handles its faces), a spare one kept so that
+        results stay as they were (1 of the BD example's 18 breakage detections). A change of the active set resets the grid cell width to
         2 x (r_max + buffer) of the current configuration; where it changes the travel
         check's launch size (``generation`` + 1), captured graphs must be recaptured.
         """
