@@ -365,6 +365,33 @@ def test_round_seconds_spreads_runs_over_the_worker_processes():
     assert two["seconds_one_pass"] < one["seconds_one_pass"]
 
 
+def test_overhead_seconds_counts_rows_and_the_re_detections_of_any_run_side_by_side():
+    """A run's time besides its steps: rows x row cost + chunks x (share of chunks that re-detect) x detection
+    cost; K runs in one model re-detect when any of them does (1 - (1 - p)^K), at the summed triangles;
+    contact_breakage_chunks N takes N chunks' breaks in one."""
+    r = dict(rate=1e9, floor=0.0, overheads=dict(row=(2e-3, 1e-8), detect=(5e-3, 1e-7)))
+    p = cal.DETECT_SHARE["ucs"]
+    one = dict(kind="ucs", triangles=10_000, steps=100_000, rows=500, graph_steps=50, breakage_chunks=1)
+    chunks = 100_000 / 50 + 500
+    want = 500 * (2e-3 + 1e-4) + chunks * p * (5e-3 + 1e-3)
+    assert cal.overhead_seconds([one], r) == pytest.approx(want, rel=1e-12)
+    k = 8
+    want8 = 8 * 500 * (2e-3 + 8e-4) + (2000 + 8 * 500) * (1 - (1 - p) ** k) * (5e-3 + 8e-3)
+    assert cal.overhead_seconds([one] * k, r) == pytest.approx(want8, rel=1e-12)
+    assert cal.overhead_seconds([one] * k, r) > k * cal.overhead_seconds([one], r)  # a batch re-detects for all
+    lazy = dict(one, breakage_chunks=4)
+    assert cal.overhead_seconds([lazy], r) == pytest.approx(500 * 2.1e-3 + chunks * p / 4 * 6e-3, rel=1e-12)
+    assert cal.overhead_seconds([one], dict(rate=1e9, floor=0.0)) == 0.0  # a rate entry without overheads
+    # the plan adds it to every round: a GPU batch of 8 UCS candidates costs more than its steps alone
+    tg = cal.validate_targets(tiny())
+    pl = cal.plan(tg, "cuda")
+    row = next(x for x in pl["rounds"] if x["step"] == "compressive")
+    runs = row["runs"]
+    steps_only = cal.run_seconds(sum(x["triangles"] for x in runs), max(x["steps"] for x in runs), pl["rate"])
+    assert row["seconds_per_round"] == pytest.approx(steps_only + cal.overhead_seconds(runs, pl["rate"]), rel=1e-12)
+    assert row["seconds_per_round"] > 1.5 * steps_only
+
+
 def test_dry_run_measure_times_the_planned_meshes_on_this_device(tmp_path, capsys):
     """--dry-run --measure: the plan's times come from the planned meshes sampled on the device (their
     real triangle counts, every size of the convergence ladder), not from the committed rates."""
@@ -385,10 +412,13 @@ def test_dry_run_measure_times_the_planned_meshes_on_this_device(tmp_path, capsy
     assert r["rate"] > 0.0 and r["offset"] >= 0.0 and min(r["setup"]) >= 0.0
     pl = cal.plan(tg, "cpu", r)
     assert pl["rate"] is r
-    for row in pl["rounds"]:  # one run at a time on the CPU: each run set up, then stepped
+    assert all(x["redetect_seconds"] > 0.0 for x in r["samples"]) and r["overheads"]["detect"] != (0.0, 0.0)
+    for row in pl["rounds"]:  # one run at a time on the CPU: each run set up, stepped, its rows and re-detections
         want = sum(r["setup"][0] + r["setup"][1] * x["triangles"]
-                   + x["steps"] * (r["offset"] + x["triangles"] / r["rate"]) for x in row["runs"])
+                   + x["steps"] * (r["offset"] + x["triangles"] / r["rate"]) + cal.overhead_seconds([x], r)
+                   for x in row["runs"])
         assert row["seconds_per_round"] == pytest.approx(want, rel=1e-12)
+        assert all(cal.overhead_seconds([x], r) > 0.0 for x in row["runs"])
     p = tmp_path / "targets.toml"
     p.write_text(_toml(d))
     assert cli.main(["calibrate", str(p), "--dry-run", "--measure", "12"]) == 0

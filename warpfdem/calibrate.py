@@ -1601,13 +1601,32 @@ def _fmt(v):
 #: throughput of a whole lab run (steps, checks, rows) per device kind [triangle-steps/s], and the least
 #: time of one step [s] (small scenes are latency / loop bound), from the committed measurements:
 DEVICE_RATES = {
-    "cuda": dict(rate=1.02e9, floor=4.3e-5,
-                 source="studies/lab_ucs/README.md, NVIDIA H100: 47 850 triangles x 614 250 steps in 28.7 s "
-                        "(4196ba3); the UCS example, 2010 triangles x 84 000 steps, 3.59 s of steps"),
+    "cuda": dict(rate=1.31e9, floor=3.3e-5,
+                 source="studies/lab_ucs/README.md, NVIDIA H100: the lab-scale step 35.6-36.5 us at 47 850 "
+                        "triangles (4196ba3, e9720b7); the dry runs' sampled steps 32-35 us at 4 680-26 636"),
     "cpu": dict(rate=1.03e7, floor=5e-4,
                 source="studies/lab_ucs/README.md, 2-core Xeon: 215.8 steps/s at 47 850 triangles (c3c0984); "
                        "README.md: the UCS example (2010 triangles, ~84 000 steps) in 40 s to 2 min"),
 }
+#: what a run costs besides its steps, per device kind [s]: a history row's callback and a contact
+#: re-detection, each (offset, per triangle of the model); measured (--measure) re-detections replace these
+RUN_OVERHEADS = {
+    "cuda": dict(row=(5e-3, 1e-7), detect=(7.3e-3, 3.4e-7),
+                 source="NVIDIA H100, 2026-12-25 (e9720b7): a history row 7.2-7.7 ms at 47 850 triangles, 14 ms for "
+                        "8 specimens of 12 088; a re-detection <= 9 ms at 12 088 triangles (batch_eval --profile), "
+                        "40 ms at 8 x 12 088 (the 1 mm mortar's compressive round, studies/calibration_lab)"),
+    "cpu": dict(row=(1e-3, 1.1e-7), detect=(5e-4, 1e-7),
+                source="2-core AMD EPYC, 2026-12-25: a lab-scale row 5-6 ms, a re-detection after breakage 5.4 ms "
+                       "at 47 850 triangles"),
+}
+#: the share of a run's chunks in which breakage re-detects the model (post-peak nearly every chunk), by test;
+#: K runs side by side re-detect when any of them does: 1 - prod(1 - share). NVIDIA H100, 2026-12-25: the
+#: lab-scale UCS 724 of 13 269 chunks; 8 BD candidates of the 1 mm mortar 1 250 of 6 720 (= 1 - (1 - 0.026)^8)
+DETECT_SHARE = {"ucs": 0.055, "biaxial": 0.055, "bd": 0.026}
+#: history rows of a run per output.history_points (the lab-scale UCS 667-891 at 400, the UCS example 591)
+ROWS_PER_POINT = 1.7
+for _kind, _entry in DEVICE_RATES.items():
+    _entry["overheads"] = RUN_OVERHEADS[_kind]
 #: gmsh's triangles of a specimen: about TRI_PER_AREA A / h^2 + TRI_PER_PERIMETER P / h (measured: the
 #: 20 x 40 mm rectangle and the 20 mm disc at h = 1-4 mm: 134-1914 and 58-771 triangles, within 10 %)
 TRI_PER_AREA, TRI_PER_PERIMETER = 2.3, 0.6
@@ -1640,7 +1659,9 @@ def estimate_run(data: dict) -> dict:
         2.0 * platen_velocity(cfg))
     if t.kind == "biaxial":
         t_end += 2.0 * (t.confining_time or 10.0 * transit)
-    return dict(triangles=int(round(tri)), steps=int(round(STEPS_FACTOR[t.kind] * t_end / dt)))
+    return dict(triangles=int(round(tri)), steps=int(round(STEPS_FACTOR[t.kind] * t_end / dt)), kind=t.kind,
+                rows=ROWS_PER_POINT * cfg.output.history_points, graph_steps=cfg.solver.graph_steps,
+                breakage_chunks=cfg.solver.contact_breakage_chunks)
 
 
 def step_seconds(triangles: float, r: dict) -> float:
@@ -1656,14 +1677,32 @@ def run_seconds(triangles: float, steps: float, r: dict) -> float:
     return a + b * triangles + steps * step_seconds(triangles, r)
 
 
+def overhead_seconds(runs: list[dict], r: dict) -> float:
+    """[s] a model of `runs` side by side (one run: a list of one) spends besides its steps, at rate
+    entry r's "overheads" (none: 0): every run's history rows (each a callback of the model) and the
+    contact re-detections after breakage, in the chunks (graph_steps steps each, plus one per row) where
+    any of its runs breaks (DETECT_SHARE; contact_breakage_chunks N takes N chunks' breaks in one)."""
+    o = r.get("overheads")
+    if not o or not runs:
+        return 0.0
+    tri = sum(x["triangles"] for x in runs)
+    rows = sum(x.get("rows", 0.0) for x in runs)
+    chunks = max(x["steps"] for x in runs) / runs[0].get("graph_steps", 50) + rows
+    quiet = math.prod(1.0 - DETECT_SHARE.get(x.get("kind"), 0.0) / x.get("breakage_chunks", 1) for x in runs)
+    return rows * (o["row"][0] + o["row"][1] * tri) + chunks * (1.0 - quiet) * (o["detect"][0] + o["detect"][1] * tri)
+
+
 def round_seconds(runs: list[dict], r: dict, batched: bool, workers: int = 1) -> float:
-    """[s] of one round of runs [{triangles, steps}] at rate entry r: side by side in one model
+    """[s] of one round of runs [{triangles, steps, ...}] at rate entry r: side by side in one model
     (the longest run's steps at the summed triangles), or each run by itself, spread over `workers`
-    processes (calibration.workers; the longest first, each to the process free first)."""
+    processes (calibration.workers; the longest first, each to the process free first); each model's
+    rows and re-detections on top (overhead_seconds)."""
     if batched and len(runs) > 1:
-        return run_seconds(sum(x["triangles"] for x in runs), max(x["steps"] for x in runs), r)
+        return run_seconds(sum(x["triangles"] for x in runs), max(x["steps"] for x in runs), r) \
+            + overhead_seconds(runs, r)
     loads = [0.0] * max(1, min(workers, len(runs)))
-    for t in sorted((run_seconds(x["triangles"], x["steps"], r) for x in runs), reverse=True):
+    for t in sorted((run_seconds(x["triangles"], x["steps"], r) + overhead_seconds([x], r) for x in runs),
+                    reverse=True):
         loads[loads.index(min(loads))] += t
     return max(loads)
 
@@ -1728,16 +1767,25 @@ def measure_rate(tg: dict, device: str | None = None, steps: int = 200) -> dict:
             t0 = time.perf_counter()
             solver.step(state, steps)
             wp.synchronize_device(lr.model.device)
+            step_s = (time.perf_counter() - t0) / steps
+            redetect = []  # what a breakage that grows the active set costs between chunks
+            for _ in range(3):
+                t0 = time.perf_counter()
+                solver.contact.rebuild(state)
+                wp.synchronize_device(lr.model.device)
+                redetect.append(time.perf_counter() - t0)
             # the specimen's triangles (what estimate_run counts; the platens' ride along in the time)
             samples.append(dict(kind=kind, element_size=h, triangles=len(lr.specimens[0].mesh.triangles),
-                                step_seconds=(time.perf_counter() - t0) / steps, setup_seconds=setup))
+                                step_seconds=step_s, setup_seconds=setup, redetect_seconds=float(np.median(redetect))))
     tri = np.array([x["triangles"] for x in samples], float)
     offset, slope = _line_fit(tri, np.array([x["step_seconds"] for x in samples]))
     setup = _line_fit(tri, np.array([x["setup_seconds"] for x in samples]))
+    detect = _line_fit(tri, np.array([x["redetect_seconds"] for x in samples]))
+    kind = "cuda" if name.startswith("cuda") else "cpu"
     return dict(rate=1.0 / slope if slope > 0.0 else math.inf, floor=0.0, offset=offset, setup=setup,
-                measured=True, samples=samples,
-                source=f"measured here on {name}: {steps} steps of each of {len(samples)} meshes, intact, no output "
-                       f"(history rows, checks and contact after fracture come on top)")
+                measured=True, samples=samples, overheads=dict(RUN_OVERHEADS[kind], detect=detect),
+                source=f"measured here on {name}: {steps} steps and 3 re-detections of each of {len(samples)} meshes, "
+                       f"intact, no output; the history rows' cost from {RUN_OVERHEADS[kind]['source']}")
 
 
 def plan(tg: dict, device: str | None = None, rate: dict | None = None) -> dict:
@@ -1755,7 +1803,7 @@ def plan(tg: dict, device: str | None = None, rate: dict | None = None) -> dict:
 
     def run(kind, conf=0.0, h=None):
         e = estimate_run(c.config_data(kind, mat, conf, h=h))
-        return dict(kind=kind, confinement=conf, element_size=h or c.h, **e)
+        return dict(e, kind=kind, confinement=conf, element_size=h or c.h)
 
     search_rounds = cal["max_evaluations"] if K == 1 else cal["search_rounds"]
     phi_rounds = max(3, cal["max_evaluations"] // 2) if K == 1 else cal["search_rounds"]
@@ -1832,13 +1880,21 @@ def format_plan(p: dict) -> str:
     if r.get("measured"):
         L.append("sampled step times: " + ", ".join(
             f"{x['kind']} h={x['element_size'] * 1e3:.3g} mm ({x['triangles']} triangles) {x['step_seconds'] * 1e3:.3g} ms "
-            f"(setup {x['setup_seconds']:.2g} s)"
+            f"(setup {x['setup_seconds']:.2g} s, a re-detection {x['redetect_seconds'] * 1e3:.3g} ms)"
             for x in r["samples"]))
         L.append(f"These times are an estimate from that sample: each model {r['setup'][0]:.2g} s + "
                  f"{r['setup'][1] * 1e6:.3g} us a triangle to set up, then steps x ({r['offset'] * 1e6:.0f} us + "
                  f"triangles / {r['rate']:.3g} triangle-steps/s) ({r['source']}); cached simulations (DIR/cache) "
                  "take none.")
-    else:
+    o = r.get("overheads")
+    if o:
+        L.append(f"On top of the steps: {ROWS_PER_POINT:g} x calibration.history_points history rows a run at "
+                 f"{o['row'][0] * 1e3:.2g} ms + {o['row'][1] * 1e9:.3g} ns a triangle each, and re-detections after "
+                 f"breakage at {o['detect'][0] * 1e3:.2g} ms + {o['detect'][1] * 1e9:.3g} ns a triangle each, in "
+                 + ", ".join(f"{100 * v:g} %" + f" ({k})" for k, v in DETECT_SHARE.items())
+                 + " of a run's chunks, in any run's chunks for runs side by side (one model re-detects for all; "
+                 f"solver.contact_breakage_chunks N takes N chunks' breaks in one); rows: {o['source']}.")
+    if not r.get("measured"):
         L.append(f"These times are an estimate, not a measurement: triangles x steps / {r['rate']:.3g} "
                  f"triangle-steps/s, at least {r['floor'] * 1e6:.0f} us a step, on {p['device_kind']} "
                  f"({r['source']}); cached simulations (DIR/cache) take none (--measure samples this host's "

@@ -249,6 +249,14 @@ class Contact:
         broke, redetect, travel, _ = self._read_flags(state)
         return self._refresh(state, broke, redetect, travel)[0]
 
+    def rebuild(self, state):
+        """Recompute the active set and re-detect now: what a breakage that grows the active set costs
+        between chunks (`calibrate --dry-run --measure` times it)."""
+        self.bp._active_mask = None
+        self.bp.update_active(state)
+        self._redetect(state)
+        self._chunks_since_detection = 0
+
     def plan_chunk(self, state, limit: int, dt: float) -> int:
         """Between chunks: refresh() and the steps of dt [s] the next chunk may take without
         outrunning the Verlet buffer (BroadPhase.steps_for), with one host read."""
