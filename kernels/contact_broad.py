@@ -151,7 +151,114 @@ def make_broad_phase(scalar):
         if S(2.0) * d > buffer:
             redetect[0] = 1
 
+    # --- the active set, on the device (BroadPhase.update_active: one small host read) --------
+    @wp.kernel(enable_backward=False, module="unique")
+    def mark_broken(
+        joint_state: wp.array(dtype=wp.int32),
+        joint_tris: wp.array(dtype=wp.vec2i),
+        broken_prev: wp.array(dtype=wp.int32),
+        tri_mask: wp.array(dtype=wp.int32),
+        counts: wp.array(dtype=wp.int32),
+    ):
+        """Per joint j: once broken (joint_state != 0) both its triangles are active (tri_mask
+        holds the free-edge mask on entry; concurrent writes store the same 1); counts[0] += 1
+        for each joint whose broken flag differs from broken_prev, which is updated."""
+        j = wp.tid()
+        b = int(0)
+        if joint_state[j] != 0:
+            b = 1
+            t = joint_tris[j]
+            tri_mask[t[0]] = 1
+            tri_mask[t[1]] = 1
+        if b != broken_prev[j]:
+            broken_prev[j] = b
+            wp.atomic_add(counts, 0, 1)
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def compact_mask(
+        mask: wp.array(dtype=wp.int32),
+        offsets: wp.array(dtype=wp.int32),
+        mask_prev: wp.array(dtype=wp.int32),
+        ids: wp.array(dtype=wp.int32),
+        counts: wp.array(dtype=wp.int32),
+        diff_slot: int,
+        count_slot: int,
+    ):
+        """ids[offsets[i]] = i for every i with mask[i] (offsets: the exclusive scan of mask), so
+        the ids come in ascending order, and counts[count_slot] = their number n. With n > 0,
+        ids[n:] are zeroed (pad_ids may pad them otherwise); with n = 0 ids stay as they were.
+        diff_slot >= 0: counts[diff_slot] += the entries of mask that differ from mask_prev,
+        which is updated to mask."""
+        i = wp.tid()
+        last = mask.shape[0] - 1
+        n = offsets[last] + mask[last]
+        m = mask[i]
+        if i == 0:
+            counts[count_slot] = n
+        if diff_slot >= 0 and m != mask_prev[i]:
+            mask_prev[i] = m
+            wp.atomic_add(counts, diff_slot, 1)
+        if n > 0:
+            if m != 0:
+                ids[offsets[i]] = i
+            if i >= n and i < ids.shape[0]:
+                ids[i] = 0
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def mark_nodes(
+        tri_mask: wp.array(dtype=wp.int32),
+        tri_nodes: wp.array(dtype=wp.vec3i),
+        node_mask: wp.array(dtype=wp.int32),
+    ):
+        """node_mask[k] = 1 for the three nodes of every masked triangle (zeroed before)."""
+        t = wp.tid()
+        if tri_mask[t] != 0:
+            nd = tri_nodes[t]
+            node_mask[nd[0]] = 1
+            node_mask[nd[1]] = 1
+            node_mask[nd[2]] = 1
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def pad_ids(ids: wp.array(dtype=wp.int32), counts: wp.array(dtype=wp.int32), slot: int):
+        """ids[counts[slot]:] = ids[0] (a launch over ids' length past the count repeats one entry,
+        which changes no maximum); nothing when the count is 0."""
+        i = wp.tid()
+        n = counts[slot]
+        if n > 0 and i >= n:
+            ids[i] = ids[0]
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def active_radius(
+        X: wp.array(dtype=V),
+        u: wp.array(dtype=V),
+        tri_nodes: wp.array(dtype=wp.vec3i),
+        tri_mask: wp.array(dtype=wp.int32),
+        r_max: wp.array(dtype=wp.float64),
+    ):
+        """The largest bounding radius about the centroid of the masked triangles at x = X + u, in
+        float64 whatever the model's type (it sizes the grid's cells), into r_max[0] (zeroed before)."""
+        t = wp.tid()
+        if tri_mask[t] == 0:
+            return
+        nd = tri_nodes[t]
+        x0 = wp.vec2d(wp.float64(X[nd[0]][0]) + wp.float64(u[nd[0]][0]), wp.float64(X[nd[0]][1]) + wp.float64(u[nd[0]][1]))
+        x1 = wp.vec2d(wp.float64(X[nd[1]][0]) + wp.float64(u[nd[1]][0]), wp.float64(X[nd[1]][1]) + wp.float64(u[nd[1]][1]))
+        x2 = wp.vec2d(wp.float64(X[nd[2]][0]) + wp.float64(u[nd[2]][0]), wp.float64(X[nd[2]][1]) + wp.float64(u[nd[2]][1]))
+        c = (x0 + x1 + x2) / wp.float64(3.0)
+        r = wp.max(wp.max(wp.length(x0 - c), wp.length(x1 - c)), wp.length(x2 - c))
+        wp.atomic_max(r_max, 0, r)
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def pack_active(counts: wp.array(dtype=wp.int32), r_max: wp.array(dtype=wp.float64),
+                    out: wp.array(dtype=wp.float64)):
+        """The counts and the radius in one array, for one host read."""
+        for k in range(4):
+            out[k] = wp.float64(counts[k])
+        out[4] = r_max[0]
+
     return types.SimpleNamespace(
         triangle_bounds=triangle_bounds, find_couples=find_couples, node_travel=node_travel,
+        mark_broken=mark_broken, compact_mask=compact_mask, mark_nodes=mark_nodes, pad_ids=pad_ids,
+        active_radius=active_radius, pack_active=pack_active,
         vec3=V3,
     )

@@ -138,6 +138,69 @@ def _components(n_tri, pairs):
     return np.array([find(a) for a in range(n_tri)])
 
 
+@pytest.mark.parametrize("precision", ["float32", "float64"])
+def test_device_active_set_is_the_host_reference(device, precision):
+    """update_active builds the active set on the device: ``active`` = the ascending ids of
+    active_triangles (padded with 0), ``active_nodes`` = np.unique of their nodes (padded with the
+    first), the cell 2 (r + buffer) from the largest bounding radius of the active triangles at the
+    current positions (float64); an update with no change reports none and keeps the cell; a
+    break inside the active set asks for a re-detection without changing the set; a checkpointed
+    broad phase resumes the same bookkeeping."""
+    rng = np.random.default_rng(21)
+    specimen = structured_rectangle(1.0, 0.5, 14, 7)
+    platen = structured_rectangle(1.2, 0.1, 6, 1, origin=(-0.1, 0.52))
+    model = _model([(specimen, {}), (platen, dict(rigid=True, velocity=(0.0, -1.0)))], device, precision)
+    nj, tri_nodes, X = model.n_joints, model.layout.tri_nodes, model.layout.X
+    state = model.state()
+    bp = BroadPhase(model, buffer=0.01)
+    js = np.zeros(nj, np.int32)
+    order = rng.permutation(nj)
+    # past 3/4 of the joints broken, a further break mostly joins no new triangle
+    prev, same = None, 0
+    for k in (0, 7, 40, nj // 2, (3 * nj) // 4, (3 * nj) // 4 + 1, (3 * nj) // 4 + 2, (3 * nj) // 4 + 3):
+        js[order[:k]] = 2
+        state.joint_state.assign(js)
+        u = rng.normal(scale=2e-3, size=(model.n_nodes, 2))
+        state.set_displacement(u)
+        cell = bp.cell
+        due = bp.update_active(state)
+        ref = active_triangles(model, js)
+        ids = np.nonzero(ref)[0]
+        nodes = np.unique(tri_nodes[ids])
+        assert bp.n_active == len(ids) and bp._active_nodes_count == len(nodes)
+        assert np.array_equal(bp.active_mask(), ref)
+        a = bp.active.numpy()
+        assert np.array_equal(a[: len(ids)], ids) and not a[len(ids):].any()
+        an = bp.active_nodes.numpy()
+        assert np.array_equal(an[: len(nodes)], nodes) and (an[len(nodes):] == nodes[0]).all()
+        P = (X + state.u.numpy().astype(np.float64))[tri_nodes[ids]]
+        r = np.sqrt(((P - P.mean(1, keepdims=True)) ** 2).sum(-1)).max()
+        # the kernel adds X and u as the model stores them (float32 here: X rounded to 1e-7 relative)
+        tol = 1e-12 if precision == "float64" else 1e-6
+        assert due  # the first update, or joints broke
+        if prev is None or not np.array_equal(ref, prev):
+            assert bp.cell == pytest.approx(2.0 * (r + bp.buffer), rel=tol)
+        else:  # the break joined no triangle (both were active): the set and its cell stay
+            assert bp.cell == cell
+            same += 1
+        prev = ref
+    assert same >= 1
+    # nothing changed since: no re-detection asked, the cell as it was, the arrays as they were
+    cell, a = bp.cell, bp.active.numpy().copy()
+    state.set_displacement(rng.normal(scale=2e-3, size=(model.n_nodes, 2)))
+    assert not bp.update_active(state) and bp.cell == cell and np.array_equal(bp.active.numpy(), a)
+    # a checkpointed broad phase: the next break is seen the same way by a fresh one
+    d = bp.state_dict()
+    fresh = BroadPhase(model, buffer=0.01)
+    fresh.load_state_dict(d)
+    assert fresh.has_active_set and np.array_equal(fresh.active_mask(), bp.active_mask())
+    assert not fresh.update_active(state)
+    js[order[-1]] = 2
+    state.joint_state.assign(js)
+    assert fresh.update_active(state) == bp.update_active(state) is True
+    assert fresh.n_active == bp.n_active and fresh.cell == bp.cell
+
+
 def test_fractured_mesh(device):
     rng = np.random.default_rng(3)
     specimen = structured_rectangle(2.0, 1.0, 16, 8, origin=(-1.0, -0.5))

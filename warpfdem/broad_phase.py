@@ -186,8 +186,7 @@ class BroadPhase:
         self.generation = 0
         self.n_active = 0
         self.cell = 1.0
-        self._active_mask = None
-        self._broken = None
+        self._active_known = False  # update_active has run (or a state_dict with an active set was loaded)
         self._active_nodes_count = 0
         self._travel_lanes = 0  # node_travel's launch size (_resize_travel_check)
 
@@ -214,6 +213,22 @@ class BroadPhase:
             self.max_travel = wp.zeros(1, dtype=S)
             self.max_speed = wp.zeros(1, dtype=S)
             self.redetect = wp.array(np.array([1], np.int32), dtype=wp.int32)
+            # the active set's device bookkeeping (update_active): masks and their exclusive scans,
+            # each joint's broken flag at the last update, and the counts read back in one go
+            free = np.zeros(max(n_tri, 1), np.int32)
+            free[h.free_edges[:, 0]] = 1
+            self._free_mask = wp.array(free, dtype=wp.int32)
+            self._tri_mask = wp.zeros(max(n_tri, 1), dtype=wp.int32)
+            self._tri_prev = wp.zeros(max(n_tri, 1), dtype=wp.int32)
+            self._tri_offsets = wp.zeros(max(n_tri, 1), dtype=wp.int32)
+            self._node_mask = wp.zeros(max(model.n_nodes, 1), dtype=wp.int32)
+            self._node_offsets = wp.zeros(max(model.n_nodes, 1), dtype=wp.int32)
+            jt = h.joint_edges[:, [0, 2]] if model.n_joints else np.zeros((1, 2), np.int32)
+            self._joint_tris = wp.array(np.ascontiguousarray(jt, np.int32), dtype=wp.vec2i)
+            self._broken_prev = wp.zeros(max(model.n_joints, 1), dtype=wp.int32)
+            self._active_counts = wp.zeros(4, dtype=wp.int32)  # joints changed, triangles changed, n_active, nodes
+            self._active_r = wp.zeros(1, dtype=wp.float64)
+            self._active_read = wp.zeros(5, dtype=wp.float64)
             self.grid = wp.HashGrid(dim, dim, 1, device=self.device, dtype=S)
         self.grid.reserve(max(n_tri, 1))
         self.detections = 0  # couple detections run so far
@@ -228,8 +243,8 @@ class BroadPhase:
         d = {k: getattr(self, k).numpy().copy() for k in self.ARRAYS}
         d.update(capacity=self.capacity, buffer=self.buffer, n_active=self.n_active, cell=self.cell,
                  active_nodes_count=self._active_nodes_count,
-                 active_mask=None if self._active_mask is None else self._active_mask.copy(),
-                 broken=None if self._broken is None else self._broken.copy())
+                 active_mask=self.active_mask() if self._active_known else None,
+                 broken=(self._broken_prev.numpy()[: self.model.n_joints] != 0) if self._active_known else None)
         return d
 
     def load_state_dict(self, d: dict):
@@ -246,13 +261,21 @@ class BroadPhase:
         self.n_active = int(d["n_active"])
         self._active_nodes_count = int(d["active_nodes_count"])
         self.cell = float(d["cell"])
-        self._active_mask = None if d["active_mask"] is None else np.array(d["active_mask"])
-        self._broken = None if d["broken"] is None else np.array(d["broken"])
+        self._active_known = d["active_mask"] is not None
+        mask = np.zeros(len(self._tri_prev), np.int32)
+        broken = np.zeros(len(self._broken_prev), np.int32)
+        if self._active_known:
+            mask[: self.model.n_triangles] = np.asarray(d["active_mask"], bool)
+        if d["broken"] is not None:
+            broken[: self.model.n_joints] = np.asarray(d["broken"], bool)
+        self._tri_prev.assign(mask)
+        self._broken_prev.assign(broken)
         self._resize_travel_check()
         self._changed()  # launch sizes and the couple array may differ: recapture
 
     def update_active(self, state) -> bool:
-        """Recompute the active set from state.joint_state (one host read); True if a re-detection is due.
+        """Recompute the active set from state.joint_state on the device (one small host read); True if a
+        re-detection is due.
 
         Call at output intervals (joints break during the run). Any newly broken joint
         sets the re-detection flag, also when both its triangles were active already: then
@@ -262,35 +285,62 @@ class BroadPhase:
         2 x (r_max + buffer) of the current configuration; where it changes the travel
         check's launch size (``generation`` + 1), captured graphs must be recaptured.
         """
-        js = state.joint_state.numpy()[: self.model.n_joints] if self.model.n_joints else None
-        broken = np.zeros(0, bool) if js is None else js != 0
-        mask = active_triangles(self.model, js)
-        new_breaks = self._broken is None or bool(np.any(broken != self._broken))
-        self._broken = broken
-        if self._active_mask is not None and np.array_equal(mask, self._active_mask):
+        changed_joints, changed_tris, n_active, n_nodes, r = self._launch_active(state)
+        first = not self._active_known
+        new_breaks = first or changed_joints > 0
+        if not first and changed_tris == 0:
             if new_breaks:
                 self.redetect.fill_(1)
             return new_breaks
-        self._active_mask = mask
-        ids = np.nonzero(mask)[0].astype(np.int32)
-        self.n_active = len(ids)
-        tri_nodes = self.model.layout.tri_nodes
-        nodes = np.unique(tri_nodes[ids]).astype(np.int32)
-        self._active_nodes_count = len(nodes)
-        if len(ids):
-            self.active.assign(np.concatenate([ids, np.zeros(len(self.active) - len(ids), np.int32)]))
-            # padded with an active node: the travel check's lanes past the count (it launches
-            # a power of two of them) repeat one, which changes no maximum
-            an = np.full(len(self.active_nodes), nodes[0], np.int32)
-            an[: len(nodes)] = nodes
-            self.active_nodes.assign(an)
-            P = state.positions()[tri_nodes[ids]]
-            r = np.sqrt(((P - P.mean(1, keepdims=True)) ** 2).sum(-1)).max()
-            cell = 2.0 * (float(r) + self.buffer)
+        self._active_known = True
+        self.n_active = n_active
+        self._active_nodes_count = n_nodes
+        if n_active:
+            cell = 2.0 * (r + self.buffer)
             self.cell = cell if cell > 0 and math.isfinite(cell) else 1.0
         self.redetect.fill_(1)
         self._resize_travel_check()
         return True
+
+    def _launch_active(self, state):
+        """The active set from state.joint_state on the device, into ``active`` (ascending ids, padded
+        with 0) and ``active_nodes`` (ascending, padded with the first): (joints whose broken flag
+        changed, triangles that changed, n_active, active nodes, the largest bounding radius [m]) in
+        one host read. The same set as :func:`active_triangles` with the nodes np.unique would give;
+        the arrays are rewritten (with the same values) when nothing changed."""
+        k, dev, m = self.k, self.device, self.model
+        c = self._active_counts
+        c.zero_()
+        self._active_r.zero_()
+        wp.copy(self._tri_mask, self._free_mask)
+        if m.n_joints:
+            wp.launch(k.mark_broken, m.n_joints, device=dev, inputs=[
+                state.joint_state, self._joint_tris, self._broken_prev, self._tri_mask, c])
+        wp.utils.array_scan(self._tri_mask, self._tri_offsets, inclusive=False)
+        wp.launch(k.compact_mask, len(self._tri_mask), device=dev, inputs=[
+            self._tri_mask, self._tri_offsets, self._tri_prev, self.active, c, 1, 2])
+        self._node_mask.zero_()
+        if m.n_triangles:
+            wp.launch(k.mark_nodes, m.n_triangles, device=dev, inputs=[self._tri_mask, m.tri_nodes, self._node_mask])
+            wp.launch(k.active_radius, m.n_triangles, device=dev, inputs=[
+                m.X, state.u, m.tri_nodes, self._tri_mask, self._active_r])
+        wp.utils.array_scan(self._node_mask, self._node_offsets, inclusive=False)
+        wp.launch(k.compact_mask, len(self._node_mask), device=dev, inputs=[
+            self._node_mask, self._node_offsets, self._node_mask, self.active_nodes, c, -1, 3])
+        wp.launch(k.pad_ids, len(self.active_nodes), device=dev, inputs=[self.active_nodes, c, 3])
+        wp.launch(k.pack_active, 1, device=dev, inputs=[c, self._active_r, self._active_read])
+        v = self._active_read.numpy()
+        return int(v[0]), int(v[1]), int(v[2]), int(v[3]), float(v[4])
+
+    def forget_active(self):
+        """The next :meth:`update_active` recomputes the active set as if for the first time
+        (cell width and launch sizes included)."""
+        self._active_known = False
+
+    @property
+    def has_active_set(self) -> bool:
+        """Whether the active set was computed (by update_active or a loaded state_dict)."""
+        return self._active_known
 
     def _resize_travel_check(self):
         """The travel check's launch size for the current active nodes: a power of two, so a
@@ -303,7 +353,9 @@ class BroadPhase:
 
     def active_mask(self) -> np.ndarray:
         """Boolean mask (n_triangles,) of the current active set (host copy)."""
-        return np.zeros(self.model.n_triangles, bool) if self._active_mask is None else self._active_mask.copy()
+        if not self._active_known:
+            return np.zeros(self.model.n_triangles, bool)
+        return self._tri_prev.numpy()[: self.model.n_triangles] != 0
 
     # --- detection ----------------------------------------------------------------------
     def launch_detection(self, state):
@@ -340,7 +392,7 @@ class BroadPhase:
         list grows (x1.5, or to 1.25 x the needed count if more) and the query is re-run,
         so the list is always complete on return.
         """
-        if self._active_mask is None:
+        if not self._active_known:
             self.update_active(state)
         self.launch_detection(state)
         self.grow_if_needed(state)

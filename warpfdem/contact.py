@@ -252,7 +252,7 @@ class Contact:
     def rebuild(self, state):
         """Recompute the active set and re-detect now: what a breakage that grows the active set costs
         between chunks (`calibrate --dry-run --measure` times it)."""
-        self.bp._active_mask = None
+        self.bp.forget_active()
         self.bp.update_active(state)
         self._redetect(state)
         self._chunks_since_detection = 0
@@ -260,7 +260,7 @@ class Contact:
     def plan_chunk(self, state, limit: int, dt: float) -> int:
         """Between chunks: refresh() and the steps of dt [s] the next chunk may take without
         outrunning the Verlet buffer (BroadPhase.steps_for), with one host read."""
-        if self.bp._active_mask is None:
+        if not self.bp.has_active_set:
             self.refresh(state)  # the first chunk: the active set (whose nodes the travel check reads)
         t = time.perf_counter()
         self.bp.check_travel(state)  # the current speeds count (a body launched fast is seen now)
@@ -292,7 +292,7 @@ class Contact:
         """Act on the flags: (re-detected, the travel since the current detection [m], the active
         set recomputed). A breakage waits while fewer than breakage_chunks chunks have passed since
         the last detection and the buffer holds (state.joint_broke stays raised meanwhile)."""
-        first = self.bp._active_mask is None
+        first = not self.bp.has_active_set
         self._chunks_since_detection += 1
         joined = first or (broke and (redetect or self._chunks_since_detection >= self.breakage_chunks))
         if joined:

@@ -73,6 +73,7 @@ def breakdown(scene, precision: str = "float32", contact: bool = True, capacity:
         dim = int(min(1024, max(4, math.ceil(math.sqrt(max(m, 1))))))
         cont = (m * (i4 + 3 * i4 + i4 + 3 * s + s + 3 * i4)  # tri_group, nbr_tri, active, points, radius, corner_vertex
                 + one(n) * (i4 + v)  # active_nodes, u_ref
+                + one(m) * 4 * i4 + one(n) * 2 * i4 + one(nj) * 3 * i4 + 64  # the active set's masks and scans
                 + cap * (2 * i4 + s + 2 * i8 + 2 * i4 + s + i4)  # couples, slip, keys, order, sorted_slip, touching
                 + 2 * dim * dim * i4 + 2 * 2 * (3 * one(m) // 2) * i4  # hash grid cells, points
                 + one(nj) * (s + 4 * i4 + 3 * s)  # joint_slip, joint_edges, joint_constants
