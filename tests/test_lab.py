@@ -195,6 +195,33 @@ def test_specimen_row_reads_its_node_and_joint_ranges_as_the_gathers_did():
     assert measure.as_range(np.array([5])) == slice(5, 6)
 
 
+def test_host_mirror_reads_what_each_array_holds(device):
+    """read_host through a HostMirror (pinned buffers and one wait on CUDA) gives the arrays that each
+    array's own numpy() gives, after the state changed since the last read too; the joint arrays it
+    returns are copies that the next read leaves alone."""
+    from warpfdem.state import HostMirror
+
+    spec = lab.build_specimen(cfg_for("ucs", device))
+    st = spec.model.state()
+    mirror = HostMirror(st, measure.HOST_ARRAYS)
+    rng = np.random.default_rng(8)
+    kept = None
+    for _ in range(2):
+        st.u.assign(1e-6 * rng.standard_normal(st.u.shape))
+        st.v.assign(rng.standard_normal(st.v.shape))
+        st.reaction.assign(rng.standard_normal(st.reaction.shape))
+        st.joint_state.assign(rng.integers(0, 4, st.joint_state.shape).astype(np.int32))
+        st.mode_ratio.assign(rng.random(st.mode_ratio.shape))
+        st.damage.assign(rng.random((st.damage.shape[0], 3)))
+        got, want = measure.read_host(st, mirror), measure.read_host(st)
+        assert set(got) == set(want)
+        for k in want:
+            assert got[k].dtype == want[k].dtype and np.array_equal(got[k], want[k]), k
+        if kept is None:
+            kept = got["joint_state"], got["joint_state"].copy()
+    assert np.array_equal(kept[0], kept[1])  # the first read's copy, after the second read
+
+
 def test_elastic_window_fit_quality_flags_a_ringing_curve():
     # a straight pre-peak curve of slope 20 GPa: slope recovered, R^2 = 1, no warning;
     # the same curve ringing by +-8 % of the peak stress: R^2 well below 0.98 and a warning

@@ -114,6 +114,33 @@ class State:
         return self.model.layout.X + self.u.numpy().astype(np.float64)
 
 
+class HostMirror:
+    """Host copies of some of a State's arrays, read together: ``read(state)`` -> {name: numpy array}.
+
+    On a CUDA device each ``array.numpy()`` is a synchronous copy through pageable memory (a
+    wait per array, the bytes staged twice); here the copies go into pinned buffers allocated
+    once, all queued before one wait. The returned arrays are views of those buffers, valid until
+    the next read: copy what must outlive it. On the CPU the arrays are read in place (``numpy()``
+    of a CPU array is a view already) and the same rule holds.
+    """
+
+    def __init__(self, state, names):
+        self.names = tuple(names)
+        self.device = state.model.device
+        self._buf = None
+        if self.device.is_cuda:
+            self._buf = {k: wp.empty(getattr(state, k).shape, dtype=getattr(state, k).dtype, device="cpu",
+                                     pinned=True) for k in self.names}
+
+    def read(self, state) -> dict:
+        if self._buf is None:
+            return {k: getattr(state, k).numpy() for k in self.names}
+        for k in self.names:
+            wp.copy(self._buf[k], getattr(state, k))
+        wp.synchronize_device(self.device)
+        return {k: self._buf[k].numpy() for k in self.names}
+
+
 class Control:
     """What a driver may change during a run: the prescribed nodal velocities [m/s]
     (``node_bc_vel``, times their load programme's amplitude; which components are

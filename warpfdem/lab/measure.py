@@ -69,13 +69,18 @@ def cracking(row: dict, n_joints: int) -> bool:
     return row["broken"] > 0 or row["softening"] >= SOFTENING_ALERT * max(n_joints, 1)
 
 
-def read_host(state) -> dict:
-    """The arrays the measurements read, copied to the host once per row."""
+#: the State arrays a history row reads
+HOST_ARRAYS = ("u", "v", "reaction", "joint_state", "mode_ratio", "damage")
+
+
+def read_host(state, mirror=None) -> dict:
+    """The arrays the measurements read, copied to the host once per row (through `mirror`, a
+    warpfdem.state.HostMirror of HOST_ARRAYS, where given: one wait for all of them). u, v and
+    reaction may be views valid until the next read; the joint arrays are copies."""
     nj = state.model.n_joints
-    damage = state.damage.numpy()[:nj]
-    return dict(u=state.u.numpy(), v=state.v.numpy(), reaction=state.reaction.numpy(),
-                joint_state=state.joint_state.numpy()[:nj].copy(), mode_ratio=state.mode_ratio.numpy()[:nj].copy(),
-                damage=joint_damage(damage, nj))
+    a = mirror.read(state) if mirror is not None else {k: getattr(state, k).numpy() for k in HOST_ARRAYS}
+    return dict(u=a["u"], v=a["v"], reaction=a["reaction"], joint_state=a["joint_state"][:nj].copy(),
+                mode_ratio=a["mode_ratio"][:nj].copy(), damage=joint_damage(a["damage"][:nj], nj))
 
 
 def fracture_counts(js) -> dict:

@@ -33,6 +33,7 @@ from .. import checkpoint
 from ..errors import BlowUpError, ConfigError, WarpFDEMError
 from ..io import RunWriter
 from ..solver import Solver
+from ..state import HostMirror
 from . import files, interrupt, measure
 from .config import LabConfig, estimated_peak_strain, validate
 from .console import Console
@@ -265,6 +266,7 @@ class LabRun:
         self.model, self.slots = build_model(self.specimens, device, gap)
         self.solver = make_solver(cfgs[0].solver, self.model)
         self.state = self.model.state()
+        self._mirror = HostMirror(self.state, measure.HOST_ARRAYS)  # a history row's reads, one wait
         self.tracks = [_Track(s, self.solver.dt, self.solver.graph_steps, interval) for s in self.specimens]
         h = self.model.layout
         self.layout = dict(X=h.X, joint_nodes=h.joint_nodes, joint_props_of_joint=h.joint_props_of_joint)
@@ -332,7 +334,7 @@ class LabRun:
         interrupt.raise_pending()  # a Ctrl-C Python dropped (it landed in a weakref callback) stops the run here
         timer = self.solver.timer  # the parts of the solver's "callback" phase: callback/read, /energies, ...
         t0 = time.perf_counter()
-        host = measure.read_host(st)
+        host = measure.read_host(st, self._mirror)
         apart(host["u"])
         step, t = st.step, st.time
         t0 = timer.end("callback/read", t0)
