@@ -232,6 +232,7 @@ class BroadPhase:
             self.grid = wp.HashGrid(dim, dim, 1, device=self.device, dtype=S)
         self.grid.reserve(max(n_tri, 1))
         self.detections = 0  # couple detections run so far
+        self._listed = 0  # valid couples after the last detect() (its one read of the counter)
 
     # --- bookkeeping --------------------------------------------------------------------
     def _changed(self):
@@ -396,7 +397,7 @@ class BroadPhase:
             self.update_active(state)
         self.launch_detection(state)
         self.grow_if_needed(state)
-        return self.n_couples
+        return self._listed  # the counter as grow_if_needed read it (a re-run query finds as many)
 
     def grow_if_needed(self, state) -> bool:
         """Read the counter; if the last detection overflowed, grow the list and re-run the query.
@@ -406,6 +407,7 @@ class BroadPhase:
         are reused, so `state` must not have stepped since (else call :meth:`detect`).
         """
         needed = int(self.count.numpy()[0])
+        self._listed = min(needed, self.capacity)
         if needed <= self.capacity:
             return False
         self.capacity = max(math.ceil(1.5 * self.capacity), math.ceil(1.25 * needed))
@@ -413,6 +415,7 @@ class BroadPhase:
             self.couple_list = wp.zeros(self.capacity, dtype=wp.vec2i)
         self.count.zero_()
         self._launch_query(state)
+        self._listed = needed
         self._changed()
         return True
 

@@ -319,18 +319,18 @@ class Contact:
         wp.utils.radix_sort_pairs(self.keys, self.order, n_old)
         wp.launch(k.gather_history, n_old, device=dev, inputs=[self.order, self.slip, self.sorted_slip])
         old_keys, old_slip = self.keys, self.sorted_slip
-        self.bp.detect(state)
+        listed = self.bp.detect(state)
         if self.bp.capacity != n_old:
             self._alloc_history()
         if self.sort_couples:
             self._sort_couples()
         wp.launch(k.restore_history, self.bp.capacity, device=dev, inputs=[
             self.bp.couple_list, self.bp.count, n_tri, old_keys, n_old, old_slip, self.slip, self.corner_vertex])
-        self._size_launch()
+        self._size_launch(listed)
         if self.deterministic:
             self._build_node_lists()
 
-    def _size_launch(self):
+    def _size_launch(self, n_couples: int | None = None):
         """Threads of the fast couple-force launches, after a detection (the count changes only there).
 
         CUDA: the listed count rounded up to a power of two (one thread per couple, and a
@@ -342,8 +342,9 @@ class Contact:
         couple). Also chooses the split or the fused pass (split_contact).
         """
         cuda = self.model.device.is_cuda
-        lanes = contact_lanes(self.bp.n_couples, self.bp.capacity, cuda)
-        split = split_contact(self.bp.n_couples, cuda)
+        n = self.bp.n_couples if n_couples is None else n_couples  # (a host read where not given)
+        lanes = contact_lanes(n, self.bp.capacity, cuda)
+        split = split_contact(n, cuda)
         if lanes != self._lanes or split != self._split:
             self._lanes, self._split = lanes, split
             self._generation += 1
