@@ -260,6 +260,7 @@ class BroadPhase:
         for k in self.ARRAYS:
             restore_array(getattr(self, k), d[k], f"broad phase {k}")
         self.n_active = int(d["n_active"])
+        self._listed = min(int(np.asarray(d["count"]).reshape(-1)[0]), self.capacity)
         self._active_nodes_count = int(d["active_nodes_count"])
         self.cell = float(d["cell"])
         self._active_known = d["active_mask"] is not None
@@ -418,6 +419,12 @@ class BroadPhase:
         self._listed = needed
         self._changed()
         return True
+
+    @property
+    def listed(self) -> int:
+        """Valid entries of the couple list after the last :meth:`detect` (or a loaded state_dict),
+        as its read of the counter said (no host read)."""
+        return self._listed
 
     @property
     def n_couples(self) -> int:

@@ -232,13 +232,15 @@ class Contact:
 
     def _sort_couples(self):
         """Put the couple list in key order (i * n_triangles + j): the order no longer depends on thread timing."""
-        k, dev, cap = self.k, self.model.device, self.bp.capacity
-        wp.launch(k.couple_keys, cap, device=dev, inputs=[
+        k, dev, n = self.k, self.model.device, self.bp.listed  # the slots past the count are never read
+        if not n:
+            return
+        wp.launch(k.couple_keys, n, device=dev, inputs=[
             self.bp.couple_list, self.bp.count, wp.int64(self.model.n_triangles), self.new_keys, self.new_order])
-        wp.utils.radix_sort_pairs(self.new_keys, self.new_order, cap)
-        wp.launch(k.permute_couples, cap, device=dev, inputs=[
+        wp.utils.radix_sort_pairs(self.new_keys, self.new_order, n)
+        wp.launch(k.permute_couples, n, device=dev, inputs=[
             self.new_order, self.bp.count, self.bp.couple_list, self.sorted_couples])
-        wp.copy(self.bp.couple_list, self.sorted_couples)
+        wp.copy(self.bp.couple_list, self.sorted_couples, count=n)
 
     def invalidate(self):
         """The couple list was reloaded (a checkpoint): rebuild the per-node lists before the next chunk."""
@@ -313,18 +315,21 @@ class Contact:
     def _redetect(self, state):
         k, dev = self.k, self.model.device
         n_tri = wp.int64(self.model.n_triangles)
-        n_old = self.bp.capacity
-        # sort the current couples' keys with their slip history
-        wp.launch(k.couple_keys, n_old, device=dev, inputs=[self.bp.couple_list, self.bp.count, n_tri, self.keys, self.order])
-        wp.utils.radix_sort_pairs(self.keys, self.order, n_old)
-        wp.launch(k.gather_history, n_old, device=dev, inputs=[self.order, self.slip, self.sorted_slip])
+        cap_old, n_old = self.bp.capacity, self.bp.listed
+        # sort the current couples' keys with their slip history: the listed ones only (the slots past
+        # them would sort last as NO_KEY, and the search below never reaches them)
+        if n_old:
+            wp.launch(k.couple_keys, n_old, device=dev, inputs=[
+                self.bp.couple_list, self.bp.count, n_tri, self.keys, self.order])
+            wp.utils.radix_sort_pairs(self.keys, self.order, n_old)
+            wp.launch(k.gather_history, n_old, device=dev, inputs=[self.order, self.slip, self.sorted_slip])
         old_keys, old_slip = self.keys, self.sorted_slip
         listed = self.bp.detect(state)
-        if self.bp.capacity != n_old:
+        if self.bp.capacity != cap_old:
             self._alloc_history()
         if self.sort_couples:
             self._sort_couples()
-        wp.launch(k.restore_history, self.bp.capacity, device=dev, inputs=[
+        wp.launch(k.restore_history, max(listed, 1), device=dev, inputs=[
             self.bp.couple_list, self.bp.count, n_tri, old_keys, n_old, old_slip, self.slip, self.corner_vertex])
         self._size_launch(listed)
         if self.deterministic:
