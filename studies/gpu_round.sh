@@ -37,7 +37,10 @@
 # ~220 lets its breakdown finish). LABPROFILE=1 runs lab_ucs --profile (the contact/... parts of a chunk).
 # Part tests needs the mesh cache (.gpu_run_extra/meshcache has test_energy's and test_graphs' meshes since
 # session 14; without it those four tests fail for want of gmsh), so run it in a call that carries the extras.
-# PARTS: a comma list of daskcuda, benchab, labab, fused, seeds, bdload, bench, bench6, disc6, frac6, split, splitin, variants, lab, notw, small, tests, batch, batch20,
+# Session 16 (no GPU time) moved the active set onto the device, a row's reads into pinned buffers (one
+# wait), and a re-detection's sorts to the listed couples: part redetect times those parts (K = 1, 8 at 1 mm,
+# needs .gpu_meshes/batch from batch_eval --write-meshes --element-size 0.001) beside the lab base's engine.
+# PARTS: a comma list of daskcuda, benchab, labab, redetect, fused, seeds, bdload, bench, bench6, disc6, frac6, split, splitin, variants, lab, notw, small, tests, batch, batch20,
 # lprog, det, stab, stab2, contact, se, calplan, calib
 # (default: all but bench6, disc6, frac6, split, splitin, variants and stab2: short forms, the float32 disc rows
 # and the contact side studies).
@@ -72,6 +75,14 @@ if want labab; then el "== lab ucs at the lab A/B base (.gpu_run/labbase.tar, it
   python3 -m pip install -q --no-index --no-deps --no-build-isolation --target /tmp/site_labbase /tmp/labbase >>$L 2>&1
   (cd /tmp/labbase && PYTHONPATH=/tmp/site_labbase:/tmp/site BENCH_GIT_COMMIT=$(cat /tmp/src/.gpu_meshes/labbase_commit) timeout $(cap 170) \
     python3 studies/lab_ucs/lab_ucs.py --device cuda --mesh /tmp/src/.gpu_meshes/ucs_lab.vtu --loading ${LABLOADING:-constant,two_speed} --out $R/labbase) >>$L 2>&1; fi
+if want redetect; then el "== one re-detection after breakage and one row read, in parts: this tree, then the lab A/B base's engine"
+  # (stage the base at the tree before the device-side active set: bash studies/gpu_stage_base.sh f9456d9 6981ab3)
+  timeout $(cap 60) python3 studies/bench_contact/redetect_breakage.py --device cuda --ks ${REDETKS:-1,8} --out $R/redetect >>$L 2>&1
+  if [ -f .gpu_meshes/labbase.tar ]; then
+    rm -rf /tmp/labbase && mkdir -p /tmp/labbase && tar -xf .gpu_meshes/labbase.tar -C /tmp/labbase
+    python3 -m pip install -q --no-index --no-deps --no-build-isolation --target /tmp/site_labbase /tmp/labbase >>$L 2>&1
+    PYTHONPATH=/tmp/site_labbase:/tmp/site timeout $(cap 60) python3 studies/bench_contact/redetect_breakage.py --device cuda \
+      --ks ${REDETKS:-1,8} --commit $(cat .gpu_meshes/labbase_commit) --out $R/redetect >>$L 2>&1; fi; fi
 if want fused; then el "== the fused split step against the Solver's two-kernel step (bench_core/fused_step.py)"
   timeout $(cap ${FUSEDCAP:-120}) python3 studies/bench_core/fused_step.py --device cuda --sizes ${FUSEDSIZES:-5e4,1e6} \
     ${FUSEDVARIANTS:+--variants $FUSEDVARIANTS} --out $R/fused >>$L 2>&1; fi
