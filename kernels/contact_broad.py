@@ -121,6 +121,31 @@ def make_broad_phase(scalar):
             if slot < capacity:
                 couples[slot] = wp.vec2i(ti, tj)
 
+    @wp.func
+    def travel_of_node(
+        u: wp.array(dtype=V),
+        u_ref: wp.array(dtype=V),
+        v: wp.array(dtype=V),
+        nodes: wp.array(dtype=wp.int32),
+        i: int,
+        buffer: S,
+        max_travel: wp.array(dtype=S),
+        max_speed: wp.array(dtype=S),
+        redetect: wp.array(dtype=wp.int32),
+    ):
+        """node_travel's work for the listed node nodes[i] (also a range of contact_forces' one-pass launch)."""
+        n = nodes[i]
+        d = wp.length(u[n] - u_ref[n])
+        speed = wp.length(v[n])
+        # read first: every thread max-ing into one address serialises (a CAS loop for
+        # floats on CUDA); only the few nodes above the running maximum need the atomic
+        if d > max_travel[0]:
+            wp.atomic_max(max_travel, 0, d)
+        if speed > max_speed[0]:
+            wp.atomic_max(max_speed, 0, speed)
+        if S(2.0) * d > buffer:
+            redetect[0] = 1
+
     @wp.kernel(enable_backward=False, module="unique")
     def node_travel(
         u: wp.array(dtype=V),
@@ -138,18 +163,7 @@ def make_broad_phase(scalar):
         is set to 1 when 2 * travel > buffer (the Verlet buffer is used up); max_speed[0]
         the largest |v| (zeroed by the host when it plans the next chunk of steps).
         """
-        i = wp.tid()
-        n = nodes[i]
-        d = wp.length(u[n] - u_ref[n])
-        speed = wp.length(v[n])
-        # read first: every thread max-ing into one address serialises (a CAS loop for
-        # floats on CUDA); only the few nodes above the running maximum need the atomic
-        if d > max_travel[0]:
-            wp.atomic_max(max_travel, 0, d)
-        if speed > max_speed[0]:
-            wp.atomic_max(max_speed, 0, speed)
-        if S(2.0) * d > buffer:
-            redetect[0] = 1
+        travel_of_node(u, u_ref, v, nodes, wp.tid(), buffer, max_travel, max_speed, redetect)
 
     # --- the active set, on the device (BroadPhase.update_active: one small host read) --------
     @wp.kernel(enable_backward=False, module="unique")
@@ -258,7 +272,7 @@ def make_broad_phase(scalar):
 
     return types.SimpleNamespace(
         triangle_bounds=triangle_bounds, find_couples=find_couples, node_travel=node_travel,
-        mark_broken=mark_broken, compact_mask=compact_mask, mark_nodes=mark_nodes, pad_ids=pad_ids,
+        travel_of_node=travel_of_node, mark_broken=mark_broken, compact_mask=compact_mask, mark_nodes=mark_nodes, pad_ids=pad_ids,
         active_radius=active_radius, pack_active=pack_active,
         vec3=V3,
     )

@@ -14,6 +14,7 @@ import types
 
 import warp as wp
 
+from .contact_broad import make_broad_phase
 from .contact_geometry import make_contact_geometry
 
 # Columns of the contact table (one row per material).
@@ -46,6 +47,7 @@ def make_contact_forces(scalar, fast_math=False):
     S = scalar
     V = wp.types.vector(2, S)
     geo = make_contact_geometry(S)
+    bp = make_broad_phase(S)  # its per-node travel check, for contact_pass
     fast = {"fast_math": bool(fast_math)}
 
     @wp.func
@@ -313,6 +315,38 @@ def make_contact_forces(scalar, fast_math=False):
         parts[first + 4] = f4
         parts[first + 5] = f5
 
+    @wp.func
+    def lane_couples(
+        X: wp.array(dtype=V),
+        u: wp.array(dtype=V),
+        v: wp.array(dtype=V),
+        tri_nodes: wp.array(dtype=wp.vec3i),
+        tri_material: wp.array(dtype=wp.int32),
+        tri_rigid: wp.array(dtype=wp.int32),
+        table: wp.array2d(dtype=S),
+        couples: wp.array(dtype=wp.vec2i),
+        count: wp.array(dtype=wp.int32),
+        slip: wp.array(dtype=S),
+        corner_vertex: wp.array(dtype=wp.vec3i),
+        tri_edge_joint: wp.array(dtype=wp.int32),
+        joint_state: wp.array(dtype=wp.int32),
+        dt: S,
+        f_contact: wp.array(dtype=V),
+        friction_work: wp.array(dtype=wp.float64),
+        lane: int,
+        lanes: int,
+    ):
+        """contact_forces' work for one lane: the listed couples lane, lane + lanes, ..."""
+        work_sum = wp.float64(0.0)
+        for c in range(lane, wp.min(count[0], couples.shape[0]), lanes):
+            ij = couples[c]
+            apply, f0, f1, f2, f3, f4, f5, s, work = listed_couple(
+                X, u, v, tri_nodes, tri_material, tri_rigid, table, ij, slip[c], corner_vertex, tri_edge_joint,
+                joint_state, dt)
+            work_sum += apply_couple(f_contact, slip, c, tri_nodes[ij[0]], tri_nodes[ij[1]], apply, f0, f1, f2, f3,
+                                     f4, f5, s, work)
+        add_work(friction_work, lane, work_sum)
+
     @wp.kernel(enable_backward=False, module="unique", module_options=fast)
     def contact_forces(
         X: wp.array(dtype=V),
@@ -341,16 +375,8 @@ def make_contact_forces(scalar, fast_math=False):
         couples; each lane adds its couples' friction work [J/m] into its slot of
         friction_work once, at the end.
         """
-        lane = wp.tid()
-        work_sum = wp.float64(0.0)
-        for c in range(lane, wp.min(count[0], couples.shape[0]), lanes):
-            ij = couples[c]
-            apply, f0, f1, f2, f3, f4, f5, s, work = listed_couple(
-                X, u, v, tri_nodes, tri_material, tri_rigid, table, ij, slip[c], corner_vertex, tri_edge_joint,
-                joint_state, dt)
-            work_sum += apply_couple(f_contact, slip, c, tri_nodes[ij[0]], tri_nodes[ij[1]], apply, f0, f1, f2, f3,
-                                     f4, f5, s, work)
-        add_work(friction_work, lane, work_sum)
+        lane_couples(X, u, v, tri_nodes, tri_material, tri_rigid, table, couples, count, slip, corner_vertex,
+                     tri_edge_joint, joint_state, dt, f_contact, friction_work, wp.tid(), lanes)
 
     @wp.kernel(enable_backward=False, module="unique", module_options=fast)
     def screen_couples(
@@ -419,6 +445,31 @@ def make_contact_forces(scalar, fast_math=False):
                                      f4, f5, s, work)
         add_work(friction_work, lane, work_sum)
 
+    @wp.func
+    def joint_faces(
+        X: wp.array(dtype=V),
+        u: wp.array(dtype=V),
+        v: wp.array(dtype=V),
+        tri_nodes: wp.array(dtype=wp.vec3i),
+        joint_edges: wp.array(dtype=wp.vec4i),
+        joint_state: wp.array(dtype=wp.int32),
+        joint_constants: wp.array(dtype=wp.types.vector(3, S)),
+        slip: wp.array(dtype=S),
+        dt: S,
+        f_contact: wp.array(dtype=V),
+        friction_work: wp.array(dtype=wp.float64),
+        j: int,
+    ):
+        """joint_contact's work for joint j (nothing while it is intact)."""
+        if joint_state[j] != 0:
+            e = joint_edges[j]
+            c = joint_constants[j]
+            a = tri_nodes[e[0]]
+            b = tri_nodes[e[2]]
+            touching, f0, f1, f2, f3, f4, f5, trial, work = couple_parts(X, u, v, a, b, c[0], c[1], c[2], slip[j], dt)
+            add_work(friction_work, j, apply_couple(f_contact, slip, j, a, b, touching, f0, f1, f2, f3, f4, f5,
+                                                    trial, work))
+
     @wp.kernel(enable_backward=False, module="unique", module_options=fast)
     def joint_contact(
         X: wp.array(dtype=V),
@@ -440,16 +491,54 @@ def make_contact_forces(scalar, fast_math=False):
         p_n scaled so the faces' normal stiffness equals the joint's compressive penalty
         (no jump in force, so no energy is created, when a compressed joint breaks).
         """
-        j = wp.tid()
-        if joint_state[j] == 0:
-            return
-        e = joint_edges[j]
-        c = joint_constants[j]
-        a = tri_nodes[e[0]]
-        b = tri_nodes[e[2]]
-        touching, f0, f1, f2, f3, f4, f5, trial, work = couple_parts(X, u, v, a, b, c[0], c[1], c[2], slip[j], dt)
-        add_work(friction_work, j, apply_couple(f_contact, slip, j, a, b, touching, f0, f1, f2, f3, f4, f5, trial,
-                                                work))
+        joint_faces(X, u, v, tri_nodes, joint_edges, joint_state, joint_constants, slip, dt, f_contact, friction_work,
+                    wp.tid())
+
+    @wp.kernel(enable_backward=False, module="unique", module_options=fast)
+    def contact_pass(
+        X: wp.array(dtype=V),
+        u: wp.array(dtype=V),
+        v: wp.array(dtype=V),
+        tri_nodes: wp.array(dtype=wp.vec3i),
+        tri_material: wp.array(dtype=wp.int32),
+        tri_rigid: wp.array(dtype=wp.int32),
+        table: wp.array2d(dtype=S),
+        couples: wp.array(dtype=wp.vec2i),
+        count: wp.array(dtype=wp.int32),
+        slip: wp.array(dtype=S),
+        corner_vertex: wp.array(dtype=wp.vec3i),
+        tri_edge_joint: wp.array(dtype=wp.int32),
+        joint_state: wp.array(dtype=wp.int32),
+        dt: S,
+        f_contact: wp.array(dtype=V),
+        friction_work: wp.array(dtype=wp.float64),
+        lanes: int,
+        joint_edges: wp.array(dtype=wp.vec4i),
+        joint_constants: wp.array(dtype=wp.types.vector(3, S)),
+        joint_slip: wp.array(dtype=S),
+        u_ref: wp.array(dtype=V),
+        active_nodes: wp.array(dtype=wp.int32),
+        buffer: S,
+        max_travel: wp.array(dtype=S),
+        max_speed: wp.array(dtype=S),
+        redetect: wp.array(dtype=wp.int32),
+        travel_lanes: int,
+    ):
+        """A step's contact work in one launch (the fast mode's fused pass): threads
+        [0, travel_lanes) the Verlet travel check (node_travel), the next `lanes` the listed
+        couples (contact_forces), the rest one joint each (joint_contact). The three read u and
+        v and write disjoint outputs but f_contact and friction_work, which take atomics, so this
+        is the three launches' work with two fewer nodes in the step's dependent chain; on the
+        CPU, whose threads run in order, their very sums."""
+        t = wp.tid()
+        if t < travel_lanes:
+            bp.travel_of_node(u, u_ref, v, active_nodes, t, buffer, max_travel, max_speed, redetect)
+        elif t < travel_lanes + lanes:
+            lane_couples(X, u, v, tri_nodes, tri_material, tri_rigid, table, couples, count, slip, corner_vertex,
+                         tri_edge_joint, joint_state, dt, f_contact, friction_work, t - travel_lanes, lanes)
+        else:
+            joint_faces(X, u, v, tri_nodes, joint_edges, joint_state, joint_constants, joint_slip, dt, f_contact,
+                        friction_work, t - travel_lanes - lanes)
 
     # --- deterministic mode: every contribution to its own slot, then fixed-order sums ----------
     # A couple c writes its 6 nodal forces to parts[6c .. 6c+5] and its friction work to
@@ -676,6 +765,16 @@ def make_contact_forces(scalar, fast_math=False):
             model.X, state.u, state.v, model.tri_nodes, model.tri_material, model.tri_rigid, c.table, bp.couple_list,
             c.touching, c.touch_count, c.slip, dt, state.f_contact, c.friction_work, lanes])
 
+    def launch_contact_pass(model, state, c, lanes: int, dt):
+        """contact_pass: the travel check of the broad phase's active nodes, the listed couples'
+        forces over `lanes` threads and the broken joints' faces, in one launch."""
+        b = c.bp
+        wp.launch(contact_pass, b.travel_lanes + lanes + model.n_joints, device=model.device, inputs=[
+            model.X, state.u, state.v, model.tri_nodes, model.tri_material, model.tri_rigid, c.table,
+            b.couple_list, b.count, c.slip, c.corner_vertex, model.tri_edge_joint, state.joint_state, dt,
+            state.f_contact, c.friction_work, lanes, c.joint_edges, c.joint_constants, c.joint_slip,
+            b.u_ref, b.active_nodes, S(b.buffer), b.max_travel, b.max_speed, b.redetect, b.travel_lanes])
+
     def launch_joint_contact(model, state, c, dt):
         """joint_contact over the model's joints (the broken ones' faces) into state.f_contact."""
         wp.launch(joint_contact, model.n_joints, device=model.device, inputs=[
@@ -696,6 +795,7 @@ def make_contact_forces(scalar, fast_math=False):
                 c.joint_slip, dt, cap, c.parts, c.friction_parts])
 
     return types.SimpleNamespace(launch_couple_forces=launch_couple_forces, launch_joint_contact=launch_joint_contact,
+                                 launch_contact_pass=launch_contact_pass, contact_pass=contact_pass,
                                  launch_parts=launch_parts,
                                  contact_forces=contact_forces, screen_couples=screen_couples,
                                  touching_couples=touching_couples,

@@ -180,3 +180,74 @@ def test_screened_couples_strided_equal_one_lane():
     np.testing.assert_allclose(f7, f1, rtol=0, atol=1e-12 * scale)
     np.testing.assert_allclose(s7[:count], s1[:count], rtol=1e-12, atol=0)
     assert w7 == pytest.approx(w1, rel=1e-12)
+
+
+def test_one_pass_contact_launch_equals_the_three_launches():
+    """contact_pass (CUDA's fast-mode step: the travel check, the listed couples and the broken
+    joints' faces in one launch) against node_travel + contact_forces + joint_contact, on the CPU
+    where threads run in order: the same forces, slips, joint slips, friction work and travel
+    flags, bit for bit, with couples pressed and sliding, faces of broken joints in contact and a
+    node past half the buffer; with 1 and with 5 couple lanes (strided as on CUDA)."""
+    m = mesh.structured_rectangle(0.01, 0.01, 8, 8)
+    b = wf.ModelBuilder()
+    b.add_body(m, b.add_material(material()), breakable=True)
+    model = b.finalize("cpu", "float64")
+    sol = wf.Solver(model, contact=True)
+    st = model.state()
+    js = np.full(model.n_joints, 2, np.int32)
+    js[1::3] = 0  # a third intact: joint_contact's early exit, and couples with bonded corners
+    st.joint_state.assign(js)
+    X = model.layout.X
+    rng = np.random.default_rng(6)
+    st.set_displacement(np.stack([-2e-4 * X[:, 0], -2e-4 * X[:, 1]], 1) + rng.uniform(-2e-6, 2e-6, X.shape))
+    st.v.assign(rng.uniform(-0.05, 0.05, X.shape))
+    sol.step(st, 3)
+    c = sol.contact
+    assert not c.one_pass and c.bp.travel_lanes > 0
+    u = st.u.numpy().copy()
+    u[c.bp.active_nodes.numpy()[0]] += c.bp.buffer  # one node past buffer / 2: the flag must rise
+    saved = [(a, a.numpy().copy()) for a in (c.slip, c.joint_slip, c.friction_work, c.bp.max_travel,
+                                             c.bp.max_speed, c.bp.redetect)]
+    outs = []
+    for one_pass, lanes in ((False, 1), (True, 1), (True, 5), (False, 5)):
+        for a, v in saved:
+            a.assign(v)
+        st.u.assign(u)
+        st.f_contact.zero_()
+        c.one_pass, c._lanes = one_pass, lanes
+        c.launch(st, sol.dt)
+        outs.append([st.f_contact.numpy().copy()] + [a.numpy().copy() for a, _ in saved])
+    ref, one, one5, ref5 = outs
+    names = ("f_contact", "slip", "joint_slip", "friction_work", "max_travel", "max_speed", "redetect")
+    assert np.abs(ref[0]).max() > 0 and ref[2].any() and ref[3].sum() > saved[2][1].sum() and ref[6][0] == 1
+    for name, a, b_ in zip(names, ref, one):
+        assert np.array_equal(a, b_), name
+    for name, a, b_ in zip(names, ref5, one5):
+        assert np.array_equal(a, b_), name
+
+
+def test_one_pass_contact_step_equals_the_three_launches_over_a_run():
+    """The Solver stepping with the one-pass contact launch (captured chunks, re-detections as the
+    pile moves) ends where the three launches end, bit for bit, on the CPU."""
+    m = mesh.structured_rectangle(0.01, 0.01, 6, 6)
+    ends = []
+    for one_pass in (False, True):
+        b = wf.ModelBuilder()
+        b.add_body(m, b.add_material(material()), breakable=True)
+        model = b.finalize("cpu", "float64")
+        sol = wf.Solver(model, contact=True)
+        sol.contact.one_pass = one_pass
+        st = model.state()
+        js = np.full(model.n_joints, 2, np.int32)
+        js[1::3] = 0
+        st.joint_state.assign(js)
+        X = model.layout.X
+        rng = np.random.default_rng(7)
+        st.set_displacement(np.stack([-2e-4 * X[:, 0], -2e-4 * X[:, 1]], 1) + rng.uniform(-2e-6, 2e-6, X.shape))
+        st.v.assign(rng.uniform(-0.5, 0.5, X.shape))
+        sol.run(st, 600, interval=150)
+        ends.append((st.u.numpy().copy(), st.v.numpy().copy(), sol.contact.friction_dissipation(),
+                     sol.contact.bp.detections))
+    (u0, v0, w0, d0), (u1, v1, w1, d1) = ends
+    assert d0 > 1 and w0 > 0.0  # re-detected while moving, and slid
+    assert np.array_equal(u0, u1) and np.array_equal(v0, v1) and w0 == w1 and d0 == d1

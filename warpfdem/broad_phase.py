@@ -421,6 +421,12 @@ class BroadPhase:
         return True
 
     @property
+    def travel_lanes(self) -> int:
+        """Threads of the travel check (the active nodes rounded up to a power of two; 0 before
+        the active set is known): check_travel's launch, or that range of Contact's one-pass launch."""
+        return self._travel_lanes
+
+    @property
     def listed(self) -> int:
         """Valid entries of the couple list after the last :meth:`detect` (or a loaded state_dict),
         as its read of the counter said (no host read)."""

@@ -134,6 +134,10 @@ class Contact:
         # sizes it (_size_launch); correct for any count, since the kernel strides
         self._lanes = self.bp.capacity if model.device.is_cuda else 1
         self._split = False  # screen + integrals instead of the fused pass (_size_launch)
+        # the fast mode's step as one launch (contact_pass: travel check, couples, broken joints'
+        # faces) where the couples take the fused pass: on CUDA each launch is a node in the step's
+        # dependent chain; the CPU keeps the three launches (the same sums either way: test_contact)
+        self.one_pass = model.device.is_cuda
         self._alloc_history()
 
     @property
@@ -191,9 +195,12 @@ class Contact:
 
     def launch(self, state, dt: float):
         """Per-step work (force hook of the Solver): travel check and couple forces; dt: the time step [s]."""
-        self.bp.check_travel(state)
         m, k = self.model, self.k
         dt = m.scalar(dt)
+        if self.one_pass and not self.deterministic and not self._split:
+            k.launch_contact_pass(m, state, self, self._lanes, dt)  # travel, couples, joint faces: one launch
+            return
+        self.bp.check_travel(state)
         if self.deterministic:  # forces and friction work into slots, then fixed-order sums
             k.launch_parts(m, state, self, dt)
             self._launch_fixed_order_sums(state)
