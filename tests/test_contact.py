@@ -139,22 +139,31 @@ def test_contact_launch_sizes():
     assert not split_contact(6_483_904, False)  # the CPU: always the fused pass
 
 
+def fragment_pile(n: int, seed: int, intact_every: int = 0):
+    """A broken-up square (n x n cells, float64, CPU) pressed together by 2e-4 strain with a jitter of
+    2e-6 m: every joint broken (Mode II) but every intact_every-th from the second, if given."""
+    b = wf.ModelBuilder()
+    b.add_body(mesh.structured_rectangle(0.01, 0.01, n, n), b.add_material(material()), breakable=True)
+    model = b.finalize("cpu", "float64")
+    sol = wf.Solver(model, contact=True)
+    st = model.state()
+    js = np.full(model.n_joints, 2, np.int32)
+    if intact_every:
+        js[1::intact_every] = 0
+    st.joint_state.assign(js)
+    X = model.layout.X
+    rng = np.random.default_rng(seed)
+    st.set_displacement(np.stack([-2e-4 * X[:, 0], -2e-4 * X[:, 1]], 1) + rng.uniform(-2e-6, 2e-6, X.shape))
+    return model, sol, st, rng
+
+
 def test_screened_couples_strided_equal_one_lane():
     """The fast mode's split couple kernels (screen_couples lists the couples that need force
     integrals, touching_couples computes them; CUDA's choice for long lists) with several lanes
     striding through the list and appending concurrently give the forces, slips and friction
     work of the fused pass (contact_forces) walked in order by one lane: a fractured,
     compressed, jittered pile, float64, to 1e-12. One lane lists the same couples."""
-    m = mesh.structured_rectangle(0.01, 0.01, 8, 8)
-    b = wf.ModelBuilder()
-    b.add_body(m, b.add_material(material()), breakable=True)
-    model = b.finalize("cpu", "float64")
-    sol = wf.Solver(model, contact=True)
-    st = model.state()
-    st.joint_state.assign(np.full(model.n_joints, 2, np.int32))  # every joint broken: a fragment pile
-    X = model.layout.X
-    rng = np.random.default_rng(5)
-    st.set_displacement(np.stack([-2e-4 * X[:, 0], -2e-4 * X[:, 1]], 1) + rng.uniform(-2e-6, 2e-6, X.shape))
+    model, sol, st, _ = fragment_pile(8, 5)
     sol.step(st, 3)  # detection, and the vertex-only couples armed where apart
     c = sol.contact
     u0, slip0, work0 = st.u.numpy().copy(), c.slip.numpy().copy(), c.friction_work.numpy().copy()
@@ -188,18 +197,9 @@ def test_one_pass_contact_launch_equals_the_three_launches():
     where threads run in order: the same forces, slips, joint slips, friction work and travel
     flags, bit for bit, with couples pressed and sliding, faces of broken joints in contact and a
     node past half the buffer; with 1 and with 5 couple lanes (strided as on CUDA)."""
-    m = mesh.structured_rectangle(0.01, 0.01, 8, 8)
-    b = wf.ModelBuilder()
-    b.add_body(m, b.add_material(material()), breakable=True)
-    model = b.finalize("cpu", "float64")
-    sol = wf.Solver(model, contact=True)
-    st = model.state()
-    js = np.full(model.n_joints, 2, np.int32)
-    js[1::3] = 0  # a third intact: joint_contact's early exit, and couples with bonded corners
-    st.joint_state.assign(js)
+    # a third of the joints intact: joint_contact's early exit, and couples with bonded corners
+    model, sol, st, rng = fragment_pile(8, 6, intact_every=3)
     X = model.layout.X
-    rng = np.random.default_rng(6)
-    st.set_displacement(np.stack([-2e-4 * X[:, 0], -2e-4 * X[:, 1]], 1) + rng.uniform(-2e-6, 2e-6, X.shape))
     st.v.assign(rng.uniform(-0.05, 0.05, X.shape))
     sol.step(st, 3)
     c = sol.contact
@@ -229,21 +229,11 @@ def test_one_pass_contact_launch_equals_the_three_launches():
 def test_one_pass_contact_step_equals_the_three_launches_over_a_run():
     """The Solver stepping with the one-pass contact launch (captured chunks, re-detections as the
     pile moves) ends where the three launches end, bit for bit, on the CPU."""
-    m = mesh.structured_rectangle(0.01, 0.01, 6, 6)
     ends = []
     for one_pass in (False, True):
-        b = wf.ModelBuilder()
-        b.add_body(m, b.add_material(material()), breakable=True)
-        model = b.finalize("cpu", "float64")
-        sol = wf.Solver(model, contact=True)
+        model, sol, st, rng = fragment_pile(6, 7, intact_every=3)
         sol.contact.one_pass = one_pass
-        st = model.state()
-        js = np.full(model.n_joints, 2, np.int32)
-        js[1::3] = 0
-        st.joint_state.assign(js)
         X = model.layout.X
-        rng = np.random.default_rng(7)
-        st.set_displacement(np.stack([-2e-4 * X[:, 0], -2e-4 * X[:, 1]], 1) + rng.uniform(-2e-6, 2e-6, X.shape))
         st.v.assign(rng.uniform(-0.5, 0.5, X.shape))
         sol.run(st, 600, interval=150)
         ends.append((st.u.numpy().copy(), st.v.numpy().copy(), sol.contact.friction_dissipation(),

@@ -136,7 +136,8 @@ class Contact:
         self._split = False  # screen + integrals instead of the fused pass (_size_launch)
         # the fast mode's step as one launch (contact_pass: travel check, couples, broken joints'
         # faces) where the couples take the fused pass: on CUDA each launch is a node in the step's
-        # dependent chain; the CPU keeps the three launches (the same sums either way: test_contact)
+        # dependent chain; the CPU keeps the three launches, there the faster (the same sums either
+        # way: test_contact; measured: studies/bench_contact/README.md (one pass))
         self.one_pass = model.device.is_cuda
         self._alloc_history()
 
