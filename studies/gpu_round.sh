@@ -38,8 +38,13 @@
 # Part tests needs the mesh cache (.gpu_run_extra/meshcache has test_energy's and test_graphs' meshes since
 # session 14; without it those four tests fail for want of gmsh), so run it in a call that carries the extras.
 # Session 16 (no GPU time) moved the active set onto the device, a row's reads into pinned buffers (one
-# wait), and a re-detection's sorts to the listed couples: part redetect times those parts (K = 1, 8 at 1 mm,
-# needs .gpu_meshes/batch from batch_eval --write-meshes --element-size 0.001) beside the lab base's engine.
+# wait), and a re-detection's sorts to the listed couples, and made CUDA's contact step one launch
+# (contact_pass): part redetect times those parts (K = 1, 8 at 1 mm, needs .gpu_meshes/batch from
+# batch_eval --write-meshes --element-size 0.001) beside the lab base's engine. The next round, with the
+# bases staged as `bash studies/gpu_stage_base.sh 6981ab3 6981ab3` (the tree before session 16):
+#   q0; q1 + daskcuda,benchab (ABCAP=100; contact_pass against the three launches, fractured and intact);
+#   redetect,labab,lab (LABPROFILE=1; the lab UCS beside 6981ab3); lab LABLOADING=constant,constant:b=8;
+#   batch20 (BATCHKS=1,8 BATCHPROFILE=1, then BATCHBREAK=8); tests; calib, resumed across calls.
 # PARTS: a comma list of daskcuda, benchab, labab, redetect, fused, seeds, bdload, bench, bench6, disc6, frac6, split, splitin, variants, lab, notw, small, tests, batch, batch20,
 # lprog, det, stab, stab2, contact, se, calplan, calib
 # (default: all but bench6, disc6, frac6, split, splitin, variants and stab2: short forms, the float32 disc rows
