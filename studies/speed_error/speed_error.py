@@ -14,6 +14,8 @@ default penalties):
     loading rate   0.5, 2 x the example's platen speed
     programme      test.loading = two_speed (fast_factor 4 and 8; quasi-static from 0.7 x the
                    estimated peak strain), against the default constant speed
+    breakage chunks solver.contact_breakage_chunks = 8 (a contact re-detection takes up to 8
+                   chunks' breaks; studies/lab_ucs), against the default 1
 
 Errors: UCS |E/E_ref - 1| and |peak/peak_ref - 1| (the run's error is the larger);
 BD |f_t/f_t,ref - 1| (Hondros strength). Why the reference is converged: the same
@@ -67,6 +69,8 @@ QUICK_PENALTY_FACTORS = (1.0,)  # the CPU minutes go to the references
 #: (test.loading; "two_speed:f=8" sets test.fast_factor = 8)
 VELOCITY_FACTORS = (0.5, 2.0)
 PROGRAMMES = ("two_speed", "two_speed:f=8")
+#: --loading: the re-detection lever (the loading string's ":b=N", benchtools.loading_overrides)
+BREAKAGE = ("constant:b=8",)
 DEFAULT = dict(safety=0.8, precision="float32", penalty=1.0, velocity=1.0, loading="constant")  # h: the example's
 REFERENCE = dict(safety=0.5, precision="float64", penalty=1.0, velocity=1.0, loading="constant")  # h: the finest
 #: error tolerances [-] for which the cheapest run is reported
@@ -102,6 +106,7 @@ def grid(test, quick, loading=False):
     if loading:
         runs += [dict(centre, velocity=f, role="loading rate") for f in VELOCITY_FACTORS]
         runs += [dict(centre, loading=p, role="programme") for p in PROGRAMMES]
+        runs += [dict(centre, loading=p, role="breakage chunks") for p in BREAKAGE]
     fine = sorted(sizes)
     runs.append(dict(test=test, h=fine[0], role="reference", **REFERENCE))
     runs.append(dict(test=test, h=fine[1], role="reference-coarser", **REFERENCE))
@@ -190,7 +195,8 @@ def execute(r, cfg):
                joints=s.joints, steps=s.steps, time_step=s.time_step, wall_seconds=s.wall_seconds, device=s.device,
                youngs_modulus=s.youngs_modulus, poisson_ratio=s.poisson_ratio, peak_stress=s.peak_stress,
                tensile_strength=s.bts, broken_joints=s.broken_joints["total"],  # BD: 2 P / (pi D)
-               quasi_static=s.quasi_static, loading_programme=s.loading)
+               quasi_static=s.quasi_static, loading_programme=s.loading,
+               detections=(s.loop_counters or {}).get("detections"))
     row["us_per_step"] = 1e6 * s.wall_seconds / max(s.steps, 1)
     return row
 
@@ -393,7 +399,7 @@ def plot(path):
     fig, axes = plt.subplots(1, len(tests), figsize=(6.2 * len(tests), 4.8), squeeze=False)
     colours = {"default": "k", "element size": "tab:blue", "safety": "tab:orange", "precision": "tab:green",
                "penalty": "tab:red", "reference-coarser": "tab:purple", "loading rate": "tab:brown",
-               "programme": "tab:cyan"}
+               "programme": "tab:cyan", "breakage chunks": "tab:olive"}
     floor = 1e-3  # [%] errors below this are drawn at it (log axis)
     for ax, test in zip(axes[0], tests):
         rows = [r for r in doc["runs"] if r["test"] == test and r.get("error") and r["error"]["max"] is not None
@@ -447,7 +453,8 @@ def main(argv=None):
     ap.add_argument("--budget-seconds", type=float, default=0.0,
                     help="skip the runs predicted to overrun this (the most expensive first); 0 = no limit")
     ap.add_argument("--loading", action="store_true",
-                    help="add the loading-rate (0.5, 2 x the platen speed) and programme (test.loading) factors")
+                    help="add the loading-rate (0.5, 2 x the platen speed), programme (test.loading) and "
+                         "breakage-chunks (solver.contact_breakage_chunks) factors")
     ap.add_argument("--max-steps", type=int, default=0, help="solver.max_steps of every run (a smoke test)")
     ap.add_argument("--mesh-cache", default=DEFAULT_CACHE)
     ap.add_argument("--mesh-only", action="store_true", help="fill the mesh cache for every h of the grid, then stop")
