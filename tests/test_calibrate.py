@@ -341,7 +341,13 @@ def test_dry_run_lists_plan_runs_nothing(tmp_path, capsys, monkeypatch):
     coarse = cal.plan(cal.validate_targets(tiny(calibration=dict(convergence=True))), "cpu")
     assert fine["seconds_one_pass"] > 1.8 * coarse["seconds_one_pass"]  # twice the steps (the floor per step here)
     gpu = cal.plan(tg, "cuda")
-    assert gpu["batched"] and gpu["candidates"] == 8 and gpu["seconds_one_pass"] < pl["seconds_one_pass"]
+    assert gpu["batched"] and gpu["candidates"] == 8
+    # a GPU batch is the faster where the steps outweigh the host's work per row and re-detection: at the
+    # 500-triangle mesh, not at the 134-triangle one (there the CPU's cheaper round trips win)
+    assert gpu["seconds_one_pass"] > pl["seconds_one_pass"]
+    fine_gpu = cal.plan(cal.validate_targets(tiny(mesh=dict(element_size=0.002), calibration=dict(convergence=True))),
+                        "cuda")
+    assert fine_gpu["batched"] and fine_gpu["seconds_one_pass"] < 0.9 * fine["seconds_one_pass"]
 
 
 def test_line_fit_recovers_a_line_and_keeps_both_terms_nonnegative():
@@ -372,11 +378,11 @@ def test_overhead_seconds_counts_rows_and_the_re_detections_of_any_run_side_by_s
     r = dict(rate=1e9, floor=0.0, overheads=dict(row=(2e-3, 1e-8), detect=(5e-3, 1e-7)))
     p = cal.DETECT_SHARE["ucs"]
     one = dict(kind="ucs", triangles=10_000, steps=100_000, rows=500, graph_steps=50, breakage_chunks=1)
-    chunks = 100_000 / 50 + 500
+    chunks = 100_000 / 50 + cal.CHUNKS_PER_ROW * 500
     want = 500 * (2e-3 + 1e-4) + chunks * p * (5e-3 + 1e-3)
     assert cal.overhead_seconds([one], r) == pytest.approx(want, rel=1e-12)
     k = 8
-    want8 = 8 * 500 * (2e-3 + 8e-4) + (2000 + 8 * 500) * (1 - (1 - p) ** k) * (5e-3 + 8e-3)
+    want8 = 8 * 500 * (2e-3 + 8e-4) + (2000 + cal.CHUNKS_PER_ROW * 8 * 500) * (1 - (1 - p) ** k) * (5e-3 + 8e-3)
     assert cal.overhead_seconds([one] * k, r) == pytest.approx(want8, rel=1e-12)
     assert cal.overhead_seconds([one] * k, r) > k * cal.overhead_seconds([one], r)  # a batch re-detects for all
     lazy = dict(one, breakage_chunks=4)

@@ -1625,6 +1625,11 @@ RUN_OVERHEADS = {
 DETECT_SHARE = {"ucs": 0.055, "biaxial": 0.055, "bd": 0.026}
 #: history rows of a run per output.history_points (the lab-scale UCS 667-891 at 400, the UCS example 591)
 ROWS_PER_POINT = 1.7
+#: chunks a history row adds to a run's steps / graph_steps: a row's interval is rarely whole graphs, and the
+#: remainder runs as power-of-two chunks, each a round trip that may re-detect. NVIDIA H100, 2026-12-25: the
+#: lab-scale two_speed UCS 8 529 chunks = 6 985 + 1.7 x 877 rows; 8 UCS candidates side by side 8 363 chunks
+#: = 3 771 + 2.7 x 2 093 callbacks (the batch's one callback serves every specimen, at the least interval)
+CHUNKS_PER_ROW = 2.0
 for _kind, _entry in DEVICE_RATES.items():
     _entry["overheads"] = RUN_OVERHEADS[_kind]
 #: gmsh's triangles of a specimen: about TRI_PER_AREA A / h^2 + TRI_PER_PERIMETER P / h (measured: the
@@ -1680,14 +1685,14 @@ def run_seconds(triangles: float, steps: float, r: dict) -> float:
 def overhead_seconds(runs: list[dict], r: dict) -> float:
     """[s] a model of `runs` side by side (one run: a list of one) spends besides its steps, at rate
     entry r's "overheads" (none: 0): every run's history rows (each a callback of the model) and the
-    contact re-detections after breakage, in the chunks (graph_steps steps each, plus one per row) where
+    contact re-detections after breakage, in the chunks (graph_steps steps each, plus CHUNKS_PER_ROW a row) where
     any of its runs breaks (DETECT_SHARE; contact_breakage_chunks N takes N chunks' breaks in one)."""
     o = r.get("overheads")
     if not o or not runs:
         return 0.0
     tri = sum(x["triangles"] for x in runs)
     rows = sum(x.get("rows", 0.0) for x in runs)
-    chunks = max(x["steps"] for x in runs) / runs[0].get("graph_steps", 50) + rows
+    chunks = max(x["steps"] for x in runs) / runs[0].get("graph_steps", 50) + CHUNKS_PER_ROW * rows
     quiet = math.prod(1.0 - DETECT_SHARE.get(x.get("kind"), 0.0) / x.get("breakage_chunks", 1) for x in runs)
     return rows * (o["row"][0] + o["row"][1] * tri) + chunks * (1.0 - quiet) * (o["detect"][0] + o["detect"][1] * tri)
 
