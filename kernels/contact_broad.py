@@ -133,7 +133,7 @@ def make_broad_phase(scalar):
         max_speed: wp.array(dtype=S),
         redetect: wp.array(dtype=wp.int32),
     ):
-        """node_travel's work for the listed node nodes[i] (also a range of contact_forces' one-pass launch)."""
+        """node_travel's work for the listed node nodes[i] (also a thread range of contact_pass)."""
         n = nodes[i]
         d = wp.length(u[n] - u_ref[n])
         speed = wp.length(v[n])
@@ -241,6 +241,12 @@ def make_broad_phase(scalar):
         if n > 0 and i >= n:
             ids[i] = ids[0]
 
+    @wp.func
+    def position64(X: wp.array(dtype=V), u: wp.array(dtype=V), n: int):
+        """x = X + u of node n in float64, each term widened first (X as the model stores it: in float32
+        models the host's float64 layout.X differs from it by its rounding)."""
+        return wp.vec2d(wp.float64(X[n][0]) + wp.float64(u[n][0]), wp.float64(X[n][1]) + wp.float64(u[n][1]))
+
     @wp.kernel(enable_backward=False, module="unique")
     def active_radius(
         X: wp.array(dtype=V),
@@ -255,9 +261,9 @@ def make_broad_phase(scalar):
         if tri_mask[t] == 0:
             return
         nd = tri_nodes[t]
-        x0 = wp.vec2d(wp.float64(X[nd[0]][0]) + wp.float64(u[nd[0]][0]), wp.float64(X[nd[0]][1]) + wp.float64(u[nd[0]][1]))
-        x1 = wp.vec2d(wp.float64(X[nd[1]][0]) + wp.float64(u[nd[1]][0]), wp.float64(X[nd[1]][1]) + wp.float64(u[nd[1]][1]))
-        x2 = wp.vec2d(wp.float64(X[nd[2]][0]) + wp.float64(u[nd[2]][0]), wp.float64(X[nd[2]][1]) + wp.float64(u[nd[2]][1]))
+        x0 = position64(X, u, nd[0])
+        x1 = position64(X, u, nd[1])
+        x2 = position64(X, u, nd[2])
         c = (x0 + x1 + x2) / wp.float64(3.0)
         r = wp.max(wp.max(wp.length(x0 - c), wp.length(x1 - c)), wp.length(x2 - c))
         wp.atomic_max(r_max, 0, r)
@@ -272,7 +278,7 @@ def make_broad_phase(scalar):
 
     return types.SimpleNamespace(
         triangle_bounds=triangle_bounds, find_couples=find_couples, node_travel=node_travel,
-        travel_of_node=travel_of_node, mark_broken=mark_broken, compact_mask=compact_mask, mark_nodes=mark_nodes, pad_ids=pad_ids,
-        active_radius=active_radius, pack_active=pack_active,
+        travel_of_node=travel_of_node, mark_broken=mark_broken, compact_mask=compact_mask, mark_nodes=mark_nodes,
+        pad_ids=pad_ids, active_radius=active_radius, pack_active=pack_active,
         vec3=V3,
     )

@@ -283,8 +283,9 @@ class BroadPhase:
         sets the re-detection flag, also when both its triangles were active already: then
         the detection finds the same couples (find_couples never lists a pair that shares a
         joint, intact or broken: joint_contact handles its faces), a spare one kept so that
-        results stay as they were (1 of the BD example's 18 breakage detections). A change of the active set resets the grid cell width to
-        2 x (r_max + buffer) of the current configuration; where it changes the travel
+        results stay as they were (1 of the BD example's 18 breakage detections). A change of the
+        active set resets the grid cell width to 2 x (r_max + buffer) of the current configuration
+        (r_max of the active triangles, in float64); where it changes the travel
         check's launch size (``generation`` + 1), captured graphs must be recaptured.
         """
         changed_joints, changed_tris, n_active, n_nodes, r = self._launch_active(state)

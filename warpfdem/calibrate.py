@@ -1685,8 +1685,9 @@ def run_seconds(triangles: float, steps: float, r: dict) -> float:
 def overhead_seconds(runs: list[dict], r: dict) -> float:
     """[s] a model of `runs` side by side (one run: a list of one) spends besides its steps, at rate
     entry r's "overheads" (none: 0): every run's history rows (each a callback of the model) and the
-    contact re-detections after breakage, in the chunks (graph_steps steps each, plus CHUNKS_PER_ROW a row) where
-    any of its runs breaks (DETECT_SHARE; contact_breakage_chunks N takes N chunks' breaks in one)."""
+    contact re-detections after breakage, in the chunks (graph_steps steps each, plus CHUNKS_PER_ROW a
+    row) where any of its runs breaks (DETECT_SHARE; contact_breakage_chunks N takes N chunks' breaks
+    in one)."""
     o = r.get("overheads")
     if not o or not runs:
         return 0.0
