@@ -106,15 +106,22 @@ def test_elastic_step_recovers_input_constants(tmp_path):
     assert c.linear_solves < 30 and not c.sims
 
 
-def test_tensile_step_recovers_ft(tmp_path):
+@pytest.mark.parametrize("kind, param, true, start, target_key, measured, search, fixed", [
+    ("bd", "tensile_strength", 5e6, 3e6, "bd_tensile_strength", "bts", "tensile_step", {}),
+    ("ucs", "cohesion", 20e6, 14e6, "ucs", "peak_stress", "_ucs_search", {"internal_friction_deg": 35.0}),
+])
+def test_search_step_recovers_its_parameter(tmp_path, kind, param, true, start, target_key, measured, search, fixed):
+    """The tensile step recovers f_t from the BD strength it gives, the compressive step the cohesion
+    from the UCS (at a fixed friction angle): within half the target's tolerance, the parameter within 6 %."""
     c = cal.Calibrator(cal.validate_targets(tiny()), str(tmp_path))
-    target = c.simulate("probe", [("bd", c.material(tensile_strength=5e6), 0.0)])[0].bts
-    c.tg["targets"]["bd_tensile_strength"] = target
-    c.p["tensile_strength"] = 3e6
-    r = c.tensile_step()
+    c.p.update(fixed)
+    target = getattr(c.simulate("probe", [(kind, c.material(**{param: true}), 0.0)])[0], measured)
+    c.tg["targets"][target_key] = target
+    c.p[param] = start
+    r = getattr(c, search)()
     assert r.converged
-    assert abs(r.value / target - 1) <= c.tg["tolerances"]["bd_tensile_strength"] / 2
-    assert abs(c.p["tensile_strength"] / 5e6 - 1) < 0.06, r.history
+    assert abs(r.value / target - 1) <= c.tg["tolerances"][target_key] / 2
+    assert abs(c.p[param] / true - 1) < 0.06, r.history
 
 
 def test_seeds_calibrate_the_mean_of_the_realisations(tmp_path, monkeypatch):
@@ -157,18 +164,6 @@ def test_seeds_calibrate_the_mean_of_the_realisations(tmp_path, monkeypatch):
     named = [x["dir"] for x in bd_sim["seeds"] if any(f"{x['dir']} " in ln for ln in ver["dissimilar"])]
     assert bd_sim["seeds"][2]["dir"] in invalid and named == invalid and len(ver["dissimilar"]) == len(invalid)
     assert "mean of 3 mesh realisations" in cal.seed_scatter_line(c, ver["sims"])
-
-
-def test_compressive_step_recovers_cohesion(tmp_path):
-    c = cal.Calibrator(cal.validate_targets(tiny()), str(tmp_path))
-    c.p["internal_friction_deg"] = 35.0
-    target = c.simulate("probe", [("ucs", c.material(cohesion=20e6), 0.0)])[0].peak_stress
-    c.tg["targets"]["ucs"] = target
-    c.p["cohesion"] = 14e6
-    r = c._ucs_search()
-    assert r.converged
-    assert abs(r.value / target - 1) <= c.tg["tolerances"]["ucs"] / 2
-    assert abs(c.p["cohesion"] / 20e6 - 1) < 0.06, r.history
 
 
 def test_unreachable_target_ends_with_conflict_message(tmp_path):

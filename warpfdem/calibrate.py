@@ -397,6 +397,15 @@ def find_root(f, target: float, x0: float, bounds: tuple[float, float], rtol: fl
         conv = conv or abs(y - target) <= rtol * scale
         return RootResult(x, y, conv, len(hist), hist, "" if conv else msg)
 
+    def step_to(x):
+        """(ev(x), None), or (None, the result) where x ends the search (non-finite, or converged)."""
+        r_ = ev(x)
+        if not math.isfinite(r_):
+            return None, best(f"non-finite response at x = {x:g}")
+        if abs(r_) <= rtol:
+            return None, best("", True)
+        return r_, None
+
     x = min(max(x0, lo), hi)
     r = ev(x)
     if abs(r) <= rtol:
@@ -412,11 +421,9 @@ def find_root(f, target: float, x0: float, bounds: tuple[float, float], rtol: fl
             w = abs(xb - xa)
             if not (min(xa, xb) + 0.05 * w < xn < max(xa, xb) - 0.05 * w):
                 xn = 0.5 * (xa + xb)
-            rn = ev(xn)
-            if not math.isfinite(rn):
-                return best(f"non-finite response at x = {xn:g}")
-            if abs(rn) <= rtol:
-                return best("", True)
+            rn, done = step_to(xn)
+            if done:
+                return done
             if rn < 0:
                 if last_side == "a":
                     b = (b[0], 0.5 * b[1])  # Illinois: halve the stagnant end
@@ -453,11 +460,9 @@ def find_root(f, target: float, x0: float, bounds: tuple[float, float], rtol: fl
             return best(f"cannot bracket the target {target:g}: f = {hist[-1][1]:g} at the {edge} bound "
                         f"x = {xc:g}")
         xn = min(max(xn, lo), hi)
-        rn = ev(xn)
-        if not math.isfinite(rn):
-            return best(f"non-finite response at x = {xn:g}")
-        if abs(rn) <= rtol:
-            return best("", True)
+        rn, done = step_to(xn)
+        if done:
+            return done
         if rn < 0:
             a = (xn, rn)
         else:

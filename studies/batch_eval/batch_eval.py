@@ -80,15 +80,21 @@ def fixed_interval(cfgs):
     return probe.coarse_interval
 
 
-def main():
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+def specimen_arguments(ap, ks="1,2,4,8", element_size=0.0025):
+    """The options of the batched UCS specimens (configs() reads them; studies/bench_contact's
+    redetect_breakage.py builds the same batches)."""
     ap.add_argument("--device", default="cuda")
     ap.add_argument("--precision", default="float32")
-    ap.add_argument("--ks", default="1,2,4,8")
+    ap.add_argument("--ks", default=ks)
     ap.add_argument("--width", type=float, default=0.05)
     ap.add_argument("--height", type=float, default=0.1)
-    ap.add_argument("--element-size", type=float, default=0.0025)
+    ap.add_argument("--element-size", type=float, default=element_size)
     ap.add_argument("--velocity", type=float, default=0.1)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    specimen_arguments(ap)
     ap.add_argument("--write-meshes", action="store_true")
     ap.add_argument("--no-singles", action="store_true", help="time the batches only (no K single runs)")
     ap.add_argument("--out", default=os.path.join(HERE, "results"))

@@ -46,9 +46,7 @@ def bench(k, args, be):
     from warpfdem import lab
     from warpfdem.lab import measure
 
-    cfg = types.SimpleNamespace(width=0.05, height=0.1, velocity=0.1, element_size=args.element_size,
-                                device=args.device, precision=args.precision, profile=False, breakage_chunks=1,
-                                max_steps=0)
+    cfg = types.SimpleNamespace(**vars(args), profile=False, breakage_chunks=1, max_steps=0)
     run = lab.LabRun(be.configs(k, cfg))
     solver, st, model = run.solver, run.state, run.model
     dev = model.device
@@ -97,11 +95,9 @@ def markdown(doc):
 
 
 def main():
+    be = _batch_eval()
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--device", default="cuda")
-    ap.add_argument("--precision", default="float32")
-    ap.add_argument("--ks", default="1,8")
-    ap.add_argument("--element-size", type=float, default=0.001)
+    be.specimen_arguments(ap, ks="1,8", element_size=0.001)
     ap.add_argument("--events", type=int, default=10)
     ap.add_argument("--breaks", type=int, default=20)
     ap.add_argument("--seed", type=int, default=0)
@@ -110,7 +106,6 @@ def main():
     args = ap.parse_args()
     from warpfdem.device import resolve_device
 
-    be = _batch_eval()
     dev = resolve_device(args.device)
     name, details = benchtools.device_description(dev)
     commit = args.commit or benchtools.git_commit()
