@@ -452,7 +452,6 @@ def make_contact_forces(scalar, fast_math=False):
         v: wp.array(dtype=V),
         tri_nodes: wp.array(dtype=wp.vec3i),
         joint_edges: wp.array(dtype=wp.vec4i),
-        joint_state: wp.array(dtype=wp.int32),
         joint_constants: wp.array(dtype=wp.types.vector(3, S)),
         slip: wp.array(dtype=S),
         dt: S,
@@ -460,15 +459,15 @@ def make_contact_forces(scalar, fast_math=False):
         friction_work: wp.array(dtype=wp.float64),
         j: int,
     ):
-        """joint_contact's work for joint j (nothing while it is intact)."""
-        if joint_state[j] != 0:
-            e = joint_edges[j]
-            c = joint_constants[j]
-            a = tri_nodes[e[0]]
-            b = tri_nodes[e[2]]
-            touching, f0, f1, f2, f3, f4, f5, trial, work = couple_parts(X, u, v, a, b, c[0], c[1], c[2], slip[j], dt)
-            add_work(friction_work, j, apply_couple(f_contact, slip, j, a, b, touching, f0, f1, f2, f3, f4, f5,
-                                                    trial, work))
+        """joint_contact's work for the broken joint j. The callers test joint_state first: on the CPU
+        a call that is not inlined costs the argument copies even for the intact joints it skips."""
+        e = joint_edges[j]
+        c = joint_constants[j]
+        a = tri_nodes[e[0]]
+        b = tri_nodes[e[2]]
+        touching, f0, f1, f2, f3, f4, f5, trial, work = couple_parts(X, u, v, a, b, c[0], c[1], c[2], slip[j], dt)
+        add_work(friction_work, j, apply_couple(f_contact, slip, j, a, b, touching, f0, f1, f2, f3, f4, f5,
+                                                trial, work))
 
     @wp.kernel(enable_backward=False, module="unique", module_options=fast)
     def joint_contact(
@@ -491,8 +490,9 @@ def make_contact_forces(scalar, fast_math=False):
         p_n scaled so the faces' normal stiffness equals the joint's compressive penalty
         (no jump in force, so no energy is created, when a compressed joint breaks).
         """
-        joint_faces(X, u, v, tri_nodes, joint_edges, joint_state, joint_constants, slip, dt, f_contact, friction_work,
-                    wp.tid())
+        j = wp.tid()
+        if joint_state[j] != 0:
+            joint_faces(X, u, v, tri_nodes, joint_edges, joint_constants, slip, dt, f_contact, friction_work, j)
 
     @wp.kernel(enable_backward=False, module="unique", module_options=fast)
     def contact_pass(
@@ -536,9 +536,9 @@ def make_contact_forces(scalar, fast_math=False):
         elif t < travel_lanes + lanes:
             lane_couples(X, u, v, tri_nodes, tri_material, tri_rigid, table, couples, count, slip, corner_vertex,
                          tri_edge_joint, joint_state, dt, f_contact, friction_work, t - travel_lanes, lanes)
-        else:
-            joint_faces(X, u, v, tri_nodes, joint_edges, joint_state, joint_constants, joint_slip, dt, f_contact,
-                        friction_work, t - travel_lanes - lanes)
+        elif joint_state[t - travel_lanes - lanes] != 0:
+            joint_faces(X, u, v, tri_nodes, joint_edges, joint_constants, joint_slip, dt, f_contact, friction_work,
+                        t - travel_lanes - lanes)
 
     # --- deterministic mode: every contribution to its own slot, then fixed-order sums ----------
     # A couple c writes its 6 nodal forces to parts[6c .. 6c+5] and its friction work to
