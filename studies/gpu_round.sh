@@ -36,7 +36,9 @@
 # run does not fit after labab); lab LABDET=1 LABLOADING=two_speed (120 s), then =constant (176 s; LABCAP
 # ~220 lets its breakdown finish). LABPROFILE=1 runs lab_ucs --profile (the contact/... parts of a chunk).
 # Part tests needs the mesh cache (.gpu_run_extra/meshcache has test_energy's and test_graphs' meshes since
-# session 14; without it those four tests fail for want of gmsh), so run it in a call that carries the extras.
+# session 14; without it those four tests fail for want of gmsh), so run it in a call that carries the extras;
+# since session 16 it also runs test_broad_phase (the device-side active set on CUDA) and the HostMirror test
+# (pinned reads; its UCS mesh: WARPFDEM_MESH_CACHE=.gpu_run_extra/meshcache pytest tests/test_lab.py -k host_mirror).
 # Session 16 (no GPU time) moved the active set onto the device, a row's reads into pinned buffers (one
 # wait), and a re-detection's sorts to the listed couples, and made CUDA's contact step one launch
 # (contact_pass): part redetect times those parts (K = 1, 8 at 1 mm, needs .gpu_meshes/batch from
@@ -122,7 +124,8 @@ if want small; then el "== the examples, profiled (host phases of small scenes)"
     cp /tmp/small_${t%%:*}/summary.json $R/small/${t%%:*}-summary.json 2>/dev/null; done; fi
 if want tests; then el "== tests on CUDA (block-summed work, determinism, joints; those needing gmsh fail here: no gmsh)"
   (cd $T && WARPFDEM_TEST_DEVICES=cuda:0 timeout $(cap 100) python3 -m pytest -q -rA -p no:cacheprovider \
-    tests/test_energy.py tests/test_determinism.py tests/test_joints.py tests/test_graphs.py tests/test_launch.py tests/test_fused_step.py) >>$L 2>&1; echo "pytest rc $?" >>$L; fi
+    tests/test_energy.py tests/test_determinism.py tests/test_joints.py tests/test_graphs.py tests/test_launch.py tests/test_fused_step.py \
+    tests/test_broad_phase.py tests/test_lab.py::test_host_mirror_reads_what_each_array_holds) >>$L 2>&1; echo "pytest rc $?" >>$L; fi
 if want calplan; then el "== the lab calibrations' dry runs timed on this GPU (calibrate --dry-run --measure)"
   mkdir -p $R/calplan; for m in mortar granite; do
     (cd $T && timeout $(cap 60) python3 -m warpfdem.cli calibrate /tmp/src/studies/calibration_lab/$m.toml --dry-run --device cuda \
