@@ -216,7 +216,7 @@ class BroadPhase:
             # the active set's device bookkeeping (update_active): masks and their exclusive scans,
             # each joint's broken flag at the last update, and the counts read back in one go
             free = np.zeros(max(n_tri, 1), np.int32)
-            free[h.free_edges[:, 0]] = 1
+            free[:n_tri] = active_triangles(model)  # the triangles with a mesh-boundary edge
             self._free_mask = wp.array(free, dtype=wp.int32)
             self._tri_mask = wp.zeros(max(n_tri, 1), dtype=wp.int32)
             self._tri_prev = wp.zeros(max(n_tri, 1), dtype=wp.int32)

@@ -1603,16 +1603,6 @@ def _fmt(v):
 
 
 # ------------------------------------------------------------------ dry run: the plan and its time
-#: throughput of a whole lab run (steps, checks, rows) per device kind [triangle-steps/s], and the least
-#: time of one step [s] (small scenes are latency / loop bound), from the committed measurements:
-DEVICE_RATES = {
-    "cuda": dict(rate=1.31e9, floor=3.3e-5,
-                 source="studies/lab_ucs/README.md, NVIDIA H100: the lab-scale step 35.6-36.5 us at 47 850 "
-                        "triangles (4196ba3, e9720b7); the dry runs' sampled steps 32-35 us at 4 680-26 636"),
-    "cpu": dict(rate=1.03e7, floor=5e-4,
-                source="studies/lab_ucs/README.md, 2-core Xeon: 215.8 steps/s at 47 850 triangles (c3c0984); "
-                       "README.md: the UCS example (2010 triangles, ~84 000 steps) in 40 s to 2 min"),
-}
 #: what a run costs besides its steps, per device kind [s]: a history row's callback and a contact
 #: re-detection, each (offset, per triangle of the model); measured (--measure) re-detections replace these
 RUN_OVERHEADS = {
@@ -1623,6 +1613,18 @@ RUN_OVERHEADS = {
     "cpu": dict(row=(1e-3, 1.1e-7), detect=(5e-4, 1e-7),
                 source="2-core AMD EPYC, 2026-12-25: a lab-scale row 5-6 ms, a re-detection after breakage 5.4 ms "
                        "at 47 850 triangles"),
+}
+#: throughput of a whole lab run (steps, checks, rows) per device kind [triangle-steps/s], and the least
+#: time of one step [s] (small scenes are latency / loop bound), from the committed measurements:
+DEVICE_RATES = {
+    "cuda": dict(rate=1.31e9, floor=3.3e-5,
+                 source="studies/lab_ucs/README.md, NVIDIA H100: the lab-scale step 35.6-36.5 us at 47 850 "
+                        "triangles (4196ba3, e9720b7); the dry runs' sampled steps 32-35 us at 4 680-26 636",
+                 overheads=RUN_OVERHEADS["cuda"]),
+    "cpu": dict(rate=1.03e7, floor=5e-4,
+                source="studies/lab_ucs/README.md, 2-core Xeon: 215.8 steps/s at 47 850 triangles (c3c0984); "
+                       "README.md: the UCS example (2010 triangles, ~84 000 steps) in 40 s to 2 min",
+                overheads=RUN_OVERHEADS["cpu"]),
 }
 #: the share of a run's chunks in which breakage re-detects the model (post-peak nearly every chunk), by test;
 #: K runs side by side re-detect when any of them does: 1 - prod(1 - share). NVIDIA H100, 2026-12-25: the
@@ -1635,8 +1637,6 @@ ROWS_PER_POINT = 1.7
 #: lab-scale two_speed UCS 8 529 chunks = 6 985 + 1.7 x 877 rows; 8 UCS candidates side by side 8 363 chunks
 #: = 3 771 + 2.7 x 2 093 callbacks (the batch's one callback serves every specimen, at the least interval)
 CHUNKS_PER_ROW = 2.0
-for _kind, _entry in DEVICE_RATES.items():
-    _entry["overheads"] = RUN_OVERHEADS[_kind]
 #: gmsh's triangles of a specimen: about TRI_PER_AREA A / h^2 + TRI_PER_PERIMETER P / h (measured: the
 #: 20 x 40 mm rectangle and the 20 mm disc at h = 1-4 mm: 134-1914 and 58-771 triangles, within 10 %)
 TRI_PER_AREA, TRI_PER_PERIMETER = 2.3, 0.6

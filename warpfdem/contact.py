@@ -85,7 +85,7 @@ class Contact:
     step it breaks. Measured on the peaks in studies/lab_ucs/README.md.
     timer: where :meth:`plan_chunk` times its parts (the Solver's PhaseTimer; default its own):
     "contact/flags" (travel check and the flags' read, which waits for the chunk before),
-    "contact/active" (the active set after breakage, on the host), "contact/detect" (re-detection).
+    "contact/active" (the active set after breakage, built on the device), "contact/detect" (re-detection).
 
     The time step is the caller's (the Solver's): :meth:`launch` and :meth:`plan_chunk` take
     it. ``generation`` counts the changes after which a captured step must be recaptured
