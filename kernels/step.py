@@ -30,7 +30,7 @@ from .structs import fill
 BC_X = 1
 BC_Y = 2
 # Bits of tri_flags.
-TRI_HAS_BC = 1  # a node of the triangle has a prescribed velocity component
+TRI_HAS_BC = 1  # a node of the triangle has a prescribed velocity component, or may get one (allow_fixing)
 TRI_HAS_LOAD = 2  # a node of the triangle receives external loads (f_ext)
 # split_step reads a triangle's material and flags as one int32 (tri_info):
 # flags | material << TRI_MATERIAL_SHIFT.
@@ -85,7 +85,7 @@ def make_step(scalar):
     # contact's generation moves; these never change).
     @wp.struct
     class NodeBC:
-        """Prescribed nodal velocities: the components (BC_X | BC_Y bits per node; the Model's
+        """Prescribed nodal velocities: the components (BC_X | BC_Y bits per node; the Control's
         node_bc), the velocity [m/s] (the Control's node_bc_vel), scaled by the amplitude of
         programme prog[n] of the table programs (start, ramp [s])."""
         kind: wp.array(dtype=wp.int32)
@@ -816,7 +816,7 @@ def make_step(scalar):
     # --- argument structs and launch wrappers (the Solver's step) ---------------------------
     def node_bc(model, control):
         """The NodeBC of a Model with the prescribed velocities of its Control."""
-        return fill(NodeBC, kind=model.node_bc, vel=control.node_bc_vel, prog=model.node_bc_prog,
+        return fill(NodeBC, kind=control.node_bc, vel=control.node_bc_vel, prog=model.node_bc_prog,
                     programs=model.programs)
 
     def clock(state):

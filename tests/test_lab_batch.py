@@ -51,10 +51,36 @@ def test_batch_matches_single_runs(device, tmp_path):
         assert (tmp_path / "b2" / name).exists()
 
 
-def test_batch_refuses_touching_specimens_and_mixed_solvers():
+def test_batch_refuses_touching_specimens_and_mixed_solvers(caplog):
     cfgs = [cfg_for("ucs", "cpu"), cfg_for("ucs", "cpu")]
     with pytest.raises(lab.BatchError, match="increase the gap"):
         lab.run_batch(cfgs, gap=0.0)
+    # respace: the batch runs again with a wider gap (and says so) instead of ending on it
+    res = lab.run_batch(cfgs, gap=0.0, respace=1)
+    assert [r.status for r in res] == ["complete"] * 2 and res[0].batch["gap"] > 0.02
+    assert "running the batch again with a gap of" in caplog.text
     mixed = [cfg_for("ucs", "cpu"), cfg_for("ucs", "cpu", precision="float32")]
     with pytest.raises(ConfigError, match="solver.precision"):
         lab.LabRun(mixed)
+
+
+def test_a_stopped_batch_specimen_is_held_where_it_stands():
+    """A weak and a strong UCS in one batch: when the weak one's test ends it is fixed (Control.fix), so
+    while the strong one runs on its nodes stay exactly where they stood, its joints do not change, and
+    the batch's energy balance holds (its kinetic energy left as reaction work). Without the fix the
+    halted specimen rings on (velocities of order its platen speed) and its crack keeps growing."""
+    cfgs = [cfg_for("ucs", "cpu", cohesion=8e6), cfg_for("ucs", "cpu", cohesion=30e6)]
+    run = lab.LabRun(cfgs, interval=100)
+    weak, strong = run.run()
+    assert weak.status == strong.status == "complete" and weak.steps < 0.8 * strong.steps
+    nodes = run._slot_nodes[0]
+    st = run.state
+    assert np.all(st.v.numpy()[nodes] == 0.0)
+    tr = run.tracks[0]
+    js_end = st.joint_state.numpy()[run.specimens[0].joints]
+    assert np.array_equal(js_end, tr.final_js)
+    assert abs(strong.energy_balance_error) < 1e-4
+    # a body the builder did not let be fixed is refused, by name
+    single = lab.LabRun([cfgs[0]])
+    with pytest.raises(ConfigError, match="allow_fixing"):
+        single.solver.control.fix(np.arange(3))

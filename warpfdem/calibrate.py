@@ -218,6 +218,9 @@ TARGETS_SCHEMA = {
 
 #: Dask retries of a calibration run whose task raised outside the run (or lost its worker)
 DASK_RETRIES = 3
+#: a batch whose specimens came within contact range of each other runs again with the gap doubled this
+#: many times (lab.run_batch respace) before the calibration ends on it
+BATCH_RESPACE = 1
 
 
 class CalibrationError(WarpFDEMError):
@@ -599,7 +602,7 @@ def _run_batch(datas: list, out_dirs: list, keep: bool):
     """A step's independent runs side by side in one model (a Dask task); their LabResults."""
     from .lab import run_batch
 
-    results = run_batch(datas, out_dirs=out_dirs)
+    results = run_batch(datas, out_dirs=out_dirs, respace=BATCH_RESPACE)
     if not keep:
         for d in out_dirs:
             _drop_bulk(d)
@@ -937,7 +940,8 @@ class Calibrator:
             elif batched:
                 from .lab import run_batch
 
-                fresh = run_batch([it["data"] for it in todo], out_dirs=[it["dir"] for it in todo])
+                fresh = run_batch([it["data"] for it in todo], out_dirs=[it["dir"] for it in todo],
+                                  respace=BATCH_RESPACE)
             elif workers > 1:
                 import multiprocessing as mp
                 from concurrent.futures import ProcessPoolExecutor

@@ -176,10 +176,11 @@ class Solver:
         return self._params
 
     def _node_bc(self):
-        """The NodeBC of the model and the Control's prescribed velocities (remade if the Control is another)."""
-        if self._bc_of is not self.control.node_bc_vel:
+        """The NodeBC of the model and the Control's prescribed velocities (remade if the Control's arrays are others)."""
+        arrays = (self.control.node_bc, self.control.node_bc_vel)
+        if self._bc_of is None or any(a is not b for a, b in zip(arrays, self._bc_of)):
             self._bc = self.k.step.node_bc(self.model, self.control)
-            self._bc_of = self.control.node_bc_vel
+            self._bc_of = arrays
         return self._bc
 
     def _arguments(self, st):

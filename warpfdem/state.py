@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from warpfdem.kernels.step import STATUS_NO_STEP
+from warpfdem.kernels.step import BC_X, BC_Y, STATUS_NO_STEP, TRI_HAS_BC
 
 from .errors import ConfigError
 
@@ -142,16 +142,17 @@ class HostMirror:
 
 
 class Control:
-    """What a driver may change during a run: the prescribed nodal velocities [m/s]
-    (``node_bc_vel``, times their load programme's amplitude; which components are
-    prescribed stays the Model's ``node_bc``). The Model stays as built; the step kernels
-    read these. Change them in place (:meth:`prescribe_velocity`, or ``node_bc_vel.assign``):
-    captured graphs keep reading the same array.
+    """What a driver may change during a run: which components of a node are prescribed
+    (``node_bc``, BC_X | BC_Y bits; the Model's as built) and their velocity [m/s]
+    (``node_bc_vel``, times their load programme's amplitude). The Model stays as built; the
+    step kernels read these. Change them in place (:meth:`prescribe_velocity`, :meth:`fix`):
+    captured graphs keep reading the same arrays.
     """
 
     def __init__(self, model):
         self.model = model
         with wp.ScopedDevice(model.device):
+            self.node_bc = wp.array(np.ascontiguousarray(model.layout.node_bc), dtype=wp.int32)
             self.node_bc_vel = wp.array(np.ascontiguousarray(model.layout.node_bc_vel), dtype=model.vec)
 
     def prescribe_velocity(self, nodes, velocity):
@@ -160,8 +161,27 @@ class Control:
         v[np.asarray(nodes)] = np.asarray(velocity, dtype=v.dtype)
         self.node_bc_vel.assign(v)
 
+    def fix(self, nodes):
+        """Hold the given nodes where they stand from the next step on (both components
+        prescribed at 0 m/s). Their kinetic energy leaves as the reactions' work, so the
+        energy balance holds. Nodes of split triangles must belong to a body the builder let
+        be fixed (ModelBuilder.allow_fixing): other triangles do not read prescribed velocities."""
+        nodes = np.asarray(nodes, dtype=np.int64).reshape(-1)
+        L = self.model.layout
+        n_split_nodes = 3 * self.model.n_split
+        own = nodes[nodes < n_split_nodes] // 3
+        if np.any((L.tri_flags[own] & TRI_HAS_BC) == 0):
+            body = int(L.origin[nodes[nodes < n_split_nodes][(L.tri_flags[own] & TRI_HAS_BC) == 0][0], 0])
+            raise ConfigError(f"Control.fix: body {body} was not built fixable (ModelBuilder.allow_fixing)")
+        kind = self.node_bc.numpy()
+        kind[nodes] |= BC_X | BC_Y
+        self.node_bc.assign(kind)
+        self.prescribe_velocity(nodes, 0.0)
+
     def state_dict(self) -> dict:
-        return {"node_bc_vel": self.node_bc_vel.numpy().copy()}
+        return {"node_bc": self.node_bc.numpy().copy(), "node_bc_vel": self.node_bc_vel.numpy().copy()}
 
     def load_state_dict(self, d: dict):
+        if "node_bc" in d:  # checkpoints before Control.fix hold the velocities only
+            restore_array(self.node_bc, d["node_bc"], "control.node_bc")
         restore_array(self.node_bc_vel, d["node_bc_vel"], "control.node_bc_vel")

@@ -7,6 +7,8 @@
 """
 from __future__ import annotations
 
+import logging
+
 from .config import LabConfig, load as load_config, validate as validate_config
 from .result import LabResult
 from .run import BatchError, LabRun
@@ -77,9 +79,23 @@ def build_specimen(config, device=None) -> Specimen:
 
 
 def run_batch(configs, device=None, interval: int | None = None, gap: float | None = None, out_dirs=None,
-              log=None) -> list[LabResult]:
-    """The lab tests of K configurations side by side in one model (warpfdem.lab.run); one LabResult each."""
-    return LabRun(list(configs), device=device, interval=interval, gap=gap, out_dirs=out_dirs, log=log).run()
+              log=None, respace: int = 0) -> list[LabResult]:
+    """The lab tests of K configurations side by side in one model (warpfdem.lab.run); one LabResult each.
+
+    respace: where specimens come within contact range of each other (BatchError: a fragment thrown
+    sideways before its test ended), run the batch again from the start with the gap doubled, up to
+    this many times (logged as a warning), instead of raising at once.
+    """
+    for attempt in range(respace + 1):
+        run = LabRun(list(configs), device=device, interval=interval, gap=gap, out_dirs=out_dirs, log=log)
+        try:
+            return run.run()
+        except BatchError as err:
+            if attempt == respace or len(run.slots) < 2:
+                raise
+            used = run.slots[1][0] - run.slots[0][1]
+            gap = max(2.0 * used, max(b - a for a, b in run.slots))
+            logging.getLogger(__name__).warning("%s: running the batch again with a gap of %.4g m", err, gap)
 
 
 __all__ = ["LabConfig", "LabResult", "LabRun", "BatchError", "Specimen", "load_config", "validate_config",

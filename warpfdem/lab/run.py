@@ -17,8 +17,10 @@ interval its running specimens ask for.
 
 A batch's slots are separated by a gap the specimens do not cross before their tests end
 (checked at every row: BatchError, not assumed). A specimen that has stopped keeps its
-results of that moment and its platens halt, so it does not go on crushing next to the
-others; the run ends when every specimen has stopped.
+results of that moment and is fixed where it stands (Control.fix: every node held at 0 m/s,
+its kinetic energy leaving as reaction work), so it does not go on crushing under its
+confinement, send fragments toward its neighbours, or break joints that make the whole batch
+re-detect its contacts; the run ends when every specimen has stopped.
 """
 from __future__ import annotations
 
@@ -269,6 +271,7 @@ class LabRun:
         self._mirror = HostMirror(self.state, measure.HOST_ARRAYS)  # a history row's reads, one wait
         self.tracks = [_Track(s, self.solver.dt, self.solver.graph_steps, interval) for s in self.specimens]
         h = self.model.layout
+        self._slot_nodes = [np.nonzero(np.isin(h.origin[:, 0], s.bodies))[0] for s in self.specimens]
         self.layout = dict(X=h.X, joint_nodes=h.joint_nodes, joint_props_of_joint=h.joint_props_of_joint)
         self.mass = np.asarray(h.mass, np.float64)  # [kg/m] per node
         self.writer = None
@@ -387,8 +390,7 @@ class LabRun:
         if self.K == 1:
             return lambda u: None
         h = self.model.layout
-        body = h.origin[:, 0]
-        slot_nodes = [np.nonzero(np.isin(body, s.bodies))[0] for s in self.specimens]
+        slot_nodes = self._slot_nodes
         # a couple needs centroids within r_a + r_b + buffer (r: centroid-vertex radius), so node
         # extents farther apart than 2 r_max + buffer cannot touch
         P = h.X[h.tri_nodes]
@@ -419,10 +421,9 @@ class LabRun:
             tr.interval = max(1, min(tr.interval, int(cap / self.solver.dt)))
 
     def _halt(self, i):
-        spec = self.specimens[i]
         # the Control, not the Model, holds what may change during a run; set in place, so
-        # captured graphs keep reading the same array
-        self.solver.control.prescribe_velocity(np.concatenate([spec.bottom_nodes, spec.top_nodes]), 0.0)
+        # captured graphs keep reading the same arrays
+        self.solver.control.fix(self._slot_nodes[i])
 
     # ------------------------------------------------------------------ files of a single run
     def _open_files(self):
