@@ -4,6 +4,7 @@ BD, element size 4 mm, CPU float32)."""
 import dataclasses
 import json
 import math
+import os
 
 import numpy as np
 import pytest
@@ -239,6 +240,31 @@ def test_compressive_step_recovers_internal_friction(tmp_path):
     assert r.converged, r.history
     assert abs(r.value / target - 1) <= c.tg["tolerances"]["biaxial"] / 2
     assert abs(c.p["internal_friction_deg"] - 28.0) <= 1.5, r.history
+
+
+def test_batch_size_splits_a_round_into_batches_each_cached_as_it_ends(tmp_path, monkeypatch):
+    """calibration.batch_size = 2: a round of three runs goes as batches of 2 and 1, and the first
+    batch's runs are in the cache before the second starts (a call cut mid-round keeps them); the
+    dry run's round estimate is the sum of its batches'."""
+    from warpfdem import lab
+
+    d = tiny(calibration=dict(batch=True, batch_size=2))
+    c = cal.Calibrator(cal.validate_targets(d), str(tmp_path))
+    real, sizes = lab.run_batch, []
+
+    def spy(configs, **kw):
+        sizes.append((len(configs), len(os.listdir(tmp_path / cal.CACHE_DIR)) if (tmp_path / cal.CACHE_DIR).exists() else 0))
+        return real(configs, **kw)
+
+    monkeypatch.setattr(lab, "run_batch", spy)
+    mats = [c.material(cohesion=x) for x in (15e6, 20e6, 25e6)]
+    res = c.simulate("probe", [("ucs", m, 0.0) for m in mats])
+    assert sizes == [(2, 0), (1, 2)]
+    assert res[0].peak_stress < res[1].peak_stress < res[2].peak_stress
+    r = dict(rate=1e9, floor=0.0, overheads=dict(row=(2e-3, 1e-8), detect=(5e-3, 1e-7)))
+    one = dict(kind="ucs", triangles=10_000, steps=100_000, rows=500, graph_steps=50, breakage_chunks=1)
+    assert cal.round_seconds([one] * 24, r, True, batch_size=8) == pytest.approx(
+        3 * cal.round_seconds([one] * 8, r, True), rel=1e-12)
 
 
 # ------------------------------------------------------------------ issue 21: robust to interruption and users

@@ -84,3 +84,21 @@ def test_a_stopped_batch_specimen_is_held_where_it_stands():
     single = lab.LabRun([cfgs[0]])
     with pytest.raises(ConfigError, match="allow_fixing"):
         single.solver.control.fix(np.arange(3))
+
+
+def test_adaptive_batch_keeps_each_specimens_own_rows(tmp_path):
+    """With adaptive history intervals a batch stops at the nearest next row of its specimens and
+    measures only those due, so each specimen gets the rows (steps) of its own single run: the same
+    row count, row steps and peak (float64 CPU: the contact sums' order aside, 1e-9). Measuring every
+    specimen at every batch row gave the weak one the strong one's near-peak rows as well."""
+    cands = [dict(cohesion=8e6), dict(cohesion=30e6)]
+    cfgs = [cfg_for("ucs", "cpu", **m) for m in cands]
+    run = lab.LabRun(cfgs)
+    res = run.run()
+    dt = res[0].time_step
+    for i, (m, r) in enumerate(zip(cands, res)):
+        single = lab.LabRun([cfg_for("ucs", "cpu", time_step=dt, **m)], out_dirs=[str(tmp_path / f"s{i}")])
+        s = single.run()[0]
+        assert r.status == s.status == "complete" and r.history_rows == s.history_rows
+        assert [row["step"] for row in run.tracks[i].rows] == [row["step"] for row in single.tracks[0].rows]
+        assert r.peak_stress == pytest.approx(s.peak_stress, rel=1e-9)

@@ -199,6 +199,7 @@ TARGETS_SCHEMA = {
         "workers": (1, _int(1)),  # processes for independent runs
         "executor": ("local", configmod.choice("local", "dask")),  # dask: [cluster] / [jobqueue] run them
         "batch": ("auto", _batch_option),  # independent runs side by side in one model (warpfdem.lab.LabRun)
+        "batch_size": (0, _int(0)),  # at most this many runs in one batched model (0: a whole round); each cached as it ends
         "quasi_static_check": (False, _bool),
         "history_points": (200, _int(10)),
         "verify_pictures": (True, _bool),
@@ -937,11 +938,13 @@ class Calibrator:
             if self.tg["calibration"]["executor"] == "dask":
                 fresh = self._on_dask([(it["kind"], it["mat"], it["conf"], it["dir"], it["data"]) for it in todo],
                                       keep, batched=batched)
-            elif batched:
+            elif batched:  # in batches of at most calibration.batch_size, each cached as it ends
                 from .lab import run_batch
 
-                fresh = run_batch([it["data"] for it in todo], out_dirs=[it["dir"] for it in todo],
-                                  respace=BATCH_RESPACE)
+                for group in batch_groups(todo, self.tg["calibration"]["batch_size"]):
+                    fresh += [self._finished(step, it, r) for it, r in zip(group, run_batch(
+                        [it["data"] for it in group], out_dirs=[it["dir"] for it in group], respace=BATCH_RESPACE))]
+                todo = []
             elif workers > 1:
                 import multiprocessing as mp
                 from concurrent.futures import ProcessPoolExecutor
@@ -1707,14 +1710,20 @@ def overhead_seconds(runs: list[dict], r: dict) -> float:
     return rows * (o["row"][0] + o["row"][1] * tri) + chunks * (1.0 - quiet) * (o["detect"][0] + o["detect"][1] * tri)
 
 
-def round_seconds(runs: list[dict], r: dict, batched: bool, workers: int = 1) -> float:
-    """[s] of one round of runs [{triangles, steps, ...}] at rate entry r: side by side in one model
-    (the longest run's steps at the summed triangles), or each run by itself, spread over `workers`
-    processes (calibration.workers; the longest first, each to the process free first); each model's
-    rows and re-detections on top (overhead_seconds)."""
+def batch_groups(items: list, size: int) -> list[list]:
+    """items in consecutive batches of at most `size` (calibration.batch_size; 0: one batch)."""
+    size = size or max(1, len(items))
+    return [items[i:i + size] for i in range(0, len(items), size)]
+
+
+def round_seconds(runs: list[dict], r: dict, batched: bool, workers: int = 1, batch_size: int = 0) -> float:
+    """[s] of one round of runs [{triangles, steps, ...}] at rate entry r: side by side in models of at
+    most batch_size runs, one after the other (each the longest run's steps at the summed triangles),
+    or each run by itself, spread over `workers` processes (calibration.workers; the longest first, each
+    to the process free first); each model's rows and re-detections on top (overhead_seconds)."""
     if batched and len(runs) > 1:
-        return run_seconds(sum(x["triangles"] for x in runs), max(x["steps"] for x in runs), r) \
-            + overhead_seconds(runs, r)
+        return sum(run_seconds(sum(x["triangles"] for x in g), max(x["steps"] for x in g), r)
+                   + overhead_seconds(g, r) for g in batch_groups(runs, batch_size))
     loads = [0.0] * max(1, min(workers, len(runs)))
     for t in sorted((run_seconds(x["triangles"], x["steps"], r) + overhead_seconds([x], r) for x in runs),
                     reverse=True):
@@ -1827,7 +1836,8 @@ def plan(tg: dict, device: str | None = None, rate: dict | None = None) -> dict:
     def add(step, what, runs, rounds, fixed, loop=True, batch=True):
         runs = [x for x in runs for _ in range(tg["mesh"]["seeds"])]  # each test on every realisation
         rows.append(dict(step=step, what=what, runs=runs, rounds=rounds, fixed=fixed, loop=loop,
-                         seconds_per_round=round_seconds(runs, rate, batched and batch, cal["workers"])))
+                         seconds_per_round=round_seconds(runs, rate, batched and batch, cal["workers"],
+                                                          cal["batch_size"])))
 
     bi = [b["confining_pressure"] for b in t["biaxial"]]
     add("tensile", f"search f_t: {K} BD candidate(s) a round", [run("bd")] * K, search_rounds, False)

@@ -12,8 +12,10 @@ once joints break (or 1 % soften) it is capped at an eighth of that near the pea
 controller keeps the stress change per row near (1 - stop_after_peak) x peak /
 POST_PEAK_ROWS, cutting the interval by up to 16x or doubling it per row (never below a
 thousandth of a P-wave transit), so the post-peak drop is resolved row by row and the
-stop lands within a row of stop_after_peak x peak. A batch advances by the smallest
-interval its running specimens ask for.
+stop lands within a row of stop_after_peak x peak. A batch advances to the nearest next
+row of its running specimens, and measures only the specimens whose row is due: each keeps
+the row steps its single run would have (rows of the whole batch for every specimen at the
+least interval cost K^2: ~2 000 rows each for 8 UCS candidates side by side).
 
 A batch's slots are separated by a gap the specimens do not cross before their tests end
 (checked at every row: BatchError, not assumed). A specimen that has stopped keeps its
@@ -125,6 +127,7 @@ class _Track:
         self.finest = max(1, min(self.coarse, int(MIN_INTERVAL_TRANSITS * spec.transit_time() / dt)))
         self.fixed = fixed_interval
         self.interval = fixed_interval or self.coarse
+        self.due = None  # the step of its next row (LabRun._run sets it)
         self.rows: list[dict] = []
         self.events: list[dict] = []
         self.peak = 0.0
@@ -307,6 +310,8 @@ class LabRun:
         failure = None
         try:
             apart(state.u.numpy())
+            for tr in self.tracks:
+                tr.due = state.step + tr.interval
             first = min(tr.interval for tr in self.tracks if tr.status is None)
             solver.run(state, self.configs[0].solver.max_steps - state.step, interval=first,
                        callback=lambda st: self._on_interval(st, single, apart))
@@ -344,7 +349,7 @@ class LabRun:
         energies = self.solver.latest_energies(st) if single else None
         t0 = timer.end("callback/energies", t0)
         for i, (tr, spec) in enumerate(zip(self.tracks, self.specimens)):
-            if tr.status is not None:
+            if tr.status is not None or step < tr.due:  # ended, or the batch stopped for another's row
                 continue
             row = dict(step=step, time=t)
             row.update(measure.specimen_row(spec, host, self.mass))
@@ -357,6 +362,7 @@ class LabRun:
                     self._halt(i)
             else:
                 self._follow_programme(tr, spec)
+                tr.due = step + tr.interval
         t0 = timer.end("callback/measure", t0)
         if single:
             try:
@@ -365,7 +371,7 @@ class LabRun:
                 timer.end("callback/files", t0)  # history file, snapshots, console, checkpoints
         if self.log:
             self.log(f"batch: step {step}, {sum(tr.status is not None for tr in self.tracks)}/{self.K} specimens done")
-        running = [tr.interval for tr in self.tracks if tr.status is None]
+        running = [tr.due - step for tr in self.tracks if tr.status is None]
         return min(running) if running else False
 
     def _single_row(self, st, host):
