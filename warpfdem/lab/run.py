@@ -349,7 +349,8 @@ class LabRun:
         energies = self.solver.latest_energies(st) if single else None
         t0 = timer.end("callback/energies", t0)
         for i, (tr, spec) in enumerate(zip(self.tracks, self.specimens)):
-            if tr.status is not None or step < tr.due:  # ended, or the batch stopped for another's row
+            # ended, or (in a batch) the batch stopped for another specimen's row
+            if tr.status is not None or (self.K > 1 and step < tr.due):
                 continue
             row = dict(step=step, time=t)
             row.update(measure.specimen_row(spec, host, self.mass))
