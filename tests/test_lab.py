@@ -273,6 +273,34 @@ def test_unbreakable_ucs_stops_at_its_strain_limit_within_one_interval(tmp_path)
     assert json.loads(p.stdout)["status"].startswith("strain limit")
 
 
+def test_a_confined_residual_plateau_ends_at_stop_past_peak_strain(tmp_path):
+    """A biaxial specimen at 10 MPa (phi 33 deg) peaks at 130 MPa, carries 85-100 % of that on a residual
+    plateau, re-hardens to a second, higher peak (133 MPa at 1.7x the first's strain) and only then falls
+    below stop_after_peak x peak. With stop_past_peak_strain = 0.3 the run ends at the first row past
+    1.3x the running peak's strain: the same rows up to there (the CPU in float64: to the bit), fewer
+    steps, on the plateau, and the peak it reports is the largest of those rows, so the later, higher
+    peak is not seen: what the option trades (it is off by default)."""
+    mat = dict(density=2200.0, youngs_modulus=23e9, poisson_ratio=0.21, tensile_strength=6e6, cohesion=20e6,
+               internal_friction_deg=33.0, mode1_energy=10.0, mode2_energy=50.0, damping=0.1)
+
+    def run(stop, d):
+        data = dict(test=dict(kind="biaxial", width=0.02, height=0.04, platen_velocity=0.5, platen_friction_deg=5.0,
+                              confining_pressure=10e6, confining_time=3.5e-5, stop_past_peak_strain=stop),
+                    mesh=dict(element_size=0.002, seed=1), material=mat, solver=dict(device="cpu", precision="float64"),
+                    output=dict(pictures=False, progress=False, snapshots=0, history_points=60, checkpoint_every=0))
+        return lab.run_lab(data, out_dir=str(tmp_path / d)), lab.read_history(str(tmp_path / d))
+
+    full, hf = run(0.0, "full")
+    cut, hc = run(0.3, "cut")
+    assert full.status == cut.status == "complete"
+    n = len(hc)
+    assert list(hc["step"]) == list(hf["step"][:n]) and np.array_equal(hc["axial_stress"], hf["axial_stress"][:n])
+    assert cut.steps < 0.9 * full.steps
+    assert cut.peak_stress == hf["axial_stress"][:n].max()
+    assert hc["axial_strain"].iloc[-1] > 1.3 * cut.peak_strain >= hc["axial_strain"].iloc[-2]  # the first row past
+    assert hc["axial_stress"].iloc[-1] > 0.7 * cut.peak_stress  # on the plateau: the 70 % stop had not come
+    assert full.peak_stress > 1.01 * cut.peak_stress and full.peak_strain > 1.3 * cut.peak_strain  # the later peak
+
 def test_step_limit_is_reported_incomplete(tmp_path):
     cfg = cfg_for("ucs", "cpu")
     cfg = cfg.replace(**{"solver.max_steps": 3000})

@@ -69,6 +69,9 @@ class TestSpec:
     platen_friction_deg: float = _f(0.0, number(0, 90, hi_open=True), "deg", "platen-specimen friction")
     confining_pressure: float = _f(0.0, number(0), "Pa", "biaxial sigma_3")
     stop_after_peak: float = _f(0.7, number(0, 1, hi_open=True), "", "stop when stress < this x peak, after the peak")
+    stop_past_peak_strain: float = _f(0.0, number(0), "",
+                                      "also stop, joints broken, once the axial strain is (1 + this) x the "
+                                      "peak's: a confined specimen's residual plateau (0 = off)")
     max_axial_strain: float = _f(0.02, number(0, 1, lo_open=True), "", "stop at this axial strain")
     ramp_time: float = _f(0.0, number(0), "s", "platen velocity ramp; 0 = 5 P-wave transit times")
     confining_time: float = _f(0.0, number(0), "s", "confinement ramp (and as long a hold); 0 = automatic")

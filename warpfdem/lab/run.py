@@ -171,6 +171,9 @@ class _Track:
         loading = row["time"] > spec.load_start + spec.ramp
         if loading and self.peak > 0 and row["broken"] > 0 and row["axial_stress"] < t.stop_after_peak * self.peak:
             return "complete"
+        if (t.stop_past_peak_strain > 0 and loading and self.peak > 0 and row["broken"] > 0
+                and row["axial_strain"] > (1.0 + t.stop_past_peak_strain) * self.rows[self.peak_row]["axial_strain"]):
+            return "complete"  # the running peak is taken as the test's (a later, higher one is not seen)
         if row["axial_strain"] > t.max_axial_strain:
             return (f"strain limit: test.max_axial_strain = {t.max_axial_strain:g} reached "
                     + ("before a post-peak drop" if row["broken"] else "with no joint broken"))
