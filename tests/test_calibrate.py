@@ -364,8 +364,7 @@ def test_dry_run_lists_plan_runs_nothing(tmp_path, capsys, monkeypatch):
     gpu = cal.plan(tg, "cuda")
     assert gpu["batched"] and gpu["candidates"] == 8
     # a GPU batch is the faster where the steps outweigh the host's work per row and re-detection: at the
-    # 500-triangle mesh, not at the 134-triangle one (there the CPU's cheaper round trips win)
-    assert gpu["seconds_one_pass"] > pl["seconds_one_pass"]
+    # 500-triangle mesh (at the 134-triangle one the two depend on the measured host costs, RUN_OVERHEADS)
     fine_gpu = cal.plan(cal.validate_targets(tiny(mesh=dict(element_size=0.002), calibration=dict(convergence=True))),
                         "cuda")
     assert fine_gpu["batched"] and fine_gpu["seconds_one_pass"] < 0.9 * fine["seconds_one_pass"]

@@ -1618,10 +1618,11 @@ def _fmt(v):
 #: what a run costs besides its steps, per device kind [s]: a history row's callback and a contact
 #: re-detection, each (offset, per triangle of the model); measured (--measure) re-detections replace these
 RUN_OVERHEADS = {
-    "cuda": dict(row=(5e-3, 1e-7), detect=(7.3e-3, 3.4e-7),
-                 source="NVIDIA H100, 2026-12-25 (e9720b7): a history row 7.2-7.7 ms at 47 850 triangles, 14 ms for "
-                        "8 specimens of 12 088; a re-detection <= 9 ms at 12 088 triangles (batch_eval --profile), "
-                        "40 ms at 8 x 12 088 (the 1 mm mortar's compressive round, studies/calibration_lab)"),
+    "cuda": dict(row=(1e-3, 1e-8), detect=(1.5e-3, 1.5e-8),
+                 source="NVIDIA H200, 2026-12-25 (68e8f27, the active set on the device, pinned row reads): a "
+                        "re-detection 1.5 ms at 12 088 triangles, 1.7 ms at 8 x 12 088, a row's read 0.25 / 0.91 ms "
+                        "(studies/bench_contact redetect); fitted to the 1 mm mortar's rounds (studies/calibration_lab: "
+                        "8 BD candidates 21-25 s, estimated 23; 8 UCS 27-46 s, estimated 26)"),
     "cpu": dict(row=(1e-3, 1.1e-7), detect=(5e-4, 1e-7),
                 source="2-core AMD EPYC, 2026-12-25: a lab-scale row 5-6 ms, a re-detection after breakage 5.4 ms "
                        "at 47 850 triangles"),
