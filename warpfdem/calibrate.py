@@ -174,8 +174,8 @@ TARGETS_SCHEMA = {
         "platen_friction_deg": (5.0, _num(0, 90, hi_open=True)),
         "stop_after_peak": (0.7, _num(0, 1, hi_open=True)),
         "max_axial_strain": (0.02, _num(0, 1, lo_open=True)),
-        # > 0: every test also ends once its strain is (1 + this) x the running peak's (a confined residual
-        # plateau; a later, higher peak is then not seen: lab.config, tests/test_lab.py)
+        # > 0: the biaxial runs also end once their strain is (1 + this) x the running peak's (a confined
+        # residual plateau; a later, higher peak is then not seen: lab.config, tests/test_lab.py)
         "stop_past_peak_strain": (0.0, _num(0)),
         "confining_time": (0.0, _num(0)),  # [s] biaxial confinement ramp (and hold); 0 = automatic
         # the lab driver's speed programme (every test) and BD loading geometry (the BD runs), as in a run file
@@ -894,7 +894,7 @@ class Calibrator:
                     platen_velocity=v * velocity_factor, platen_friction_deg=te["platen_friction_deg"],
                     stop_after_peak=te["stop_after_peak"], max_axial_strain=te["max_axial_strain"])
         test.update({k: te[k] for k in LOADING_KEYS})
-        if te["stop_past_peak_strain"] > 0:  # (only when set: the cache keys of the runs without it stay)
+        if kind == "biaxial" and te["stop_past_peak_strain"] > 0:  # (only then: the other runs' cache keys stay)
             test["stop_past_peak_strain"] = te["stop_past_peak_strain"]
         if kind == "bd":
             test.update({k: te[k] for k in BD_LOADING_KEYS})
