@@ -47,6 +47,16 @@
 #   q0; q1 + daskcuda,benchab (ABCAP=100; contact_pass against the three launches, fractured and intact);
 #   redetect,labab,lab (LABPROFILE=1; the lab UCS beside 6981ab3); lab LABLOADING=constant,constant:b=8;
 #   batch20 (BATCHKS=1,8 BATCHPROFILE=1, then BATCHBREAK=8); tests; calib, resumed across calls.
+# Session 17 (one H200; 1 800 s of device time): q0; q1 + lab (LABLOADING=two_speed LABPROFILE=1, 53 s); with
+# the extras: labab,redetect,lab (87 s); then calib four times (233, 204, 390, 291 s), each on a fresh machine
+# (released ~30 s after a call) and so each after its own q0 call. What fits one call with q1 (64 MiB): the
+# tree, .gpu_run without base.tar / labbase.tar / the seeds' meshes (src.tar, gpu_round.sh, calib/<m>/cache
+# only: the sims' folders are not needed to resume), and the calibration's meshes alone
+# (`python3 studies/calibration_lab/run.py mortar --fill-mesh-cache .gpu_mc`, 1.7 MB) carried with q0 and
+# copied to /root/mc there, then `cp -r /root/mc/* .gpu_run/meshcache/` in the q1 call. The next round:
+# calib resumed from studies/calibration_lab/results/nvidia-h200-2026-12-25-68e8f27-ba1a540-mortar-partial/cache
+# (copy it to .gpu_run/calib/mortar/cache; the tensile and compressive searches come back cached), with
+# D ~380 (a friction batch of 8 took 129 s); then lab LABLOADING=constant,constant:b=8, batch20, tests.
 # PARTS: a comma list of daskcuda, benchab, labab, redetect, fused, seeds, bdload, bench, bench6, disc6, frac6, split, splitin, variants, lab, notw, small, tests, batch, batch20,
 # lprog, det, stab, stab2, contact, se, calplan, calib
 # (default: all but bench6, disc6, frac6, split, splitin, variants and stab2: short forms, the float32 disc rows
