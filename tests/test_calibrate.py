@@ -253,7 +253,8 @@ def test_batch_size_splits_a_round_into_batches_each_cached_as_it_ends(tmp_path,
     real, sizes = lab.run_batch, []
 
     def spy(configs, **kw):
-        sizes.append((len(configs), len(os.listdir(tmp_path / cal.CACHE_DIR)) if (tmp_path / cal.CACHE_DIR).exists() else 0))
+        cache = tmp_path / cal.CACHE_DIR
+        sizes.append((len(configs), len(os.listdir(cache)) if cache.exists() else 0))
         return real(configs, **kw)
 
     monkeypatch.setattr(lab, "run_batch", spy)

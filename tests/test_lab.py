@@ -301,6 +301,7 @@ def test_a_confined_residual_plateau_ends_at_stop_past_peak_strain(tmp_path):
     assert hc["axial_stress"].iloc[-1] > 0.7 * cut.peak_stress  # on the plateau: the 70 % stop had not come
     assert full.peak_stress > 1.01 * cut.peak_stress and full.peak_strain > 1.3 * cut.peak_strain  # the later peak
 
+
 def test_step_limit_is_reported_incomplete(tmp_path):
     cfg = cfg_for("ucs", "cpu")
     cfg = cfg.replace(**{"solver.max_steps": 3000})

@@ -384,8 +384,16 @@ def test_calibrator_runs_on_dask(cluster, tmp_path):
         cal.close()
     data["calibration"]["executor"] = "local"
     serial = calibrate.Calibrator(calibrate.load_targets(data=data), str(tmp_path / "serial")).simulate("t", jobs)
-    for a, b in zip(on_dask, serial):
+    # batched, in batches of one (calibration.batch_size = 1): one task each, the single runs' results
+    data["calibration"].update(executor="dask", batch=True, batch_size=1)
+    cal = calibrate.Calibrator(calibrate.load_targets(data=data), str(tmp_path / "dask_batches"))
+    try:
+        batches = cal.simulate("t", jobs)
+    finally:
+        cal.close()
+    for a, b, c in zip(on_dask, serial, batches):
         assert a.complete and (a.peak_stress, a.steps, a.broken_joints) == (b.peak_stress, b.steps, b.broken_joints)
+        assert (c.peak_stress, c.steps, c.broken_joints) == (b.peak_stress, b.steps, b.broken_joints)
     assert on_dask[0].peak_stress != on_dask[1].peak_stress
     with pytest.raises(ConfigError, match="jobqueue.cores is required"):
         calibrate.load_targets(data=dict(data, calibration=dict(executor="dask"), cluster=dict(scheduler="pbs")))

@@ -1010,7 +1010,7 @@ class Calibrator:
             self.progress.advance(step, cached)
 
     def _on_dask(self, items, keep: bool, batched: bool) -> list:
-        """The runs as Dask tasks (one per run, or one for the batch) on the [cluster] of the targets file."""
+        """The runs as Dask tasks (one per run, or one per batch) on the [cluster] of the targets file."""
         if self._dask is None:
             import contextlib
 
@@ -1022,10 +1022,10 @@ class Calibrator:
             self.log(f"calibration runs go to {info['description']}")
             self._dask = (stack, client, info)
         _, client, info = self._dask
-        if batched:
-            fut = client.submit(_run_batch, [it[4] for it in items], [it[3] for it in items], keep,
-                                retries=DASK_RETRIES, pure=False)
-            return fut.result()
+        if batched:  # one task per batch of at most calibration.batch_size: batches run side by side
+            futs = [client.submit(_run_batch, [it[4] for it in g], [it[3] for it in g], keep, retries=DASK_RETRIES,
+                                  pure=False) for g in batch_groups(items, self.tg["calibration"]["batch_size"])]
+            return [r for rs in client.gather(futs) for r in rs]
         futs = [client.submit(_run_one, it[4], it[3], keep, info["pin_gpu"], retries=DASK_RETRIES, pure=False)
                 for it in items]
         return client.gather(futs)

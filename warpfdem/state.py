@@ -168,11 +168,11 @@ class Control:
         be fixed (ModelBuilder.allow_fixing): other triangles do not read prescribed velocities."""
         nodes = np.asarray(nodes, dtype=np.int64).reshape(-1)
         L = self.model.layout
-        n_split_nodes = 3 * self.model.n_split
-        own = nodes[nodes < n_split_nodes] // 3
-        if np.any((L.tri_flags[own] & TRI_HAS_BC) == 0):
-            body = int(L.origin[nodes[nodes < n_split_nodes][(L.tri_flags[own] & TRI_HAS_BC) == 0][0], 0])
-            raise ConfigError(f"Control.fix: body {body} was not built fixable (ModelBuilder.allow_fixing)")
+        split = nodes[nodes < 3 * self.model.n_split]  # split triangle i owns nodes 3i..3i+2
+        unread = split[(L.tri_flags[split // 3] & TRI_HAS_BC) == 0]
+        if len(unread):
+            raise ConfigError(f"Control.fix: body {int(L.origin[unread[0], 0])} was not built fixable "
+                              "(ModelBuilder.allow_fixing)")
         kind = self.node_bc.numpy()
         kind[nodes] |= BC_X | BC_Y
         self.node_bc.assign(kind)
