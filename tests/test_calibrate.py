@@ -242,6 +242,58 @@ def test_compressive_step_recovers_internal_friction(tmp_path):
     assert abs(c.p["internal_friction_deg"] - 28.0) <= 1.5, r.history
 
 
+def test_phi_search_censors_ductile_candidates_and_lands_where_it_would(tmp_path):
+    """The phi_i search from 33 deg with 4 candidates a round reaches the ductile end of the tiny scene's
+    bounds (slope 9.3 at 33 deg, 11.6 at 34 against a target of 2.3). With calibration.censor_factor = 3
+    those biaxial runs stop once their stress passes targets.ucs + 3 x target slope x sigma_3: their
+    slopes are lower bounds still above the target, the search takes the same rounds to the same phi_i,
+    and the biaxial runs take fewer steps. With the factor 0 nothing is censored."""
+    found = {}
+    for f in (3.0, 0.0):
+        d = tiny(test=dict(platen_velocity=0.5, confining_time=3.5e-5),
+                 targets=dict(biaxial=[dict(confining_pressure=5e6, peak=100e6)]),
+                 bounds=dict(internal_friction_deg=[20.0, 34.0]),
+                 calibration=dict(max_evaluations=10, batch=True, censor_factor=f, candidates=4))
+        c = cal.Calibrator(cal.validate_targets(d), str(tmp_path / f"f{f:g}"))
+
+        def mc_factor(phi):
+            return math.cos(math.radians(phi)) / (1 - math.sin(math.radians(phi)))
+
+        c.p.update(internal_friction_deg=33.0, cohesion=20e6 * mc_factor(28.0) / mc_factor(33.0))
+        known = c.material(internal_friction_deg=28.0, cohesion=20e6)
+        ucs, bi = c.simulate("probe", [("ucs", known, 0.0), ("biaxial", known, 5e6)])
+        c.tg["targets"].update(ucs=ucs.peak_stress, biaxial=[dict(confining_pressure=5e6, peak=bi.peak_stress)])
+        target = cal.envelope_slope(ucs.peak_stress, c.tg["targets"]["biaxial"])
+        r = c._phi_search()
+        assert r.converged, r.history
+        sims = (tmp_path / f"f{f:g}" / "sims").glob("*biaxial*/summary.json")
+        steps = sum(json.loads(p.read_text())["steps"] for p in sims)
+        found[f] = (c.p["internal_friction_deg"], r.rounds, steps, c.history["compressive"])
+    censored = [h for h in found[3.0][3] if h["censored"]]
+    assert censored and all(h["slope_sim"] > target for h in censored)
+    assert not any(h["censored"] for h in found[0.0][3])
+    assert found[3.0][:2] == found[0.0][:2]
+    assert found[3.0][2] < 0.9 * found[0.0][2]
+
+
+def test_a_censored_candidate_below_the_target_slope_ends_the_search_by_name(tmp_path, monkeypatch):
+    """A censored peak is a lower bound: a candidate whose censored slope is not above the target (its
+    UCS far above the target's) cannot be placed, so the search ends naming the key to change."""
+    from warpfdem.lab import LabResult
+
+    d = tiny(targets=dict(biaxial=[dict(confining_pressure=5e6, peak=100e6)]), calibration=dict(censor_factor=3.0))
+    c = cal.Calibrator(cal.validate_targets(d), str(tmp_path))
+
+    def fake(step, jobs, **kw):
+        cap = jobs[1][4]["stop_above_stress"]  # the biaxial job carries its cap
+        return [LabResult(test="ucs", status="complete", peak_stress=cap - 1e6)] + [
+            LabResult(test="biaxial", status="censored: axial stress above the cap", peak_stress=cap)]
+
+    monkeypatch.setattr(c, "simulate", fake)
+    with pytest.raises(cal.CalibrationError, match="calibration.censor_factor"):
+        c._phi_search()
+
+
 def test_batch_size_splits_a_round_into_batches_each_cached_as_it_ends(tmp_path, monkeypatch):
     """calibration.batch_size = 2: a round of three runs goes as batches of 2 and 1, and the first
     batch's runs are in the cache before the second starts (a call cut mid-round keeps them); the

@@ -92,6 +92,7 @@ from .lab.config import SCHEMA as LAB_SCHEMA
 from .errors import ConfigError, WarpFDEMError
 from .materials import Material
 from .lab.measure import BD_ORIGIN_MAX
+from .lab.result import CENSORED
 from .sweep import cluster as clustermod
 
 REQUIRED = configmod.REQUIRED
@@ -208,6 +209,10 @@ TARGETS_SCHEMA = {
         "verify_pictures": (True, _bool),
         "candidates": ("auto", _candidates_option),  # K per search round; auto: 8 batched on CUDA, else 1
         "search_rounds": (4, _int(1)),  # rounds of a K-candidate search (K > 1)
+        # the phi_i search ends a biaxial run once its stress passes targets.ucs + this x the target envelope
+        # slope x sigma_3 (0 = off): its candidate's slope is then above the target for certain
+        # (Calibrator._phi_search), without running a ductile candidate to max_axial_strain
+        "censor_factor": (3.0, _num(0)),
         "convergence": (True, _bool),  # the mesh-convergence step (UCS and BD at finer element sizes)
         "convergence_ratio": (1.5, _num(1, lo_open=True)),  # the finer size is h / ratio ...
         "convergence_sizes": ([], _sizes_option),  # ... or this ladder of finer sizes [m]
@@ -887,7 +892,9 @@ class Calibrator:
         return m
 
     def config_data(self, kind: str, material: dict, confinement: float = 0.0, pictures: bool = False,
-                    velocity_factor: float = 1.0, h: float | None = None, seed: int | None = None) -> dict:
+                    velocity_factor: float = 1.0, h: float | None = None, seed: int | None = None,
+                    test_keys: dict | None = None) -> dict:
+        """A lab config of the targets' specimens and test; test_keys: more [test] keys (a search's own)."""
         sp, te = self.tg["specimens"], self.tg["test"]
         v = te["platen_velocity_bd"] if (kind == "bd" and te["platen_velocity_bd"] > 0) else te["platen_velocity"]
         test = dict(kind=kind, width=sp["ucs_width"], height=sp["ucs_height"], diameter=sp["bd_diameter"],
@@ -900,6 +907,7 @@ class Calibrator:
             test.update({k: te[k] for k in BD_LOADING_KEYS})
         if kind == "biaxial":
             test.update(confining_pressure=confinement, confining_time=te["confining_time"])
+        test.update(test_keys or {})
         return dict(test=test, mesh=dict(element_size=h or self.h, seed=self.seed if seed is None else seed),
                     material=dict(material),
                     solver=dict(self.solver),
@@ -909,7 +917,7 @@ class Calibrator:
     # -- simulations
     def simulate(self, step: str, jobs: list[tuple], keep=False, pictures=False, tag="",
                  velocity_factor=1.0) -> list:
-        """Run lab tests [(kind, material, confinement[, element size])], one round, each on the mesh.seeds
+        """Run lab tests [(kind, material, confinement[, element size[, more test keys]])], one round, each on the mesh.seeds
         realisations (the result of a test is their seed_mean): the cached runs (calibration.cache:
         DIR/cache/<sim_key>.json) are read back, the others run batched (self.batched()), in worker
         processes (calibration.workers > 1), on Dask or one after the other, each stored in the cache as
@@ -920,11 +928,13 @@ class Calibrator:
         for g, job in enumerate(jobs):
             kind, mat, conf = job[:3]
             h = job[3] if len(job) > 3 else self.h
+            test_keys = job[4] if len(job) > 4 else None
             name = (f"{len(self.sims) + g:03d}_{step}_{kind}" + (f"_{conf / 1e6:g}MPa" if kind == "biaxial" else "")
                     + (f"_h{h * 1e3:g}mm" if h != self.h else "") + tag)
             for seed in range(self.seed, self.seed + n_seeds):
                 d = os.path.join(self.out, "sims", name + (f"_seed{seed}" if n_seeds > 1 else ""))
-                data = self.config_data(kind, mat, conf, pictures, velocity_factor, h=h, seed=seed)
+                data = self.config_data(kind, mat, conf, pictures, velocity_factor, h=h, seed=seed,
+                                        test_keys=test_keys)
                 items.append(dict(kind=kind, mat=mat, conf=conf, h=h, seed=seed, dir=d, data=data,
                                   key=sim_key(data)))
         use_cache = self.tg["calibration"]["cache"]
@@ -1200,12 +1210,17 @@ class Calibrator:
         def c_for(phi):  # keeps the Mohr-Coulomb UCS = 2 c cos(phi) / (1 - sin(phi)) of (c0, phi0)
             return c0 * mc_factor(phi0) / mc_factor(phi)
 
+        def censor(p):  # a stress above this proves the slope above the target (unless the UCS is far off)
+            f = cal["censor_factor"]
+            return {"stop_above_stress": t["ucs"] + f * target_slope * p} if f > 0 else None
+
         def slopes(phis):
             n = 1 + len(t["biaxial"])
             jobs = []
             for phi in phis:  # the UCS and every confinement of every candidate: one round
                 mat = self.material(internal_friction_deg=phi, cohesion=c_for(phi))
-                jobs += [("ucs", mat, 0.0)] + [("biaxial", mat, b["confining_pressure"]) for b in t["biaxial"]]
+                jobs += [("ucs", mat, 0.0)] + [("biaxial", mat, b["confining_pressure"], self.h,
+                                                censor(b["confining_pressure"])) for b in t["biaxial"]]
             res = self.simulate("compressive", jobs)
             out = []
             for i, phi in enumerate(phis):
@@ -1213,9 +1228,16 @@ class Calibrator:
                 peaks = [dict(confining_pressure=b["confining_pressure"], peak=r.peak_stress)
                          for b, r in zip(t["biaxial"], rs[1:])]
                 k = envelope_slope(rs[0].peak_stress, peaks)
+                censored = any(r.status.startswith(CENSORED) for r in rs[1:])
                 self._record("compressive", dict(cohesion=c_for(phi), internal_friction_deg=phi,
                                                  ucs_sim=rs[0].peak_stress, biaxial_sim=[p["peak"] for p in peaks],
-                                                 slope_sim=k, slope_target=target_slope))
+                                                 slope_sim=k, slope_target=target_slope, censored=censored))
+                if censored and k <= target_slope:
+                    # a censored peak is a lower bound: only a slope above the target says where the root is
+                    raise CalibrationError(
+                        f"phi_i = {phi:.2f} deg: a biaxial run stopped at its stress cap and its slope {k:.3f} is not "
+                        f"above the target's {target_slope:.3f} (its UCS {rs[0].peak_stress / 1e6:.1f} MPa is far from "
+                        f"the target's): raise calibration.censor_factor (now {cal['censor_factor']:g}) or set it 0")
                 out.append(k)
             return out
 

@@ -72,6 +72,9 @@ class TestSpec:
     stop_past_peak_strain: float = _f(0.0, number(0), "",
                                       "also stop, joints broken, once the axial strain is (1 + this) x the "
                                       "peak's: a confined specimen's residual plateau (0 = off)")
+    stop_above_stress: float = _f(0.0, number(0), "Pa",
+                                  "also stop once the axial stress exceeds this (0 = off): a censored test, "
+                                  "its peak a lower bound")
     max_axial_strain: float = _f(0.02, number(0, 1, lo_open=True), "", "stop at this axial strain")
     ramp_time: float = _f(0.0, number(0), "s", "platen velocity ramp; 0 = 5 P-wave transit times")
     confining_time: float = _f(0.0, number(0), "s", "confinement ramp (and as long a hold); 0 = automatic")

@@ -58,9 +58,14 @@ def write_json(path, data):
 NAN = float("nan")
 
 
+#: the status of a test stopped at test.stop_above_stress begins so (its peak is a lower bound)
+CENSORED = "censored"
+
+
 def status_ended(status: str) -> bool:
-    """Whether a run with this status has finished its test (complete, or at its strain limit)."""
-    return status == "complete" or status.startswith("strain limit")
+    """Whether a run with this status has finished its test (complete, at its strain limit, or censored
+    at its stress cap: test.stop_above_stress)."""
+    return status == "complete" or status.startswith(("strain limit", CENSORED))
 
 
 @dataclass
@@ -68,7 +73,8 @@ class LabResult:
     """The result of one lab test (one specimen of a LabRun). Units SI (see UNITS).
 
     status: "complete" (past the post-peak drop), "strain limit: ..." (the test reached
-    test.max_axial_strain before a post-peak drop), "incomplete: step limit ..." (solver.max_steps
+    test.max_axial_strain before a post-peak drop), "censored: ..." (its stress passed
+    test.stop_above_stress: the peak a lower bound), "incomplete: step limit ..." (solver.max_steps
     before the test ended), "stopped: ..." (a blow-up), or "incomplete" (still running, killed).
     """
 

@@ -41,7 +41,7 @@ from ..state import HostMirror
 from . import files, interrupt, measure
 from .config import LabConfig, estimated_peak_strain, validate
 from .console import Console
-from .result import HISTORY_SIGN_CONVENTION, SIGN_CONVENTION, LabResult
+from .result import CENSORED, HISTORY_SIGN_CONVENTION, SIGN_CONVENTION, LabResult
 from .specimen import Specimen, build_model
 
 #: history rows reach run.h5 in batches at least this often [s] (and before every checkpoint)
@@ -174,6 +174,9 @@ class _Track:
         if (t.stop_past_peak_strain > 0 and loading and self.peak > 0 and row["broken"] > 0
                 and row["axial_strain"] > (1.0 + t.stop_past_peak_strain) * self.rows[self.peak_row]["axial_strain"]):
             return "complete"  # the running peak is taken as the test's (a later, higher one is not seen)
+        if t.stop_above_stress > 0 and row["axial_stress"] > t.stop_above_stress:
+            return (f"{CENSORED}: axial stress above test.stop_above_stress = {t.stop_above_stress / 1e6:.6g} MPa "
+                    "(the peak is a lower bound)")
         if row["axial_strain"] > t.max_axial_strain:
             return (f"strain limit: test.max_axial_strain = {t.max_axial_strain:g} reached "
                     + ("before a post-peak drop" if row["broken"] else "with no joint broken"))
