@@ -318,6 +318,7 @@ def test_batch_size_splits_a_round_into_batches_each_cached_as_it_ends(tmp_path,
     one = dict(kind="ucs", triangles=10_000, steps=100_000, rows=500, graph_steps=50, breakage_chunks=1)
     assert cal.round_seconds([one] * 24, r, True, batch_size=8) == pytest.approx(
         3 * cal.round_seconds([one] * 8, r, True), rel=1e-12)
+    assert "(batched, at most 2 runs a batch)" in cal.format_plan(cal.plan(cal.validate_targets(d), "cuda"))
 
 
 # ------------------------------------------------------------------ issue 21: robust to interruption and users

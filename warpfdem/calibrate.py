@@ -1898,14 +1898,15 @@ def plan(tg: dict, device: str | None = None, rate: dict | None = None) -> dict:
             q = plan(sub, device, rate)
             picks.append(dict(element_size=x, simulations=q["simulations_one_pass"], seconds=q["seconds_one_pass"]))
     return dict(device=str(dev), device_kind=dev_name, batched=batched, workers=cal["workers"], candidates=K,
-                element_size=c.h, rounds=rows,
+                batch_size=cal["batch_size"], element_size=c.h, rounds=rows,
                 simulations_one_pass=one, seconds_one_pass=one_s, simulations_max=most, seconds_max=most_s,
                 verification_loops=loops, linear_solves_max=n_lin, rate=rate, picks=picks)
 
 
 def format_plan(p: dict) -> str:
     """The dry run's listing (warpfdem calibrate --dry-run)."""
-    how = "batched" if p["batched"] else (f"runs in {p['workers']} processes" if p["workers"] > 1 else "one run at a time")
+    how = (("batched" + (f", at most {p['batch_size']} runs a batch" if p.get("batch_size") else "")) if p["batched"]
+           else (f"runs in {p['workers']} processes" if p["workers"] > 1 else "one run at a time"))
     L = [f"dry run: nothing runs. Device {p['device']} ({how}), "
          f"{p['candidates']} candidate(s) per search round, element size {p['element_size'] * 1e3:g} mm.",
          f"{'step':<12s} {'rounds':<12s} {'runs/round':>10s}  {'est. s/round':>12s}  tests",
