@@ -55,8 +55,9 @@
 # (`python3 studies/calibration_lab/run.py mortar --fill-mesh-cache .gpu_mc`, 1.7 MB) carried with q0 and
 # copied to /root/mc there, then `cp -r /root/mc/* .gpu_run/meshcache/` in the q1 call. The next round:
 # calib resumed from studies/calibration_lab/results/nvidia-h200-2026-12-25-68e8f27-ba1a540-mortar-partial/cache
-# (copy it to .gpu_run/calib/mortar/cache; the tensile and compressive searches come back cached), with
-# D ~380 (a friction batch of 8 took 129 s); then lab LABLOADING=constant,constant:b=8, batch20, tests.
+# (copy it to .gpu_run/calib/mortar/cache; the tensile and compressive searches come back cached; the friction
+# round's biaxial runs do not, their keys now carry stop_past_peak_strain and the censor cap), with D ~380 (a
+# friction batch of 8 took 129 s before those); then lab LABLOADING=constant,constant:b=8, batch20, tests.
 # PARTS: a comma list of daskcuda, benchab, labab, redetect, fused, seeds, bdload, bench, bench6, disc6, frac6, split, splitin, variants, lab, notw, small, tests, batch, batch20,
 # lprog, det, stab, stab2, contact, se, calplan, calib
 # (default: all but bench6, disc6, frac6, split, splitin, variants and stab2: short forms, the float32 disc rows
