@@ -203,7 +203,8 @@ TARGETS_SCHEMA = {
         "workers": (1, _int(1)),  # processes for independent runs
         "executor": ("local", configmod.choice("local", "dask")),  # dask: [cluster] / [jobqueue] run them
         "batch": ("auto", _batch_option),  # independent runs side by side in one model (warpfdem.lab.LabRun)
-        "batch_size": (0, _int(0)),  # at most this many runs in one batched model (0: a whole round); each cached as it ends
+        # at most this many runs in one batched model (0: a whole round), one after the other, each cached as it ends
+        "batch_size": (0, _int(0)),
         "quasi_static_check": (False, _bool),
         "history_points": (200, _int(10)),
         "verify_pictures": (True, _bool),
@@ -917,9 +918,9 @@ class Calibrator:
     # -- simulations
     def simulate(self, step: str, jobs: list[tuple], keep=False, pictures=False, tag="",
                  velocity_factor=1.0) -> list:
-        """Run lab tests [(kind, material, confinement[, element size[, more test keys]])], one round, each on the mesh.seeds
-        realisations (the result of a test is their seed_mean): the cached runs (calibration.cache:
-        DIR/cache/<sim_key>.json) are read back, the others run batched (self.batched()), in worker
+        """Run lab tests [(kind, material, confinement[, element size[, more [test] keys]])], one round,
+        each on the mesh.seeds realisations (the result of a test is their seed_mean): the cached runs
+        (calibration.cache: DIR/cache/<sim_key>.json) are read back, the others run batched (self.batched()), in worker
         processes (calibration.workers > 1), on Dask or one after the other, each stored in the cache as
         soon as it (its batch) finishes."""
         t_round = time.perf_counter()
