@@ -30,7 +30,7 @@ from .structs import fill
 BC_X = 1
 BC_Y = 2
 # Bits of tri_flags.
-TRI_HAS_BC = 1  # a node of the triangle has a prescribed velocity component, or may get one (allow_fixing)
+TRI_HAS_BC = 1  # a node of the triangle has a prescribed velocity component (the Control's tri_info: Control.fix adds it)
 TRI_HAS_LOAD = 2  # a node of the triangle receives external loads (f_ext)
 # split_step reads a triangle's material and flags as one int32 (tri_info):
 # flags | material << TRI_MATERIAL_SHIFT.
@@ -124,8 +124,8 @@ def make_step(scalar):
     @wp.struct
     class SplitMesh:
         """The Model's split triangles: reference coordinates [m] of their own nodes (3t..3t+2),
-        the joint slot of each edge (tri_edge_joint), material and flags (tri_info), the
-        material table, and their count."""
+        the joint slot of each edge (tri_edge_joint), material and flags (tri_info: the Control's,
+        whose TRI_HAS_BC bits Control.fix may add during a run), the material table, and their count."""
         X: wp.array(dtype=V)
         tri_edge_joint: wp.array(dtype=wp.int32)
         tri_info: wp.array(dtype=wp.int32)
@@ -833,9 +833,9 @@ def make_step(scalar):
         return fill(StepParams, dt=S(dt), gravity=V(S(gravity[0]), S(gravity[1])), alpha=S(alpha),
                     track_work=int(bool(track_work)), has_contact=int(bool(has_contact)))
 
-    def split_mesh(model):
-        """The SplitMesh of a Model."""
-        return fill(SplitMesh, X=model.X, tri_edge_joint=model.tri_edge_joint, tri_info=model.tri_info,
+    def split_mesh(model, control):
+        """The SplitMesh of a Model, with the material and flags of its Control (tri_info)."""
+        return fill(SplitMesh, X=model.X, tri_edge_joint=model.tri_edge_joint, tri_info=control.tri_info,
                     mat=model.mat, n_split=model.n_split)
 
     def split_views(views: dict):

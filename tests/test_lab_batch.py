@@ -5,6 +5,7 @@ import pytest
 
 from warpfdem import lab
 from warpfdem.errors import ConfigError
+from warpfdem.kernels.step import TRI_HAS_BC
 
 MAT = dict(density=2200.0, youngs_modulus=23e9, poisson_ratio=0.21, tensile_strength=6e6, cohesion=20e6,
            internal_friction_deg=32.0, mode1_energy=10.0, mode2_energy=50.0, damping=0.1)
@@ -68,7 +69,9 @@ def test_a_stopped_batch_specimen_is_held_where_it_stands():
     """A weak and a strong UCS in one batch: when the weak one's test ends it is fixed (Control.fix), so
     while the strong one runs on its nodes stay exactly where they stood, its joints do not change, and
     the batch's energy balance holds (its kinetic energy left as reaction work). Without the fix the
-    halted specimen rings on (velocities of order its platen speed) and its crack keeps growing."""
+    halted specimen rings on (velocities of order its platen speed) and its crack keeps growing. The
+    weak specimen's triangles read prescribed velocities only from then on (the CPU's chunked step
+    takes a slower path for such triangles: flagging a whole batch from the start cost 37 %)."""
     cfgs = [cfg_for("ucs", "cpu", cohesion=8e6), cfg_for("ucs", "cpu", cohesion=30e6)]
     run = lab.LabRun(cfgs, interval=100)
     weak, strong = run.run()
@@ -80,10 +83,15 @@ def test_a_stopped_batch_specimen_is_held_where_it_stands():
     js_end = st.joint_state.numpy()[run.specimens[0].joints]
     assert np.array_equal(js_end, tr.final_js)
     assert abs(strong.energy_balance_error) < 1e-4
-    # a body the builder did not let be fixed is refused, by name
-    single = lab.LabRun([cfgs[0]])
-    with pytest.raises(ConfigError, match="allow_fixing"):
-        single.solver.control.fix(np.arange(3))
+    # the Control, not the Model, changed: the stopped specimens' split triangles (both, once the strong one
+    # ended too) read prescribed velocities; the Model's flags are as built (none: a UCS's split triangles
+    # touch no platen node)
+    ctl, model = run.solver.control, run.model
+    flagged = np.nonzero(ctl.tri_info.numpy() & TRI_HAS_BC)[0]
+    stopped = np.concatenate(run._slot_nodes)
+    assert np.array_equal(flagged, np.unique(stopped[stopped < 3 * model.n_split] // 3))
+    assert np.array_equal(model.tri_info.numpy() & TRI_HAS_BC, model.layout.tri_flags & TRI_HAS_BC)
+    assert not (model.layout.tri_flags & TRI_HAS_BC).any()
 
 
 def test_adaptive_batch_keeps_each_specimens_own_rows(tmp_path):

@@ -40,7 +40,7 @@ class FusedStepper:
             self.u_other = wp.clone(state.u)
             self.damage_other = wp.clone(state.damage)
             self.stale = wp.zeros(max(m.n_joints, 1), dtype=wp.uint8)
-        self.mesh = k.step.split_mesh(m)
+        self.mesh = k.step.split_mesh(m, solver.control)
         self.nbc = k.step.node_bc(m, solver.control)
         self.clk = k.step.clock(state)
         self.params = k.step.step_params(solver.dt, m.gravity, solver.nodal_damping, solver.track_work, False)

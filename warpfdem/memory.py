@@ -65,7 +65,7 @@ def breakdown(scene, precision: str = "float32", contact: bool = True, capacity:
     state = (5 * n * v  # u, v, f_ext, f_contact, reaction
              + one(2 * nj) * v + one(nj) * (3 * s + i4 + s)  # joint_force, damage, joint_state, mode_ratio
              + one(split_work_slots(ns) + nsh) * 32 + 64)  # work (vec4d per slot), clock, status, flags
-    control = n * (i4 + v)  # node_bc, node_bc_vel
+    control = n * (i4 + v) + ns * i4  # node_bc, node_bc_vel, tri_info
     solver = 2 * one(3 * nc) * v  # corner_elastic, corner_viscous
     cont = 0
     if contact:

@@ -85,7 +85,6 @@ class ModelBuilder:
         self._force_specs: list[_NodeSpec] = []
         self._edge_specs: list[_EdgeSpec] = []
         self._interfaces: dict[tuple[int, int], JointProperties] = {}
-        self._fixable: set[int] = set()
 
     # --- scene description -------------------------------------------------------------
     def add_material(self, material: Material) -> int:
@@ -147,14 +146,6 @@ class ModelBuilder:
     def fix(self, where: Selector, components: str = "xy", body: int | None = None):
         """Zero velocity on the selected nodes."""
         self.prescribe_velocity(where, (0.0, 0.0), components, 0, body)
-
-    def allow_fixing(self, body: int):
-        """Let a run fix the nodes of `body` where they stand (Control.fix: e.g. a batch specimen
-        whose test has ended). Its triangles then read their nodes' prescribed velocities every
-        step (a prescribed component is otherwise looked up only where the Model was built with one)."""
-        if not 0 <= body < len(self._bodies):
-            raise ConfigError(f"allow_fixing: body {body} is not defined (have {len(self._bodies)})")
-        self._fixable.add(int(body))
 
     def add_point_force(self, where: Selector, force, program: int = 0, body: int | None = None):
         """A force [N/m] at each selected mesh point, shared among the point's coincident split nodes."""
@@ -400,8 +391,6 @@ def _boundary_conditions(b: ModelBuilder, topo: dict, rigid_node_sets) -> tuple[
     tri_flags = np.zeros(n_split, np.int32)
     if n_split:
         tri_flags[(node_bc[:3 * n_split].reshape(-1, 3) != 0).any(1)] |= TRI_HAS_BC
-        if b._fixable:  # split triangle i owns nodes 3i..3i+2
-            tri_flags[np.isin(node_body[: 3 * n_split : 3], sorted(b._fixable))] |= TRI_HAS_BC
     return dict(node_bc=node_bc, node_bc_vel=node_bc_vel, node_bc_prog=node_bc_prog), tri_flags
 
 

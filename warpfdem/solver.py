@@ -109,7 +109,7 @@ class Solver:
         self._per_state = weakref.WeakKeyDictionary()  # state -> its kernels' argument structs (_arguments)
         self._params, self._params_key = None, None  # see _step_params
         self._bc, self._bc_of = None, None  # see _node_bc
-        self._split_mesh = self.k.step.split_mesh(model)
+        self._mesh, self._mesh_of = None, None  # see _split_mesh
         self.profile = self.timer.profile
         self.phase_seconds = self.timer.seconds  # [s] host wall time per phase (see profile)
         # chunks, short_chunks (< graph_steps), graph_captures, graph_replays (chunks run by
@@ -162,7 +162,7 @@ class Solver:
     def _launch_split_step(self, st, chunked):
         """split_step (one thread per triangle), or its chunked SIMD form (the same results)."""
         a = self._arguments(st)
-        self.k.step.launch_split_step(self._split_mesh, a.state, self._node_bc(), a.clock, self._step_params(),
+        self.k.step.launch_split_step(self._split_mesh(), a.state, self._node_bc(), a.clock, self._step_params(),
                                       self.model.device, a.split_views if chunked else None)
 
     def _step_params(self):
@@ -174,6 +174,13 @@ class Solver:
                                                    bool(self.force_hooks))
             self._params_key = key
         return self._params
+
+    def _split_mesh(self):
+        """The SplitMesh of the model with the Control's triangle flags (remade if the Control's array is another)."""
+        if self._mesh_of is not self.control.tri_info:
+            self._mesh = self.k.step.split_mesh(self.model, self.control)
+            self._mesh_of = self.control.tri_info
+        return self._mesh
 
     def _node_bc(self):
         """The NodeBC of the model and the Control's prescribed velocities (remade if the Control's arrays are others)."""

@@ -143,10 +143,11 @@ class HostMirror:
 
 class Control:
     """What a driver may change during a run: which components of a node are prescribed
-    (``node_bc``, BC_X | BC_Y bits; the Model's as built) and their velocity [m/s]
-    (``node_bc_vel``, times their load programme's amplitude). The Model stays as built; the
-    step kernels read these. Change them in place (:meth:`prescribe_velocity`, :meth:`fix`):
-    captured graphs keep reading the same arrays.
+    (``node_bc``, BC_X | BC_Y bits) and their velocity [m/s] (``node_bc_vel``, times their load
+    programme's amplitude), and each split triangle's material and flags (``tri_info``: whether
+    the step reads its nodes' prescribed velocities, TRI_HAS_BC), each the Model's as built at
+    first. The Model stays as built; the step kernels read these. Change them in place
+    (:meth:`prescribe_velocity`, :meth:`fix`): captured graphs keep reading the same arrays.
     """
 
     def __init__(self, model):
@@ -154,6 +155,7 @@ class Control:
         with wp.ScopedDevice(model.device):
             self.node_bc = wp.array(np.ascontiguousarray(model.layout.node_bc), dtype=wp.int32)
             self.node_bc_vel = wp.array(np.ascontiguousarray(model.layout.node_bc_vel), dtype=model.vec)
+            self.tri_info = wp.clone(model.tri_info)
 
     def prescribe_velocity(self, nodes, velocity):
         """Set the prescribed velocity [m/s] of the given nodes (e.g. 0 to stop a platen)."""
@@ -163,25 +165,23 @@ class Control:
 
     def fix(self, nodes):
         """Hold the given nodes where they stand from the next step on (both components
-        prescribed at 0 m/s). Their kinetic energy leaves as the reactions' work, so the
-        energy balance holds. Nodes of split triangles must belong to a body the builder let
-        be fixed (ModelBuilder.allow_fixing): other triangles do not read prescribed velocities."""
+        prescribed at 0 m/s; their split triangles now read prescribed velocities). Their kinetic
+        energy leaves as the reactions' work, so the energy balance holds."""
         nodes = np.asarray(nodes, dtype=np.int64).reshape(-1)
-        L = self.model.layout
-        split = nodes[nodes < 3 * self.model.n_split]  # split triangle i owns nodes 3i..3i+2
-        unread = split[(L.tri_flags[split // 3] & TRI_HAS_BC) == 0]
-        if len(unread):
-            raise ConfigError(f"Control.fix: body {int(L.origin[unread[0], 0])} was not built fixable "
-                              "(ModelBuilder.allow_fixing)")
         kind = self.node_bc.numpy()
         kind[nodes] |= BC_X | BC_Y
         self.node_bc.assign(kind)
+        info = self.tri_info.numpy()
+        info[np.unique(nodes[nodes < 3 * self.model.n_split] // 3)] |= TRI_HAS_BC  # triangle t owns nodes 3t..3t+2
+        self.tri_info.assign(info)
         self.prescribe_velocity(nodes, 0.0)
 
     def state_dict(self) -> dict:
-        return {"node_bc": self.node_bc.numpy().copy(), "node_bc_vel": self.node_bc_vel.numpy().copy()}
+        return {"node_bc": self.node_bc.numpy().copy(), "node_bc_vel": self.node_bc_vel.numpy().copy(),
+                "tri_info": self.tri_info.numpy().copy()}
 
     def load_state_dict(self, d: dict):
-        if "node_bc" in d:  # checkpoints before Control.fix hold the velocities only
-            restore_array(self.node_bc, d["node_bc"], "control.node_bc")
+        for k in ("node_bc", "tri_info"):  # (checkpoints before Control.fix hold the velocities only)
+            if k in d:
+                restore_array(getattr(self, k), d[k], f"control.{k}")
         restore_array(self.node_bc_vel, d["node_bc_vel"], "control.node_bc_vel")

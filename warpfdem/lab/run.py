@@ -20,7 +20,8 @@ least interval cost K^2: ~2 000 rows each for 8 UCS candidates side by side).
 A batch's slots are separated by a gap the specimens do not cross before their tests end
 (checked at every row: BatchError, not assumed). A specimen that has stopped keeps its
 results of that moment and is fixed where it stands (Control.fix: every node held at 0 m/s,
-its kinetic energy leaving as reaction work), so it does not go on crushing under its
+its kinetic energy leaving as reaction work; only its triangles pay for the prescribed
+velocities' reads from then on), so it does not go on crushing under its
 confinement, send fragments toward its neighbours, or break joints that make the whole batch
 re-detect its contacts; the run ends when every specimen has stopped.
 """

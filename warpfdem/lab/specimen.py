@@ -278,7 +278,6 @@ def build_model(specimens: list[Specimen], device=None, gap: float | None = None
 
     Slot i spans specimen i with its platens; `gap` [m] separates consecutive slots
     (default: the widest slot's width). The first specimen stays where a single run has it.
-    In a batch (two or more) every specimen's bodies may be fixed during the run (allow_fixing).
     """
     if not specimens:
         raise ConfigError("a lab run needs at least one specimen")
@@ -294,9 +293,6 @@ def build_model(specimens: list[Specimen], device=None, gap: float | None = None
         if i:
             specimens[i] = s = s.shifted(left - a)
         s.add_to(b)
-        if len(specimens) > 1:  # a specimen whose test ends is fixed where it stands (LabRun._halt)
-            for body in s.bodies:
-                b.allow_fixing(body)
         slots.append((left, left + (c - a)))
         left += (c - a) + gap
     dev = None if sc.device == "auto" else sc.device
