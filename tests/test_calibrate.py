@@ -328,17 +328,21 @@ def test_batch_size_splits_a_round_into_batches_each_cached_as_it_ends(tmp_path,
 
 
 def test_run_length_orders_runs_by_what_they_load_to(tmp_path):
-    """run_length (the batches' order): a confined run is longer than an unconfined one, and at equal
-    estimated steps (a friction search: the same c, sigma_3) a higher phi_i is longer; batch_groups cut in
-    that order gives the least summed longest run of the partitions into batches of the size."""
+    """run_length (the batches' order): BD, UCS, then biaxial by confinement; within one, the stronger
+    material (a cohesion search's higher c; a friction search's steeper candidate, whose c is lowered to
+    keep the Mohr-Coulomb UCS) is longer; batch_groups cut in that order gives the least summed longest
+    run of the partitions into batches of the size."""
     import itertools
 
     c = cal.Calibrator(cal.validate_targets(tiny()), str(tmp_path))
     L = lambda kind, conf=0.0, **m: cal.run_length(c.config_data(kind, c.material(**m), conf))  # noqa: E731
-    assert L("ucs") < L("biaxial", 5e6) < L("biaxial", 10e6)
-    assert L("biaxial", 5e6, internal_friction_deg=30.0)[0] == L("biaxial", 5e6, internal_friction_deg=45.0)[0]
-    assert L("biaxial", 5e6, internal_friction_deg=30.0) < L("biaxial", 5e6, internal_friction_deg=45.0)
+    assert L("bd") < L("ucs") < L("biaxial", 5e6) < L("biaxial", 10e6)
     assert L("ucs", cohesion=10e6) < L("ucs", cohesion=20e6)
+    assert L("bd", tensile_strength=2e6) < L("bd", tensile_strength=3e6)
+    mc = lambda phi: math.cos(math.radians(phi)) / (1.0 - math.sin(math.radians(phi)))  # noqa: E731
+    steep = dict(internal_friction_deg=45.0, cohesion=20e6 * mc(30.0) / mc(45.0))  # the same MC UCS as (20 MPa, 30)
+    assert L("ucs", **steep) == pytest.approx(L("ucs", cohesion=20e6, internal_friction_deg=30.0), rel=1e-12)
+    assert L("biaxial", 5e6, cohesion=20e6, internal_friction_deg=30.0) < L("biaxial", 5e6, **steep)
     steps = [5, 1, 9, 3, 7, 2]
     best = min(sum(max(steps[i] for i in p[k:k + 2]) for k in (0, 2, 4))
                for p in itertools.permutations(range(6)))

@@ -1754,16 +1754,20 @@ def batch_groups(items: list, size: int, key=None) -> list[list]:
     return [order[i:i + size] for i in range(0, len(order), size)]
 
 
-def run_length(data: dict) -> tuple[int, float]:
-    """A lab run's expected length, to order runs into batches (batch_groups): estimate_run's steps, then,
-    where those tie (a friction search's candidates share c and sigma_3), the Mohr-Coulomb peak
-    2 c sqrt(N) + sigma_3 N, N = (1 + sin phi_i) / (1 - sin phi_i), of its material [Pa]: a stronger
-    candidate loads longer to its peak (and a confined one that does not soften runs longest)."""
+def run_length(data: dict) -> tuple[int, float, float]:
+    """A lab run's expected length, to order runs into batches (batch_groups): by test (BD, UCS, biaxial
+    by its confinement sigma_3 [Pa]), then by the peak its material is expected to load to [Pa]: f_t for
+    the BD, the Mohr-Coulomb 2 c sqrt(N) + sigma_3 N, N = (1 + sin phi_i) / (1 - sin phi_i), for UCS and
+    biaxial. Not estimate_run's steps: its 4 c + sigma_3 ignores phi_i, and a friction search's
+    candidates trade c for phi_i at a fixed UCS, so it would order their biaxial runs backwards (a
+    steeper candidate loads higher, and longer, at each sigma_3)."""
     mat, test = data["material"], data["test"]
+    if test["kind"] == "bd":
+        return (0, 0.0, mat.get("tensile_strength", Material.tensile_strength))
     s = math.sin(math.radians(mat.get("internal_friction_deg", Material.internal_friction_deg)))
     n = (1.0 + s) / (1.0 - s)
-    return (estimate_run(data)["steps"],
-            2.0 * mat.get("cohesion", Material.cohesion) * math.sqrt(n) + test.get("confining_pressure", 0.0) * n)
+    p = test.get("confining_pressure", 0.0) if test["kind"] == "biaxial" else 0.0
+    return (1 if test["kind"] == "ucs" else 2, p, 2.0 * mat.get("cohesion", Material.cohesion) * math.sqrt(n) + p * n)
 
 
 def round_seconds(runs: list[dict], r: dict, batched: bool, workers: int = 1, batch_size: int = 0) -> float:
