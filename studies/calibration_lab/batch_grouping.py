@@ -54,6 +54,11 @@ def first_round(material: str, start: str, out: str, device: str | None, k: int,
     return c, got
 
 
+def label(x: dict) -> str:
+    """ucs, or biaxial and its confinement [MPa]."""
+    return x["kind"] + (" " + format(x["conf"] / 1e6, "g") + " MPa" if x["kind"] == "biaxial" else "")
+
+
 def grouping_costs(c, got, batch_size: int) -> dict:
     """Each grouping's summed (longest steps x triangles) and dry-run seconds at the H100 rate."""
     from warpfdem import calibrate as cal
@@ -71,8 +76,7 @@ def grouping_costs(c, got, batch_size: int) -> dict:
         # each batch as the dry run charges one model of its runs, with the measured steps
         secs = sum(cal.round_seconds([dict(x["est"], steps=x["steps"]) for x in g], rate, True) for g in groups)
         out[name] = dict(
-            batches=[[f"{x['kind']}{'' if x['kind'] != 'biaxial' else f' {x['conf'] / 1e6:g}'} {x['phi']:.1f}"
-                      for x in g] for g in groups],
+            batches=[[label(x) + f" {x['phi']:.1f}" for x in g] for g in groups],
             longest=[max(x["steps"] for x in g) for g in groups],
             triangle_steps=sum(max(x["steps"] for x in g) * sum(x["triangles"] for x in g) for g in groups),
             dry_run_seconds_h100=secs)
@@ -105,8 +109,7 @@ def main():
     lines = [f"# Batch grouping of a phi_i round: {args.material}, K = {args.candidates}, batch_size = "
              f"{args.batch_size} ({dev}, {commit})", "",
              "| run | phi_i [deg] | steps | triangles | peak [MPa] | status |", "|---|---|---|---|---|---|"]
-    lines += [f"| {x['kind']}{' ' + format(x['conf'] / 1e6, 'g') + ' MPa' if x['kind'] == 'biaxial' else ''} | "
-              f"{x['phi']:.2f} | {x['steps']} | {x['triangles']} | {x['peak_MPa']:.2f} | {x['status']} |"
+    lines += [f"| {label(x)} | {x['phi']:.2f} | {x['steps']} | {x['triangles']} | {x['peak_MPa']:.2f} | {x['status']} |"
               for x in res["runs"]]
     lines += ["", "| grouping | longest run of each batch | triangle-steps (x listed) | dry run at the H100 rate [s] |",
               "|---|---|---|---|"]
