@@ -1,15 +1,15 @@
-"""What ordering a batched round's runs by expected length (calibrate.run_length, a481d91) saves.
+"""Which order of a batched round's runs wastes the least: a batch steps until its longest run ends.
 
 A friction (phi_i) round of K = 8 candidates, as the search's first round places them (24 runs: the UCS
 and both biaxials of each), is run here run by run (a batched specimen keeps its single run's steps,
-tests/test_lab_batch.py); its batches of calibration.batch_size are then cut two ways, in the order
-the round lists its runs (before a481d91) and sorted by run_length, and each batch is charged what it
-steps: its longest run's steps x its summed triangles (every specimen of a batch steps until the last
-one ends; a stopped one is fixed, not removed). Also the dry run's seconds of each grouping at the
-H100 rate (calibrate.DEVICE_RATES), from the same measured steps.
+tests/test_lab_batch.py); its batches of calibration.batch_size are then cut from three orders (ORDERS:
+the calibration's, by test, by the measured steps) and each batch is charged what it steps: its longest
+run's steps x its summed triangles (every specimen of a batch steps until the last one ends; a stopped
+one is fixed, not removed).
 
     python3 studies/calibration_lab/batch_grouping.py mortar_cpu --start runs/calibration_lab/mortar_cpu \\
         --out runs/batch_grouping --device cpu       # -> results/<device>-<date>-<commit>-<material>.{json,md}
+    python3 studies/calibration_lab/batch_grouping.py mortar_cpu --from-json results/<stem>.json  # tables again
 
 --start: a finished (or stopped) calibration of the same file: the phi_i search starts from its first
 phi_i candidate and cohesion (calibration.json), as that calibration's did.
@@ -59,67 +59,78 @@ def label(x: dict) -> str:
     return x["kind"] + (" " + format(x["conf"] / 1e6, "g") + " MPa" if x["kind"] == "biaxial" else "")
 
 
-def grouping_costs(c, got, batch_size: int) -> dict:
-    """Each grouping's summed (longest steps x triangles) and dry-run seconds at the H100 rate."""
+#: the orders compared: the calibration's (consecutive as the round lists its runs: candidates ascending,
+#: each with its UCS and biaxials), by test (kind, confinement, then the candidate: a481d91, reverted), and by
+#: the measured steps (what no estimate knows ahead: the least summed longest run for the batch size)
+ORDERS = {
+    "as listed (calibrate)": None,
+    "by test": lambda x: ({"bd": 0, "ucs": 1}.get(x["kind"], 2), x["conf"], x["phi"]),
+    "by measured steps": lambda x: x["steps"],
+}
+
+
+def grouping_costs(runs: list[dict], batch_size: int) -> dict:
+    """Each order's batches, their longest runs and summed (longest steps x triangles)."""
     from warpfdem import calibrate as cal
 
-    runs = []
-    for job, r in got:
-        data = c.config_data(job[0], job[1], job[2], test_keys=job[4] if len(job) > 4 else None)
-        runs.append(dict(kind=job[0], conf=job[2], phi=job[1]["internal_friction_deg"], steps=r.steps,
-                         triangles=r.triangles, status=r.status, peak_MPa=r.peak_stress / 1e6,
-                         length=cal.run_length(data), est=cal.estimate_run(data)))
-    rate = cal.DEVICE_RATES["cuda"]
     out = {}
-    for name, key in (("as listed", None), ("run_length", lambda x: x["length"])):
-        groups = cal.batch_groups(runs, batch_size, key=key)
-        # each batch as the dry run charges one model of its runs, with the measured steps
-        secs = sum(cal.round_seconds([dict(x["est"], steps=x["steps"]) for x in g], rate, True) for g in groups)
-        out[name] = dict(
-            batches=[[label(x) + f" {x['phi']:.1f}" for x in g] for g in groups],
-            longest=[max(x["steps"] for x in g) for g in groups],
-            triangle_steps=sum(max(x["steps"] for x in g) * sum(x["triangles"] for x in g) for g in groups),
-            dry_run_seconds_h100=secs)
-    out["runs"] = [{k: v for k, v in x.items() if k not in ("length", "est")} for x in runs]
-    out["run_triangle_steps"] = sum(x["steps"] * x["triangles"] for x in runs)
+    for name, key in ORDERS.items():
+        order = sorted(runs, key=key) if key is not None else list(runs)
+        groups = cal.batch_groups(order, batch_size)
+        out[name] = dict(batches=[[label(x) + f" {x['phi']:.1f}" for x in g] for g in groups],
+                         longest=[max(x["steps"] for x in g) for g in groups],
+                         triangle_steps=sum(max(x["steps"] for x in g) * sum(x["triangles"] for x in g)
+                                            for g in groups))
     return out
 
 
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("material", choices=("mortar_cpu", "granite_cpu", "mortar", "granite"))
-    ap.add_argument("--start", required=True, help="a calibration folder of the same file (calibration.json)")
+    ap.add_argument("--start", help="a calibration folder of the same file (calibration.json)")
+    ap.add_argument("--from-json", help="a results/*.json of this script: recompute the tables from its runs")
     ap.add_argument("--out", default="runs/batch_grouping")
     ap.add_argument("--device", default=None)
     ap.add_argument("--candidates", type=int, default=8)
     ap.add_argument("--batch-size", type=int, default=8)
     args = ap.parse_args()
-    c, got = first_round(args.material, args.start, os.path.join(args.out, args.material), args.device,
-                         args.candidates, args.batch_size)
-    res = grouping_costs(c, got, args.batch_size)
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                            cwd=HERE).stdout.strip()
-    dev = "cpu" if (args.device or "cpu") == "cpu" else args.device
-    stem = f"{dev}-{datetime.date.today()}-{commit}-{args.material}"
-    res.update(material=args.material, commit=commit, device=dev, candidates=args.candidates,
-               batch_size=args.batch_size)
+    if args.from_json:
+        res = json.load(open(args.from_json))
+        runs, stem = res["runs"], os.path.splitext(os.path.basename(args.from_json))[0]
+    else:
+        if not args.start:
+            ap.error("--start is required (or --from-json)")
+        _, got = first_round(args.material, args.start, os.path.join(args.out, args.material), args.device,
+                             args.candidates, args.batch_size)
+        runs = [dict(kind=j[0], conf=j[2], phi=j[1]["internal_friction_deg"], cohesion=j[1]["cohesion"],
+                     steps=r.steps, triangles=r.triangles, status=r.status, peak_MPa=r.peak_stress / 1e6)
+                for j, r in got]
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                                cwd=HERE).stdout.strip()
+        dev = "cpu" if (args.device or "cpu") == "cpu" else args.device
+        stem = f"{dev}-{datetime.date.today()}-{commit}-{args.material}"
+        res = dict(material=args.material, commit=commit, device=dev, candidates=args.candidates,
+                   batch_size=args.batch_size, runs=runs)
+    res = {k: v for k, v in res.items() if k in ("material", "commit", "device", "candidates", "batch_size", "runs")}
+    res.update(grouping_costs(runs, res["batch_size"]))
+    res["run_triangle_steps"] = sum(x["steps"] * x["triangles"] for x in runs)
     os.makedirs(os.path.join(HERE, "results"), exist_ok=True)
     json.dump(res, open(os.path.join(HERE, "results", stem + ".json"), "w"), indent=1)
-    base = res["as listed"]["triangle_steps"]
-    lines = [f"# Batch grouping of a phi_i round: {args.material}, K = {args.candidates}, batch_size = "
-             f"{args.batch_size} ({dev}, {commit})", "",
+    first = next(iter(ORDERS))
+    base = res[first]["triangle_steps"]
+    lines = [f"# Batch grouping of a phi_i round: {res['material']}, K = {res['candidates']}, batch_size = "
+             f"{res['batch_size']} ({res['device']}, {res['commit']})", "",
              "| run | phi_i [deg] | steps | triangles | peak [MPa] | status |", "|---|---|---|---|---|---|"]
-    lines += [f"| {label(x)} | {x['phi']:.2f} | {x['steps']} | {x['triangles']} | {x['peak_MPa']:.2f} | {x['status']} |"
-              for x in res["runs"]]
-    lines += ["", "| grouping | longest run of each batch | triangle-steps (x listed) | dry run at the H100 rate [s] |",
-              "|---|---|---|---|"]
-    for name in ("as listed", "run_length"):
+    lines += [f"| {label(x)} | {x['phi']:.2f} | {x['steps']} | {x['triangles']} | {x['peak_MPa']:.2f} | "
+              f"{x['status']} |" for x in runs]
+    lines += ["", "| order | longest run of each batch | triangle-steps (x as listed) |", "|---|---|---|"]
+    for name in ORDERS:
         g = res[name]
         lines.append(f"| {name} | {', '.join(str(s) for s in g['longest'])} | {g['triangle_steps']:.4g} "
-                     f"({g['triangle_steps'] / base:.2f}) | {g['dry_run_seconds_h100']:.0f} |")
+                     f"({g['triangle_steps'] / base:.2f}) |")
     lines.append(f"\nThe runs alone (no batch waits): {res['run_triangle_steps']:.4g} triangle-steps "
                  f"({res['run_triangle_steps'] / base:.2f} of as listed).")
-    for name in ("as listed", "run_length"):
+    for name in ORDERS:
         lines.append(f"\n{name}: " + " | ".join(", ".join(b) for b in res[name]["batches"]))
     open(os.path.join(HERE, "results", stem + ".md"), "w").write("\n".join(lines) + "\n")
     print("\n".join(lines))
