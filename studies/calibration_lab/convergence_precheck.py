@@ -27,6 +27,9 @@ def main():
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE")
     ap.add_argument("--out", default="runs/convergence_precheck")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--write-config", nargs=2, metavar=("KIND", "PATH"),
+                    help="write the lab config of test KIND (ucs, bd) with this material to PATH and exit "
+                         "(a `warpfdem sweep` base: the strengths over seeds and sizes)")
     args = ap.parse_args()
     from warpfdem import calibrate as cal
 
@@ -40,6 +43,14 @@ def main():
         if k not in c.p:
             raise SystemExit(f"--set {k}: not a calibrated parameter (one of {', '.join(sorted(c.p))})")
         c.p[k] = float(v)
+    if args.write_config:
+        kind, path = args.write_config
+        data = c.config_data(kind, c.material())
+        lines = [f"# {kind} of {args.material}.toml with " + " ".join(args.set)]
+        for section in ("test", "mesh", "material", "solver", "output"):
+            lines += [f"\n[{section}]"] + [f"{k} = {cal._toml_value(v)}" for k, v in data[section].items()]
+        open(path, "w").write("\n".join(lines) + "\n")
+        return 0
     conv = c.convergence_step()
     runs = [s for s in c.sims if s["step"] == "convergence"]
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
