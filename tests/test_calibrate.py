@@ -603,6 +603,8 @@ def test_convergence_step_flags_a_coarse_mesh(tmp_path):
     assert conv["ucs_change"] == pytest.approx(ucs_change) and conv["bd_change"] == pytest.approx(bd_change)
     assert max(abs(ucs_change), abs(bd_change)) > 0.05
     assert conv["mesh_dependent"] and "mesh-dependent at h = 5 mm" in conv["message"] and "2.5 mm" in conv["message"]
+    # one realisation a size: no standard errors, no scatter verdict
+    assert conv["realisations"] == 1 and conv["scatter_message"] == "" and math.isnan(conv["ladder"][0]["bd_se"])
     loose = max(abs(ucs_change), abs(bd_change)) * 1.1
     if loose < 1:
         d["calibration"]["convergence_tolerance"] = loose
@@ -610,6 +612,39 @@ def test_convergence_step_flags_a_coarse_mesh(tmp_path):
         conv2 = c2.convergence_step()
         assert c2.runs_done == 0 and c2.runs_cached == 4
         assert not conv2["mesh_dependent"] and conv2["message"] == ""
+
+
+def test_convergence_step_measures_the_realisations_scatter(tmp_path):
+    """mesh.seeds = 2: each size's strengths are the means of two realisations, each with its standard error
+    (the std, n - 1, over sqrt n: |x1 - x2| / 2 for two) from the per-realisation runs, and each change
+    a / b - 1 with two standard errors (first order: (se_a / b)^2 + (a se_b / b^2)^2); where those exceed
+    the tolerance the step says it cannot resolve it."""
+    d = tiny(mesh=dict(element_size=0.005, seeds=2), test=dict(platen_velocity=1.0),
+             calibration=dict(convergence=True, convergence_ratio=2.0))
+    c = cal.Calibrator(cal.validate_targets(d), str(tmp_path))
+    conv = c.convergence_step()
+    assert c.runs_done == 8 and conv["realisations"] == 2
+    for row in conv["ladder"]:
+        for key, kind, field_ in (("ucs", "ucs", "peak_stress"), ("bd", "bd", "bts")):
+            xs = [getattr(x["result"], field_) for s in c.sims if s["kind"] == kind and s["element_size"] == row["h"]
+                  for x in s["seeds"]]
+            assert len(xs) == 2 and xs[0] != xs[1] and row[key] == pytest.approx(np.mean(xs), rel=1e-12)
+            assert row[key + "_se"] == pytest.approx(abs(xs[0] - xs[1]) / 2, rel=1e-9)
+    a, b = conv["ladder"]
+    for key in ("ucs", "bd"):
+        var = (a[key + "_se"] / b[key]) ** 2 + (a[key] * b[key + "_se"] / b[key] ** 2) ** 2
+        assert a[key + "_change_2se"] == pytest.approx(2 * math.sqrt(var), rel=1e-12)
+    tol = c.tg["calibration"]["convergence_tolerance"]
+    span = [(abs(a[k + "_change"]) - a[k + "_change_2se"], abs(a[k + "_change"]) + a[k + "_change_2se"])
+            for k in ("ucs", "bd")]
+    decided = any(lo > tol for lo, _ in span) or all(hi <= tol for _, hi in span)
+    assert a["resolved"] == decided and bool(conv["scatter_message"]) == (not decided)
+    # the same realisations judged against a tolerance inside the BD change's +- band: undecided, and said
+    c.tg["calibration"]["convergence_tolerance"] = abs(a["bd_change"])
+    conv2 = c.convergence_step()
+    assert c.runs_done == 8 and not conv2["ladder"][0]["resolved"]  # (from the cache)
+    assert "within the scatter of its 2 mesh realisations" in conv2["scatter_message"]
+    assert f"BD {a['bd_change'] * 100:+.1f} +- {a['bd_change_2se'] * 100:.1f} %" in conv2["scatter_message"]
 
 
 def _strength_law(h):

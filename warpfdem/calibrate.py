@@ -1312,19 +1312,33 @@ class Calibrator:
         cal = self.tg["calibration"]
         sizes = self.finer_sizes()
         mat = self.material()
+        recorded = len(self.sims)
         if ver is not None:
-            base = [ver["ucs"], ver["bd"]]
+            base, sims = [ver["ucs"], ver["bd"]], ver["sims"][:2]
         else:
             base = self.simulate("convergence", [("ucs", mat, 0.0), ("bd", mat, 0.0)])
+            sims = self.sims[recorded:]
+        recorded = len(self.sims)
         res = self.simulate("convergence", [(kind, mat, 0.0, hh) for hh in sizes for kind in ("ucs", "bd")])
+        sims = sims + self.sims[recorded:]  # each test's record, with its realisations' results
         ladder = [dict(h=self.h, ucs=base[0].peak_stress, bd=base[1].bts)]
         for i, hh in enumerate(sizes):
             ladder.append(dict(h=hh, ucs=res[2 * i].peak_stress, bd=res[2 * i + 1].bts))
+        for i, row in enumerate(ladder):  # [Pa] the standard error of each mean over the mesh realisations
+            for j, key in enumerate(("ucs", "bd")):
+                xs = seed_values(sims[2 * i + j]) if len(sims) == 2 * len(ladder) else []
+                row[key + "_se"] = float(np.std(xs, ddof=1) / math.sqrt(len(xs))) if len(xs) > 1 else float("nan")
         tol = cal["convergence_tolerance"]
         for a, b in zip(ladder, ladder[1:]):  # the change from a to the next finer b, (b - a) / b: + = b higher
             a["ucs_change"] = -_rel(a["ucs"], b["ucs"])
             a["bd_change"] = -_rel(a["bd"], b["bd"])
             a["within"] = bool(all(math.isfinite(a[k]) and abs(a[k]) <= tol for k in ("ucs_change", "bd_change")))
+            for k in ("ucs", "bd"):  # two standard errors of the change a / b - 1 (first order, independent means)
+                a[k + "_change_2se"] = 2.0 * math.hypot(a[k + "_se"], a[k] / b[k] * b[k + "_se"]) / abs(b[k])
+            # the verdict holds beyond the realisations' scatter: a change above the tolerance by more than its
+            # two standard errors, or every change within it by as much
+            u = {k: (abs(a[k + "_change"]), a[k + "_change_2se"]) for k in ("ucs", "bd")}
+            a["resolved"] = bool(any(c - e > tol for c, e in u.values()) or all(c + e <= tol for c, e in u.values()))
         first = ladder[0]
         coarsest = next((row["h"] for row in ladder[:-1] if row["within"]), None)
         out = dict(tolerance=tol, ladder=ladder, mesh_dependent=not first["within"], ucs_change=first["ucs_change"],
@@ -1334,6 +1348,13 @@ class Calibrator:
                           f"changes by {first[worst] * 100:+.1f} % from it to h = {sizes[0] * 1e3:g} mm (tolerance "
                           f"{tol * 100:g} %; UCS {first['ucs_change'] * 100:+.1f} %, BD {first['bd_change'] * 100:+.1f} %)"
                           if out["mesh_dependent"] else "")
+        n = self.tg["mesh"]["seeds"]
+        out["realisations"] = n
+        out["scatter_message"] = (
+            f"the convergence verdict at h = {self.h * 1e3:g} mm is within the scatter of its {n} mesh realisations: "
+            f"UCS {first['ucs_change'] * 100:+.1f} +- {first['ucs_change_2se'] * 100:.1f} %, BD "
+            f"{first['bd_change'] * 100:+.1f} +- {first['bd_change_2se'] * 100:.1f} % (two standard errors) against "
+            f"the {tol * 100:g} % tolerance; more mesh.seeds narrow them" if n > 1 and not first["resolved"] else "")
         self.log(f"convergence: UCS {first['ucs_change'] * 100:+.2f} %, BD {first['bd_change'] * 100:+.2f} % from "
                  f"h = {self.h * 1e3:g} to {sizes[0] * 1e3:g} mm (tolerance {tol * 100:g} %)")
         return out
@@ -1394,6 +1415,8 @@ class Calibrator:
                 conv = self.convergence_step(ver)
                 if conv["mesh_dependent"]:
                     warnings.append(conv["message"])
+                if conv["scatter_message"]:
+                    warnings.append(conv["scatter_message"])
             if status == "converged":
                 if conv is not None and conv["mesh_dependent"]:
                     status = "mesh-dependent"
@@ -1528,13 +1551,22 @@ def write_report(path: str, cal: Calibrator, res: dict):
               f"UCS and BD strengths of the final material at the calibration's element size and finer; the change "
               f"is to the next finer size, relative to it; tolerance {conv['tolerance'] * 100:g} %.", "",
               "| h [mm] | UCS [MPa] | BD [MPa] | UCS change | BD change | within tolerance |", "|---|---|---|---|---|---|"]
+        n = conv.get("realisations", 1)
+        pm = lambda row, k: f" +- {row[k + '_change_2se'] * 100:.1f}" if n > 1 else ""  # noqa: E731
         for row in conv["ladder"]:
-            ch = (f"{row['ucs_change'] * 100:+.2f} % | {row['bd_change'] * 100:+.2f} % | "
+            ch = (f"{row['ucs_change'] * 100:+.2f}{pm(row, 'ucs')} % | {row['bd_change'] * 100:+.2f}{pm(row, 'bd')} % | "
                   f"{'yes' if row['within'] else 'NO'}") if "within" in row else " | | "
             L.append(f"| {row['h'] * 1e3:g} | {row['ucs'] / 1e6:.3f} | {row['bd'] / 1e6:.3f} | {ch} |")
         L.append("")
         L.append(conv["message"] + "." if conv["mesh_dependent"] else
                  f"Converged at h = {cal.h * 1e3:g} mm within {conv['tolerance'] * 100:g} %.")
+        if n > 1:
+            L.append(f" Strengths are means over {n} mesh realisations; +- is two standard errors of the change.")
+            if conv.get("scatter_message"):
+                L.append(" But " + conv["scatter_message"] + ".")
+        else:
+            L.append(" One mesh realisation a size: a change includes that realisation's scatter, which this check "
+                     "does not measure (`mesh.seeds` >= 2 does: a mean and its standard error per size).")
         if conv["coarsest_converged"] is not None and len(conv["ladder"]) > 2:
             L.append(f" The coarsest size within the tolerance of the next finer one: {conv['coarsest_converged'] * 1e3:g} mm.")
         L.append("")
@@ -1607,15 +1639,21 @@ def write_report(path: str, cal: Calibrator, res: dict):
         f.write("\n".join(L) + "\n")
 
 
+def seed_values(sim: dict) -> list:
+    """A simulation's strength (UCS, biaxial: the peak stress; BD: the BD strength) [Pa] on each of its mesh
+    realisations (one value without mesh.seeds)."""
+    field_ = "bts" if sim["kind"] == "bd" else "peak_stress"
+    return [getattr(x["result"], field_) for x in sim.get("seeds", [])] or [getattr(sim["result"], field_)]
+
+
 def seed_scatter_line(cal: Calibrator, sims: list) -> str:
     """report.md: what a mean over mesh.seeds realisations is and how much the realisations scatter (the
     standard deviation, n - 1, of each target's simulated value)."""
     n = cal.tg["mesh"]["seeds"]
     parts = []
     for sim in sims:
-        field_, label = {"ucs": ("peak_stress", "UCS"), "bd": ("bts", "BD"),
-                         "biaxial": ("peak_stress", f"biaxial {sim['confinement'] / 1e6:g} MPa")}[sim["kind"]]
-        xs = [getattr(x["result"], field_) for x in sim.get("seeds", [])]
+        label = {"ucs": "UCS", "bd": "BD", "biaxial": f"biaxial {sim['confinement'] / 1e6:g} MPa"}[sim["kind"]]
+        xs = seed_values(sim)
         if len(xs) > 1 and all(isinstance(x, float) for x in xs):
             sd = float(np.std(xs, ddof=1))
             parts.append(f"{label} {sd / 1e6:.3f} MPa ({sd / abs(np.mean(xs)) * 100:.1f} %)")
