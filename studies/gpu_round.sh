@@ -58,6 +58,10 @@
 # (copy it to .gpu_run/calib/mortar/cache; the tensile and compressive searches come back cached; the friction
 # round's biaxial runs do not, their keys now carry stop_past_peak_strain and the censor cap), with D ~380 (a
 # friction batch of 8 took 129 s before those); then lab LABLOADING=constant,constant:b=8, batch20, tests.
+# Session 18 (no GPU time) ran the 1 mm convergence step ahead on the CPU (studies/calibration_lab README,
+# session 18): the mortar's BD rises 20-25 % from 1 to 0.67 mm (three seeds), so the 1 mm calib will end
+# mesh-dependent; it is still worth resuming for the friction round's timing (the target's bound), but
+# a passing calibration wants h = 0.67 mm checked at 0.5 mm (dry run: ~4 280 s a pass at most, one seed).
 # PARTS: a comma list of daskcuda, benchab, labab, redetect, fused, seeds, bdload, bench, bench6, disc6, frac6, split, splitin, variants, lab, notw, small, tests, batch, batch20,
 # lprog, det, stab, stab2, contact, se, calplan, calib
 # (default: all but bench6, disc6, frac6, split, splitin, variants and stab2: short forms, the float32 disc rows

@@ -434,12 +434,18 @@ def test_ctrl_c_dropped_in_a_weakref_callback_still_stops_the_run(tmp_path, monk
 
     reported = []  # what Python reports of exceptions it drops (the guard's hook passes the rest on)
     monkeypatch.setattr(sys, "unraisablehook", reported.append)
-    with interrupt.guard():
-        body = Body()
-        ref = weakref.ref(body, lambda _: interrupt._on_sigint(signal.SIGINT, None))  # noqa: F841
-        del body  # the callback runs now and its KeyboardInterrupt is dropped
-        with pytest.raises(KeyboardInterrupt):
-            lab.run_lab(ucs_data(), out_dir=str(tmp_path))
+    # a test run started in the background (nohup, `cmd &` without job control) ignores SIGINT, and there
+    # the guard is a no-op by design: this test gets the interactive handler it is about
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with interrupt.guard():
+            body = Body()
+            ref = weakref.ref(body, lambda _: interrupt._on_sigint(signal.SIGINT, None))  # noqa: F841
+            del body  # the callback runs now and its KeyboardInterrupt is dropped
+            with pytest.raises(KeyboardInterrupt):
+                lab.run_lab(ucs_data(), out_dir=str(tmp_path))
+    finally:
+        signal.signal(signal.SIGINT, previous)
     run = read_run(tmp_path / "run.h5")
     assert not run.complete and len(run.history.get("step", [])) == 0  # stopped at its first row, unwritten
     assert reported == []
