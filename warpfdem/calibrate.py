@@ -1695,9 +1695,10 @@ DEVICE_RATES = {
                  source="studies/lab_ucs/README.md, NVIDIA H100: the lab-scale step 35.6-36.5 us at 47 850 "
                         "triangles (4196ba3, e9720b7); the dry runs' sampled steps 32-35 us at 4 680-26 636",
                  overheads=RUN_OVERHEADS["cuda"]),
-    "cpu": dict(rate=1.03e7, floor=5e-4,
-                source="studies/lab_ucs/README.md, 2-core Xeon: 215.8 steps/s at 47 850 triangles (c3c0984); "
-                       "README.md: the UCS example (2010 triangles, ~84 000 steps) in 40 s to 2 min",
+    "cpu": dict(rate=1.07e7, offset=1.96e-4, floor=0.0,
+                source="studies/calibration_lab/README.md, 2-core AMD EPYC, 2026-12-25: 34 whole runs (wall / steps) "
+                       "of the 2.5 mm mortar calibration and the 1 mm convergence pre-check, 899-26 996 triangles, "
+                       "two at a time on the two cores, fitted as 196 us + triangles / 1.07e7 (within 42 %)",
                 overheads=RUN_OVERHEADS["cpu"]),
 }
 #: the share of a run's chunks in which breakage re-detects the model (post-peak nearly every chunk), by test;
