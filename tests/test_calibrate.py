@@ -605,6 +605,8 @@ def test_convergence_step_flags_a_coarse_mesh(tmp_path):
     assert conv["mesh_dependent"] and "mesh-dependent at h = 5 mm" in conv["message"] and "2.5 mm" in conv["message"]
     # one realisation a size: no standard errors, no scatter verdict
     assert conv["realisations"] == 1 and conv["scatter_message"] == "" and math.isnan(conv["ladder"][0]["bd_se"])
+    text = "\n".join(cal.convergence_lines(conv, c.h))
+    assert f"| {conv['bd_change'] * 100:+.2f} % |" in text and "+-" not in text and "does not measure" in text
     loose = max(abs(ucs_change), abs(bd_change)) * 1.1
     if loose < 1:
         d["calibration"]["convergence_tolerance"] = loose
@@ -645,6 +647,9 @@ def test_convergence_step_measures_the_realisations_scatter(tmp_path):
     assert c.runs_done == 8 and not conv2["ladder"][0]["resolved"]  # (from the cache)
     assert "within the scatter of its 2 mesh realisations" in conv2["scatter_message"]
     assert f"BD {a['bd_change'] * 100:+.1f} +- {a['bd_change_2se'] * 100:.1f} %" in conv2["scatter_message"]
+    text = "\n".join(cal.convergence_lines(conv2, c.h))  # report.md: the +- in the table, the warning under it
+    assert f"| {a['bd_change'] * 100:+.2f} +- {a['bd_change_2se'] * 100:.1f} % |" in text
+    assert "means over 2 mesh realisations" in text and conv2["scatter_message"] in text
 
 
 def _strength_law(h):

@@ -1513,6 +1513,34 @@ def write_calibrated_toml(path: str, cal: Calibrator):
     load_config(path)  # what we wrote must load
 
 
+def convergence_lines(conv: dict, h: float) -> list[str]:
+    """report.md's mesh-convergence section of a convergence_step result at element size h [m]."""
+    n = conv.get("realisations", 1)
+    pm = lambda row, k: f" +- {row[k + '_change_2se'] * 100:.1f}" if n > 1 else ""  # noqa: E731
+    L = ["## Mesh convergence", "",
+         f"UCS and BD strengths of the final material at the calibration's element size and finer; the change "
+         f"is to the next finer size, relative to it; tolerance {conv['tolerance'] * 100:g} %.", "",
+         "| h [mm] | UCS [MPa] | BD [MPa] | UCS change | BD change | within tolerance |", "|---|---|---|---|---|---|"]
+    for row in conv["ladder"]:
+        ch = (f"{row['ucs_change'] * 100:+.2f}{pm(row, 'ucs')} % | {row['bd_change'] * 100:+.2f}{pm(row, 'bd')} % | "
+              f"{'yes' if row['within'] else 'NO'}") if "within" in row else " | | "
+        L.append(f"| {row['h'] * 1e3:g} | {row['ucs'] / 1e6:.3f} | {row['bd'] / 1e6:.3f} | {ch} |")
+    L.append("")
+    L.append(conv["message"] + "." if conv["mesh_dependent"] else
+             f"Converged at h = {h * 1e3:g} mm within {conv['tolerance'] * 100:g} %.")
+    if n > 1:
+        L.append(f" Strengths are means over {n} mesh realisations; +- is two standard errors of the change.")
+        if conv.get("scatter_message"):
+            L.append(" But " + conv["scatter_message"] + ".")
+    else:
+        L.append(" One mesh realisation a size: a change includes that realisation's scatter, which this check "
+                 "does not measure (`mesh.seeds` >= 2 does: a mean and its standard error per size).")
+    if conv["coarsest_converged"] is not None and len(conv["ladder"]) > 2:
+        L.append(f" The coarsest size within the tolerance of the next finer one: {conv['coarsest_converged'] * 1e3:g} mm.")
+    L.append("")
+    return L
+
+
 def write_report(path: str, cal: Calibrator, res: dict):
     L = ["# Calibration report", ""]
     L.append(f"Status: **{res['status']}**" + (f" - {res['message']}" if res["message"] else ""))
@@ -1545,31 +1573,8 @@ def write_report(path: str, cal: Calibrator, res: dict):
         L += ["", f"Each size was mesh-dependent beyond the tolerance with the material calibrated there; the "
               f"calibration below is the one at h = {cal.h * 1e3:g} mm, started from the material of the previous "
               "size.", ""]
-    conv = res.get("convergence")
-    if conv:
-        L += ["## Mesh convergence", "",
-              f"UCS and BD strengths of the final material at the calibration's element size and finer; the change "
-              f"is to the next finer size, relative to it; tolerance {conv['tolerance'] * 100:g} %.", "",
-              "| h [mm] | UCS [MPa] | BD [MPa] | UCS change | BD change | within tolerance |", "|---|---|---|---|---|---|"]
-        n = conv.get("realisations", 1)
-        pm = lambda row, k: f" +- {row[k + '_change_2se'] * 100:.1f}" if n > 1 else ""  # noqa: E731
-        for row in conv["ladder"]:
-            ch = (f"{row['ucs_change'] * 100:+.2f}{pm(row, 'ucs')} % | {row['bd_change'] * 100:+.2f}{pm(row, 'bd')} % | "
-                  f"{'yes' if row['within'] else 'NO'}") if "within" in row else " | | "
-            L.append(f"| {row['h'] * 1e3:g} | {row['ucs'] / 1e6:.3f} | {row['bd'] / 1e6:.3f} | {ch} |")
-        L.append("")
-        L.append(conv["message"] + "." if conv["mesh_dependent"] else
-                 f"Converged at h = {cal.h * 1e3:g} mm within {conv['tolerance'] * 100:g} %.")
-        if n > 1:
-            L.append(f" Strengths are means over {n} mesh realisations; +- is two standard errors of the change.")
-            if conv.get("scatter_message"):
-                L.append(" But " + conv["scatter_message"] + ".")
-        else:
-            L.append(" One mesh realisation a size: a change includes that realisation's scatter, which this check "
-                     "does not measure (`mesh.seeds` >= 2 does: a mean and its standard error per size).")
-        if conv["coarsest_converged"] is not None and len(conv["ladder"]) > 2:
-            L.append(f" The coarsest size within the tolerance of the next finer one: {conv['coarsest_converged'] * 1e3:g} mm.")
-        L.append("")
+    if res.get("convergence"):
+        L += convergence_lines(res["convergence"], cal.h)
     ver = res["verification"]
     if ver:
         L += ["## Targets (final verification runs)", "",
