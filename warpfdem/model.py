@@ -20,7 +20,7 @@ from .layout import KIND_CONTINUOUS, KIND_RIGID, KIND_SPLIT, Layout
 from .materials import PLANES, JointProperties, Material
 from .memory import check as check_memory
 from .mesh import TriMesh
-from .state import Control, State
+from .state import Control, State, bc_triangles
 
 from warpfdem.kernels.cst import MAT_COLUMNS, MAT_DENSITY, MAT_LAMBDA, MAT_MU, MAT_VISCOSITY, material_row
 from warpfdem.kernels.joints import (
@@ -390,7 +390,7 @@ def _boundary_conditions(b: ModelBuilder, topo: dict, rigid_node_sets) -> tuple[
         set_bc(ids, spec.value, spec.components, spec.program)
     tri_flags = np.zeros(n_split, np.int32)
     if n_split:
-        tri_flags[(node_bc[:3 * n_split].reshape(-1, 3) != 0).any(1)] |= TRI_HAS_BC
+        tri_flags[bc_triangles(node_bc, n_split)] |= TRI_HAS_BC
     return dict(node_bc=node_bc, node_bc_vel=node_bc_vel, node_bc_prog=node_bc_prog), tri_flags
 
 

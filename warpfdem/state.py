@@ -114,6 +114,12 @@ class State:
         return self.model.layout.X + self.u.numpy().astype(np.float64)
 
 
+def bc_triangles(node_bc: np.ndarray, n_split: int) -> np.ndarray:
+    """(n_split,) bool: the split triangles with a node that has a prescribed component (node_bc != 0);
+    split triangle t owns nodes 3t..3t+2. Those read prescribed velocities in the step (TRI_HAS_BC)."""
+    return (np.asarray(node_bc)[:3 * n_split].reshape(-1, 3) != 0).any(1)
+
+
 class HostMirror:
     """Host copies of some of a State's arrays, read together: ``read(state)`` -> {name: numpy array}.
 
@@ -172,7 +178,7 @@ class Control:
         kind[nodes] |= BC_X | BC_Y
         self.node_bc.assign(kind)
         info = self.tri_info.numpy()
-        info[np.unique(nodes[nodes < 3 * self.model.n_split] // 3)] |= TRI_HAS_BC  # triangle t owns nodes 3t..3t+2
+        info[bc_triangles(kind, self.model.n_split)] |= TRI_HAS_BC
         self.tri_info.assign(info)
         self.prescribe_velocity(nodes, 0.0)
 
