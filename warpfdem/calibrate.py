@@ -228,9 +228,6 @@ TARGETS_SCHEMA = {
 
 #: Dask retries of a calibration run whose task raised outside the run (or lost its worker)
 DASK_RETRIES = 3
-#: a batch whose specimens came within contact range of each other runs again with the gap doubled this
-#: many times (lab.run_batch respace) before the calibration ends on it
-BATCH_RESPACE = 1
 
 
 class CalibrationError(WarpFDEMError):
@@ -610,7 +607,7 @@ def find_root_k(f_batch, target: float, x0: float, bounds: tuple[float, float], 
 # ------------------------------------------------------------------ evaluations
 def _run_batch(datas: list, out_dirs: list, keep: bool):
     """A step's independent runs side by side in one model (a Dask task); their LabResults."""
-    from .lab import run_batch
+    from .lab import BATCH_RESPACE, run_batch
 
     results = run_batch(datas, out_dirs=out_dirs, respace=BATCH_RESPACE)
     if not keep:
@@ -955,7 +952,7 @@ class Calibrator:
                 fresh = self._on_dask([(it["kind"], it["mat"], it["conf"], it["dir"], it["data"]) for it in todo],
                                       keep, batched=batched)
             elif batched:  # in batches of at most calibration.batch_size, each cached as it ends
-                from .lab import run_batch
+                from .lab import BATCH_RESPACE, run_batch
 
                 for group in batch_groups(todo, self.tg["calibration"]["batch_size"]):
                     fresh += [self._finished(step, it, r) for it, r in zip(group, run_batch(
@@ -1312,10 +1309,10 @@ class Calibrator:
         cal = self.tg["calibration"]
         sizes = self.finer_sizes()
         mat = self.material()
-        recorded = len(self.sims)
         if ver is not None:
             base, sims = [ver["ucs"], ver["bd"]], ver["sims"][:2]
         else:
+            recorded = len(self.sims)
             base = self.simulate("convergence", [("ucs", mat, 0.0), ("bd", mat, 0.0)])
             sims = self.sims[recorded:]
         recorded = len(self.sims)
@@ -1502,6 +1499,13 @@ def write_calibrated_toml(path: str, cal: Calibrator):
     if n > 1:
         lines.append(f"# The targets were met by the mean of {n} mesh realisations (mesh.seed = {cal.seed} to "
                      f"{cal.seed + n - 1}); one realisation's strengths scatter about it (report.md).")
+    write_config_toml(path, data, lines)
+
+
+def write_config_toml(path: str, data: dict, comments: list[str] = ()):
+    """A lab config (config_data's tables) as a TOML file for `warpfdem run` / a sweep base, after the
+    comment lines given; checked to load."""
+    lines = list(comments)
     for section in ("test", "mesh", "material", "solver", "output"):
         lines.append(f"\n[{section}]")
         for k, v in data[section].items():

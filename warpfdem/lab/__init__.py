@@ -78,6 +78,11 @@ def build_specimen(config, device=None) -> Specimen:
     return spec
 
 
+#: how many times the calibration's and the sweep's batches run again, with the gap doubled, where
+#: their specimens came within contact range of each other (run_batch respace), before they fail on it
+BATCH_RESPACE = 1
+
+
 def run_batch(configs, device=None, interval: int | None = None, gap: float | None = None, out_dirs=None,
               log=None, respace: int = 0) -> list[LabResult]:
     """The lab tests of K configurations side by side in one model (warpfdem.lab.run); one LabResult each.

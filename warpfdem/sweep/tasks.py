@@ -139,7 +139,7 @@ def run_task(items: list[dict], options: dict) -> list[dict]:
     items: dict(run_id, index, factors, config, run_dir) each; options: dict(pin_gpu, keep_fields).
     """
     from ..errors import WarpFDEMError
-    from ..lab import files, run_batch, run_lab
+    from ..lab import BATCH_RESPACE, files, run_batch, run_lab
 
     t0 = time.perf_counter()
     address, name = _worker()
@@ -165,7 +165,7 @@ def run_task(items: list[dict], options: dict) -> list[dict]:
             for it in items:
                 files.claim_run_dir(it["run_dir"], overwrite=True)
             results = run_batch([it["config"] for it in items], device=device,
-                                out_dirs=[it["run_dir"] for it in items], respace=1)
+                                out_dirs=[it["run_dir"] for it in items], respace=BATCH_RESPACE)
     except WarpFDEMError as exc:  # the run's own verdict: the same on every attempt
         msg = " / ".join(str(exc).splitlines()) or type(exc).__name__
         rows = [error_row(it, f"{type(exc).__name__}: {msg}", a, address, time.perf_counter() - t0, K)
