@@ -51,7 +51,7 @@ def first_round(material: str, start: str, out: str, device: str | None, k: int,
         c._phi_search()
     except _RoundDone:
         pass
-    return c, got
+    return got
 
 
 def label(x: dict) -> str:
@@ -100,7 +100,7 @@ def main():
     else:
         if not args.start:
             ap.error("--start is required (or --from-json)")
-        _, got = first_round(args.material, args.start, os.path.join(args.out, args.material), args.device,
+        got = first_round(args.material, args.start, os.path.join(args.out, args.material), args.device,
                              args.candidates, args.batch_size)
         runs = [dict(kind=j[0], conf=j[2], phi=j[1]["internal_friction_deg"], cohesion=j[1]["cohesion"],
                      steps=r.steps, triangles=r.triangles, status=r.status, peak_MPa=r.peak_stress / 1e6)

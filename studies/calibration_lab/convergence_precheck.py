@@ -45,11 +45,8 @@ def main():
         c.p[k] = float(v)
     if args.write_config:
         kind, path = args.write_config
-        data = c.config_data(kind, c.material())
-        lines = [f"# {kind} of {args.material}.toml with " + " ".join(args.set)]
-        for section in ("test", "mesh", "material", "solver", "output"):
-            lines += [f"\n[{section}]"] + [f"{k} = {cal._toml_value(v)}" for k, v in data[section].items()]
-        open(path, "w").write("\n".join(lines) + "\n")
+        cal.write_config_toml(path, c.config_data(kind, c.material()),
+                              [f"# {kind} of {args.material}.toml with " + " ".join(args.set)])
         return 0
     conv = c.convergence_step()
     runs = [s for s in c.sims if s["step"] == "convergence"]
