@@ -63,7 +63,7 @@
 # mesh-dependent; it is still worth resuming for the friction round's timing (the target's bound), but
 # a passing calibration wants h = 0.67 mm checked at 0.5 mm (dry run: ~4 280 s a pass at most, one seed).
 # PARTS: a comma list of daskcuda, benchab, labab, redetect, fused, seeds, bdload, bench, bench6, disc6, frac6, split, splitin, variants, lab, notw, small, tests, batch, batch20,
-# lprog, det, stab, stab2, contact, se, calplan, calib
+# lprog, det, stab, stab2, contact, se, calplan, calib, prune
 # (default: all but bench6, disc6, frac6, split, splitin, variants and stab2: short forms, the float32 disc rows
 # and the contact side studies).
 # Results come back as $OUT/results.tgz (+ log.txt); unpack into the studies' results/ folders.
@@ -171,6 +171,10 @@ if want calib; then el "== calibrations at lab resolution (studies/calibration_l
     mkdir -p $R/calib; [ -d .gpu_meshes/calib/$m ] && cp -r .gpu_meshes/calib/$m $R/calib/
     (cd $T && timeout $(cap 540) python3 /tmp/src/studies/calibration_lab/run.py $m --device cuda --out $R/calib/$m) >>$L 2>&1
     echo "calibration $m rc $?" >>$L; rm -rf $R/calib/$m/sims/*/run.h5 $R/calib/$m/sims/*/*.xdmf; done; fi
+if want prune; then el "== a phi_i round's batches with the stopped specimens out of the contact and kept in (calibration_lab/batch_prune.py)"
+  (cd $T && timeout $(cap ${PRUNECAP:-300}) python3 /tmp/src/studies/calibration_lab/batch_prune.py ${PRUNEM:-mortar} \
+    --cache /tmp/src/.gpu_meshes/calib/${PRUNEM:-mortar}/cache --batches ${PRUNEB:-0} --out /tmp/prune) >>$L 2>&1
+  mkdir -p $R/prune; cp /tmp/src/studies/calibration_lab/results/*-prune.* $R/prune/ 2>/dev/null; fi
 if want se; then el "== speed_error"
   l=$(cap 420); [ $l -gt 40 ] && timeout $l python3 studies/speed_error/speed_error.py --device cuda --budget-seconds $(( l - 35 )) --loading --out $R/se >>$L 2>&1; fi
 el "== done"
