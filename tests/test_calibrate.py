@@ -390,6 +390,25 @@ def test_sim_key_follows_result_affecting_config_only():
         assert cal.sim_key(other) != k, (section, key)
 
 
+def test_a_cache_from_before_later_keys_keeps_its_keys():
+    """A key added to the config after results were cached counts only away from its default
+    (lab.config LATER_KEYS), so the caches a calibration left keep serving it: here the runs of the
+    1 mm mortar's GPU cache (ba1a540, before test.stop_past_peak_strain and test.stop_above_stress,
+    which had invalidated every entry). A new package version changes every
+    key on purpose: then this file is due for a cache of that version."""
+    import glob
+
+    from warpfdem import __version__
+
+    if __version__ != "0.1.0":
+        pytest.skip("the committed cache is of version 0.1.0")
+    entries = [json.load(open(f)) for f in sorted(glob.glob(os.path.join(
+        os.path.dirname(__file__), "..", "studies", "calibration_lab", "results",
+        "nvidia-h200-2026-12-25-68e8f27-ba1a540-mortar-partial", "cache", "[0-9a-f]*.json")))]
+    assert len(entries) >= 30
+    assert [e["key"] for e in entries] == [cal.sim_key(e["result"]["config"]) for e in entries]
+
+
 def test_dry_run_lists_plan_runs_nothing(tmp_path, capsys, monkeypatch):
     from warpfdem import cli, lab
 

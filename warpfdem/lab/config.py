@@ -160,7 +160,8 @@ RESULT_NEUTRAL_KEYS = {("solver", "device"), ("solver", "profile"), ("solver", "
                        ("output", "pictures"), ("output", "progress"), ("output", "checkpoint_every"),
                        ("material", "calibrated_element_size")}
 #: result-affecting keys added later, with the default that gives the results from before them
-LATER_KEYS = {("solver", "contact_breakage_chunks"): 1}
+LATER_KEYS = {("solver", "contact_breakage_chunks"): 1, ("test", "stop_past_peak_strain"): 0.0,
+              ("test", "stop_above_stress"): 0.0}
 
 
 @dataclass(frozen=True)
