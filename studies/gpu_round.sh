@@ -140,7 +140,8 @@ if want small; then el "== the examples, profiled (host phases of small scenes)"
 if want tests; then el "== tests on CUDA (block-summed work, determinism, joints; those needing gmsh fail here: no gmsh)"
   (cd $T && WARPFDEM_TEST_DEVICES=cuda:0 timeout $(cap 100) python3 -m pytest -q -rA -p no:cacheprovider \
     tests/test_energy.py tests/test_determinism.py tests/test_joints.py tests/test_graphs.py tests/test_launch.py tests/test_fused_step.py \
-    tests/test_broad_phase.py tests/test_lab.py::test_host_mirror_reads_what_each_array_holds) >>$L 2>&1; echo "pytest rc $?" >>$L; fi
+    tests/test_broad_phase.py tests/test_lab.py::test_host_mirror_reads_what_each_array_holds tests/test_lab_batch.py::test_batch_matches_single_runs) \
+    >>$L 2>&1; echo "pytest rc $?" >>$L; fi
 if want calplan; then el "== the lab calibrations' dry runs timed on this GPU (calibrate --dry-run --measure)"
   mkdir -p $R/calplan; for m in mortar granite; do
     (cd $T && timeout $(cap 60) python3 -m warpfdem.cli calibrate /tmp/src/studies/calibration_lab/$m.toml --dry-run --device cuda \
