@@ -171,7 +171,8 @@ if want calib; then el "== calibrations at lab resolution (studies/calibration_l
   for m in $(echo ${CALIB:-mortar} | tr , ' '); do
     mkdir -p $R/calib; [ -d .gpu_meshes/calib/$m ] && cp -r .gpu_meshes/calib/$m $R/calib/
     (cd $T && timeout $(cap 540) python3 /tmp/src/studies/calibration_lab/run.py $m --device cuda --out $R/calib/$m) >>$L 2>&1
-    echo "calibration $m rc $?" >>$L; rm -rf $R/calib/$m/sims/*/run.h5 $R/calib/$m/sims/*/*.xdmf; done; fi
+    # the bulk files of finished runs only: a run cut by the cap keeps run.h5 beside its checkpoint to resume
+    echo "calibration $m rc $?" >>$L; for s in $R/calib/$m/sims/*/; do [ -f $s/checkpoint.npz ] || rm -f $s/run.h5 $s/*.xdmf; done; done; fi
 if want prune; then el "== a phi_i round's batches with the stopped specimens out of the contact and kept in (calibration_lab/batch_prune.py)"
   (cd $T && timeout $(cap ${PRUNECAP:-300}) python3 /tmp/src/studies/calibration_lab/batch_prune.py ${PRUNEM:-mortar} \
     --cache /tmp/src/.gpu_meshes/calib/${PRUNEM:-mortar}/cache --batches ${PRUNEB:-0} --out /tmp/prune) >>$L 2>&1

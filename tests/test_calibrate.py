@@ -603,6 +603,12 @@ def test_a_calibration_run_killed_after_its_checkpoint_continues_from_it(tmp_pat
     lab.run_lab(other, out_dir=str(tmp_path / "seed2"))
     fresh = cal._run_one(data, str(tmp_path / "seed2"), keep=True)
     assert fresh.resumed_at_steps == [] and fresh.peak_stress == ref.peak_stress
+    # a checkpoint whose run.h5 was removed (a GPU round's tidy-up did: the resume ended in a traceback)
+    lab.run_lab(cut, out_dir=str(tmp_path / "bare"))
+    (tmp_path / "bare" / "run.h5").unlink()
+    assert (tmp_path / "bare" / "checkpoint.npz").exists()
+    again = cal._run_one(data, str(tmp_path / "bare"), keep=True)
+    assert again.resumed_at_steps == [] and again.peak_stress == ref.peak_stress and again.steps == ref.steps
 
 
 # ------------------------------------------------------------------ issue 21: mesh-aware calibration

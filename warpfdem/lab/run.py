@@ -87,8 +87,9 @@ def _checkpoint_changes(out_dir, cfg: LabConfig) -> tuple[dict, dict, list[str]]
 def resumable(out_dir, cfg: LabConfig) -> bool:
     """out_dir holds a readable checkpoint of a run of cfg (the same result-affecting keys): `resume=True`
     continues it to the result of a run never interrupted. What a caller that reruns killed runs by itself
-    (warpfdem calibrate) asks before it starts one again from step 0."""
-    if not os.path.isfile(os.path.join(out_dir, files.CHECKPOINT_FILE)):
+    (warpfdem calibrate) asks before it starts one again from step 0. A checkpoint whose run file is gone
+    (a tidy-up that removed the bulk files) cannot be continued: the run starts again."""
+    if not all(os.path.isfile(os.path.join(out_dir, f)) for f in (files.CHECKPOINT_FILE, files.RUN_FILE)):
         return False
     try:
         return not _checkpoint_changes(out_dir, cfg)[2]
