@@ -389,7 +389,13 @@ def test_growing_active_set_keeps_the_travel_launch_within_a_power_of_two(device
 # ------------------------------------------------------------------- (e) graph capture
 
 def test_graph_capture(device):
-    """Travel check + conditional re-detection captured once (CPU or CUDA graph), replayed as nodes move."""
+    """Travel check + conditional re-detection captured once (CPU graph), replayed as nodes move.
+
+    On CUDA (Warp 1.19.0, driver 580, H200: gpu_round part tests at 34e1960) the graph does not instantiate
+    ("Graph creation error: invalid argument"), the error CUDA gives for allocation nodes in a conditional
+    body (NVIDIA/warp#866): the likely one is the hash grid's build (not bisected). The Solver never captures a
+    detection (it re-detects between captured chunks), so this documents the limit: it fails the day a
+    Warp release lifts it, and then the conditional re-detection is worth timing in the step."""
     import warp as wp
 
     rng = np.random.default_rng(2)
@@ -407,6 +413,10 @@ def test_graph_capture(device):
     for scale, redetects in [(0.2, False), (0.45, False), (0.7, True), (0.8, False)]:
         state.set_displacement(scale * buffer * direction)
         before = bp.couples()
+        if model.device.is_cuda:
+            with pytest.raises(RuntimeError, match="Graph creation error"):
+                wp.capture_launch(cap.graph)
+            return
         wp.capture_launch(cap.graph)
         assert not bp.grow_if_needed(state)
         assert not bp.needs_redetection()

@@ -153,8 +153,9 @@ class BroadPhase:
 
     Graph capture: :meth:`launch_detection` and :meth:`check_travel` only launch kernels
     and build the grid (no host reads, no allocation), so they can be captured, e.g.
-    ``check_travel`` every step and ``wp.capture_if(bp.redetect, ...)`` around
-    ``launch_detection``. What a capture bakes in and must be recaptured after it
+    ``check_travel`` every step and, on the CPU, ``wp.capture_if(bp.redetect, ...)`` around
+    ``launch_detection`` (on CUDA a conditional body with the grid's build does not instantiate:
+    tests/test_broad_phase.py::test_graph_capture). What a capture bakes in and must be recaptured after it
     changes: the couple array and ``capacity``
     (they change when :meth:`detect` or :meth:`grow_if_needed` grows the list), and
     the travel check's launch size (the active nodes' count rounded up to a power of two:
