@@ -295,9 +295,10 @@ def test_a_censored_candidate_below_the_target_slope_ends_the_search_by_name(tmp
 
 
 def test_batch_size_splits_a_round_into_batches_each_cached_as_it_ends(tmp_path, monkeypatch):
-    """calibration.batch_size = 2: a round of three runs goes as batches of 2 and 1, and the first
-    batch's runs are in the cache before the second starts (a call cut mid-round keeps them); the
-    dry run's round estimate is the sum of its batches'."""
+    """calibration.batch_size = 2: a round of three runs goes as batches of 2 and 1, the runs expected
+    to end first together, and the first batch's runs are in the cache before the second starts (a call
+    cut mid-round keeps them); the results come back in the order asked; the dry run's round estimate is
+    the sum of its batches', grouped the same way."""
     from warpfdem import lab
 
     d = tiny(calibration=dict(batch=True, batch_size=2))
@@ -306,19 +307,46 @@ def test_batch_size_splits_a_round_into_batches_each_cached_as_it_ends(tmp_path,
 
     def spy(configs, **kw):
         cache = tmp_path / cal.CACHE_DIR
-        sizes.append((len(configs), len(os.listdir(cache)) if cache.exists() else 0))
+        sizes.append((sorted(x["material"]["cohesion"] for x in configs),
+                      len(os.listdir(cache)) if cache.exists() else 0))
         return real(configs, **kw)
 
     monkeypatch.setattr(lab, "run_batch", spy)
-    mats = [c.material(cohesion=x) for x in (15e6, 20e6, 25e6)]
+    mats = [c.material(cohesion=x) for x in (25e6, 15e6, 20e6)]
     res = c.simulate("probe", [("ucs", m, 0.0) for m in mats])
-    assert sizes == [(2, 0), (1, 2)]
-    assert res[0].peak_stress < res[1].peak_stress < res[2].peak_stress
+    assert sizes == [([15e6, 20e6], 0), ([25e6], 2)]  # the two weaker (shorter) runs share the first batch
+    assert res[1].peak_stress < res[2].peak_stress < res[0].peak_stress
+    assert res[1].steps < res[2].steps < res[0].steps  # what the grouping expected
     r = dict(rate=1e9, floor=0.0, overheads=dict(row=(2e-3, 1e-8), detect=(5e-3, 1e-7)))
     one = dict(kind="ucs", triangles=10_000, steps=100_000, rows=500, graph_steps=50, breakage_chunks=1)
     assert cal.round_seconds([one] * 24, r, True, batch_size=8) == pytest.approx(
         3 * cal.round_seconds([one] * 8, r, True), rel=1e-12)
+    long = dict(one, steps=400_000)
+    assert cal.round_seconds([one, long] * 4, r, True, batch_size=4) == pytest.approx(
+        cal.round_seconds([one] * 4, r, True) + cal.round_seconds([long] * 4, r, True), rel=1e-12)
     assert "(batched, at most 2 runs a batch)" in cal.format_plan(cal.plan(cal.validate_targets(d), "cuda"))
+
+
+def test_run_length_orders_runs_by_what_they_load_to(tmp_path):
+    """run_length (the batches' order): BD, UCS, then biaxial by confinement; within one, the stronger
+    material (a cohesion search's higher c; a friction search's steeper candidate, whose c is lowered to
+    keep the Mohr-Coulomb UCS) is longer; batch_groups cut in that order gives the least summed longest
+    run of the partitions into batches of the size."""
+    import itertools
+
+    c = cal.Calibrator(cal.validate_targets(tiny()), str(tmp_path))
+    L = lambda kind, conf=0.0, **m: cal.run_length(c.config_data(kind, c.material(**m), conf))  # noqa: E731
+    assert L("bd") < L("ucs") < L("biaxial", 5e6) < L("biaxial", 10e6)
+    assert L("ucs", cohesion=10e6) < L("ucs", cohesion=20e6)
+    assert L("bd", tensile_strength=2e6) < L("bd", tensile_strength=3e6)
+    mc = lambda phi: math.cos(math.radians(phi)) / (1.0 - math.sin(math.radians(phi)))  # noqa: E731
+    steep = dict(internal_friction_deg=45.0, cohesion=20e6 * mc(30.0) / mc(45.0))  # the same MC UCS as (20 MPa, 30)
+    assert L("ucs", **steep) == pytest.approx(L("ucs", cohesion=20e6, internal_friction_deg=30.0), rel=1e-12)
+    assert L("biaxial", 5e6, cohesion=20e6, internal_friction_deg=30.0) < L("biaxial", 5e6, **steep)
+    steps = [5, 1, 9, 3, 7, 2]
+    best = min(sum(max(steps[i] for i in p[k:k + 2]) for k in (0, 2, 4))
+               for p in itertools.permutations(range(6)))
+    assert sum(max(g) for g in cal.batch_groups(steps, 2, key=lambda x: x)) == best == 2 + 5 + 9
 
 
 # ------------------------------------------------------------------ issue 21: robust to interruption and users

@@ -954,9 +954,12 @@ class Calibrator:
             elif batched:  # in batches of at most calibration.batch_size, each cached as it ends
                 from .lab import BATCH_RESPACE, run_batch
 
-                for group in batch_groups(todo, self.tg["calibration"]["batch_size"]):
-                    fresh += [self._finished(step, it, r) for it, r in zip(group, run_batch(
-                        [it["data"] for it in group], out_dirs=[it["dir"] for it in group], respace=BATCH_RESPACE))]
+                done = {}
+                for group in batch_groups(todo, self.tg["calibration"]["batch_size"],
+                                          key=lambda it: run_length(it["data"])):
+                    done.update((id(it), self._finished(step, it, r)) for it, r in zip(group, run_batch(
+                        [it["data"] for it in group], out_dirs=[it["dir"] for it in group], respace=BATCH_RESPACE)))
+                fresh = [done[id(it)] for it in todo]
                 todo = []
             elif workers > 1:
                 import multiprocessing as mp
@@ -1031,9 +1034,11 @@ class Calibrator:
             self._dask = (stack, client, info)
         _, client, info = self._dask
         if batched:  # one task per batch of at most calibration.batch_size: batches run side by side
+            groups = batch_groups(items, self.tg["calibration"]["batch_size"], key=lambda it: run_length(it[4]))
             futs = [client.submit(_run_batch, [it[4] for it in g], [it[3] for it in g], keep, retries=DASK_RETRIES,
-                                  pure=False) for g in batch_groups(items, self.tg["calibration"]["batch_size"])]
-            return [r for rs in client.gather(futs) for r in rs]
+                                  pure=False) for g in groups]
+            done = {id(it): r for g, rs in zip(groups, client.gather(futs)) for it, r in zip(g, rs)}
+            return [done[id(it)] for it in items]
         futs = [client.submit(_run_one, it[4], it[3], keep, info["pin_gpu"], retries=DASK_RETRIES, pure=False)
                 for it in items]
         return client.gather(futs)
@@ -1787,16 +1792,30 @@ def overhead_seconds(runs: list[dict], r: dict) -> float:
     return rows * (o["row"][0] + o["row"][1] * tri) + chunks * (1.0 - quiet) * (o["detect"][0] + o["detect"][1] * tri)
 
 
-def batch_groups(items: list, size: int) -> list[list]:
-    """items in consecutive batches of at most `size` (calibration.batch_size; 0: one batch).
-
-    A batch steps until its longest run ends, and the order given is already a good grouping: a
-    search lists its candidates in ascending order (find_root_k), each with its tests, and the
-    candidate sets a run's length more than its test does (a steeper phi_i runs longer at every
-    confinement, the UCS too); grouping by test instead cost 1.03x the triangle-steps in a measured
-    phi_i round (studies/calibration_lab/README.md, batch grouping)."""
+def batch_groups(items: list, size: int, key=None) -> list[list]:
+    """items in batches of at most `size` (calibration.batch_size; 0: one batch), consecutive in the order
+    of key(item) where given. A batch runs as long as its longest run (a stopped specimen waits, fixed, for
+    the rest), so ordering by the expected length (run_length) puts runs of like length together: sorted
+    then cut is the grouping of fixed size with the least summed longest run."""
     size = size or max(1, len(items))
-    return [items[i:i + size] for i in range(0, len(items), size)]
+    order = sorted(items, key=key) if key is not None else list(items)
+    return [order[i:i + size] for i in range(0, len(order), size)]
+
+
+def run_length(data: dict) -> tuple[int, float, float]:
+    """A lab run's expected length, to order runs into batches (batch_groups): by test (BD, UCS, biaxial
+    by its confinement sigma_3 [Pa]), then by the peak its material is expected to load to [Pa]: f_t for
+    the BD, the Mohr-Coulomb 2 c sqrt(N) + sigma_3 N, N = (1 + sin phi_i) / (1 - sin phi_i), for UCS and
+    biaxial. Not estimate_run's steps: its 4 c + sigma_3 ignores phi_i, and a friction search's
+    candidates trade c for phi_i at a fixed UCS, so it would order their biaxial runs backwards (a
+    steeper candidate loads higher, and longer, at each sigma_3)."""
+    mat, test = data["material"], data["test"]
+    if test["kind"] == "bd":
+        return (0, 0.0, mat.get("tensile_strength", Material.tensile_strength))
+    s = math.sin(math.radians(mat.get("internal_friction_deg", Material.internal_friction_deg)))
+    n = (1.0 + s) / (1.0 - s)
+    p = test.get("confining_pressure", 0.0) if test["kind"] == "biaxial" else 0.0
+    return (1 if test["kind"] == "ucs" else 2, p, 2.0 * mat.get("cohesion", Material.cohesion) * math.sqrt(n) + p * n)
 
 
 def round_seconds(runs: list[dict], r: dict, batched: bool, workers: int = 1, batch_size: int = 0) -> float:
@@ -1806,7 +1825,7 @@ def round_seconds(runs: list[dict], r: dict, batched: bool, workers: int = 1, ba
     to the process free first); each model's rows and re-detections on top (overhead_seconds)."""
     if batched and len(runs) > 1:
         return sum(run_seconds(sum(x["triangles"] for x in g), max(x["steps"] for x in g), r)
-                   + overhead_seconds(g, r) for g in batch_groups(runs, batch_size))
+                   + overhead_seconds(g, r) for g in batch_groups(runs, batch_size, key=lambda x: x["steps"]))
     loads = [0.0] * max(1, min(workers, len(runs)))
     for t in sorted((run_seconds(x["triangles"], x["steps"], r) + overhead_seconds([x], r) for x in runs),
                     reverse=True):
