@@ -1796,7 +1796,11 @@ def batch_groups(items: list, size: int, key=None) -> list[list]:
     """items in batches of at most `size` (calibration.batch_size; 0: one batch), consecutive in the order
     of key(item) where given. A batch runs as long as its longest run (a stopped specimen waits, fixed, for
     the rest), so ordering by the expected length (run_length) puts runs of like length together: sorted
-    then cut is the grouping of fixed size with the least summed longest run."""
+    by the true lengths, then cut, is the grouping of fixed size with the least summed longest run.
+    run_length is a proxy; measured on phi_i rounds (studies/calibration_lab/README.md, batch order):
+    1 mm on the H200, where a batch step costs the same however many specimens still run and the
+    10 MPa biaxials run 3-10x the UCS, 0.65x and 0.83x the batch-steps of the search's own order (the
+    true lengths: 0.65x, 0.71x); 2.5 mm on the CPU, where the runs differ less, 1.03x (0.90x)."""
     size = size or max(1, len(items))
     order = sorted(items, key=key) if key is not None else list(items)
     return [order[i:i + size] for i in range(0, len(order), size)]

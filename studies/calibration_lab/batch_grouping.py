@@ -3,13 +3,15 @@
 A friction (phi_i) round of K = 8 candidates, as the search's first round places them (24 runs: the UCS
 and both biaxials of each), is run here run by run (a batched specimen keeps its single run's steps,
 tests/test_lab_batch.py); its batches of calibration.batch_size are then cut from three orders (ORDERS:
-the calibration's, by test, by the measured steps) and each batch is charged what it steps: its longest
+the search's, by test as calibrate orders them, by the measured steps) and each batch is charged what it steps: its longest
 run's steps x its summed triangles (every specimen of a batch steps until the last one ends; a stopped
 one is fixed, not removed).
 
     python3 studies/calibration_lab/batch_grouping.py mortar_cpu --start runs/calibration_lab/mortar_cpu \\
         --out runs/batch_grouping --device cpu       # -> results/<device>-<date>-<commit>-<material>.{json,md}
     python3 studies/calibration_lab/batch_grouping.py mortar_cpu --from-json results/<stem>.json  # tables again
+    python3 studies/calibration_lab/batch_grouping.py mortar --from-cache results/<gpu round>/cache --sims 56-79 \
+        --stem <device>-<date>-<commit>-mortar-round2    # a round a calibration ran (its sims' numbers LO-HI)
 
 --start: a finished (or stopped) calibration of the same file: the phi_i search starts from its first
 phi_i candidate and cohesion (calibration.json), as that calibration's did.
@@ -62,17 +64,35 @@ def first_round(material: str, start: str, out: str, device: str | None, k: int,
     return got
 
 
+def round_from_cache(cache: str, lo: int, hi: int) -> list[dict]:
+    """The phi_i round's runs (compressive UCS and biaxials) among a calibration's cached sims lo..hi, in the
+    order the search listed them (their sims' numbers)."""
+    runs = []
+    for f in sorted(os.listdir(cache)):
+        if f.startswith("linear"):
+            continue
+        e = json.load(open(os.path.join(cache, f)))
+        name, r = os.path.basename(e["dir"]), e["result"]
+        if "_compressive_" in name and lo <= int(name[:3]) <= hi:
+            runs.append(dict(sim=name, kind=r["test"], conf=r["confining_pressure"],
+                             phi=r["config"]["material"]["internal_friction_deg"],
+                             cohesion=r["config"]["material"]["cohesion"], steps=r["steps"], triangles=r["triangles"],
+                             status=r["status"].split(":")[0], peak_MPa=r["peak_stress"] / 1e6, device=r["device"]))
+    return sorted(runs, key=lambda x: x["sim"])
+
+
 def label(x: dict) -> str:
     """ucs, or biaxial and its confinement [MPa]."""
     return x["kind"] + (" " + format(x["conf"] / 1e6, "g") + " MPa" if x["kind"] == "biaxial" else "")
 
 
-#: the orders compared: the calibration's (consecutive as the round lists its runs: candidates ascending,
-#: each with its UCS and biaxials), by test (kind, confinement, then the candidate: a481d91, reverted), and by
-#: the measured steps (what no estimate knows ahead: the least summed longest run for the batch size)
+#: the orders compared: the search's (consecutive as the round lists its runs: candidates ascending, each
+#: with its UCS and biaxials; calibrate's before a481d91 and again from b820c06 to its re-landing), by test
+#: (kind, confinement, then the candidate: calibrate.run_length's order in a phi_i round), and by the measured
+#: steps (what no estimate knows ahead: the least summed longest run for the batch size)
 ORDERS = {
-    "as listed (calibrate)": None,
-    "by test": lambda x: ({"bd": 0, "ucs": 1}.get(x["kind"], 2), x["conf"], x["phi"]),
+    "as listed (the search)": None,
+    "by test (calibrate)": lambda x: ({"bd": 0, "ucs": 1}.get(x["kind"], 2), x["conf"], x["phi"]),
     "by measured steps": lambda x: x["steps"],
 }
 
@@ -97,6 +117,9 @@ def main():
     ap.add_argument("material", choices=("mortar_cpu", "granite_cpu", "mortar", "granite"))
     ap.add_argument("--start", help="a calibration folder of the same file (calibration.json)")
     ap.add_argument("--from-json", help="a results/*.json of this script: recompute the tables from its runs")
+    ap.add_argument("--from-cache", help="a calibration cache: the round of sims --sims of a calibration that ran")
+    ap.add_argument("--sims", help="LO-HI: the sims' numbers (their folder names' first digits) of that round")
+    ap.add_argument("--stem", help="results/<stem>.{json,md} for --from-cache")
     ap.add_argument("--out", default="runs/batch_grouping")
     ap.add_argument("--device", default=None)
     ap.add_argument("--candidates", type=int, default=8)
@@ -105,6 +128,13 @@ def main():
     if args.from_json:
         res = json.load(open(args.from_json))
         runs, stem = res["runs"], os.path.splitext(os.path.basename(args.from_json))[0]
+    elif args.from_cache:
+        if not (args.sims and args.stem):
+            ap.error("--from-cache needs --sims LO-HI and --stem")
+        runs = round_from_cache(args.from_cache, *(int(x) for x in args.sims.split("-")))
+        stem = args.stem
+        res = dict(material=args.material, commit=args.stem, device=runs[0]["device"] if runs else "?",
+                   candidates=len({round(x["phi"], 6) for x in runs}), batch_size=args.batch_size, runs=runs)
     else:
         if not args.start:
             ap.error("--start is required (or --from-json)")
