@@ -189,14 +189,6 @@ def make_broad_phase(scalar):
             wp.atomic_add(counts, 0, 1)
 
     @wp.kernel(enable_backward=False, module="unique")
-    def drop_held(held: wp.array(dtype=wp.int32), tri_mask: wp.array(dtype=wp.int32)):
-        """tri_mask[t] = 0 for every held triangle (BroadPhase.leave_out): after mark_broken, so a held
-        body's broken joints do not bring it back."""
-        t = wp.tid()
-        if held[t] != 0:
-            tri_mask[t] = 0
-
-    @wp.kernel(enable_backward=False, module="unique")
     def compact_mask(
         mask: wp.array(dtype=wp.int32),
         offsets: wp.array(dtype=wp.int32),
@@ -286,7 +278,7 @@ def make_broad_phase(scalar):
 
     return types.SimpleNamespace(
         triangle_bounds=triangle_bounds, find_couples=find_couples, node_travel=node_travel,
-        travel_of_node=travel_of_node, mark_broken=mark_broken, drop_held=drop_held, compact_mask=compact_mask,
-        mark_nodes=mark_nodes, pad_ids=pad_ids, active_radius=active_radius, pack_active=pack_active,
+        travel_of_node=travel_of_node, mark_broken=mark_broken, compact_mask=compact_mask, mark_nodes=mark_nodes,
+        pad_ids=pad_ids, active_radius=active_radius, pack_active=pack_active,
         vec3=V3,
     )

@@ -4,7 +4,6 @@ import numpy as np
 import pytest
 
 from warpfdem import lab
-from warpfdem.broad_phase import active_triangles
 from warpfdem.errors import ConfigError
 from warpfdem.kernels.step import TRI_HAS_BC
 
@@ -93,38 +92,6 @@ def test_a_stopped_batch_specimen_is_held_where_it_stands():
     assert np.array_equal(flagged, np.unique(stopped[stopped < 3 * model.n_split] // 3))
     assert np.array_equal(model.tri_info.numpy() & TRI_HAS_BC, model.layout.tri_flags & TRI_HAS_BC)
     assert not (model.layout.tri_flags & TRI_HAS_BC).any()
-
-
-def test_a_stopped_batch_specimen_leaves_the_contact_and_the_others_run_as_before():
-    """Once the weak specimen of a batch has stopped, its triangles leave the contact's active set at the
-    next update (BroadPhase.leave_out): no couple of it is listed at the end, where without pruning its
-    crushed specimen holds a third or more of the batch's couples. The strong specimen runs as it did:
-    the same steps, re-detections and rows (float64 CPU: the contact sums' order aside, 1e-9), and the
-    batch's energy balance holds (the couples dropped did no work: their nodes stand still)."""
-    runs = {}
-    for prune in (False, True):
-        run = lab.LabRun([cfg_for("ucs", "cpu", cohesion=8e6), cfg_for("ucs", "cpu", cohesion=30e6)],
-                         interval=100, prune_stopped=prune)
-        runs[prune] = (run, run.run())
-    (off, (w0, s0)), (on, (w1, s1)) = runs[False], runs[True]
-    weak, strong = (set(t.tolist()) for t in on._slot_triangles)
-    listed = {p: [tuple(c) for c in r.solver.contact.bp.couples()] for p, (r, _) in runs.items()}
-    in_weak = {p: sum(a in weak or b in weak for a, b in c) for p, c in listed.items()}
-    assert in_weak[True] == 0 and in_weak[False] > 0.3 * len(listed[False])
-    assert {c for c in listed[False] if c[0] in strong and c[1] in strong} == set(listed[True])
-    bp = on.solver.contact.bp
-    mask, held = bp.active_mask(), bp.held.numpy()[: on.model.n_triangles] != 0
-    assert held.all() and not mask[list(weak)].any()  # both held at the end; the strong one after its last update
-    assert np.array_equal(mask[list(strong)], off.solver.contact.bp.active_mask()[list(strong)])
-    held[list(strong)] = False  # the host reference drops what the device drops
-    ref = active_triangles(on.model, on.state.joint_state.numpy(), held=held)
-    assert not ref[list(weak)].any() and ref[list(strong)].sum() >= mask[list(strong)].sum()
-    assert bp.detections == off.solver.contact.bp.detections
-    assert w1.steps == w0.steps and s1.steps == s0.steps and s1.status == s0.status == "complete"
-    r0, r1 = off.tracks[1].rows, on.tracks[1].rows
-    assert [r["step"] for r in r0] == [r["step"] for r in r1] and [r["broken"] for r in r0] == [r["broken"] for r in r1]
-    assert [r["axial_stress"] for r in r1] == pytest.approx([r["axial_stress"] for r in r0], rel=1e-9)
-    assert abs(s1.energy_balance_error) < 1e-4
 
 
 def test_adaptive_batch_keeps_each_specimens_own_rows(tmp_path):

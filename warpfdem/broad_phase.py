@@ -48,13 +48,11 @@ def triangle_groups(model) -> np.ndarray:
     return np.where(h.tri_kind == KIND_SPLIT, -1, h.tri_body).astype(np.int32)
 
 
-def active_triangles(model, joint_state=None, held=None) -> np.ndarray:
-    """Boolean mask of the triangles with at least one free edge (mesh boundary or broken joint),
-    less the held ones.
+def active_triangles(model, joint_state=None) -> np.ndarray:
+    """Boolean mask of the triangles with at least one free edge (mesh boundary or broken joint).
 
     joint_state: host array (n_joints,) of the State's joint_state (0 intact, > 0 broken);
-    None = all joints intact. held: boolean mask (n_triangles,) of the triangles left out
-    (BroadPhase.leave_out); None = none.
+    None = all joints intact.
     """
     h = model.layout
     mask = np.zeros(model.n_triangles, bool)
@@ -64,8 +62,6 @@ def active_triangles(model, joint_state=None, held=None) -> np.ndarray:
         je = h.joint_edges
         mask[je[broken, 0]] = True
         mask[je[broken, 2]] = True
-    if held is not None:
-        mask &= ~np.asarray(held, bool)[: model.n_triangles]
     return mask
 
 
@@ -148,8 +144,7 @@ class BroadPhase:
       ``count`` (int32, 1): couples found (> capacity after an overflow);
       ``u_ref``: displacements at the last detection; ``max_travel`` (1): largest node
       travel since; ``redetect`` (int32, 1): 1 when a re-detection is due (buffer used
-      up, active set changed, or never detected); ``held`` (int32, per triangle): 1 for
-      the triangles :meth:`leave_out` keeps out of the active set.
+      up, active set changed, or never detected).
 
     Graph capture: :meth:`launch_detection` and :meth:`check_travel` only launch kernels
     and build the grid (no host reads, no allocation), so they can be captured, e.g.
@@ -167,7 +162,7 @@ class BroadPhase:
 
     #: device arrays of its state_dict (the hash grid is rebuilt at every detection)
     ARRAYS = ("couple_list", "count", "u_ref", "max_travel", "max_speed", "redetect", "r_max", "points", "radius",
-              "active", "active_nodes", "held")
+              "active", "active_nodes")
 
     def __init__(self, model, buffer: float | None = None, capacity: int | None = None):
         self.model = model
@@ -195,7 +190,6 @@ class BroadPhase:
         self._active_known = False  # update_active has run (or a state_dict with an active set was loaded)
         self._active_nodes_count = 0
         self._travel_lanes = 0  # node_travel's launch size (_resize_travel_check)
-        self._any_held = False  # leave_out has held a triangle (drop_held is launched only then)
 
         # static exclusion data: group per triangle, edge neighbours through joints
         nbr_tri = np.full((n_tri, 3), -1, np.int32)
@@ -225,7 +219,6 @@ class BroadPhase:
             free = np.zeros(max(n_tri, 1), np.int32)
             free[:n_tri] = active_triangles(model)  # the triangles with a mesh-boundary edge
             self._free_mask = wp.array(free, dtype=wp.int32)
-            self.held = wp.zeros(max(n_tri, 1), dtype=wp.int32)  # leave_out's triangles (1: not in the active set)
             self._tri_mask = wp.zeros(max(n_tri, 1), dtype=wp.int32)
             self._tri_prev = wp.zeros(max(n_tri, 1), dtype=wp.int32)
             self._tri_offsets = wp.zeros(max(n_tri, 1), dtype=wp.int32)
@@ -266,11 +259,7 @@ class BroadPhase:
             with wp.ScopedDevice(self.device):
                 self.couple_list = wp.zeros(self.capacity, dtype=wp.vec2i)
         for k in self.ARRAYS:
-            if k == "held" and k not in d:  # a checkpoint from before leave_out: nothing held
-                self.held.zero_()
-                continue
             restore_array(getattr(self, k), d[k], f"broad phase {k}")
-        self._any_held = bool(self.held.numpy().any())
         self.n_active = int(d["n_active"])
         self._listed = min(int(np.asarray(d["count"]).reshape(-1)[0]), self.capacity)
         self._active_nodes_count = int(d["active_nodes_count"])
@@ -317,23 +306,12 @@ class BroadPhase:
         self._resize_travel_check()
         return True
 
-    def leave_out(self, triangles):
-        """Leave these triangles out of the active set from its next update on (the next breakage
-        anywhere, whose re-detection is due anyway, so no detection is added and the chunks stay as
-        they were): a body held fixed where it stands (Control.fix) keeps its couples otherwise, and
-        they cost every step and every detection of the bodies still running while changing nothing.
-        Only for a body no running body can reach: its couples with others go too."""
-        held = self.held.numpy()
-        held[np.asarray(triangles, dtype=np.int64).reshape(-1)] = 1
-        self.held.assign(held)
-        self._any_held = bool(held.any())
-
     def _launch_active(self, state):
         """The active set from state.joint_state on the device, into ``active`` (ascending ids, padded
         with 0) and ``active_nodes`` (ascending, padded with the first): (joints whose broken flag
         changed, triangles that changed, n_active, active nodes, the largest bounding radius [m]) in
-        one host read. The same set as :func:`active_triangles` (given ``held``) with the nodes np.unique
-        would give; the arrays are rewritten (with the same values) when nothing changed."""
+        one host read. The same set as :func:`active_triangles` with the nodes np.unique would give;
+        the arrays are rewritten (with the same values) when nothing changed."""
         k, dev, m = self.k, self.device, self.model
         c = self._active_counts
         c.zero_()
@@ -342,8 +320,6 @@ class BroadPhase:
         if m.n_joints:
             wp.launch(k.mark_broken, m.n_joints, device=dev, inputs=[
                 state.joint_state, self._joint_tris, self._broken_prev, self._tri_mask, c])
-        if self._any_held:
-            wp.launch(k.drop_held, len(self._tri_mask), device=dev, inputs=[self.held, self._tri_mask])
         wp.utils.array_scan(self._tri_mask, self._tri_offsets, inclusive=False)
         wp.launch(k.compact_mask, len(self._tri_mask), device=dev, inputs=[
             self._tri_mask, self._tri_offsets, self._tri_prev, self.active, c, 1, 2])

@@ -84,16 +84,15 @@ BATCH_RESPACE = 1
 
 
 def run_batch(configs, device=None, interval: int | None = None, gap: float | None = None, out_dirs=None,
-              log=None, respace: int = 0, prune_stopped: bool = True) -> list[LabResult]:
+              log=None, respace: int = 0) -> list[LabResult]:
     """The lab tests of K configurations side by side in one model (warpfdem.lab.run); one LabResult each.
 
     respace: where specimens come within contact range of each other (BatchError: a fragment thrown
     sideways before its test ended), run the batch again from the start with the gap doubled, up to
-    this many times (logged as a warning), instead of raising at once. prune_stopped: LabRun's.
+    this many times (logged as a warning), instead of raising at once.
     """
     for attempt in range(respace + 1):
-        run = LabRun(list(configs), device=device, interval=interval, gap=gap, out_dirs=out_dirs, log=log,
-                     prune_stopped=prune_stopped)
+        run = LabRun(list(configs), device=device, interval=interval, gap=gap, out_dirs=out_dirs, log=log)
         try:
             return run.run()
         except BatchError as err:

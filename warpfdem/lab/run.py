@@ -256,14 +256,10 @@ class LabRun:
     single runs it is checked against share one). resume: continue the single run in
     out_dirs[0] from its checkpoint, to the result of a run never interrupted (bit-identical
     on the CPU). specimens: Specimens made by hand instead of from the configs (one each).
-    prune_stopped: in a batch, a specimen whose test has ended is held where it stands (always) and its
-    triangles leave the contact's active set at its next update (BroadPhase.leave_out): the specimens
-    still running give the same results either way (a test checks it); False keeps them in, for A/B.
     """
 
     def __init__(self, configs, *, device=None, gap: float | None = None, interval: int | None = None,
-                 out_dirs: list | None = None, resume: bool = False, log=None, specimens: list | None = None,
-                 prune_stopped: bool = True):
+                 out_dirs: list | None = None, resume: bool = False, log=None, specimens: list | None = None):
         self.t0 = time.perf_counter()
         cfgs = [validate(c) for c in (configs if isinstance(configs, (list, tuple)) else [configs])]
         if not cfgs:
@@ -278,7 +274,6 @@ class LabRun:
             raise ConfigError("resume continues a single run in its directory")
         self.resume = resume
         self.log = log
-        self.prune_stopped = prune_stopped
         # specimens: made by hand (e.g. with a weak zone, Specimen.materials), one per config
         self.specimens = list(specimens) if specimens else [Specimen.from_config(c) for c in cfgs]
         self.model, self.slots = build_model(self.specimens, device, gap)
@@ -288,7 +283,6 @@ class LabRun:
         self.tracks = [_Track(s, self.solver.dt, self.solver.graph_steps, interval) for s in self.specimens]
         h = self.model.layout
         self._slot_nodes = [np.nonzero(np.isin(h.origin[:, 0], s.bodies))[0] for s in self.specimens]
-        self._slot_triangles = [np.nonzero(np.isin(h.tri_nodes[:, 0], n))[0] for n in self._slot_nodes]
         self.layout = dict(X=h.X, joint_nodes=h.joint_nodes, joint_props_of_joint=h.joint_props_of_joint)
         self.mass = np.asarray(h.mass, np.float64)  # [kg/m] per node
         self.writer = None
@@ -445,10 +439,6 @@ class LabRun:
         # the Control, not the Model, holds what may change during a run; set in place, so
         # captured graphs keep reading the same arrays
         self.solver.control.fix(self._slot_nodes[i])
-        if self.K > 1 and self.solver.contact is not None and self.prune_stopped:
-            # its couples change nothing now and would cost every step and re-detection of the
-            # specimens still running (post-peak, the stopped ones hold most of a batch's couples)
-            self.solver.contact.bp.leave_out(self._slot_triangles[i])
 
     # ------------------------------------------------------------------ files of a single run
     def _open_files(self):
