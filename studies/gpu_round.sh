@@ -62,8 +62,16 @@
 # session 18): the mortar's BD rises 20-25 % from 1 to 0.67 mm (three seeds), so the 1 mm calib will end
 # mesh-dependent; it is still worth resuming for the friction round's timing (the target's bound), but
 # a passing calibration wants h = 0.67 mm checked at 0.5 mm (dry run: ~4 280 s a pass at most, one seed).
+# Session 19 (one H200, 1 800 s; 3 min lost to a start that failed): q0 (tree + q0 only: .gpu_mc, 1.8 MB, now
+# goes with q1, and src.tar leaves out studies/*/results: `git ls-files | grep -v '^studies/[^/]*/results/' |
+# tar -cf .gpu_run/src.tar -T -`, 2.8 MB); q1 + tests,prune (248 s); calib 452, 505, 19, 205 s back to back on
+# the same warm machine (its /tmp/res/calib/<m> carries the cache from call to call; no copying back). The 19 s
+# call ended on a checkpoint whose run.h5 this script's tidy-up had removed (fixed: 9caf10a). The next round:
+# calib from studies/calibration_lab/results/nvidia-h200-2026-12-25-34e1960-mortar-partial/cache (its second
+# loop's friction rounds, now batched by test (67fc78c), its verification and the convergence step: ~700-900 s);
+# then a K = 8 friction batch profiled (what a 205 us batch step is made of); lab (target 1), batch20.
 # PARTS: a comma list of daskcuda, benchab, labab, redetect, fused, seeds, bdload, bench, bench6, disc6, frac6, split, splitin, variants, lab, notw, small, tests, batch, batch20,
-# lprog, det, stab, stab2, contact, se, calplan, calib, prune
+# lprog, det, stab, stab2, contact, se, calplan, calib
 # (default: all but bench6, disc6, frac6, split, splitin, variants and stab2: short forms, the float32 disc rows
 # and the contact side studies).
 # Results come back as $OUT/results.tgz (+ log.txt); unpack into the studies' results/ folders.
@@ -173,10 +181,6 @@ if want calib; then el "== calibrations at lab resolution (studies/calibration_l
     (cd $T && timeout $(cap 540) python3 /tmp/src/studies/calibration_lab/run.py $m --device cuda --out $R/calib/$m) >>$L 2>&1
     # the bulk files of finished runs only: a run cut by the cap keeps run.h5 beside its checkpoint to resume
     echo "calibration $m rc $?" >>$L; for s in $R/calib/$m/sims/*/; do [ -f $s/checkpoint.npz ] || rm -f $s/run.h5 $s/*.xdmf; done; done; fi
-if want prune; then el "== a phi_i round's batches with the stopped specimens out of the contact and kept in (calibration_lab/batch_prune.py)"
-  (cd $T && timeout $(cap ${PRUNECAP:-300}) python3 /tmp/src/studies/calibration_lab/batch_prune.py ${PRUNEM:-mortar} \
-    --cache /tmp/src/.gpu_meshes/calib/${PRUNEM:-mortar}/cache --batches ${PRUNEB:-0} --out /tmp/prune) >>$L 2>&1
-  mkdir -p $R/prune; cp /tmp/src/studies/calibration_lab/results/*-prune.* $R/prune/ 2>/dev/null; fi
 if want se; then el "== speed_error"
   l=$(cap 420); [ $l -gt 40 ] && timeout $l python3 studies/speed_error/speed_error.py --device cuda --budget-seconds $(( l - 35 )) --loading --out $R/se >>$L 2>&1; fi
 el "== done"

@@ -30,26 +30,18 @@ class _RoundDone(Exception):
     pass
 
 
-def round_calibrator(material: str, start: str, out: str, device: str | None, k: int, batch_size: int,
-                     batch: bool = False):
-    """A Calibrator of the material's file whose phi_i search (_phi_search) starts from the first phi_i
-    candidate and cohesion of the calibration in `start` (its calibration.json), as that one's did."""
+def first_round(material: str, start: str, out: str, device: str | None, k: int, batch_size: int):
+    """The K-candidate phi_i search's first round, run run by run: [(job, LabResult)]."""
     from warpfdem import calibrate as cal
 
     tg = cal.load_targets(os.path.join(HERE, f"{material}.toml"))
-    tg["calibration"].update(candidates=k, batch=batch, batch_size=batch_size)
+    tg["calibration"].update(candidates=k, batch=False, batch_size=batch_size)
     if device:
         tg["solver"]["device"] = device
     c = cal.Calibrator(tg, out)
     hist = json.load(open(os.path.join(start, "calibration.json")))["history"]["compressive"]
     first = next(h for h in hist if "internal_friction_deg" in h)
     c.p.update(internal_friction_deg=first["internal_friction_deg"], cohesion=first["cohesion"])  # (x0, c0)
-    return c
-
-
-def first_round(material: str, start: str, out: str, device: str | None, k: int, batch_size: int):
-    """The K-candidate phi_i search's first round, run run by run: [(job, LabResult)]."""
-    c = round_calibrator(material, start, out, device, k, batch_size)
     real, got = c.simulate, []
 
     def once(step, jobs, **kw):
