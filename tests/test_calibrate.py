@@ -422,8 +422,8 @@ def test_a_cache_from_before_later_keys_keeps_its_keys():
     """A key added to the config after results were cached counts only away from its default
     (lab.config LATER_KEYS), so the caches a calibration left keep serving it: here the runs of the
     1 mm mortar's GPU cache (ba1a540, before test.stop_past_peak_strain and test.stop_above_stress,
-    which had invalidated every entry). A new package version changes every
-    key on purpose: then this file is due for a cache of that version."""
+    which had invalidated every entry). A new package version changes every key on purpose: then
+    this test is due for a cache of that version."""
     import glob
 
     from warpfdem import __version__

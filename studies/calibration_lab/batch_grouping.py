@@ -3,9 +3,9 @@
 A friction (phi_i) round of K = 8 candidates, as the search's first round places them (24 runs: the UCS
 and both biaxials of each), is run here run by run (a batched specimen keeps its single run's steps,
 tests/test_lab_batch.py); its batches of calibration.batch_size are then cut from three orders (ORDERS:
-the search's, by test as calibrate orders them, by the measured steps) and each batch is charged what it steps: its longest
-run's steps x its summed triangles (every specimen of a batch steps until the last one ends; a stopped
-one is fixed, not removed).
+the search's, by test as calibrate orders them, by the measured steps) and each batch is charged what
+it steps: its longest run's steps x its summed triangles (every specimen of a batch steps until the
+last one ends; a stopped one is fixed, not removed).
 
     python3 studies/calibration_lab/batch_grouping.py mortar_cpu --start runs/calibration_lab/mortar_cpu \\
         --out runs/batch_grouping --device cpu       # -> results/<device>-<date>-<commit>-<material>.{json,md}
