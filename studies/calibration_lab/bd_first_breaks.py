@@ -1,0 +1,62 @@
+"""How a Brazilian disc fails, read off the crack events of `warpfdem sweep` runs: which breaks come first
+and whether the splitting crack (Mode I breaks near the centre) has started by the peak.
+
+    python3 studies/calibration_lab/bd_first_breaks.py OUT_DIR [OUT_DIR ...] --csv results/<stem>.csv
+
+OUT_DIR: a sweep's --out folder (its runs/<id>/ with summary.json, history.csv, crack_events.csv). Per run:
+the strength, calibrate's crack origin (the first Mode I break's distance from the centre, in D), the
+first break of any mode (where and which mode), the breaks up to the peak's row (all, Mode I, Mode I
+within BD_ORIGIN_MAX of the centre) and the median distance of the first 20 Mode I breaks.
+"""
+import argparse
+import csv
+import json
+import math
+import os
+import sys
+
+import numpy as np
+
+
+def first_breaks(run_dir: str) -> dict:
+    s = json.load(open(os.path.join(run_dir, "summary.json")))
+    cfg, D = s["config"], s["config"]["test"]["diameter"]
+    events = list(csv.DictReader(open(os.path.join(run_dir, "crack_events.csv"))))
+    rows = list(csv.DictReader(open(os.path.join(run_dir, "history.csv"))))
+    peak_step = int(float(max(rows, key=lambda x: float(x["axial_stress"]))["step"]))
+    lim = s["bd_crack_origin"]["max_distance"]
+
+    def r(e):  # the events' x, y are from the disc's centre [m]
+        return math.hypot(float(e["x"]), float(e["y"])) / D
+
+    mode1 = [r(e) for e in events if e["mode"] == "1"]
+    pre = [e for e in events if int(e["step"]) <= peak_step]
+    pre1 = [r(e) for e in pre if e["mode"] == "1"]
+    return dict(bd_loading=cfg["test"]["bd_loading"], element_size_mm=cfg["mesh"]["element_size"] * 1e3,
+                seed=cfg["mesh"]["seed"], bts_MPa=round(s["bts"] / 1e6, 4),
+                origin_D=round(s["bd_crack_origin"]["distance"], 3), origin_valid=s["bd_crack_origin"]["valid"],
+                first_break_D=round(r(events[0]), 3) if events else float("nan"),
+                first_break_mode=int(events[0]["mode"]) if events else 0,
+                breaks_to_peak=len(pre), mode1_to_peak=len(pre1), mode1_to_peak_central=sum(x <= lim for x in pre1),
+                first20_mode1_median_D=round(float(np.median(mode1[:20])), 3) if mode1 else float("nan"))
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("sweeps", nargs="+")
+    ap.add_argument("--csv", required=True)
+    args = ap.parse_args()
+    rows = [first_breaks(os.path.join(d, "runs", r)) for d in args.sweeps
+            for r in sorted(os.listdir(os.path.join(d, "runs")))]
+    rows.sort(key=lambda x: (x["bd_loading"], -x["element_size_mm"], x["seed"]))
+    with open(args.csv, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    for x in rows:
+        print(x)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
