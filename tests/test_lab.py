@@ -392,7 +392,17 @@ def test_bd_crack_origin_classification_of_events():
     # a Mode II break near the platen first does not count; the first Mode I one is at the platen
     platen = measure.bd_crack_origin([ev(3, 0.0, 0.0249, mode=2), ev(4, 0.001, 0.024), ev(8, 0.0, 0.0)], (0, 0), D)
     assert not platen["valid"] and platen["distance"] == pytest.approx(math.hypot(0.001, 0.024) / D)
+    assert platen["first_break_mode"] == 2 and platen["first_break_distance"] == pytest.approx(0.0249 / D)
     assert not measure.bd_crack_origin([], (0, 0), D)["found"]
+    # the peak's step: the Mode I breaks up to it. A disc whose contact crushed first (Mode II under the
+    # platen) and split only after its peak has a central origin and none before the peak
+    assert measure.bd_crack_origin([ev(5, 0.001, 0.002), ev(5, -0.002, 0.0), ev(9, 0.0, 0.02)], (0, 0), D,
+                                   peak_step=5)["mode1_before_peak"] == 2
+    crushed = measure.bd_crack_origin([ev(3, 0.0, 0.0225, mode=2), ev(4, 0.001, -0.0226, mode=2), ev(8, 0.001, 0.0)],
+                                      (0, 0), D, peak_step=6)
+    assert crushed["valid"] and crushed["mode1_before_peak"] == 0 and crushed["first_break_mode"] == 2
+    assert crushed["first_break_distance"] == pytest.approx(0.45)
+    assert "mode1_before_peak" not in central
 
 
 def _bd_with_weak_zone(cfg, where):
@@ -424,7 +434,7 @@ def test_bd_crack_origin_central_weak_zone_valid_platen_weak_zone_invalid(tmp_pa
     central = _bd_with_weak_zone(cfg, lambda c, R: np.hypot(c[:, 0], c[:, 1]) < 0.25 * R)
     good = lab.LabRun([cfg], specimens=[central], out_dirs=[str(tmp_path / "good")]).run()[0]
     o = good.bd_crack_origin
-    assert o["found"] and o["valid"] and o["distance"] < 0.15, o
+    assert o["found"] and o["valid"] and o["distance"] < 0.15 and o["mode1_before_peak"] > 0, o
     assert not any(w.startswith("bd_crack_origin:") for w in good.warnings)
     platen = _bd_with_weak_zone(cfg, lambda c, R: (np.abs(c[:, 0]) < 0.15 * R) & (c[:, 1] > 0.75 * R))
     bad = lab.LabRun([cfg], specimens=[platen], out_dirs=[str(tmp_path / "bad")]).run()[0]

@@ -298,20 +298,37 @@ def new_events(joints, prev_js, js, mode_ratio, X, joint_nodes, joint_props, ste
             for j, p, l, m, s, en in zip(jj, mid, length, mode, share, energy)]
 
 
-def bd_crack_origin(events: list[dict], center, diameter: float) -> dict:
+def bd_crack_origin(events: list[dict], center, diameter: float, peak_step: int | None = None) -> dict:
     """Where a Brazilian disc's first Mode I break happened: its distance from the centre in D
     (the median over the breaks first seen in the same row) and whether that is within
-    BD_ORIGIN_MAX (a valid test, ISRM) or not (the crack started at a platen: invalid)."""
+    BD_ORIGIN_MAX (a valid test, ISRM) or not (the crack started at a platen: invalid).
+
+    With the peak's step: mode1_before_peak, the Mode I breaks up to it. None means the disc had not
+    begun to split when it carried its peak: its contact crushed first (the first breaks Mode II under
+    the loading), so the peak is not a splitting strength whatever the origin says (a resolved contact
+    zone does this: studies/calibration_lab/README.md, session 19). first_break_distance [D] and
+    first_break_mode: the first break of any mode (the median of its row's, as for the origin)."""
+    out = dict(found=False, distance=float("nan"), valid=False, breaks=0, max_distance=BD_ORIGIN_MAX)
+    if events:
+        step0 = min(e["step"] for e in events)
+        row0 = sorted(events, key=lambda e: math.hypot(e["x"] - center[0], e["y"] - center[1]))
+        row0 = [e for e in row0 if e["step"] == step0]
+        mid = row0[len(row0) // 2]
+        out.update(first_break_distance=math.hypot(mid["x"] - center[0], mid["y"] - center[1]) / diameter,
+                   first_break_mode=int(mid["mode"]))
     first = [e for e in events if e["mode"] == 1]
+    if peak_step is not None:
+        out["mode1_before_peak"] = sum(e["step"] <= peak_step for e in first)
     if not first:
-        return dict(found=False, distance=float("nan"), valid=False, breaks=0, max_distance=BD_ORIGIN_MAX)
+        return out
     step = min(e["step"] for e in first)
     group = [e for e in first if e["step"] == step]
     r = [math.hypot(e["x"] - center[0], e["y"] - center[1]) / diameter for e in group]
     i = int(np.argsort(r)[len(r) // 2])
     d = float(np.median(r))
-    return dict(found=True, distance=d, x=group[i]["x"] - center[0], y=group[i]["y"] - center[1],
-                step=step, breaks=len(group), valid=bool(d <= BD_ORIGIN_MAX), max_distance=BD_ORIGIN_MAX)
+    out.update(found=True, distance=d, x=group[i]["x"] - center[0], y=group[i]["y"] - center[1],
+               step=step, breaks=len(group), valid=bool(d <= BD_ORIGIN_MAX))
+    return out
 
 
 def fracture_patterns(X, joint_nodes, joint_state, kind: str, diameter: float | None = None,

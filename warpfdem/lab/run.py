@@ -543,13 +543,20 @@ class LabRun:
         r.crack_energy = float(sum(e["energy"] for e in tr.events))
         r.crack_events_cumulative = measure.cumulative_events(tr.events)
         if spec.kind == "bd":
-            r.bd_crack_origin = measure.bd_crack_origin(tr.events, spec.center, spec.width)
+            peak_step = tr.rows[tr.peak_row]["step"] if tr.rows else None
+            r.bd_crack_origin = measure.bd_crack_origin(tr.events, spec.center, spec.width, peak_step)
             o = r.bd_crack_origin
             if o["found"] and not o["valid"]:
                 r.warnings.append(
                     f"bd_crack_origin: the first Mode I break lies {o['distance']:.2f} D from the centre (> "
                     f"{o['max_distance']:.2f} D): the crack started near a platen, an invalid Brazilian test (ISRM); "
                     f"a finer mesh (mesh.element_size) or a curved-jaw/cushioned loading moves it to the centre")
+            if o.get("mode1_before_peak") == 0 and "first_break_mode" in o:
+                r.warnings.append(
+                    f"bd_crack_origin: no Mode I break by the peak (step {peak_step}): the disc's contact crushed "
+                    f"first (its first break: mode {o['first_break_mode']} at {o['first_break_distance']:.2f} D), "
+                    f"so the BD strength is not a splitting strength; a wider or softer loading (test.bd_loading, "
+                    f"test.cushion_width, test.cushion_youngs_modulus) spreads the contact")
         r.steps, r.simulated_time = int(tr.final_step), float(tr.final_time)
         r.energy_balance_error = balance
         r.wall_seconds = time.perf_counter() - self.t0
