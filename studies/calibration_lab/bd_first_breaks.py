@@ -19,26 +19,29 @@ import numpy as np
 
 
 def first_breaks(run_dir: str) -> dict:
+    from warpfdem.lab import measure
+
     s = json.load(open(os.path.join(run_dir, "summary.json")))
     cfg, D = s["config"], s["config"]["test"]["diameter"]
-    events = list(csv.DictReader(open(os.path.join(run_dir, "crack_events.csv"))))
+    events = [dict(e, step=int(e["step"]), mode=int(e["mode"]), x=float(e["x"]), y=float(e["y"]))
+              for e in csv.DictReader(open(os.path.join(run_dir, "crack_events.csv")))]
     rows = list(csv.DictReader(open(os.path.join(run_dir, "history.csv"))))
     peak_step = int(float(max(rows, key=lambda x: float(x["axial_stress"]))["step"]))
-    lim = s["bd_crack_origin"]["max_distance"]
+    o = measure.bd_crack_origin(events, (0.0, 0.0), D, peak_step)  # the events' x, y are from the centre
 
-    def r(e):  # the events' x, y are from the disc's centre [m]
-        return math.hypot(float(e["x"]), float(e["y"])) / D
+    def r(e):
+        return math.hypot(e["x"], e["y"]) / D
 
-    mode1 = [r(e) for e in events if e["mode"] == "1"]
-    pre = [e for e in events if int(e["step"]) <= peak_step]
-    pre1 = [r(e) for e in pre if e["mode"] == "1"]
+    mode1 = [e for e in events if e["mode"] == 1]
     return dict(bd_loading=cfg["test"]["bd_loading"], element_size_mm=cfg["mesh"]["element_size"] * 1e3,
                 seed=cfg["mesh"]["seed"], bts_MPa=round(s["bts"] / 1e6, 4),
-                origin_D=round(s["bd_crack_origin"]["distance"], 3), origin_valid=s["bd_crack_origin"]["valid"],
-                first_break_D=round(r(events[0]), 3) if events else float("nan"),
-                first_break_mode=int(events[0]["mode"]) if events else 0,
-                breaks_to_peak=len(pre), mode1_to_peak=len(pre1), mode1_to_peak_central=sum(x <= lim for x in pre1),
-                first20_mode1_median_D=round(float(np.median(mode1[:20])), 3) if mode1 else float("nan"))
+                origin_D=round(o["distance"], 3), origin_valid=o["valid"],
+                first_break_D=round(o.get("first_break_distance", float("nan")), 3),
+                first_break_mode=o.get("first_break_mode", 0),
+                breaks_to_peak=sum(e["step"] <= peak_step for e in events), mode1_to_peak=o["mode1_before_peak"],
+                mode1_to_peak_central=sum(e["step"] <= peak_step and r(e) <= o["max_distance"] for e in mode1),
+                first20_mode1_median_D=round(float(np.median([r(e) for e in mode1[:20]])), 3) if mode1
+                else float("nan"))
 
 
 def main():
