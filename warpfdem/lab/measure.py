@@ -298,6 +298,15 @@ def new_events(joints, prev_js, js, mode_ratio, X, joint_nodes, joint_props, ste
             for j, p, l, m, s, en in zip(jj, mid, length, mode, share, energy)]
 
 
+def _first_row(events: list[dict], center, diameter: float):
+    """The breaks first seen together (the earliest step's): (step, those events, their distances from the
+    centre [D], the index of the middle one by distance)."""
+    step = min(e["step"] for e in events)
+    group = [e for e in events if e["step"] == step]
+    r = [math.hypot(e["x"] - center[0], e["y"] - center[1]) / diameter for e in group]
+    return step, group, r, int(np.argsort(r)[len(r) // 2])
+
+
 def bd_crack_origin(events: list[dict], center, diameter: float, peak_step: int | None = None) -> dict:
     """Where a Brazilian disc's first Mode I break happened: its distance from the centre in D
     (the median over the breaks first seen in the same row) and whether that is within
@@ -307,24 +316,17 @@ def bd_crack_origin(events: list[dict], center, diameter: float, peak_step: int 
     begun to split when it carried its peak: its contact crushed first (the first breaks Mode II under
     the loading), so the peak is not a splitting strength whatever the origin says (a resolved contact
     zone does this: studies/calibration_lab/README.md, session 19). first_break_distance [D] and
-    first_break_mode: the first break of any mode (the median of its row's, as for the origin)."""
+    first_break_mode: the first break of any mode (the middle one by distance of its row's breaks)."""
     out = dict(found=False, distance=float("nan"), valid=False, breaks=0, max_distance=BD_ORIGIN_MAX)
     if events:
-        step0 = min(e["step"] for e in events)
-        row0 = sorted(events, key=lambda e: math.hypot(e["x"] - center[0], e["y"] - center[1]))
-        row0 = [e for e in row0 if e["step"] == step0]
-        mid = row0[len(row0) // 2]
-        out.update(first_break_distance=math.hypot(mid["x"] - center[0], mid["y"] - center[1]) / diameter,
-                   first_break_mode=int(mid["mode"]))
+        _, group, r, i = _first_row(events, center, diameter)
+        out.update(first_break_distance=r[i], first_break_mode=int(group[i]["mode"]))
     first = [e for e in events if e["mode"] == 1]
     if peak_step is not None:
         out["mode1_before_peak"] = sum(e["step"] <= peak_step for e in first)
     if not first:
         return out
-    step = min(e["step"] for e in first)
-    group = [e for e in first if e["step"] == step]
-    r = [math.hypot(e["x"] - center[0], e["y"] - center[1]) / diameter for e in group]
-    i = int(np.argsort(r)[len(r) // 2])
+    step, group, r, i = _first_row(first, center, diameter)
     d = float(np.median(r))
     out.update(found=True, distance=d, x=group[i]["x"] - center[0], y=group[i]["y"] - center[1],
                step=step, breaks=len(group), valid=bool(d <= BD_ORIGIN_MAX))
